@@ -1,0 +1,791 @@
+"""Benchmark of the Rust core (``elasticflow._core``) against straightforward NumPy / Python.
+
+Run from the repository root::
+
+    .venv/bin/python benches/bench_core.py [--quick] [--json OUT]
+
+Every Rust function is timed next to a plain NumPy (or pure-Python) implementation of the same
+definition on the same inputs (float32 arrays, the dtype the Rust API works in). Before timing,
+the script checks once that both give the same result, so the comparison is like for like.
+
+Per-call times are medians over repeats of timeit-style loops (``timeit.Timer``, garbage
+collector off during a loop), in microseconds; ``numpy/rust`` > 1 means the Rust call is faster.
+The figures are wall-clock times on a shared machine: treat them as noisy.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import platform
+import statistics
+import sys
+import tempfile
+import time
+import timeit
+from collections import deque
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+import elasticflow as ef
+
+try:
+    import scipy
+    from scipy.interpolate import CubicSpline
+except ImportError:  # scipy is optional: its rows are skipped
+    scipy = None  # type: ignore[assignment]
+    CubicSpline = None  # type: ignore[assignment,misc]
+
+try:
+    import mcap
+    from mcap.reader import make_reader
+    from mcap.writer import CompressionType, Writer
+except ImportError:  # the official mcap writer is optional: its rows are skipped
+    mcap = None  # type: ignore[assignment]
+
+F32 = npt.NDArray[np.float32]
+F64 = npt.NDArray[np.float64]
+
+
+# ---------------------------------------------------------------------------------------------
+# Timing
+# ---------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Settings:
+    """How long each measurement runs."""
+
+    min_loop_s: float  # a timed loop runs at least this long (the loop count is calibrated)
+    repeat: int  # loops per measurement; the median per-call time is reported
+    slow_repeat: int  # repeats for slow calls (horizon labels, whole logging runs)
+
+
+def per_call_us(fn: Callable[[], object], s: Settings, repeat: int | None = None) -> float:
+    """Median per-call time of ``fn`` in microseconds, over ``repeat`` calibrated loops."""
+    timer = timeit.Timer(fn)
+    number = 1
+    while True:
+        t = timer.timeit(number)
+        if t >= s.min_loop_s or number >= 1 << 24:
+            break
+        number = max(number * 2, int(number * 1.2 * s.min_loop_s / max(t, 1e-9)))
+    reps = timer.repeat(repeat=repeat or s.repeat, number=number)
+    return statistics.median(reps) / number * 1e6
+
+
+def median_us(samples_s: Sequence[float], calls: int) -> float:
+    """Median over runs of (run time / calls), in microseconds."""
+    return statistics.median(samples_s) / calls * 1e6
+
+
+@dataclass
+class Row:
+    """One comparison: a Rust call against a baseline on the same inputs."""
+
+    name: str
+    rust_us: float
+    baseline: str
+    baseline_us: float
+    note: str = ""
+    ratio: float = field(init=False)
+
+    def __post_init__(self) -> None:
+        self.ratio = self.baseline_us / self.rust_us
+
+
+# ---------------------------------------------------------------------------------------------
+# NumPy / Python reference implementations
+# ---------------------------------------------------------------------------------------------
+
+
+def np_fourier_features(x: F32, b: F32) -> F32:
+    """``[sin(2 pi x b), cos(2 pi x b)]`` the straightforward NumPy way."""
+    phase = 2 * np.pi * np.outer(x, b)
+    return np.concatenate([np.sin(phase), np.cos(phase)], axis=1)
+
+
+def _round_half_away(x: float) -> int:
+    """Rust's ``f64::round`` (halves away from zero; Python's ``round`` rounds to even)."""
+    return int(math.copysign(math.floor(abs(x) + 0.5), x))
+
+
+def np_natural_spline(values: npt.NDArray[Any], span: float, times: F64) -> F64:
+    """Natural cubic spline through ``values`` ``[K, D]`` at ``k span / (K-1)``, at ``times``.
+
+    Solves the tridiagonal system for the second derivatives with ``np.linalg.solve`` and
+    evaluates the piecewise cubic; times are clamped to ``[0, span]`` (end values held).
+    """
+    y = np.asarray(values, dtype=np.float64)
+    k = y.shape[0]
+    h = span / (k - 1)
+    # c = h^2/6 * M (second derivatives), zero at both ends (natural spline).
+    c = np.zeros_like(y)
+    if k > 2:
+        a = 4.0 * np.eye(k - 2) + np.eye(k - 2, k=1) + np.eye(k - 2, k=-1)
+        c[1:-1] = np.linalg.solve(a, y[2:] - 2.0 * y[1:-1] + y[:-2])
+    x = np.clip(np.clip(times, 0.0, span) / h, 0.0, k - 1)
+    seg = np.minimum(np.floor(x).astype(np.intp), k - 2)
+    u = (x - seg)[:, None]
+    v = 1.0 - u
+    return v * y[seg] + u * y[seg + 1] + (v**3 - v) * c[seg] + (u**3 - u) * c[seg + 1]
+
+
+def np_spline_matrix(num_pts: int, span: float, times: F64) -> F64:
+    """The linear map ``[len(times), num_pts]`` of :func:`np_natural_spline` (prebuilt)."""
+    return np_natural_spline(np.eye(num_pts), span, times)
+
+
+def control_times(horizon_s: float, control_hz: float, start_s: float = 0.0) -> F64:
+    n = _round_half_away(horizon_s * control_hz)
+    return start_s + np.arange(n) / control_hz
+
+
+def np_resample_cubic(knots: F32, horizon_s: float, control_hz: float) -> F64:
+    return np_natural_spline(knots, horizon_s, control_times(horizon_s, control_hz))
+
+
+def np_resample_linear(knots: F32, horizon_s: float, control_hz: float) -> F64:
+    t = control_times(horizon_s, control_hz)
+    s = np.linspace(0.0, horizon_s, knots.shape[0])
+    return np.stack([np.interp(t, s, knots[:, d]) for d in range(knots.shape[1])], axis=1)
+
+
+def scipy_resample_cubic(knots: F32, horizon_s: float, control_hz: float) -> F64:
+    assert CubicSpline is not None
+    s = np.linspace(0.0, horizon_s, knots.shape[0])
+    t = np.clip(control_times(horizon_s, control_hz), 0.0, horizon_s)
+    return CubicSpline(s, knots, bc_type="natural", axis=0)(t)  # type: ignore[no-any-return]
+
+
+def np_jerk(x: F32, dt: float) -> float:
+    """``mean_i ||d3 x_i||^2 / dt^6`` (in float64, like the Rust accumulation)."""
+    d3 = np.diff(x.astype(np.float64), n=3, axis=0)
+    return float(np.mean(np.sum(d3**2, axis=1)) / dt**6)
+
+
+class PyJerkAccumulator:
+    """Streaming jerk in a Python loop (NumPy rows)."""
+
+    def __init__(self, dim: int, dt: float) -> None:
+        self.dim = dim
+        self.dt = dt
+        self.hist: list[F64] = []
+        self.seen = 0
+        self.sum = 0.0
+
+    def push(self, x: npt.NDArray[Any]) -> None:
+        x = np.asarray(x, dtype=np.float64)
+        if self.seen >= 3:
+            h0, h1, h2 = self.hist
+            d3 = x - 3.0 * h2 + 3.0 * h1 - h0
+            self.sum += float(d3 @ d3)
+            self.hist = [h1, h2, x]
+        else:
+            self.hist.append(x)
+        self.seen += 1
+
+    @property
+    def value(self) -> float | None:
+        return self.sum / (self.seen - 3) / self.dt**6 if self.seen >= 4 else None
+
+
+def np_horizon_labels(
+    actions: F32, dt: float, num_knots: int, grid_s: F32, tol: float
+) -> tuple[F32, F64]:
+    """Elastic-horizon labels (see ``crates/elasticflow-core/src/horizon.rs``), vectorised.
+
+    For each ``T`` in the (sorted) grid: ``n = round(T / dt)``; the window of the next ``n + 1``
+    steps (last action held past the end) is resampled to ``num_knots`` knots over ``n dt`` and
+    back; the label is the longest ``T`` with max abs error ``<= tol`` (else the shortest).
+    Returns the labels ``[L]`` and the errors ``[G, L]``.
+    """
+    grid = np.unique(grid_s.astype(np.float32))
+    length = actions.shape[0]
+    a = actions.astype(np.float64)
+    labels = np.full(length, grid[0], dtype=np.float32)
+    errs = np.empty((grid.size, length))
+    for gi, horizon in enumerate(grid):
+        n = _round_half_away(float(horizon) / dt)
+        span = n * dt
+        knot_times = np.arange(num_knots) * span / (num_knots - 1)
+        step_times = np.arange(n + 1) * dt
+        down = np_spline_matrix(n + 1, span, knot_times)  # [K, n+1]
+        up = np_spline_matrix(num_knots, span, step_times)  # [n+1, K]
+        idx = np.minimum(np.arange(length)[:, None] + np.arange(n + 1)[None, :], length - 1)
+        windows = a[idx]  # [L, n+1, D]
+        recon = np.einsum("jk,kn,lnd->ljd", up, down, windows, optimize=True)
+        errs[gi] = np.abs(recon - windows).max(axis=(1, 2))
+        labels[errs[gi] <= tol] = horizon
+    return labels, errs
+
+
+class PyScheduler:
+    """The scheduler's simple semantics (no blending) on a deque: drop past rows at submit,
+    keep pending steps before the chunk, replace the rest; pop the step due now, hold the last
+    action on underrun, discard steps left behind."""
+
+    def __init__(self, dim: int, capacity: int, control_hz: float) -> None:
+        self.capacity = capacity
+        self.hz = control_hz
+        self.start = 0  # step of rows[0]
+        self.rows: deque[npt.NDArray[np.float32] | None] = deque()
+        self.last: npt.NDArray[np.float32] = np.zeros(dim, dtype=np.float32)
+        self.last_step: int | None = None
+
+    def submit(self, chunk: F32, t_start_s: float) -> int:
+        s0 = _round_half_away(t_start_s * self.hz)
+        a = s0 if self.last_step is None else max(s0, self.last_step + 1)
+        if a - s0 >= len(chunk):
+            return 0
+        rows = self.rows
+        if rows and self.start < a:
+            keep = a - self.start
+            if keep >= self.capacity:
+                return 0
+            while len(rows) > keep:
+                rows.pop()
+            while len(rows) < keep:
+                rows.append(None)  # a gap between the old plan and the new chunk
+        else:
+            rows.clear()
+            self.start = a
+        new = chunk[a - s0 : a - s0 + self.capacity - len(rows)]
+        rows.extend(new)
+        return len(new)
+
+    def pop_into(self, t_now_s: float, out: F32) -> bool:
+        k = math.floor(t_now_s * self.hz + 1e-6)
+        if self.last_step is not None and k <= self.last_step:
+            out[:] = self.last
+            return False
+        rows = self.rows
+        if rows and self.start < k:
+            n = min(k - self.start, len(rows))
+            for _ in range(n):
+                rows.popleft()
+            self.start += n
+        fresh = False
+        if rows and self.start == k:
+            row = rows.popleft()
+            self.start += 1
+            if row is not None:
+                self.last = row
+                fresh = True
+        self.last_step = k
+        out[:] = self.last
+        return fresh
+
+
+# ---------------------------------------------------------------------------------------------
+# Benchmarks
+# ---------------------------------------------------------------------------------------------
+
+RNG = np.random.default_rng(0)
+CHECKS: list[dict[str, Any]] = []
+
+
+def check(name: str, ok: bool, detail: str) -> None:
+    CHECKS.append({"name": name, "ok": bool(ok), "detail": detail})
+    print(f"  [{'ok' if ok else 'MISMATCH'}] {name}: {detail}")
+
+
+def max_abs(a: npt.NDArray[Any], b: npt.NDArray[Any]) -> float:
+    return float(np.max(np.abs(np.asarray(a, np.float64) - np.asarray(b, np.float64))))
+
+
+def bench_fourier(s: Settings) -> list[Row]:
+    b = (RNG.standard_normal(64) * 8.0).astype(np.float32)
+    rows = []
+    for n in (1, 256):
+        x = RNG.random(n).astype(np.float32)
+        ref = np_fourier_features(x.astype(np.float64), b.astype(np.float64))
+        got = ef.fourier_features(x, b)
+        err = max_abs(got, ref)
+        check(f"fourier_features x[{n}]", np.allclose(got, ref, atol=1e-5), f"max|diff|={err:.1e}")
+        rust = per_call_us(lambda x=x: ef.fourier_features(x, b), s)
+        base = per_call_us(lambda x=x: np_fourier_features(x, b), s)
+        rows.append(Row(f"fourier_features x[{n}] b[64]", rust, "numpy", base))
+    return rows
+
+
+def bench_resample(s: Settings) -> list[Row]:
+    k, d, horizon, hz = 16, 7, 1.0, 100.0
+    knots = RNG.uniform(-1, 1, (k, d)).astype(np.float32)
+    got = ef.resample_chunk(knots, horizon, hz)
+    ref = np_resample_cubic(knots, horizon, hz)
+    check(
+        "resample_chunk cubic vs numpy spline",
+        np.allclose(got, ref, atol=1e-5),
+        f"shape {got.shape}, max|diff|={max_abs(got, ref):.1e}",
+    )
+    if CubicSpline is not None:
+        sp = scipy_resample_cubic(knots, horizon, hz)
+        check(
+            "resample_chunk cubic vs scipy CubicSpline(natural)",
+            np.allclose(got, sp, atol=1e-5),
+            f"max|diff|={max_abs(got, sp):.1e}",
+        )
+    resampler = ef.ChunkResampler(k, horizon, hz)
+    weights = np_spline_matrix(k, horizon, control_times(horizon, hz))  # [N, K], prebuilt
+    check(
+        "ChunkResampler vs prebuilt numpy weights @ knots",
+        np.allclose(resampler(knots), weights @ knots, atol=1e-5),
+        f"max|diff|={max_abs(resampler(knots), weights @ knots):.1e}",
+    )
+    got_l = ef.resample_chunk(knots, horizon, hz, method="linear")
+    ref_l = np_resample_linear(knots, horizon, hz)
+    check(
+        "resample_chunk linear vs np.interp",
+        np.allclose(got_l, ref_l, atol=1e-6),
+        f"max|diff|={max_abs(got_l, ref_l):.1e}",
+    )
+
+    label = "resample 16x7 -> 100 Hz, 1 s"
+    rust = per_call_us(lambda: ef.resample_chunk(knots, horizon, hz), s)
+    rows = [
+        Row(
+            f"{label} cubic",
+            rust,
+            "numpy spline (linalg.solve)",
+            per_call_us(lambda: np_resample_cubic(knots, horizon, hz), s),
+        )
+    ]
+    if CubicSpline is not None:
+        rows.append(
+            Row(
+                f"{label} cubic",
+                rust,
+                "scipy CubicSpline(natural)",
+                per_call_us(lambda: scipy_resample_cubic(knots, horizon, hz), s),
+            )
+        )
+    rows.append(
+        Row(
+            f"{label} ChunkResampler()",
+            per_call_us(lambda: resampler(knots), s),
+            "numpy prebuilt W @ knots",
+            per_call_us(lambda: weights @ knots, s),
+        )
+    )
+    rows.append(
+        Row(
+            f"{label} linear",
+            per_call_us(lambda: ef.resample_chunk(knots, horizon, hz, method="linear"), s),
+            "np.interp per column",
+            per_call_us(lambda: np_resample_linear(knots, horizon, hz), s),
+        )
+    )
+    return rows
+
+
+def bench_jerk(s: Settings) -> list[Row]:
+    dt = 0.01
+    traj = np.cumsum(RNG.standard_normal((1000, 7)) * 0.01, axis=0).astype(np.float32)
+    got, ref = ef.jerk(traj, dt), np_jerk(traj, dt)
+    check("jerk 1000x7", math.isclose(got, ref, rel_tol=1e-9), f"rust {got:.6e} numpy {ref:.6e}")
+    rows = [
+        Row(
+            "jerk 1000x7",
+            per_call_us(lambda: ef.jerk(traj, dt), s),
+            "numpy diff(n=3)",
+            per_call_us(lambda: np_jerk(traj, dt), s),
+        )
+    ]
+
+    samples = list(traj)  # row views, pushed one per call
+
+    def run_rust() -> ef.JerkAccumulator:
+        acc = ef.JerkAccumulator(7, dt)
+        push = acc.push
+        for x in samples:
+            push(x)
+        return acc
+
+    def run_py() -> PyJerkAccumulator:
+        acc = PyJerkAccumulator(7, dt)
+        push = acc.push
+        for x in samples:
+            push(x)
+        return acc
+
+    vr, vp = run_rust().value, run_py().value
+    assert vr is not None and vp is not None
+    check(
+        "JerkAccumulator streaming vs Python loop",
+        math.isclose(vr, vp, rel_tol=1e-9) and math.isclose(vr, got, rel_tol=1e-9),
+        f"rust {vr:.6e} python {vp:.6e}",
+    )
+    n = len(samples)
+    rows.append(
+        Row(
+            "JerkAccumulator.push (7-D, per sample)",
+            per_call_us(run_rust, s, s.slow_repeat) / n,
+            "Python-loop accumulator",
+            per_call_us(run_py, s, s.slow_repeat) / n,
+            "1000 pushes per loop",
+        )
+    )
+    return rows
+
+
+def _counts(labels: F32) -> dict[float, int]:
+    values, counts = np.unique(labels, return_counts=True)
+    return {round(float(v), 4): int(c) for v, c in zip(values, counts, strict=True)}
+
+
+def bench_horizon(s: Settings) -> list[Row]:
+    dt, length, knots, tol = 0.0125, 500, 16, 0.01
+    t = np.arange(length) * dt
+    # Smooth reaching motion, a contact-rich (fast, small) wiggle in the middle, then a hold.
+    actions = np.stack(
+        [np.sin(0.8 * t), np.cos(1.3 * t), 0.5 * np.tanh(t - 3.0), np.sin(0.5 * t)], axis=1
+    )
+    actions[150:300] += 0.05 * np.sin(2 * np.pi * 6.0 * t[150:300, None])
+    actions[400:] = actions[399]
+    actions = actions.astype(np.float32)
+    grid = np.array([0.1, 0.2, 0.3, 0.5, 0.75, 1.0], dtype=np.float32)
+    got = ef.horizon_labels(actions, dt, knots, grid, tol)
+    ref, errs = np_horizon_labels(actions, dt, knots, grid, tol)
+    borderline = np.any(np.abs(errs - tol) < 1e-5, axis=0)  # f32 vs f64 may flip these
+    agree = got == ref
+    check(
+        "horizon_labels 500x4, 6 horizons",
+        bool(np.all(agree | borderline)),
+        f"{int(agree.sum())}/{length} equal ({int(borderline.sum())} within 1e-5 of tol); "
+        f"label counts {_counts(got)}",
+    )
+    rust = per_call_us(lambda: ef.horizon_labels(actions, dt, knots, grid, tol), s, s.slow_repeat)
+    base = per_call_us(lambda: np_horizon_labels(actions, dt, knots, grid, tol), s, s.slow_repeat)
+    return [Row("horizon_labels 500x4, 6 horizons, K=16", rust, "numpy (vectorised einsum)", base)]
+
+
+def bench_scheduler(s: Settings) -> list[Row]:
+    dim, hz = 4, 100.0
+    rows: list[Row] = []
+
+    # 1. Mixed workload: pop every tick, an 80x4 chunk every 10 ticks stamped 3 ticks late.
+    ticks, every, delay = 1000, 10, 3
+    chunks = [RNG.uniform(-1, 1, (80, dim)).astype(np.float32) for _ in range(ticks // every)]
+    times = [i / hz for i in range(ticks)]
+
+    def workload(sch: Any, record: list[tuple[bool, F32]] | None = None) -> None:
+        out = np.zeros(dim, dtype=np.float32)
+        submit, pop_into = sch.submit, sch.pop_into
+        for i, t in enumerate(times):
+            if i % every == 0:
+                submit(chunks[i // every], (i - delay) / hz)
+            fresh = pop_into(t, out)
+            if record is not None:
+                record.append((fresh, out.copy()))
+
+    rec_r: list[tuple[bool, F32]] = []
+    rec_p: list[tuple[bool, F32]] = []
+    workload(ef.ActionScheduler(dim, 256, hz), rec_r)
+    workload(PyScheduler(dim, 256, hz), rec_p)
+    same = all(
+        fr == fp and np.array_equal(ar, ap) for (fr, ar), (fp, ap) in zip(rec_r, rec_p, strict=True)
+    )
+    n_fresh = sum(f for f, _ in rec_r)
+    check(
+        "ActionScheduler vs Python deque scheduler",
+        same,
+        f"{ticks} ticks, {n_fresh} fresh pops, identical actions and fresh flags",
+    )
+
+    rust = per_call_us(lambda: workload(ef.ActionScheduler(dim, 256, hz)), s, s.slow_repeat)
+    base = per_call_us(lambda: workload(PyScheduler(dim, 256, hz)), s, s.slow_repeat)
+    rows.append(
+        Row(
+            "scheduler tick (pop_into + submit 80x4 / 10 ticks)",
+            rust / ticks,
+            "Python deque scheduler",
+            base / ticks,
+            f"per tick, {ticks}-tick workload",
+        )
+    )
+
+    # 2. pop_into alone, every pop fresh: one long chunk submitted before the timed loop.
+    n = 4096
+    long_chunk = RNG.uniform(-1, 1, (n, dim)).astype(np.float32)
+    pop_times = [i / hz for i in range(n)]
+
+    def time_pops(make: Callable[[], Any]) -> float:
+        samples = []
+        for _ in range(max(s.slow_repeat, 5)):
+            sch = make()
+            sch.submit(long_chunk, 0.0)
+            out = np.zeros(dim, dtype=np.float32)
+            pop_into = sch.pop_into
+            t0 = time.perf_counter()
+            for t in pop_times:
+                pop_into(t, out)
+            samples.append(time.perf_counter() - t0)
+            assert sch.pop_into(n / hz, out) is False  # all n were consumed as fresh pops
+        return median_us(samples, n)
+
+    rows.append(
+        Row(
+            "scheduler pop_into (fresh)",
+            time_pops(lambda: ef.ActionScheduler(dim, n, hz)),
+            "Python deque scheduler",
+            time_pops(lambda: PyScheduler(dim, n, hz)),
+            f"{n} fresh pops per loop",
+        )
+    )
+
+    # 3. submit alone: an 80x4 chunk replacing the pending plan.
+    sr, sp = ef.ActionScheduler(dim, 256, hz), PyScheduler(dim, 256, hz)
+    c = chunks[0]
+    rows.append(
+        Row(
+            "scheduler submit 80x4 (replace)",
+            per_call_us(lambda: sr.submit(c, 0.0), s),
+            "Python deque scheduler",
+            per_call_us(lambda: sp.submit(c, 0.0), s),
+        )
+    )
+    return rows
+
+
+def messages(n: int) -> list[dict[str, Any]]:
+    acts = RNG.uniform(-1, 1, (n, 4)).tolist()
+    return [{"action": a, "t": i * 0.0125} for i, a in enumerate(acts)]
+
+
+def log_rust(path: Path, msgs: list[dict[str, Any]]) -> float:
+    """Open, log every message, close (writes summary, fsyncs). Returns the wall time (s)."""
+    t0 = time.perf_counter()
+    logger = ef.McapLogger(path, compression="zstd")
+    log = logger.log
+    for i, m in enumerate(msgs):
+        log("/action", i * 12_500_000, m)
+    logger.close()
+    return time.perf_counter() - t0
+
+
+def log_python(path: Path, msgs: list[dict[str, Any]]) -> float:
+    """The same with the official ``mcap`` writer (json.dumps per message, zstd chunks)."""
+    t0 = time.perf_counter()
+    with open(path, "wb") as f:
+        w = Writer(f, compression=CompressionType.ZSTD)
+        w.start(profile="", library="bench")
+        schema = w.register_schema(
+            "/action",
+            "jsonschema",
+            json.dumps(
+                {
+                    "type": "object",
+                    "properties": {
+                        "action": {"type": "array", "items": {"type": "number"}},
+                        "t": {"type": "number"},
+                    },
+                }
+            ).encode(),
+        )
+        ch = w.register_channel("/action", "json", schema)
+        add, dumps = w.add_message, json.dumps
+        for i, m in enumerate(msgs):
+            t = i * 12_500_000
+            add(ch, t, dumps(m).encode(), t, i)
+        w.finish()
+        f.flush()
+        os.fsync(f.fileno())
+    return time.perf_counter() - t0
+
+
+def read_back(path: Path) -> list[tuple[int, dict[str, Any]]]:
+    with open(path, "rb") as f:
+        return [
+            (m.log_time, json.loads(m.data))
+            for _, _, m in make_reader(f).iter_messages(log_time_order=False)
+        ]
+
+
+def bench_logger(s: Settings, n: int, tmp: Path) -> tuple[list[Row], dict[str, Any]]:
+    msgs = messages(n)
+    res: dict[str, Any] = {"messages": n}
+    rows: list[Row] = []
+    if mcap is not None:
+        log_rust(tmp / "check_rust.mcap", msgs)
+        log_python(tmp / "check_py.mcap", msgs)
+        got, ref = read_back(tmp / "check_rust.mcap"), read_back(tmp / "check_py.mcap")
+        same = len(got) == len(ref) == n and all(
+            tg == tr and np.allclose(g["action"], r["action"], rtol=0, atol=0) and g["t"] == r["t"]
+            for (tg, g), (tr, r) in zip(got, ref, strict=True)
+        )
+        check(
+            "McapLogger file vs mcap.writer file (read back with mcap.reader)",
+            same,
+            f"{len(got)} / {len(ref)} messages, identical payloads and log times",
+        )
+    reps = max(s.slow_repeat, 3)
+    t_rust = [log_rust(tmp / f"rust{i}.mcap", msgs) for i in range(reps)]
+    res["rust_msgs_per_s"] = n / statistics.median(t_rust)
+    res["rust_bytes"] = (tmp / "rust0.mcap").stat().st_size
+    if mcap is not None:
+        t_py = [log_python(tmp / f"py{i}.mcap", msgs) for i in range(reps)]
+        res["python_msgs_per_s"] = n / statistics.median(t_py)
+        res["python_bytes"] = (tmp / "py0.mcap").stat().st_size
+        res["ratio"] = res["rust_msgs_per_s"] / res["python_msgs_per_s"]
+
+    # Latency of one log call: a logger stays open; each timed loop logs `number` messages.
+    logger = ef.McapLogger(tmp / "latency.mcap", compression="zstd")
+    m = msgs[0]
+    counter = iter(range(1 << 62))
+    rust_us = per_call_us(lambda: logger.log("/action", next(counter), m), s)
+    # Individually timed calls (includes ~0.1 us of timer overhead), for the tail.
+    lat = []
+    pc = time.perf_counter_ns
+    for i in range(min(n, 20000)):
+        t0 = pc()
+        logger.log("/action", i, msgs[i])
+        lat.append(pc() - t0)
+    logger.close()
+    res["rust_log_us_median_loop"] = rust_us
+    res["rust_log_us_p50"] = float(np.percentile(lat, 50)) / 1e3
+    res["rust_log_us_p99"] = float(np.percentile(lat, 99)) / 1e3
+    res["rust_log_us_max"] = float(np.max(lat)) / 1e3
+    if mcap is not None:
+        with open(tmp / "latency_py.mcap", "wb") as f:
+            w = Writer(f, compression=CompressionType.ZSTD)
+            w.start()
+            ch = w.register_channel(
+                "/action", "json", w.register_schema("/action", "jsonschema", b"{}")
+            )
+            py_us = per_call_us(
+                lambda: w.add_message(ch, next(counter), json.dumps(m).encode(), 0), s
+            )
+            w.finish()
+        res["python_log_us_median_loop"] = py_us
+        rows.append(
+            Row(
+                "McapLogger.log (per call, small dict)",
+                rust_us,
+                "mcap Writer json.dumps+add_message",
+                py_us,
+                "Rust: queue only; mcap: serialise + compress inline",
+            )
+        )
+    return rows, res
+
+
+# ---------------------------------------------------------------------------------------------
+# Main
+# ---------------------------------------------------------------------------------------------
+
+
+def machine() -> dict[str, Any]:
+    try:
+        nproc = len(os.sched_getaffinity(0))
+    except AttributeError:
+        nproc = os.cpu_count() or 0
+    return {
+        "nproc": nproc,
+        "cpu_count": os.cpu_count(),
+        "platform": platform.platform(),
+        "processor": platform.processor() or platform.machine(),
+        "python": sys.version.split()[0],
+        "numpy": np.__version__,
+        "scipy": None if scipy is None else scipy.__version__,
+        "mcap": None if mcap is None else getattr(mcap, "__version__", "installed"),
+        "elasticflow": ef.__version__,
+    }
+
+
+def print_table(rows: list[Row]) -> None:
+    w = max(len(r.name) for r in rows)
+    wb = max(len(r.baseline) for r in rows)
+    print(f"{'benchmark':<{w}}  {'rust us':>9}  {'baseline':<{wb}}  {'base us':>9}  numpy/rust")
+    print("-" * (w + wb + 38))
+    for r in rows:
+        print(
+            f"{r.name:<{w}}  {r.rust_us:>9.3f}  {r.baseline:<{wb}}  {r.baseline_us:>9.3f}"
+            f"  {r.ratio:>9.1f}x" + (f"  ({r.note})" if r.note else "")
+        )
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0] if __doc__ else None)
+    p.add_argument("--quick", action="store_true", help="short loops (about 30 s in all)")
+    p.add_argument("--json", type=Path, metavar="OUT", help="write every figure to OUT")
+    args = p.parse_args(argv)
+    s = (
+        Settings(min_loop_s=0.004, repeat=5, slow_repeat=3)
+        if args.quick
+        else Settings(min_loop_s=0.025, repeat=15, slow_repeat=7)
+    )
+
+    info = machine()
+    print("machine: " + ", ".join(f"{k}={v}" for k, v in info.items()))
+    print(
+        f"mode: {'quick' if args.quick else 'full'} "
+        f"(loops >= {s.min_loop_s * 1e3:.0f} ms, median of {s.repeat}; wall-clock, noisy)"
+    )
+    print("\nchecks (Rust vs reference, before timing):")
+    t0 = time.perf_counter()
+    rows: list[Row] = []
+    rows += bench_fourier(s)
+    rows += bench_resample(s)
+    rows += bench_jerk(s)
+    rows += bench_horizon(s)
+    rows += bench_scheduler(s)
+    with tempfile.TemporaryDirectory() as tmp:
+        log_rows, log_res = bench_logger(s, 20000, Path(tmp))
+    rows += log_rows
+
+    print("\nper-call time (median), numpy/rust > 1: Rust faster")
+    print_table(rows)
+    print(
+        f"\nMcapLogger throughput, {log_res['messages']} small dict messages, open..close (fsync):"
+    )
+    print(
+        f"  elasticflow McapLogger : {log_res['rust_msgs_per_s']:>12,.0f} msg/s"
+        f"  ({log_res['rust_bytes']:,} bytes)"
+    )
+    if "python_msgs_per_s" in log_res:
+        print(
+            f"  mcap.writer.Writer     : {log_res['python_msgs_per_s']:>12,.0f} msg/s"
+            f"  ({log_res['python_bytes']:,} bytes)   ratio rust/python {log_res['ratio']:.1f}x"
+        )
+    print(
+        f"  McapLogger.log latency : median {log_res['rust_log_us_median_loop']:.3f} us (loop),"
+        f" individually timed p50 {log_res['rust_log_us_p50']:.3f} us,"
+        f" p99 {log_res['rust_log_us_p99']:.3f} us, max {log_res['rust_log_us_max']:.1f} us"
+    )
+    failed = [c["name"] for c in CHECKS if not c["ok"]]
+    print(
+        f"\nchecks: {len(CHECKS) - len(failed)}/{len(CHECKS)} ok"
+        + (f"; FAILED: {failed}" if failed else "")
+        + f"; total time {time.perf_counter() - t0:.1f} s"
+    )
+
+    if args.json:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(
+            json.dumps(
+                {
+                    "machine": info,
+                    "mode": "quick" if args.quick else "full",
+                    "settings": asdict(s),
+                    "checks": CHECKS,
+                    "rows": [asdict(r) for r in rows],
+                    "logger": log_res,
+                },
+                indent=2,
+            )
+            + "\n"
+        )
+        print(f"wrote {args.json}")
+    return 1 if failed else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,298 @@
+//! Interpolation of uniformly spaced knots: the natural cubic spline used everywhere a chunk is
+//! turned into control steps (and demonstrations into knots), plus piecewise-linear as an option.
+//!
+//! Resampling is linear in the knot values, so a [`Resampler`] precomputes the `N x K` weight
+//! matrix once for a given knot count, span and set of sample times; applying it to a chunk is one
+//! small matrix product (nalgebra), which is what the real-time path does every inference.
+//!
+//! The cubic method is the **natural cubic spline** (C2-continuous, zero second derivative at
+//! both end knots) through the knots: it passes exactly through every knot and is the
+//! interpolant of minimal curvature. With two knots it is the straight line. Sample times outside
+//! `[0, span]` are clamped to the end knots (the trajectory holds its end values; it is never
+//! extrapolated).
+
+use crate::error::{check_finite, check_matrix, CoreError, Result};
+use nalgebra::{DMatrix, DMatrixView, DMatrixViewMut};
+use std::fmt;
+use std::str::FromStr;
+
+/// Interpolation method between knots.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
+pub enum Interpolation {
+    /// Natural cubic spline through the knots (default).
+    #[default]
+    Cubic,
+    /// Piecewise-linear interpolation between neighbouring knots.
+    Linear,
+}
+
+impl Interpolation {
+    /// The names accepted by [`FromStr`].
+    pub const NAMES: [&'static str; 2] = ["cubic", "linear"];
+}
+
+impl fmt::Display for Interpolation {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(match self {
+            Interpolation::Cubic => "cubic",
+            Interpolation::Linear => "linear",
+        })
+    }
+}
+
+impl FromStr for Interpolation {
+    type Err = CoreError;
+    fn from_str(s: &str) -> Result<Self> {
+        match s {
+            "cubic" => Ok(Interpolation::Cubic),
+            "linear" => Ok(Interpolation::Linear),
+            other => Err(CoreError::value(
+                "method",
+                format!(
+                    "unknown interpolation method {other:?}; expected one of \"cubic\", \"linear\""
+                ),
+            )),
+        }
+    }
+}
+
+/// A precomputed linear map from `K` uniformly spaced knots over `[0, span]` to values at a fixed
+/// set of sample times.
+#[derive(Clone, Debug)]
+pub struct Resampler {
+    knots: usize,
+    /// `K x N` (column-major): entry `(k, n)` is the weight of knot `k` in sample `n`.
+    weights_t: DMatrix<f32>,
+}
+
+/// `C = A^-1 D2` for the natural spline on `K` uniform knots (rows 0 and K-1 are zero): row `i`
+/// of `C` applied to the knot values gives `h^2 / 6 * M_i`, `M_i` the spline's second derivative.
+fn natural_spline_curvature(k: usize) -> Result<DMatrix<f64>> {
+    let mut c = DMatrix::<f64>::zeros(k, k);
+    if k <= 2 {
+        return Ok(c);
+    }
+    let m = k - 2;
+    let a = DMatrix::<f64>::from_fn(m, m, |i, j| match i.abs_diff(j) {
+        0 => 4.0,
+        1 => 1.0,
+        _ => 0.0,
+    });
+    let d2 = DMatrix::<f64>::from_fn(m, k, |i, j| match j as isize - i as isize {
+        0 | 2 => 1.0,
+        1 => -2.0,
+        _ => 0.0,
+    });
+    let chol = a.cholesky().ok_or_else(|| {
+        CoreError::value(
+            "knots",
+            "internal error: spline system is not positive definite",
+        )
+    })?;
+    let interior = chol.solve(&d2);
+    c.rows_mut(1, m).copy_from(&interior);
+    Ok(c)
+}
+
+impl Resampler {
+    /// Builds the map from `knots` uniformly spaced knots over `[0, span_s]` (knot `k` at
+    /// `k * span_s / (knots - 1)`) to the values at `times_s` (seconds, clamped to the span).
+    ///
+    /// Errors if `knots < 2`, `span_s` is not finite and > 0, or a time is not finite.
+    pub fn new(knots: usize, span_s: f64, times_s: &[f64], method: Interpolation) -> Result<Self> {
+        if knots < 2 {
+            return Err(CoreError::value(
+                "knots",
+                format!("need at least 2 knots, got {knots}"),
+            ));
+        }
+        crate::error::check_positive("horizon_s", span_s)?;
+        if let Some(i) = times_s.iter().position(|t| !t.is_finite()) {
+            return Err(CoreError::NonFinite {
+                arg: "times_s",
+                index: i,
+            });
+        }
+        let h = span_s / (knots - 1) as f64;
+        let curvature = match method {
+            Interpolation::Cubic => Some(natural_spline_curvature(knots)?),
+            Interpolation::Linear => None,
+        };
+        let mut weights_t = DMatrix::<f32>::zeros(knots, times_s.len());
+        for (n, &t) in times_s.iter().enumerate() {
+            let x = (t.clamp(0.0, span_s) / h).clamp(0.0, (knots - 1) as f64);
+            let seg = (x.floor() as usize).min(knots - 2);
+            let u = x - seg as f64;
+            let mut col = vec![0.0f64; knots];
+            col[seg] += 1.0 - u;
+            col[seg + 1] += u;
+            if let Some(c) = &curvature {
+                let a = (1.0 - u).powi(3) - (1.0 - u);
+                let b = u.powi(3) - u;
+                for (j, w) in col.iter_mut().enumerate() {
+                    *w += a * c[(seg, j)] + b * c[(seg + 1, j)];
+                }
+            }
+            for (j, w) in col.into_iter().enumerate() {
+                weights_t[(j, n)] = w as f32;
+            }
+        }
+        Ok(Resampler { knots, weights_t })
+    }
+
+    /// Number of knots `K` the map takes.
+    pub fn num_knots(&self) -> usize {
+        self.knots
+    }
+
+    /// Number of samples `N` the map produces.
+    pub fn num_samples(&self) -> usize {
+        self.weights_t.ncols()
+    }
+
+    /// Applies the map to row-major knots `[K, dim]`, writing row-major samples `[N, dim]`.
+    /// Does not allocate.
+    pub fn apply_into(&self, knots: &[f32], dim: usize, out: &mut [f32]) -> Result<()> {
+        if dim == 0 {
+            return Err(CoreError::value("knots", "action dimension must be >= 1"));
+        }
+        check_matrix("knots", knots, self.knots, dim)?;
+        check_matrix("out", out, self.num_samples(), dim)?;
+        let k = DMatrixView::from_slice(knots, dim, self.knots);
+        let mut o = DMatrixViewMut::from_slice(out, dim, self.num_samples());
+        o.gemm(1.0, &k, &self.weights_t, 0.0);
+        Ok(())
+    }
+
+    /// Applies the map to row-major knots `[K, dim]` and returns row-major samples `[N, dim]`.
+    pub fn apply(&self, knots: &[f32], dim: usize) -> Result<Vec<f32>> {
+        let mut out = vec![0.0; self.num_samples() * dim];
+        self.apply_into(knots, dim, &mut out)?;
+        Ok(out)
+    }
+
+    /// Like [`Resampler::apply`], also checking that the knots are finite.
+    pub fn apply_checked(&self, knots: &[f32], dim: usize) -> Result<Vec<f32>> {
+        check_finite("knots", knots)?;
+        self.apply(knots, dim)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use proptest::prelude::*;
+
+    fn knot_times(k: usize, span: f64) -> Vec<f64> {
+        (0..k).map(|i| i as f64 * span / (k - 1) as f64).collect()
+    }
+
+    #[test]
+    fn parses_methods() {
+        assert_eq!(
+            "cubic".parse::<Interpolation>().unwrap(),
+            Interpolation::Cubic
+        );
+        assert_eq!(
+            "linear".parse::<Interpolation>().unwrap(),
+            Interpolation::Linear
+        );
+        let err = "spline".parse::<Interpolation>().unwrap_err();
+        assert_eq!(err.arg(), Some("method"));
+        assert!(err.to_string().contains("\"spline\""));
+    }
+
+    #[test]
+    fn cubic_reproduces_straight_lines_and_has_natural_ends() {
+        // A natural spline through collinear points is that line.
+        let times: Vec<f64> = (0..50).map(|i| i as f64 * 0.02).collect();
+        let r = Resampler::new(5, 1.0, &times, Interpolation::Cubic).unwrap();
+        let knots: Vec<f32> = (0..5).map(|i| 2.0 * i as f32 * 0.25 - 1.0).collect();
+        let out = r.apply(&knots, 1).unwrap();
+        for (t, y) in times.iter().zip(&out) {
+            assert!((*y as f64 - (2.0 * t - 1.0)).abs() < 1e-5);
+        }
+    }
+
+    #[test]
+    fn cubic_matches_hand_solved_three_knot_spline() {
+        // Knots (0,0), (1,1), (2,0): natural spline has M1 = -3, so at s = 0.5:
+        // y = 0.5 + (1/6)(0.125 - 0.5)(-3) = 0.6875.
+        let r = Resampler::new(3, 2.0, &[0.5, 1.5], Interpolation::Cubic).unwrap();
+        let out = r.apply(&[0.0, 1.0, 0.0], 1).unwrap();
+        assert!((out[0] - 0.6875).abs() < 1e-6, "{out:?}");
+        assert!((out[1] - 0.6875).abs() < 1e-6, "{out:?}");
+    }
+
+    #[test]
+    fn times_outside_the_span_hold_the_end_knots() {
+        let r = Resampler::new(4, 1.0, &[-1.0, 2.0], Interpolation::Cubic).unwrap();
+        let out = r.apply(&[1.0, 5.0, -3.0, 7.0], 1).unwrap();
+        assert_eq!(out, vec![1.0, 7.0]);
+    }
+
+    #[test]
+    fn rejects_bad_arguments() {
+        assert_eq!(
+            Resampler::new(1, 1.0, &[0.0], Interpolation::Cubic)
+                .unwrap_err()
+                .arg(),
+            Some("knots")
+        );
+        assert_eq!(
+            Resampler::new(3, 0.0, &[0.0], Interpolation::Cubic)
+                .unwrap_err()
+                .arg(),
+            Some("horizon_s")
+        );
+        let r = Resampler::new(3, 1.0, &[0.0], Interpolation::Cubic).unwrap();
+        assert_eq!(r.apply(&[0.0; 5], 2).unwrap_err().arg(), Some("knots"));
+        assert_eq!(r.apply(&[0.0; 3], 0).unwrap_err().arg(), Some("knots"));
+        assert_eq!(
+            r.apply_checked(&[0.0, f32::NAN, 0.0], 1).unwrap_err().arg(),
+            Some("knots")
+        );
+    }
+
+    proptest! {
+        #[test]
+        fn both_methods_pass_through_the_knots(
+            k in 2usize..20,
+            dim in 1usize..5,
+            span in 0.1f64..3.0,
+            seed in prop::collection::vec(-1.0f32..1.0, 80),
+        ) {
+            let knots: Vec<f32> = (0..k * dim).map(|i| seed[i % seed.len()] * (1.0 + i as f32 * 0.01)).collect();
+            for method in [Interpolation::Cubic, Interpolation::Linear] {
+                let r = Resampler::new(k, span, &knot_times(k, span), method).unwrap();
+                let out = r.apply(&knots, dim).unwrap();
+                for (a, b) in out.iter().zip(&knots) {
+                    prop_assert!((a - b).abs() < 1e-4, "{method}: {a} vs {b}");
+                }
+            }
+        }
+
+        #[test]
+        fn linear_stays_within_neighbouring_knots(
+            k in 2usize..12,
+            vals in prop::collection::vec(-5.0f32..5.0, 12),
+            t in 0.0f64..1.0,
+        ) {
+            let r = Resampler::new(k, 1.0, &[t], Interpolation::Linear).unwrap();
+            let y = r.apply(&vals[..k], 1).unwrap()[0];
+            let lo = vals[..k].iter().cloned().fold(f32::INFINITY, f32::min);
+            let hi = vals[..k].iter().cloned().fold(f32::NEG_INFINITY, f32::max);
+            prop_assert!(y >= lo - 1e-5 && y <= hi + 1e-5);
+        }
+
+        #[test]
+        fn weights_of_each_sample_sum_to_one(k in 2usize..24, t in -0.5f64..1.5) {
+            // Both methods reproduce constants exactly.
+            for method in [Interpolation::Cubic, Interpolation::Linear] {
+                let r = Resampler::new(k, 1.0, &[t], method).unwrap();
+                let y = r.apply(&vec![3.5; k], 1).unwrap()[0];
+                prop_assert!((y - 3.5).abs() < 1e-4);
+            }
+        }
+    }
+}

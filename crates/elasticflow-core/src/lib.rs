@@ -1,0 +1,33 @@
+//! # elasticflow-core
+//!
+//! The pure-Rust hot path of ElasticFlow, shared by the real-time runner and the training
+//! pipeline (through the `elasticflow._core` Python module). Conventions follow the project's
+//! DESIGN.md:
+//!
+//! | module | concept |
+//! | --- | --- |
+//! | [`time_embedding`] | Gaussian Fourier features `[sin(2 pi x B), cos(2 pi x B)]` |
+//! | [`interpolation`] | natural cubic / linear resampling of uniformly spaced knots |
+//! | [`horizon`] | elastic control horizons: chunk discretisation, horizon labels |
+//! | [`jerk`] | the jerk metric, batch and streaming |
+//! | [`scheduler`] | the ring-buffer action scheduler between inference and the control tick |
+//! | [`logger`] | MCAP logging from a background writer thread |
+//!
+//! Arrays are flat row-major `f32` slices with their shape passed alongside; every fallible
+//! function returns [`CoreError`] naming the offending argument and never panics on user input.
+
+pub mod error;
+pub mod horizon;
+pub mod interpolation;
+pub mod jerk;
+pub mod logger;
+pub mod scheduler;
+pub mod time_embedding;
+
+pub use error::{CoreError, Result};
+pub use horizon::{chunk_resampler, horizon_labels, num_control_steps, resample_chunk};
+pub use interpolation::{Interpolation, Resampler};
+pub use jerk::{jerk, JerkAccumulator};
+pub use logger::{infer_schema, LogCompression, LoggerOptions, LoggerStats, McapLogger};
+pub use scheduler::{ActionScheduler, PopStatus, SchedulerStats, SubmitReport};
+pub use time_embedding::{fourier_features, fourier_features_into};

@@ -1,0 +1,671 @@
+//! MCAP logging off the control thread (DESIGN.md section 6).
+//!
+//! [`McapLogger::log`] queues a JSON message and returns at once; a background writer thread
+//! serialises, compresses (zstd or lz4 chunks) and writes it. Each topic is one MCAP channel with
+//! `json` message encoding and a `jsonschema` schema inferred from the topic's first message, so
+//! the file opens in Foxglove and with the official `mcap` readers.
+//!
+//! Durability: at least every `flush_every` (and on [`McapLogger::flush`]) the writer closes the
+//! current chunk and hands the bytes to the OS. A process killed with SIGKILL therefore leaves a
+//! file whose complete chunks hold every message logged up to the last flush; a streaming reader
+//! reads them and stops at the missing footer. [`McapLogger::close`] writes the summary and footer
+//! and `fsync`s.
+
+use crate::error::{CoreError, Result};
+use serde_json::{json, Map, Value};
+use std::collections::{BTreeMap, HashMap};
+use std::fs::File;
+use std::io::{BufWriter, Write};
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::mpsc::{self, Receiver, RecvTimeoutError, Sender};
+use std::sync::{Arc, Mutex, MutexGuard};
+use std::thread::JoinHandle;
+use std::time::{Duration, Instant};
+
+/// Chunk compression of the MCAP file.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
+pub enum LogCompression {
+    /// zstd (default): best ratio, the format's common choice.
+    #[default]
+    Zstd,
+    /// lz4: faster, larger.
+    Lz4,
+    /// Uncompressed chunks.
+    None,
+}
+
+impl LogCompression {
+    /// Parses `"zstd"`, `"lz4"` or `None` / `"none"`.
+    pub fn from_name(name: Option<&str>) -> Result<Self> {
+        match name {
+            Some("zstd") => Ok(LogCompression::Zstd),
+            Some("lz4") => Ok(LogCompression::Lz4),
+            None | Some("none") => Ok(LogCompression::None),
+            Some(other) => Err(CoreError::value(
+                "compression",
+                format!("unknown compression {other:?}; expected \"zstd\", \"lz4\" or None"),
+            )),
+        }
+    }
+
+    fn to_mcap(self) -> Option<mcap::Compression> {
+        match self {
+            LogCompression::Zstd => Some(mcap::Compression::Zstd),
+            LogCompression::Lz4 => Some(mcap::Compression::Lz4),
+            LogCompression::None => None,
+        }
+    }
+}
+
+/// Options of a [`McapLogger`].
+#[derive(Clone, Debug)]
+pub struct LoggerOptions {
+    /// Chunk compression.
+    pub compression: LogCompression,
+    /// Longest time a logged message waits before it is flushed to the OS.
+    pub flush_every: Duration,
+    /// Uncompressed chunk size (bytes) at which a chunk is closed even between flushes.
+    pub chunk_size: u64,
+}
+
+impl Default for LoggerOptions {
+    fn default() -> Self {
+        LoggerOptions {
+            compression: LogCompression::Zstd,
+            flush_every: Duration::from_millis(100),
+            chunk_size: 1 << 20,
+        }
+    }
+}
+
+/// Counters of a [`McapLogger`].
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct LoggerStats {
+    /// Messages accepted by `log`.
+    pub logged: u64,
+    /// Messages written by the writer thread.
+    pub written: u64,
+    /// Flushes to the OS so far.
+    pub flushes: u64,
+}
+
+enum Command {
+    Channel {
+        topic: String,
+        schema: Vec<u8>,
+    },
+    Message {
+        channel: usize,
+        t_ns: u64,
+        payload: Value,
+    },
+    Metadata {
+        name: String,
+        entries: BTreeMap<String, String>,
+    },
+    Flush(Sender<std::result::Result<(), String>>),
+}
+
+#[derive(Default)]
+struct Shared {
+    error: Mutex<Option<String>>,
+    logged: AtomicU64,
+    written: AtomicU64,
+    flushes: AtomicU64,
+}
+
+impl Shared {
+    fn error(&self) -> Option<String> {
+        self.error.lock().unwrap_or_else(|e| e.into_inner()).clone()
+    }
+    fn set_error(&self, msg: String) {
+        let mut e = self.error.lock().unwrap_or_else(|e| e.into_inner());
+        if e.is_none() {
+            *e = Some(msg);
+        }
+    }
+}
+
+struct Inner {
+    tx: Option<Sender<Command>>,
+    topics: HashMap<String, usize>,
+    worker: Option<JoinHandle<()>>,
+}
+
+/// An MCAP file being written by a background thread. `Send + Sync`: any thread may log.
+pub struct McapLogger {
+    path: PathBuf,
+    inner: Mutex<Inner>,
+    shared: Arc<Shared>,
+}
+
+/// The JSON schema of a value, as inferred from one message: numbers are `number`, arrays take
+/// the schema of their first element, objects list their properties (none required).
+pub fn infer_schema(value: &Value) -> Value {
+    match value {
+        Value::Null => json!({}),
+        Value::Bool(_) => json!({"type": "boolean"}),
+        Value::Number(_) => json!({"type": "number"}),
+        Value::String(_) => json!({"type": "string"}),
+        Value::Array(items) => match items.first() {
+            Some(first) => json!({"type": "array", "items": infer_schema(first)}),
+            None => json!({"type": "array"}),
+        },
+        Value::Object(map) => {
+            let props: Map<String, Value> = map
+                .iter()
+                .map(|(k, v)| (k.clone(), infer_schema(v)))
+                .collect();
+            json!({"type": "object", "properties": props})
+        }
+    }
+}
+
+fn io_err(path: &Path, e: impl std::fmt::Display) -> CoreError {
+    CoreError::Io {
+        arg: "path",
+        msg: format!("cannot write MCAP file {}: {e}", path.display()),
+    }
+}
+
+impl McapLogger {
+    /// Creates (truncates) the file at `path`, writes the MCAP header and starts the writer.
+    pub fn create(path: impl AsRef<Path>, options: LoggerOptions) -> Result<Self> {
+        let path = path.as_ref().to_path_buf();
+        if options.flush_every.is_zero() {
+            return Err(CoreError::value("flush_every_s", "must be > 0"));
+        }
+        if path.is_dir() {
+            return Err(io_err(&path, "it is a directory"));
+        }
+        let file = File::create(&path).map_err(|e| io_err(&path, e))?;
+        let writer = mcap::WriteOptions::new()
+            .compression(options.compression.to_mcap())
+            .chunk_size(Some(options.chunk_size))
+            .compression_threads(0)
+            .library(concat!("elasticflow/", env!("CARGO_PKG_VERSION")))
+            .create(BufWriter::with_capacity(1 << 16, file))
+            .map_err(|e| io_err(&path, e))?;
+        let shared = Arc::new(Shared::default());
+        let (tx, rx) = mpsc::channel();
+        let worker = {
+            let shared = Arc::clone(&shared);
+            let thread_path = path.clone();
+            let flush_every = options.flush_every;
+            std::thread::Builder::new()
+                .name("elasticflow-mcap".into())
+                .spawn(move || writer_loop(writer, rx, flush_every, &shared, &thread_path))
+                .map_err(|e| io_err(&path, format!("cannot start writer thread: {e}")))?
+        };
+        Ok(McapLogger {
+            path,
+            inner: Mutex::new(Inner {
+                tx: Some(tx),
+                topics: HashMap::new(),
+                worker: Some(worker),
+            }),
+            shared,
+        })
+    }
+
+    fn lock(&self) -> MutexGuard<'_, Inner> {
+        self.inner.lock().unwrap_or_else(|e| e.into_inner())
+    }
+
+    fn closed_error(&self, what: &str) -> CoreError {
+        CoreError::Closed(format!(
+            "McapLogger for {} is closed: cannot {what}",
+            self.path.display()
+        ))
+    }
+
+    fn check_healthy(&self) -> Result<()> {
+        match self.shared.error() {
+            Some(msg) => Err(CoreError::Io { arg: "path", msg }),
+            None => Ok(()),
+        }
+    }
+
+    /// Queues `payload` (a JSON object) on `topic` at log time `t_ns` (nanoseconds). Returns once
+    /// queued; never waits on the disk. Errors leave everything already logged intact.
+    pub fn log(&self, topic: &str, t_ns: u64, payload: Value) -> Result<()> {
+        if topic.is_empty() {
+            return Err(CoreError::value("topic", "must be a non-empty string"));
+        }
+        if !payload.is_object() {
+            return Err(CoreError::value(
+                "payload",
+                "must be a JSON object (a dict, or an array wrapped as {shape, data})",
+            ));
+        }
+        self.check_healthy()?;
+        let mut inner = self.lock();
+        let n_topics = inner.topics.len();
+        let Inner { tx, topics, .. } = &mut *inner;
+        let Some(tx) = tx.as_ref() else {
+            return Err(self.closed_error(&format!("log to topic {topic:?}")));
+        };
+        let channel = match topics.get(topic) {
+            Some(&c) => c,
+            None => {
+                let schema = infer_schema(&payload).to_string().into_bytes();
+                tx.send(Command::Channel {
+                    topic: topic.to_owned(),
+                    schema,
+                })
+                .map_err(|_| self.writer_gone())?;
+                topics.insert(topic.to_owned(), n_topics);
+                n_topics
+            }
+        };
+        tx.send(Command::Message {
+            channel,
+            t_ns,
+            payload,
+        })
+        .map_err(|_| self.writer_gone())?;
+        self.shared.logged.fetch_add(1, Ordering::Relaxed);
+        Ok(())
+    }
+
+    fn writer_gone(&self) -> CoreError {
+        CoreError::Io {
+            arg: "path",
+            msg: self
+                .shared
+                .error()
+                .unwrap_or_else(|| format!("writer thread for {} stopped", self.path.display())),
+        }
+    }
+
+    /// Writes an MCAP metadata record (`name` -> string map), e.g. the model card of a run.
+    pub fn add_metadata(&self, name: &str, entries: BTreeMap<String, String>) -> Result<()> {
+        if name.is_empty() {
+            return Err(CoreError::value("name", "must be a non-empty string"));
+        }
+        self.check_healthy()?;
+        let inner = self.lock();
+        let Some(tx) = inner.tx.as_ref() else {
+            return Err(self.closed_error("add metadata"));
+        };
+        tx.send(Command::Metadata {
+            name: name.to_owned(),
+            entries,
+        })
+        .map_err(|_| self.writer_gone())
+    }
+
+    /// Blocks until every message queued before the call is written and handed to the OS.
+    pub fn flush(&self) -> Result<()> {
+        let (ack_tx, ack_rx) = mpsc::channel();
+        {
+            let inner = self.lock();
+            let Some(tx) = inner.tx.as_ref() else {
+                return Err(self.closed_error("flush"));
+            };
+            tx.send(Command::Flush(ack_tx))
+                .map_err(|_| self.writer_gone())?;
+        }
+        match ack_rx.recv() {
+            Ok(Ok(())) => Ok(()),
+            Ok(Err(msg)) => Err(CoreError::Io { arg: "path", msg }),
+            Err(_) => Err(self.writer_gone()),
+        }
+    }
+
+    /// Writes everything queued, the summary and the footer, `fsync`s and stops the writer.
+    /// Closing twice is a no-op.
+    pub fn close(&self) -> Result<()> {
+        let worker = {
+            let mut inner = self.lock();
+            inner.tx = None; // the writer drains the queue, then finishes the file
+            inner.worker.take()
+        };
+        if let Some(w) = worker {
+            if w.join().is_err() {
+                self.shared.set_error(format!(
+                    "writer thread for {} panicked",
+                    self.path.display()
+                ));
+            }
+        }
+        self.check_healthy()
+    }
+
+    /// Whether `close` was called.
+    pub fn is_closed(&self) -> bool {
+        self.lock().tx.is_none()
+    }
+
+    /// The file being written.
+    pub fn path(&self) -> &Path {
+        &self.path
+    }
+
+    /// The counters.
+    pub fn stats(&self) -> LoggerStats {
+        LoggerStats {
+            logged: self.shared.logged.load(Ordering::Relaxed),
+            written: self.shared.written.load(Ordering::Relaxed),
+            flushes: self.shared.flushes.load(Ordering::Relaxed),
+        }
+    }
+}
+
+impl Drop for McapLogger {
+    fn drop(&mut self) {
+        let _ = self.close();
+    }
+}
+
+type FileWriter = mcap::Writer<BufWriter<File>>;
+
+struct WriterState {
+    channels: Vec<(u16, u32)>, // (mcap channel id, next sequence)
+    dirty: bool,
+    last_flush: Instant,
+}
+
+fn handle(
+    w: &mut FileWriter,
+    st: &mut WriterState,
+    cmd: Command,
+    shared: &Shared,
+) -> mcap::McapResult<()> {
+    match cmd {
+        Command::Channel { topic, schema } => {
+            let schema_id = w.add_schema(&topic, "jsonschema", &schema)?;
+            let id = w.add_channel(schema_id, &topic, "json", &BTreeMap::new())?;
+            st.channels.push((id, 0));
+        }
+        Command::Message {
+            channel,
+            t_ns,
+            payload,
+        } => {
+            let (channel_id, seq) = &mut st.channels[channel];
+            let data = serde_json::to_vec(&payload).unwrap_or_default();
+            w.write_to_known_channel(
+                &mcap::records::MessageHeader {
+                    channel_id: *channel_id,
+                    sequence: *seq,
+                    log_time: t_ns,
+                    publish_time: t_ns,
+                },
+                &data,
+            )?;
+            *seq = seq.wrapping_add(1);
+            st.dirty = true;
+            shared.written.fetch_add(1, Ordering::Relaxed);
+        }
+        Command::Metadata { name, entries } => {
+            w.write_metadata(&mcap::records::Metadata {
+                name,
+                metadata: entries,
+            })?;
+            st.dirty = true;
+        }
+        Command::Flush(ack) => {
+            w.flush()?;
+            st.dirty = false;
+            st.last_flush = Instant::now();
+            shared.flushes.fetch_add(1, Ordering::Relaxed);
+            let _ = ack.send(Ok(()));
+        }
+    }
+    Ok(())
+}
+
+fn writer_loop(
+    mut w: FileWriter,
+    rx: Receiver<Command>,
+    flush_every: Duration,
+    shared: &Shared,
+    path: &Path,
+) {
+    let mut st = WriterState {
+        channels: Vec::new(),
+        dirty: false,
+        last_flush: Instant::now(),
+    };
+    let fail = |e: &dyn std::fmt::Display| {
+        shared.set_error(format!("writing MCAP file {} failed: {e}", path.display()))
+    };
+    loop {
+        let timeout = if st.dirty {
+            flush_every.saturating_sub(st.last_flush.elapsed())
+        } else {
+            Duration::from_secs(3600)
+        };
+        match rx.recv_timeout(timeout) {
+            Ok(cmd) => {
+                if let Some(msg) = shared.error() {
+                    if let Command::Flush(ack) = cmd {
+                        let _ = ack.send(Err(msg));
+                    }
+                    continue; // keep draining so loggers never block; the error is reported
+                }
+                if let Err(e) = handle(&mut w, &mut st, cmd, shared) {
+                    fail(&e);
+                }
+            }
+            Err(RecvTimeoutError::Timeout) => {}
+            Err(RecvTimeoutError::Disconnected) => break,
+        }
+        if st.dirty && st.last_flush.elapsed() >= flush_every && shared.error().is_none() {
+            match w.flush() {
+                Ok(()) => {
+                    shared.flushes.fetch_add(1, Ordering::Relaxed);
+                }
+                Err(e) => fail(&e),
+            }
+            st.dirty = false;
+            st.last_flush = Instant::now();
+        }
+    }
+    if shared.error().is_some() {
+        return;
+    }
+    if let Err(e) = w.finish() {
+        fail(&e);
+        return;
+    }
+    let mut buf = w.into_inner();
+    if let Err(e) = buf.flush() {
+        fail(&e);
+        return;
+    }
+    if let Err(e) = buf.get_ref().sync_all() {
+        fail(&e);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn read_messages(path: &Path) -> Vec<(String, u64, Value)> {
+        let data = std::fs::read(path).unwrap();
+        mcap::MessageStream::new(&data)
+            .unwrap()
+            .map(|m| {
+                let m = m.unwrap();
+                (
+                    m.channel.topic.clone(),
+                    m.log_time,
+                    serde_json::from_slice(&m.data).unwrap(),
+                )
+            })
+            .collect()
+    }
+
+    #[test]
+    fn round_trips_every_compression() {
+        for comp in [
+            LogCompression::Zstd,
+            LogCompression::Lz4,
+            LogCompression::None,
+        ] {
+            let dir = tempfile::tempdir().unwrap();
+            let path = dir.path().join("run.mcap");
+            let log = McapLogger::create(
+                &path,
+                LoggerOptions {
+                    compression: comp,
+                    ..Default::default()
+                },
+            )
+            .unwrap();
+            for i in 0..500u64 {
+                log.log(
+                    "/action",
+                    i * 1000,
+                    json!({"a": [i as f64, 0.5], "ok": true}),
+                )
+                .unwrap();
+                if i % 10 == 0 {
+                    log.log("/event", i * 1000, json!({"what": format!("e{i}")}))
+                        .unwrap();
+                }
+            }
+            log.add_metadata("run", BTreeMap::from([("k".into(), "v".into())]))
+                .unwrap();
+            log.close().unwrap();
+            assert!(log.is_closed());
+            let msgs = read_messages(&path);
+            assert_eq!(msgs.len(), 550, "{comp:?}");
+            let actions: Vec<_> = msgs.iter().filter(|m| m.0 == "/action").collect();
+            assert_eq!(actions[7].1, 7000);
+            assert_eq!(actions[7].2["a"][0], json!(7.0));
+            assert_eq!(log.stats().written, 550);
+        }
+    }
+
+    #[test]
+    fn schema_inference() {
+        let s = infer_schema(&json!({"x": [1.0, 2.0], "name": "a", "n": null, "o": {"b": true}}));
+        assert_eq!(s["type"], "object");
+        assert_eq!(
+            s["properties"]["x"],
+            json!({"type": "array", "items": {"type": "number"}})
+        );
+        assert_eq!(s["properties"]["name"]["type"], "string");
+        assert_eq!(s["properties"]["n"], json!({}));
+        assert_eq!(s["properties"]["o"]["properties"]["b"]["type"], "boolean");
+    }
+
+    #[test]
+    fn bad_calls_are_rejected_without_losing_data() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("x.mcap");
+        let log = McapLogger::create(&path, LoggerOptions::default()).unwrap();
+        log.log("/a", 1, json!({"v": 1})).unwrap();
+        assert_eq!(log.log("", 2, json!({})).unwrap_err().arg(), Some("topic"));
+        assert_eq!(
+            log.log("/a", 2, json!([1, 2])).unwrap_err().arg(),
+            Some("payload")
+        );
+        log.log("/a", 3, json!({"v": 3})).unwrap();
+        log.flush().unwrap();
+        log.close().unwrap();
+        assert!(matches!(
+            log.log("/a", 4, json!({})),
+            Err(CoreError::Closed(_))
+        ));
+        assert!(matches!(log.flush(), Err(CoreError::Closed(_))));
+        log.close().unwrap(); // idempotent
+        let msgs = read_messages(&path);
+        assert_eq!(msgs.iter().map(|m| m.1).collect::<Vec<_>>(), vec![1, 3]);
+    }
+
+    #[test]
+    fn unwritable_paths_and_bad_options() {
+        let dir = tempfile::tempdir().unwrap();
+        let e = McapLogger::create(dir.path(), LoggerOptions::default())
+            .err()
+            .unwrap();
+        assert_eq!(e.arg(), Some("path"));
+        let e = McapLogger::create(dir.path().join("missing/x.mcap"), LoggerOptions::default())
+            .err()
+            .unwrap();
+        assert_eq!(e.arg(), Some("path"));
+        let opts = LoggerOptions {
+            flush_every: Duration::ZERO,
+            ..Default::default()
+        };
+        let e = McapLogger::create(dir.path().join("y.mcap"), opts)
+            .err()
+            .unwrap();
+        assert_eq!(e.arg(), Some("flush_every_s"));
+        assert_eq!(
+            LogCompression::from_name(Some("gzip")).unwrap_err().arg(),
+            Some("compression")
+        );
+        assert_eq!(
+            LogCompression::from_name(None).unwrap(),
+            LogCompression::None
+        );
+    }
+
+    #[test]
+    fn periodic_flush_makes_messages_readable_before_close() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("live.mcap");
+        let log = McapLogger::create(
+            &path,
+            LoggerOptions {
+                flush_every: Duration::from_millis(20),
+                ..Default::default()
+            },
+        )
+        .unwrap();
+        for i in 0..50u64 {
+            log.log("/obs", i, json!({"i": i})).unwrap();
+        }
+        // Without any explicit flush the writer hands the chunk to the OS within ~20 ms.
+        let deadline = Instant::now() + Duration::from_secs(5);
+        while log.stats().flushes == 0 && Instant::now() < deadline {
+            std::thread::sleep(Duration::from_millis(5));
+        }
+        assert!(log.stats().flushes >= 1);
+        let data = std::fs::read(&path).unwrap();
+        let n = mcap::MessageStream::new(&data)
+            .unwrap()
+            .take_while(|m| m.is_ok())
+            .count();
+        assert_eq!(n, 50);
+        log.close().unwrap();
+    }
+
+    #[test]
+    fn many_threads_log_concurrently() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("mt.mcap");
+        let log = Arc::new(McapLogger::create(&path, LoggerOptions::default()).unwrap());
+        let handles: Vec<_> = (0..4)
+            .map(|t| {
+                let log = Arc::clone(&log);
+                std::thread::spawn(move || {
+                    for i in 0..250u64 {
+                        log.log(&format!("/t{t}"), i, json!({"i": i})).unwrap();
+                    }
+                })
+            })
+            .collect();
+        for h in handles {
+            h.join().unwrap();
+        }
+        log.close().unwrap();
+        let msgs = read_messages(&path);
+        assert_eq!(msgs.len(), 1000);
+        for t in 0..4 {
+            let seq: Vec<u64> = msgs
+                .iter()
+                .filter(|m| m.0 == format!("/t{t}"))
+                .map(|m| m.1)
+                .collect();
+            assert_eq!(seq, (0..250).collect::<Vec<_>>());
+        }
+    }
+}

@@ -1,0 +1,534 @@
+//! `elasticflow._core`: thin PyO3 bindings of `elasticflow-core`. This crate only converts
+//! types, maps errors to `ValueError`/`TypeError` naming the argument, and releases the GIL
+//! around work longer than a few microseconds. All logic lives in the core crate.
+
+mod convert;
+
+use convert::{
+    core_err, payload_to_json, read_matrix, read_vector, to_matrix, to_vector, DETACH_ABOVE,
+};
+use elasticflow_core as core;
+use numpy::{PyArray1, PyArray2, PyReadwriteArray1};
+use pyo3::exceptions::PyValueError;
+use pyo3::prelude::*;
+use pyo3::types::{PyDict, PyTuple};
+use std::collections::BTreeMap;
+use std::path::PathBuf;
+use std::sync::Mutex;
+use std::time::Duration;
+
+fn run<T: Send>(py: Python<'_>, big: bool, f: impl FnOnce() -> T + Send) -> T {
+    if big {
+        py.detach(f)
+    } else {
+        f()
+    }
+}
+
+fn method(name: &str) -> PyResult<core::Interpolation> {
+    name.parse().map_err(core_err)
+}
+
+/// Gaussian Fourier features `[sin(2 pi x b), cos(2 pi x b)]` of `x` (shape `[N]`) with
+/// frequencies `b` (shape `[M]`): float32 `[N, 2M]`, sin block first.
+#[pyfunction]
+fn fourier_features<'py>(
+    py: Python<'py>,
+    x: &Bound<'py, PyAny>,
+    b: &Bound<'py, PyAny>,
+) -> PyResult<Bound<'py, PyArray2<f32>>> {
+    let x = read_vector(x, "x")?;
+    let b = read_vector(b, "b")?;
+    let (n, m) = (x.len(), b.len());
+    let out = run(py, n * m > DETACH_ABOVE, || core::fourier_features(&x, &b)).map_err(core_err)?;
+    to_matrix(py, out, n, 2 * m)
+}
+
+/// Resamples a chunk of `K` knots (`[K, D]`, knot `k` at `k T / (K - 1)`) over `horizon_s`
+/// seconds to `N = round(horizon_s * control_hz)` control steps at
+/// `start_s + i / control_hz`: float32 `[N, D]` (halves round away from zero). `method`: `"cubic"` (natural cubic spline
+/// through the knots) or `"linear"`. Times past the horizon hold the last knot.
+#[pyfunction]
+#[pyo3(signature = (knots, horizon_s, control_hz, start_s = 0.0, method = "cubic"))]
+fn resample_chunk<'py>(
+    py: Python<'py>,
+    knots: &Bound<'py, PyAny>,
+    horizon_s: f64,
+    control_hz: f64,
+    start_s: f64,
+    method: &str,
+) -> PyResult<Bound<'py, PyArray2<f32>>> {
+    let m = self::method(method)?;
+    let (k, _rows, dim) = read_matrix(knots, "knots", false)?;
+    let big = (horizon_s * control_hz).abs() * dim as f64 > DETACH_ABOVE as f64;
+    let out = run(py, big, || {
+        core::resample_chunk(&k, dim, horizon_s, control_hz, start_s, m)
+    })
+    .map_err(core_err)?;
+    let n = out.len() / dim.max(1);
+    to_matrix(py, out, n, dim)
+}
+
+/// Elastic-horizon label of every step of a demonstration `actions` (`[L, D]`, one row every
+/// `dt` s): the longest horizon in `grid_s` (seconds) whose next-`T` actions survive resampling
+/// to `knots` knots and back within `tol` (max abs error); the shortest one if none does.
+/// float32 `[L]`, seconds.
+#[pyfunction]
+#[pyo3(signature = (actions, dt, knots, grid_s, tol, method = "cubic"))]
+fn horizon_labels<'py>(
+    py: Python<'py>,
+    actions: &Bound<'py, PyAny>,
+    dt: f64,
+    knots: usize,
+    grid_s: &Bound<'py, PyAny>,
+    tol: f64,
+    method: &str,
+) -> PyResult<Bound<'py, PyArray1<f32>>> {
+    let m = self::method(method)?;
+    let (a, len, dim) = read_matrix(actions, "actions", true)?;
+    let grid = read_vector(grid_s, "grid_s")?;
+    let out = py
+        .detach(|| core::horizon_labels(&a, len, dim, dt, knots, &grid, tol, m))
+        .map_err(core_err)?;
+    Ok(to_vector(py, out))
+}
+
+/// Mean squared jerk `1/(T-3) sum ||d3 x||^2 / dt^6` of `traj` (`[T, D]` or `[T]`, `T >= 4`)
+/// sampled every `dt` seconds.
+#[pyfunction]
+fn jerk(py: Python<'_>, traj: &Bound<'_, PyAny>, dt: f64) -> PyResult<f64> {
+    let (t, len, dim) = read_matrix(traj, "traj", true)?;
+    run(py, t.len() > DETACH_ABOVE, || core::jerk(&t, len, dim, dt)).map_err(core_err)
+}
+
+/// A precomputed resampling of `num_knots`-knot chunks over `horizon_s` to control steps at
+/// `control_hz` (see `resample_chunk`); call it on `[K, D]` knots. Build once, call per chunk.
+#[pyclass(module = "elasticflow._core", frozen)]
+struct ChunkResampler {
+    inner: core::Resampler,
+    horizon_s: f64,
+    control_hz: f64,
+    method: core::Interpolation,
+}
+
+#[pymethods]
+impl ChunkResampler {
+    #[new]
+    #[pyo3(signature = (num_knots, horizon_s, control_hz, start_s = 0.0, method = "cubic"))]
+    fn new(
+        num_knots: usize,
+        horizon_s: f64,
+        control_hz: f64,
+        start_s: f64,
+        method: &str,
+    ) -> PyResult<Self> {
+        let m = self::method(method)?;
+        let inner = core::chunk_resampler(num_knots, horizon_s, control_hz, start_s, m)
+            .map_err(core_err)?;
+        Ok(ChunkResampler {
+            inner,
+            horizon_s,
+            control_hz,
+            method: m,
+        })
+    }
+
+    /// Resamples `knots` (`[K, D]`) to `[N, D]` float32 control steps.
+    fn __call__<'py>(
+        &self,
+        py: Python<'py>,
+        knots: &Bound<'py, PyAny>,
+    ) -> PyResult<Bound<'py, PyArray2<f32>>> {
+        let (k, _rows, dim) = read_matrix(knots, "knots", false)?;
+        let out = self.inner.apply_checked(&k, dim).map_err(core_err)?;
+        to_matrix(py, out, self.inner.num_samples(), dim)
+    }
+
+    /// Number of knots `K` expected.
+    #[getter]
+    fn num_knots(&self) -> usize {
+        self.inner.num_knots()
+    }
+    /// Number of control steps `N` produced.
+    #[getter]
+    fn num_steps(&self) -> usize {
+        self.inner.num_samples()
+    }
+    /// Horizon `T` in seconds.
+    #[getter]
+    fn horizon_s(&self) -> f64 {
+        self.horizon_s
+    }
+    /// Control rate in Hz.
+    #[getter]
+    fn control_hz(&self) -> f64 {
+        self.control_hz
+    }
+    fn __repr__(&self) -> String {
+        format!(
+            "ChunkResampler(num_knots={}, horizon_s={}, control_hz={}, method={:?}) -> {} steps",
+            self.inner.num_knots(),
+            self.horizon_s,
+            self.control_hz,
+            self.method.to_string(),
+            self.inner.num_samples()
+        )
+    }
+}
+
+/// Streaming jerk of a signal sampled every `dt` seconds: `push` one `[dim]` sample per tick.
+#[pyclass(module = "elasticflow._core")]
+struct JerkAccumulator {
+    inner: core::JerkAccumulator,
+}
+
+#[pymethods]
+impl JerkAccumulator {
+    #[new]
+    fn new(dim: usize, dt: f64) -> PyResult<Self> {
+        Ok(JerkAccumulator {
+            inner: core::JerkAccumulator::new(dim, dt).map_err(core_err)?,
+        })
+    }
+    /// Adds one sample `x` (`[dim]`); rejects (and ignores) a wrong shape or NaN/inf.
+    fn push(&mut self, x: &Bound<'_, PyAny>) -> PyResult<()> {
+        let x = read_vector(x, "x")?;
+        self.inner.push(&x).map_err(core_err)
+    }
+    /// Jerk of all samples so far ((unit)^2 / s^6), `None` before 4 samples.
+    #[getter]
+    fn value(&self) -> Option<f64> {
+        self.inner.value()
+    }
+    /// Number of samples pushed.
+    #[getter]
+    fn count(&self) -> u64 {
+        self.inner.count()
+    }
+    /// Sample dimension.
+    #[getter]
+    fn dim(&self) -> usize {
+        self.inner.dim()
+    }
+    /// Sample period in seconds.
+    #[getter]
+    fn dt(&self) -> f64 {
+        self.inner.dt()
+    }
+    /// Forgets all samples.
+    fn reset(&mut self) {
+        self.inner.reset()
+    }
+    fn __repr__(&self) -> String {
+        format!(
+            "JerkAccumulator(dim={}, dt={}, count={}, value={:?})",
+            self.inner.dim(),
+            self.inner.dt(),
+            self.inner.count(),
+            self.inner.value()
+        )
+    }
+}
+
+/// Ring buffer of scheduled actions between the inference thread (`submit`) and the control
+/// tick (`pop`). Step `k` is due at `k / control_hz` seconds on the caller's clock.
+#[pyclass(module = "elasticflow._core", frozen)]
+struct ActionScheduler {
+    inner: core::ActionScheduler,
+}
+
+#[pymethods]
+impl ActionScheduler {
+    #[new]
+    #[pyo3(signature = (dim, capacity, control_hz, blend_steps = 0))]
+    fn new(dim: usize, capacity: usize, control_hz: f64, blend_steps: usize) -> PyResult<Self> {
+        Ok(ActionScheduler {
+            inner: core::ActionScheduler::new(dim, capacity, control_hz, blend_steps)
+                .map_err(core_err)?,
+        })
+    }
+
+    /// Schedules `chunk` (`[N, dim]`; row `i` due at `t_start_s + i / control_hz`). Rows already
+    /// in the past are dropped, the overlap with buffered steps is cross-faded over
+    /// `blend_steps`. Returns the number of rows accepted.
+    fn submit(&self, py: Python<'_>, chunk: &Bound<'_, PyAny>, t_start_s: f64) -> PyResult<usize> {
+        let (c, rows, cols) = read_matrix(chunk, "chunk", false)?;
+        if cols != self.inner.dim() {
+            return Err(PyValueError::new_err(format!(
+                "chunk: expected shape (N, {}), got ({rows}, {cols})",
+                self.inner.dim()
+            )));
+        }
+        let r = py
+            .detach(|| self.inner.submit(&c, rows, t_start_s))
+            .map_err(core_err)?;
+        Ok(r.accepted)
+    }
+
+    /// The action due at `t_now_s` (float32 `[dim]`); holds the last action on underrun.
+    fn pop<'py>(&self, py: Python<'py>, t_now_s: f64) -> PyResult<Bound<'py, PyArray1<f32>>> {
+        let (a, _) = self.inner.pop(t_now_s).map_err(core_err)?;
+        Ok(to_vector(py, a))
+    }
+
+    /// Writes the action due at `t_now_s` into `out` (float32 `[dim]`, writable) without
+    /// allocating. Returns True if it was a buffered action, False on underrun or repeat.
+    fn pop_into(&self, t_now_s: f64, mut out: PyReadwriteArray1<'_, f32>) -> PyResult<bool> {
+        let slice = out
+            .as_slice_mut()
+            .map_err(|_| PyValueError::new_err("out: must be a contiguous float32 array"))?;
+        let status = self.inner.pop_into(t_now_s, slice).map_err(core_err)?;
+        Ok(status == core::PopStatus::Fresh)
+    }
+
+    /// Sets the action held on underruns (starts as zeros).
+    fn set_hold_action(&self, action: &Bound<'_, PyAny>) -> PyResult<()> {
+        let a = read_vector(action, "action")?;
+        self.inner.set_hold_action(&a).map_err(core_err)
+    }
+
+    /// Discards every pending step (counted as overwritten).
+    fn clear(&self) {
+        self.inner.clear()
+    }
+
+    /// Back to the freshly constructed state, counters included.
+    fn reset(&self) {
+        self.inner.reset()
+    }
+
+    /// All counters: chunks, submitted_steps, dropped, truncated, overwritten, executed,
+    /// underruns, skipped.
+    fn stats<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
+        let s = self.inner.stats();
+        let d = PyDict::new(py);
+        d.set_item("chunks", s.chunks)?;
+        d.set_item("submitted_steps", s.submitted_steps)?;
+        d.set_item("dropped", s.dropped)?;
+        d.set_item("truncated", s.truncated)?;
+        d.set_item("overwritten", s.overwritten)?;
+        d.set_item("executed", s.executed)?;
+        d.set_item("underruns", s.underruns)?;
+        d.set_item("skipped", s.skipped)?;
+        Ok(d)
+    }
+
+    /// Pops that found nothing due and held the last action.
+    #[getter]
+    fn underruns(&self) -> u64 {
+        self.inner.stats().underruns
+    }
+    /// Submitted rows dropped because their step was already in the past.
+    #[getter]
+    fn dropped(&self) -> u64 {
+        self.inner.stats().dropped
+    }
+    /// Buffered steps replaced by a newer chunk.
+    #[getter]
+    fn overwritten(&self) -> u64 {
+        self.inner.stats().overwritten
+    }
+    /// Number of buffered future steps.
+    #[getter]
+    fn pending(&self) -> usize {
+        self.inner.pending()
+    }
+    /// Time (s) of the last buffered step, None when empty.
+    #[getter]
+    fn buffered_until_s(&self) -> Option<f64> {
+        self.inner.buffered_until_s()
+    }
+    /// The last action popped (or the hold action), float32 `[dim]`.
+    #[getter]
+    fn last_action<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray1<f32>> {
+        to_vector(py, self.inner.last_action())
+    }
+    #[getter]
+    fn dim(&self) -> usize {
+        self.inner.dim()
+    }
+    #[getter]
+    fn capacity(&self) -> usize {
+        self.inner.capacity()
+    }
+    #[getter]
+    fn control_hz(&self) -> f64 {
+        self.inner.control_hz()
+    }
+    #[getter]
+    fn blend_steps(&self) -> usize {
+        self.inner.blend_steps()
+    }
+    fn __repr__(&self) -> String {
+        format!(
+            "ActionScheduler(dim={}, capacity={}, control_hz={}, blend_steps={}, pending={})",
+            self.inner.dim(),
+            self.inner.capacity(),
+            self.inner.control_hz(),
+            self.inner.blend_steps(),
+            self.inner.pending()
+        )
+    }
+}
+
+/// MCAP log written by a background thread: `log` queues and returns at once. Topics are JSON
+/// channels with a JSON schema inferred from their first message. Use as a context manager.
+#[pyclass(module = "elasticflow._core", frozen)]
+struct McapLogger {
+    inner: Mutex<Option<core::McapLogger>>,
+    path: PathBuf,
+}
+
+impl McapLogger {
+    fn with<T>(&self, what: &str, f: impl FnOnce(&core::McapLogger) -> PyResult<T>) -> PyResult<T> {
+        let guard = self.inner.lock().unwrap_or_else(|e| e.into_inner());
+        match guard.as_ref() {
+            Some(l) => f(l),
+            None => Err(PyValueError::new_err(format!(
+                "McapLogger for {} is closed: cannot {what}",
+                self.path.display()
+            ))),
+        }
+    }
+}
+
+#[pymethods]
+impl McapLogger {
+    #[new]
+    #[pyo3(signature = (path, compression = Some("zstd"), flush_every_s = 0.1), text_signature = "(path, compression='zstd', flush_every_s=0.1)")]
+    fn new(
+        py: Python<'_>,
+        path: PathBuf,
+        compression: Option<&str>,
+        flush_every_s: f64,
+    ) -> PyResult<Self> {
+        let compression = core::LogCompression::from_name(compression).map_err(core_err)?;
+        if !(flush_every_s.is_finite() && flush_every_s > 0.0 && flush_every_s < 1e6) {
+            return Err(PyValueError::new_err(format!(
+                "flush_every_s: must be finite and > 0, got {flush_every_s}"
+            )));
+        }
+        let opts = core::LoggerOptions {
+            compression,
+            flush_every: Duration::from_secs_f64(flush_every_s),
+            ..Default::default()
+        };
+        let p = path.clone();
+        let inner = py
+            .detach(|| core::McapLogger::create(&p, opts))
+            .map_err(core_err)?;
+        Ok(McapLogger {
+            inner: Mutex::new(Some(inner)),
+            path,
+        })
+    }
+
+    /// Queues `payload` on `topic` at `t_ns` (int, nanoseconds). `payload` is a dict of JSON
+    /// values (numpy arrays and scalars allowed inside) or a numpy array, logged as
+    /// `{"shape": [...], "data": [...]}`. NaN/inf, non-str keys and unknown types are rejected.
+    fn log(
+        &self,
+        topic: &str,
+        t_ns: &Bound<'_, PyAny>,
+        payload: &Bound<'_, PyAny>,
+    ) -> PyResult<()> {
+        let t: u64 = t_ns.extract().map_err(|_| {
+            PyValueError::new_err(format!(
+                "t_ns: expected a non-negative int of nanoseconds, got {}",
+                t_ns.repr().map(|r| r.to_string()).unwrap_or_default()
+            ))
+        })?;
+        let value = payload_to_json(payload)?;
+        self.with(&format!("log to topic {topic:?}"), |l| {
+            l.log(topic, t, value).map_err(core_err)
+        })
+    }
+
+    /// Writes a metadata record `name` with string keys and values.
+    fn add_metadata(&self, name: &str, entries: BTreeMap<String, String>) -> PyResult<()> {
+        self.with("add metadata", |l| {
+            l.add_metadata(name, entries).map_err(core_err)
+        })
+    }
+
+    /// Blocks until everything logged so far is written and handed to the OS.
+    fn flush(&self, py: Python<'_>) -> PyResult<()> {
+        let guard = self.inner.lock().unwrap_or_else(|e| e.into_inner());
+        match guard.as_ref() {
+            Some(l) => py.detach(|| l.flush()).map_err(core_err),
+            None => Err(PyValueError::new_err(format!(
+                "McapLogger for {} is closed: cannot flush",
+                self.path.display()
+            ))),
+        }
+    }
+
+    /// Writes what is queued, the summary and footer, and closes the file. Idempotent.
+    fn close(&self, py: Python<'_>) -> PyResult<()> {
+        let taken = self.inner.lock().unwrap_or_else(|e| e.into_inner()).take();
+        match taken {
+            Some(l) => py
+                .detach(move || {
+                    let r = l.close();
+                    drop(l);
+                    r
+                })
+                .map_err(core_err),
+            None => Ok(()),
+        }
+    }
+
+    /// Counters: logged, written, flushes.
+    fn stats<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
+        let d = PyDict::new(py);
+        let guard = self.inner.lock().unwrap_or_else(|e| e.into_inner());
+        if let Some(l) = guard.as_ref() {
+            let s = l.stats();
+            d.set_item("logged", s.logged)?;
+            d.set_item("written", s.written)?;
+            d.set_item("flushes", s.flushes)?;
+        }
+        Ok(d)
+    }
+
+    #[getter]
+    fn path(&self) -> PathBuf {
+        self.path.clone()
+    }
+    #[getter]
+    fn closed(&self) -> bool {
+        self.inner
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .is_none()
+    }
+    fn __enter__(slf: Py<Self>) -> Py<Self> {
+        slf
+    }
+    #[pyo3(signature = (*_exc))]
+    fn __exit__(&self, py: Python<'_>, _exc: &Bound<'_, PyTuple>) -> PyResult<bool> {
+        self.close(py)?;
+        Ok(false)
+    }
+    fn __repr__(&self) -> String {
+        format!(
+            "McapLogger({:?}, closed={})",
+            self.path.display().to_string(),
+            self.closed()
+        )
+    }
+}
+
+#[pymodule]
+fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
+    m.add("__version__", env!("CARGO_PKG_VERSION"))?;
+    m.add_function(wrap_pyfunction!(fourier_features, m)?)?;
+    m.add_function(wrap_pyfunction!(resample_chunk, m)?)?;
+    m.add_function(wrap_pyfunction!(horizon_labels, m)?)?;
+    m.add_function(wrap_pyfunction!(jerk, m)?)?;
+    m.add_class::<ChunkResampler>()?;
+    m.add_class::<JerkAccumulator>()?;
+    m.add_class::<ActionScheduler>()?;
+    m.add_class::<McapLogger>()?;
+    Ok(())
+}

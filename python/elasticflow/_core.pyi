@@ -1,0 +1,152 @@
+"""Type stubs of the Rust extension module ``elasticflow._core`` (checked by mypy stubtest)."""
+
+import os
+from collections.abc import Mapping, Sequence
+from types import TracebackType
+from typing import Any, final
+
+import numpy as np
+import numpy.typing as npt
+
+__all__ = [
+    "ActionScheduler",
+    "ChunkResampler",
+    "JerkAccumulator",
+    "McapLogger",
+    "__version__",
+    "fourier_features",
+    "horizon_labels",
+    "jerk",
+    "resample_chunk",
+]
+
+__version__: str
+
+_FloatArray = npt.NDArray[np.float32] | npt.NDArray[np.float64] | Sequence[Any]
+_F32 = npt.NDArray[np.float32]
+
+def fourier_features(x: _FloatArray, b: _FloatArray) -> _F32:
+    """``[sin(2 pi x b), cos(2 pi x b)]``: ``x`` ``[N]``, ``b`` ``[M]`` -> float32 ``[N, 2M]``."""
+
+def resample_chunk(
+    knots: _FloatArray,
+    horizon_s: float,
+    control_hz: float,
+    start_s: float = 0.0,
+    method: str = "cubic",
+) -> _F32:
+    """``knots`` ``[K, D]`` over ``horizon_s`` -> float32 ``[round(horizon_s*control_hz), D]``."""
+
+def horizon_labels(
+    actions: _FloatArray,
+    dt: float,
+    knots: int,
+    grid_s: _FloatArray,
+    tol: float,
+    method: str = "cubic",
+) -> _F32:
+    """Elastic-horizon label (seconds) of every step of ``actions`` ``[L, D]`` -> ``[L]``."""
+
+def jerk(traj: _FloatArray, dt: float) -> float:
+    """Mean squared jerk of ``traj`` ``[T, D]`` (or ``[T]``), ``T >= 4``, step ``dt`` seconds."""
+
+@final
+class ChunkResampler:
+    """Precomputed resampling of ``num_knots``-knot chunks over ``horizon_s`` at ``control_hz``."""
+
+    def __new__(
+        cls,
+        num_knots: int,
+        horizon_s: float,
+        control_hz: float,
+        start_s: float = 0.0,
+        method: str = "cubic",
+    ) -> ChunkResampler: ...
+    def __call__(self, knots: _FloatArray) -> _F32: ...
+    @property
+    def num_knots(self) -> int: ...
+    @property
+    def num_steps(self) -> int: ...
+    @property
+    def horizon_s(self) -> float: ...
+    @property
+    def control_hz(self) -> float: ...
+
+@final
+class JerkAccumulator:
+    """Streaming jerk of ``dim``-dimensional samples every ``dt`` seconds."""
+
+    def __new__(cls, dim: int, dt: float) -> JerkAccumulator: ...
+    def push(self, x: _FloatArray) -> None: ...
+    @property
+    def value(self) -> float | None: ...
+    @property
+    def count(self) -> int: ...
+    @property
+    def dim(self) -> int: ...
+    @property
+    def dt(self) -> float: ...
+    def reset(self) -> None: ...
+
+@final
+class ActionScheduler:
+    """Ring buffer of future control steps; step ``k`` is due at ``k / control_hz`` seconds."""
+
+    def __new__(
+        cls, dim: int, capacity: int, control_hz: float, blend_steps: int = 0
+    ) -> ActionScheduler: ...
+    def submit(self, chunk: _FloatArray, t_start_s: float) -> int: ...
+    def pop(self, t_now_s: float) -> _F32: ...
+    def pop_into(self, t_now_s: float, out: _F32) -> bool: ...
+    def set_hold_action(self, action: _FloatArray) -> None: ...
+    def clear(self) -> None: ...
+    def reset(self) -> None: ...
+    def stats(self) -> dict[str, int]: ...
+    @property
+    def underruns(self) -> int: ...
+    @property
+    def dropped(self) -> int: ...
+    @property
+    def overwritten(self) -> int: ...
+    @property
+    def pending(self) -> int: ...
+    @property
+    def buffered_until_s(self) -> float | None: ...
+    @property
+    def last_action(self) -> _F32: ...
+    @property
+    def dim(self) -> int: ...
+    @property
+    def capacity(self) -> int: ...
+    @property
+    def control_hz(self) -> float: ...
+    @property
+    def blend_steps(self) -> int: ...
+
+@final
+class McapLogger:
+    """MCAP file written by a background thread; JSON messages with per-topic JSON schemas."""
+
+    def __new__(
+        cls,
+        path: str | os.PathLike[str],
+        compression: str | None = "zstd",
+        flush_every_s: float = 0.1,
+    ) -> McapLogger: ...
+    def log(self, topic: str, t_ns: int, payload: Mapping[str, Any] | npt.NDArray[Any]) -> None: ...
+    def add_metadata(self, name: str, entries: Mapping[str, str]) -> None: ...
+    def flush(self) -> None: ...
+    def close(self) -> None: ...
+    def stats(self) -> dict[str, int]: ...
+    @property
+    def path(self) -> str: ...
+    @property
+    def closed(self) -> bool: ...
+    def __enter__(self) -> McapLogger: ...
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc_value: BaseException | None,
+        traceback: TracebackType | None,
+        /,
+    ) -> bool: ...

@@ -1,0 +1,21 @@
+#!/usr/bin/env bash
+# Every test: sets everything up (idempotent), then lints and runs `cargo test` and `pytest`.
+# Extra arguments go to pytest.
+set -euo pipefail
+ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
+cd "$ROOT"
+bash scripts/bootstrap.sh
+export PATH="$ROOT/.venv/bin:$PATH"
+
+echo "== lint: cargo fmt, cargo clippy, ruff, mypy"
+cargo fmt --all -- --check
+cargo clippy --workspace --all-targets --quiet -- -D warnings
+ruff check python tests benches
+ruff format --check python tests benches
+mypy python/elasticflow
+
+echo "== cargo test"
+cargo test --quiet
+
+echo "== pytest"
+python -m pytest -q "$@"
