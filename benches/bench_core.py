@@ -16,6 +16,7 @@ The figures are wall-clock times on a shared machine: treat them as noisy.
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import math
 import os
@@ -37,11 +38,11 @@ import numpy.typing as npt
 import elasticflow as ef
 
 try:
-    import scipy
-    from scipy.interpolate import CubicSpline
+    import scipy  # type: ignore[import-untyped,unused-ignore]
+    from scipy.interpolate import CubicSpline  # type: ignore[import-untyped,unused-ignore]
 except ImportError:  # scipy is optional: its rows are skipped
-    scipy = None  # type: ignore[assignment]
-    CubicSpline = None  # type: ignore[assignment,misc]
+    scipy = None  # type: ignore[assignment,unused-ignore]
+    CubicSpline = None  # type: ignore[assignment,misc,unused-ignore]
 
 try:
     import mcap
@@ -106,7 +107,9 @@ class Row:
 # ---------------------------------------------------------------------------------------------
 
 
-def np_fourier_features(x: F32, b: F32) -> F32:
+def np_fourier_features(
+    x: npt.NDArray[np.floating[Any]], b: npt.NDArray[np.floating[Any]]
+) -> npt.NDArray[np.floating[Any]]:
     """``[sin(2 pi x b), cos(2 pi x b)]`` the straightforward NumPy way."""
     phase = 2 * np.pi * np.outer(x, b)
     return np.concatenate([np.sin(phase), np.cos(phase)], axis=1)
@@ -135,7 +138,8 @@ def np_natural_spline(values: npt.NDArray[Any], span: float, times: F64) -> F64:
     seg = np.minimum(np.floor(x).astype(np.intp), k - 2)
     u = (x - seg)[:, None]
     v = 1.0 - u
-    return v * y[seg] + u * y[seg + 1] + (v**3 - v) * c[seg] + (u**3 - u) * c[seg + 1]
+    out: F64 = v * y[seg] + u * y[seg + 1] + (v**3 - v) * c[seg] + (u**3 - u) * c[seg + 1]
+    return out
 
 
 def np_spline_matrix(num_pts: int, span: float, times: F64) -> F64:
@@ -215,8 +219,8 @@ def np_horizon_labels(
     for gi, horizon in enumerate(grid):
         n = _round_half_away(float(horizon) / dt)
         span = n * dt
-        knot_times = np.arange(num_knots) * span / (num_knots - 1)
-        step_times = np.arange(n + 1) * dt
+        knot_times = np.arange(num_knots, dtype=np.float64) * (span / (num_knots - 1))
+        step_times = np.arange(n + 1, dtype=np.float64) * dt
         down = np_spline_matrix(n + 1, span, knot_times)  # [K, n+1]
         up = np_spline_matrix(num_knots, span, step_times)  # [n+1, K]
         idx = np.minimum(np.arange(length)[:, None] + np.arange(n + 1)[None, :], length - 1)
@@ -310,8 +314,8 @@ def bench_fourier(s: Settings) -> list[Row]:
         got = ef.fourier_features(x, b)
         err = max_abs(got, ref)
         check(f"fourier_features x[{n}]", np.allclose(got, ref, atol=1e-5), f"max|diff|={err:.1e}")
-        rust = per_call_us(lambda x=x: ef.fourier_features(x, b), s)
-        base = per_call_us(lambda x=x: np_fourier_features(x, b), s)
+        rust = per_call_us(functools.partial(ef.fourier_features, x, b), s)
+        base = per_call_us(functools.partial(np_fourier_features, x, b), s)
         rows.append(Row(f"fourier_features x[{n}] b[64]", rust, "numpy", base))
     return rows
 
@@ -595,7 +599,7 @@ def log_python(path: Path, msgs: list[dict[str, Any]]) -> float:
         for i, m in enumerate(msgs):
             t = i * 12_500_000
             add(ch, t, dumps(m).encode(), t, i)
-        w.finish()
+        w.finish()  # type: ignore[no-untyped-call,unused-ignore]
         f.flush()
         os.fsync(f.fileno())
     return time.perf_counter() - t0
@@ -663,7 +667,7 @@ def bench_logger(s: Settings, n: int, tmp: Path) -> tuple[list[Row], dict[str, A
             py_us = per_call_us(
                 lambda: w.add_message(ch, next(counter), json.dumps(m).encode(), 0), s
             )
-            w.finish()
+            w.finish()  # type: ignore[no-untyped-call,unused-ignore]
         res["python_log_us_median_loop"] = py_us
         rows.append(
             Row(

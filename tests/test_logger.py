@@ -164,3 +164,31 @@ def test_sigkill_keeps_everything_up_to_the_last_flush(
     contents = read_log(path)
     assert not contents.complete
     assert [m.data["i"] for m in contents.messages] == got
+
+
+def test_threads_log_while_another_flushes(tmp_path: Path) -> None:
+    """flush() waits with the GIL released and must not block loggers in other threads."""
+    import threading
+
+    path = tmp_path / "mt.mcap"
+    log = McapLogger(path)
+    stop = threading.Event()
+
+    def flusher() -> None:
+        while not stop.is_set():
+            log.flush()
+
+    threads = [threading.Thread(target=flusher) for _ in range(2)]
+    for t in threads:
+        t.start()
+    try:
+        for i in range(3000):
+            log.log("/a", i, {"i": i})
+    finally:
+        stop.set()
+        for t in threads:
+            t.join(timeout=30)
+    assert not any(t.is_alive() for t in threads)
+    log.close()
+    assert log.stats()["written"] == 3000
+    assert [m[2]["i"] for m in official_messages(path)] == list(range(3000))

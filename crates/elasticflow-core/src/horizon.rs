@@ -8,6 +8,10 @@ use crate::error::{
     check_finite, check_finite_scalar, check_matrix, check_positive, CoreError, Result,
 };
 use crate::interpolation::{Interpolation, Resampler};
+use nalgebra::DMatrix;
+
+/// Elements per block of windows in [`horizon_labels`] (bounds its memory to a few MB).
+const LABEL_BLOCK_ELEMS: usize = 1 << 20;
 
 /// Number of control steps `N = round(horizon_s * control_hz)` a horizon covers; errors unless
 /// both are finite and > 0 and `N >= 1`.
@@ -130,9 +134,6 @@ pub fn horizon_labels(
     grid.dedup();
 
     let mut labels = vec![grid[0]; len];
-    let mut window = Vec::new();
-    let mut knots = vec![0.0f32; num_knots * dim];
-    let mut recon = Vec::new();
     for &horizon in &grid {
         let n = (f64::from(horizon) / dt).round() as usize;
         let span = n as f64 * dt;
@@ -142,23 +143,30 @@ pub fn horizon_labels(
         let step_times: Vec<f64> = (0..=n).map(|j| j as f64 * dt).collect();
         let down = Resampler::new(n + 1, span, &knot_times, method)?;
         let up = Resampler::new(num_knots, span, &step_times, method)?;
-        window.resize((n + 1) * dim, 0.0);
-        recon.resize((n + 1) * dim, 0.0);
-        for (l, label) in labels.iter_mut().enumerate() {
-            for j in 0..=n {
-                let src = (l + j).min(len - 1);
-                window[j * dim..(j + 1) * dim]
-                    .copy_from_slice(&actions[src * dim..(src + 1) * dim]);
+        // Windows of many steps at once: column (l, d) holds actions[l..=l+n, d] (the last
+        // action held past the end), so each pass is two matrix products.
+        let block = (LABEL_BLOCK_ELEMS / ((n + 1) * dim)).clamp(1, len);
+        for first in (0..len).step_by(block) {
+            let steps = block.min(len - first);
+            let mut data = Vec::with_capacity((n + 1) * steps * dim);
+            for l in first..first + steps {
+                for d in 0..dim {
+                    data.extend((l..=l + n).map(|src| actions[src.min(len - 1) * dim + d]));
+                }
             }
-            down.apply_into(&window, dim, &mut knots)?;
-            up.apply_into(&knots, dim, &mut recon)?;
-            let err = window
-                .iter()
-                .zip(&recon)
-                .map(|(a, b)| f64::from((a - b).abs()))
-                .fold(0.0, f64::max);
-            if err <= tol {
-                *label = horizon; // grid ascending: the last one that fits is the longest
+            let windows = DMatrix::<f32>::from_vec(n + 1, steps * dim, data);
+            let recon = up.apply_columns(&down.apply_columns(&windows)?)?;
+            for (i, label) in labels[first..first + steps].iter_mut().enumerate() {
+                let cols = i * dim..(i + 1) * dim;
+                let err = windows
+                    .columns_range(cols.clone())
+                    .iter()
+                    .zip(recon.columns_range(cols).iter())
+                    .map(|(a, b)| f64::from((a - b).abs()))
+                    .fold(0.0, f64::max);
+                if err <= tol {
+                    *label = horizon; // grid ascending: the last one that fits is the longest
+                }
             }
         }
     }

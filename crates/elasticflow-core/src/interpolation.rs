@@ -63,6 +63,8 @@ pub struct Resampler {
     knots: usize,
     /// `K x N` (column-major): entry `(k, n)` is the weight of knot `k` in sample `n`.
     weights_t: DMatrix<f32>,
+    /// The same weights as `N x K`, for resampling many columns at once.
+    weights: DMatrix<f32>,
 }
 
 /// `C = A^-1 D2` for the natural spline on `K` uniform knots (rows 0 and K-1 are zero): row `i`
@@ -137,7 +139,12 @@ impl Resampler {
                 weights_t[(j, n)] = w as f32;
             }
         }
-        Ok(Resampler { knots, weights_t })
+        let weights = weights_t.transpose();
+        Ok(Resampler {
+            knots,
+            weights_t,
+            weights,
+        })
     }
 
     /// Number of knots `K` the map takes.
@@ -169,6 +176,19 @@ impl Resampler {
         let mut out = vec![0.0; self.num_samples() * dim];
         self.apply_into(knots, dim, &mut out)?;
         Ok(out)
+    }
+
+    /// Applies the map to every column of `input` (`K x M`, one trajectory dimension per
+    /// column) at once: returns `N x M`. One matrix product, for resampling many windows.
+    pub fn apply_columns(&self, input: &DMatrix<f32>) -> Result<DMatrix<f32>> {
+        if input.nrows() != self.knots {
+            return Err(CoreError::Shape {
+                arg: "knots",
+                expected: format!("({}, M)", self.knots),
+                got: format!("({}, {})", input.nrows(), input.ncols()),
+            });
+        }
+        Ok(&self.weights * input)
     }
 
     /// Like [`Resampler::apply`], also checking that the knots are finite.

@@ -14,7 +14,6 @@ use pyo3::prelude::*;
 use pyo3::types::{PyDict, PyTuple};
 use std::collections::BTreeMap;
 use std::path::PathBuf;
-use std::sync::Mutex;
 use std::time::Duration;
 
 fn run<T: Send>(py: Python<'_>, big: bool, f: impl FnOnce() -> T + Send) -> T {
@@ -375,21 +374,7 @@ impl ActionScheduler {
 /// channels with a JSON schema inferred from their first message. Use as a context manager.
 #[pyclass(module = "elasticflow._core", frozen)]
 struct McapLogger {
-    inner: Mutex<Option<core::McapLogger>>,
-    path: PathBuf,
-}
-
-impl McapLogger {
-    fn with<T>(&self, what: &str, f: impl FnOnce(&core::McapLogger) -> PyResult<T>) -> PyResult<T> {
-        let guard = self.inner.lock().unwrap_or_else(|e| e.into_inner());
-        match guard.as_ref() {
-            Some(l) => f(l),
-            None => Err(PyValueError::new_err(format!(
-                "McapLogger for {} is closed: cannot {what}",
-                self.path.display()
-            ))),
-        }
-    }
+    inner: core::McapLogger,
 }
 
 #[pymethods]
@@ -413,14 +398,10 @@ impl McapLogger {
             flush_every: Duration::from_secs_f64(flush_every_s),
             ..Default::default()
         };
-        let p = path.clone();
         let inner = py
-            .detach(|| core::McapLogger::create(&p, opts))
+            .detach(|| core::McapLogger::create(&path, opts))
             .map_err(core_err)?;
-        Ok(McapLogger {
-            inner: Mutex::new(Some(inner)),
-            path,
-        })
+        Ok(McapLogger { inner })
     }
 
     /// Queues `payload` on `topic` at `t_ns` (int, nanoseconds). `payload` is a dict of JSON
@@ -439,68 +420,43 @@ impl McapLogger {
             ))
         })?;
         let value = payload_to_json(payload)?;
-        self.with(&format!("log to topic {topic:?}"), |l| {
-            l.log(topic, t, value).map_err(core_err)
-        })
+        self.inner.log(topic, t, value).map_err(core_err)
     }
 
     /// Writes a metadata record `name` with string keys and values.
     fn add_metadata(&self, name: &str, entries: BTreeMap<String, String>) -> PyResult<()> {
-        self.with("add metadata", |l| {
-            l.add_metadata(name, entries).map_err(core_err)
-        })
+        self.inner.add_metadata(name, entries).map_err(core_err)
     }
 
     /// Blocks until everything logged so far is written and handed to the OS.
     fn flush(&self, py: Python<'_>) -> PyResult<()> {
-        let guard = self.inner.lock().unwrap_or_else(|e| e.into_inner());
-        match guard.as_ref() {
-            Some(l) => py.detach(|| l.flush()).map_err(core_err),
-            None => Err(PyValueError::new_err(format!(
-                "McapLogger for {} is closed: cannot flush",
-                self.path.display()
-            ))),
-        }
+        py.detach(|| self.inner.flush()).map_err(core_err)
     }
 
-    /// Writes what is queued, the summary and footer, and closes the file. Idempotent.
+    /// Writes what is queued, the summary and footer, `fsync`s and closes the file. Idempotent.
     fn close(&self, py: Python<'_>) -> PyResult<()> {
-        let taken = self.inner.lock().unwrap_or_else(|e| e.into_inner()).take();
-        match taken {
-            Some(l) => py
-                .detach(move || {
-                    let r = l.close();
-                    drop(l);
-                    r
-                })
-                .map_err(core_err),
-            None => Ok(()),
-        }
+        py.detach(|| self.inner.close()).map_err(core_err)
     }
 
     /// Counters: logged, written, flushes.
     fn stats<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
+        let s = self.inner.stats();
         let d = PyDict::new(py);
-        let guard = self.inner.lock().unwrap_or_else(|e| e.into_inner());
-        if let Some(l) = guard.as_ref() {
-            let s = l.stats();
-            d.set_item("logged", s.logged)?;
-            d.set_item("written", s.written)?;
-            d.set_item("flushes", s.flushes)?;
-        }
+        d.set_item("logged", s.logged)?;
+        d.set_item("written", s.written)?;
+        d.set_item("flushes", s.flushes)?;
         Ok(d)
     }
 
+    /// The file being written.
     #[getter]
     fn path(&self) -> PathBuf {
-        self.path.clone()
+        self.inner.path().to_path_buf()
     }
+    /// Whether `close` was called.
     #[getter]
     fn closed(&self) -> bool {
-        self.inner
-            .lock()
-            .unwrap_or_else(|e| e.into_inner())
-            .is_none()
+        self.inner.is_closed()
     }
     fn __enter__(slf: Py<Self>) -> Py<Self> {
         slf
@@ -513,7 +469,7 @@ impl McapLogger {
     fn __repr__(&self) -> String {
         format!(
             "McapLogger({:?}, closed={})",
-            self.path.display().to_string(),
+            self.inner.path().display().to_string(),
             self.closed()
         )
     }
