@@ -51,6 +51,21 @@ impl CoreError {
     }
 }
 
+/// Largest number of elements any output or internal buffer may have (2^28 f32 = 1 GiB), so
+/// absurd sizes are an error rather than an allocation failure (which would abort the process).
+pub const MAX_ELEMENTS: usize = 1 << 28;
+
+/// Errors unless `a * b * c` elements stay within [`MAX_ELEMENTS`].
+pub fn check_size(arg: &'static str, a: usize, b: usize, c: usize) -> Result<()> {
+    match a.checked_mul(b).and_then(|ab| ab.checked_mul(c)) {
+        Some(n) if n <= MAX_ELEMENTS => Ok(()),
+        _ => Err(CoreError::value(
+            arg,
+            format!("size {a} x {b} x {c} exceeds the limit of {MAX_ELEMENTS} elements"),
+        )),
+    }
+}
+
 /// Checks that every element of `values` is finite.
 pub fn check_finite(arg: &'static str, values: &[f32]) -> Result<()> {
     match values.iter().position(|v| !v.is_finite()) {
@@ -95,4 +110,45 @@ pub fn check_matrix(arg: &'static str, data: &[f32], rows: usize, cols: usize) -
         });
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn absurd_sizes_are_errors_not_aborts() {
+        use crate::*;
+        assert_eq!(
+            check_size("x", usize::MAX, 2, 1).unwrap_err().arg(),
+            Some("x")
+        );
+        assert_eq!(
+            ActionScheduler::new(1 << 20, 1 << 20, 10.0, 0)
+                .unwrap_err()
+                .arg(),
+            Some("capacity")
+        );
+        assert_eq!(
+            JerkAccumulator::new(usize::MAX / 2, 0.1).unwrap_err().arg(),
+            Some("dim")
+        );
+        assert_eq!(
+            Resampler::new(100_000, 1.0, &[0.0], Interpolation::Cubic)
+                .unwrap_err()
+                .arg(),
+            Some("knots")
+        );
+        assert_eq!(
+            num_control_steps(1e9, 1000.0).unwrap_err().arg(),
+            Some("horizon_s")
+        );
+        let a = [0.0f32; 8];
+        assert_eq!(
+            horizon_labels(&a, 8, 1, 0.01, 4, &[1e9], 0.1, Interpolation::Cubic)
+                .unwrap_err()
+                .arg(),
+            Some("grid_s")
+        );
+    }
 }

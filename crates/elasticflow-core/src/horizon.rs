@@ -13,6 +13,9 @@ use nalgebra::DMatrix;
 /// Elements per block of windows in [`horizon_labels`] (bounds its memory to a few MB).
 const LABEL_BLOCK_ELEMS: usize = 1 << 20;
 
+/// Most control (or demonstration) steps one horizon may cover.
+pub const MAX_STEPS: usize = 1_000_000;
+
 /// Number of control steps `N = round(horizon_s * control_hz)` a horizon covers; errors unless
 /// both are finite and > 0 and `N >= 1`.
 pub fn num_control_steps(horizon_s: f64, control_hz: f64) -> Result<usize> {
@@ -25,10 +28,12 @@ pub fn num_control_steps(horizon_s: f64, control_hz: f64) -> Result<usize> {
             format!("horizon {horizon_s} s at {control_hz} Hz is shorter than one control step"),
         ));
     }
-    if n > 10_000_000.0 {
+    if n > MAX_STEPS as f64 {
         return Err(CoreError::value(
             "horizon_s",
-            format!("horizon {horizon_s} s at {control_hz} Hz gives {n} steps (more than 1e7)"),
+            format!(
+                "horizon {horizon_s} s at {control_hz} Hz gives {n} steps (more than {MAX_STEPS})"
+            ),
         ));
     }
     Ok(n as usize)
@@ -122,7 +127,14 @@ pub fn horizon_labels(
                 index: i,
             });
         }
-        if (f64::from(g) / dt).round() < 1.0 {
+        let steps = (f64::from(g) / dt).round();
+        if steps > MAX_STEPS as f64 {
+            return Err(CoreError::value(
+                "grid_s",
+                format!("horizon {g} s is more than {MAX_STEPS} demonstration steps (dt = {dt} s)"),
+            ));
+        }
+        if steps < 1.0 {
             return Err(CoreError::value(
                 "grid_s",
                 format!("horizon {g} s is shorter than one demonstration step (dt = {dt} s)"),

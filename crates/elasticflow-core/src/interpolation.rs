@@ -16,6 +16,9 @@ use nalgebra::{DMatrix, DMatrixView, DMatrixViewMut};
 use std::fmt;
 use std::str::FromStr;
 
+/// Most knots a [`Resampler`] takes (its spline system is a dense `K x K` solve).
+pub const MAX_KNOTS: usize = 4096;
+
 /// Interpolation method between knots.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
 pub enum Interpolation {
@@ -108,6 +111,13 @@ impl Resampler {
                 format!("need at least 2 knots, got {knots}"),
             ));
         }
+        if knots > MAX_KNOTS {
+            return Err(CoreError::value(
+                "knots",
+                format!("at most {MAX_KNOTS} knots are supported, got {knots}"),
+            ));
+        }
+        crate::error::check_size("knots", knots, times_s.len().max(1), 2)?;
         crate::error::check_positive("horizon_s", span_s)?;
         if let Some(i) = times_s.iter().position(|t| !t.is_finite()) {
             return Err(CoreError::NonFinite {

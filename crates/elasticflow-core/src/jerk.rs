@@ -62,6 +62,7 @@ impl JerkAccumulator {
         if dim == 0 {
             return Err(CoreError::value("dim", "must be >= 1"));
         }
+        crate::error::check_size("dim", dim, 3, 1)?;
         check_positive("dt", dt)?;
         Ok(JerkAccumulator {
             dim,

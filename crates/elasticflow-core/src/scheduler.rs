@@ -107,12 +107,7 @@ impl ActionScheduler {
         if capacity == 0 {
             return Err(CoreError::value("capacity", "must be >= 1"));
         }
-        if capacity > 1 << 24 {
-            return Err(CoreError::value(
-                "capacity",
-                format!("must be <= {}, got {capacity}", 1 << 24),
-            ));
-        }
+        crate::error::check_size("capacity", capacity, dim, 1)?;
         check_positive("control_hz", control_hz)?;
         Ok(ActionScheduler {
             dim,

@@ -58,6 +58,7 @@ pub fn fourier_features_into(x: &[f32], b: &[f32], out: &mut [f32]) -> Result<()
         return Err(CoreError::value("b", "needs at least one frequency"));
     }
     let m = b.len();
+    crate::error::check_size("x", x.len(), 2, m)?;
     if out.len() != x.len() * 2 * m {
         return Err(CoreError::Shape {
             arg: "out",
@@ -101,6 +102,7 @@ unsafe fn features_avx2(x: &[f32], b: &[f32], out: &mut [f32]) {
 
 /// Fourier features of `x` (`[N]`) with frequencies `b` (`[M]`), returned row-major `[N, 2M]`.
 pub fn fourier_features(x: &[f32], b: &[f32]) -> Result<Vec<f32>> {
+    crate::error::check_size("x", x.len(), 2, b.len())?;
     let mut out = vec![0.0; x.len() * 2 * b.len()];
     fourier_features_into(x, b, &mut out)?;
     Ok(out)
