@@ -132,6 +132,19 @@ fn bench_jerk(c: &mut Criterion) {
 /// Number of steps submitted at once (outside the timed region) for the pop benchmarks.
 const BLOCK: usize = 4096;
 
+/// Runs `iters` iterations as blocks of at most [`BLOCK`]; `block(n)` runs `n` of them, does
+/// its untimed set-up and clean-up itself, and returns the time of the measured part.
+fn in_blocks(iters: u64, mut block: impl FnMut(u64) -> Duration) -> Duration {
+    let mut elapsed = Duration::ZERO;
+    let mut left = iters;
+    while left > 0 {
+        let n = left.min(BLOCK as u64);
+        elapsed += block(n);
+        left -= n;
+    }
+    elapsed
+}
+
 fn bench_scheduler(c: &mut Criterion) {
     const D: usize = 4;
     const HZ: f64 = 100.0;
@@ -147,10 +160,7 @@ fn bench_scheduler(c: &mut Criterion) {
     g.throughput(Throughput::Elements(1));
     g.bench_function("pop_into_fresh_4d", |bench| {
         bench.iter_custom(|iters| {
-            let mut elapsed = Duration::ZERO;
-            let mut left = iters;
-            while left > 0 {
-                let n = left.min(BLOCK as u64);
+            in_blocks(iters, |n| {
                 sch.submit(&chunk, BLOCK, step as f64 / HZ).unwrap();
                 let start = Instant::now();
                 for _ in 0..n {
@@ -158,12 +168,11 @@ fn bench_scheduler(c: &mut Criterion) {
                     fresh += u64::from(st == PopStatus::Fresh);
                     step += 1;
                 }
-                elapsed += start.elapsed();
+                let elapsed = start.elapsed();
                 black_box(&out);
                 popped += n;
-                left -= n;
-            }
-            elapsed
+                elapsed
+            })
         })
     });
     assert_eq!(fresh, popped, "every measured pop must be a fresh action");
@@ -192,10 +201,7 @@ fn bench_logger(c: &mut Criterion) {
     g.throughput(Throughput::Elements(1));
     g.bench_function("log_small_json_zstd", |bench| {
         bench.iter_custom(|iters| {
-            let mut elapsed = Duration::ZERO;
-            let mut left = iters;
-            while left > 0 {
-                let n = left.min(BLOCK as u64);
+            in_blocks(iters, |n| {
                 let payloads: Vec<Value> = (0..n)
                     .map(|i| action_payload(&action, (t_ns + i) as f64 * 1e-9))
                     .collect();
@@ -204,11 +210,10 @@ fn bench_logger(c: &mut Criterion) {
                     log.log("/action", t_ns, p).unwrap();
                     t_ns += 1;
                 }
-                elapsed += start.elapsed();
+                let elapsed = start.elapsed();
                 log.flush().unwrap(); // drain the writer outside the timed region
-                left -= n;
-            }
-            elapsed
+                elapsed
+            })
         })
     });
     // For reference: building that payload (part of the tick, not of `log_small_json_zstd`).
@@ -240,10 +245,7 @@ fn bench_tick(c: &mut Criterion) {
     g.throughput(Throughput::Elements(1));
     g.bench_function("pop_log_jerk_4d", |bench| {
         bench.iter_custom(|iters| {
-            let mut elapsed = Duration::ZERO;
-            let mut left = iters;
-            while left > 0 {
-                let n = left.min(BLOCK as u64);
+            in_blocks(iters, |n| {
                 sch.submit(&chunk, BLOCK, step as f64 / HZ).unwrap();
                 let start = Instant::now();
                 for _ in 0..n {
@@ -255,12 +257,11 @@ fn bench_tick(c: &mut Criterion) {
                     acc.push(&out).unwrap();
                     step += 1;
                 }
-                elapsed += start.elapsed();
+                let elapsed = start.elapsed();
                 log.flush().unwrap(); // drain the writer outside the timed region
                 ticks += n;
-                left -= n;
-            }
-            elapsed
+                elapsed
+            })
         })
     });
     g.finish();

@@ -37,7 +37,12 @@ from elasticflow._core import (
 
 @dataclass
 class LoopDemoReport:
-    """Timing and counters of one demo run. Times in milliseconds unless named otherwise."""
+    """Timing and counters of one demo run. Times in milliseconds unless named otherwise.
+
+    ``tick_jitter_ms`` is how late each tick started against its deadline; ``tick_work_us`` is
+    the wall time of one tick's work (pop, jerk update, log call) as seen from Python, which
+    includes any wait for the GIL while the inference thread holds it.
+    """
 
     seconds: float
     control_hz_target: float
@@ -177,7 +182,7 @@ def format_report(r: LoopDemoReport) -> str:
         f" / {r.control_hz_target:g} Hz target  ({r.ticks} ticks in {r.seconds:.2f} s)",
         f"  tick jitter       p50 {jit['p50']:.3f} ms  p99 {jit['p99']:.3f} ms"
         f"  max {jit['max']:.3f} ms",
-        f"  tick work         p50 {work['p50']:.1f} us  p99 {work['p99']:.1f} us"
+        f"  tick time         p50 {work['p50']:.1f} us  p99 {work['p99']:.1f} us"
         f"  ({r.tick_overhead_pct_of_period:.2f} % of the period)",
         f"  deadline misses   {r.deadline_misses}",
         f"  scheduler         {r.chunks} chunks, {r.underruns} underruns,"

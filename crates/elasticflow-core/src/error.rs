@@ -100,6 +100,18 @@ pub fn check_finite_scalar(arg: &'static str, value: f64) -> Result<()> {
     }
 }
 
+/// Checks that a vector has `dim` elements.
+pub fn check_len(arg: &'static str, v: &[f32], dim: usize) -> Result<()> {
+    if v.len() != dim {
+        return Err(CoreError::Shape {
+            arg,
+            expected: format!("({dim},)"),
+            got: format!("({},)", v.len()),
+        });
+    }
+    Ok(())
+}
+
 /// Checks that a flat row-major buffer holds `rows x cols` elements, with `cols` fixed.
 pub fn check_matrix(arg: &'static str, data: &[f32], rows: usize, cols: usize) -> Result<()> {
     if rows.checked_mul(cols) != Some(data.len()) {

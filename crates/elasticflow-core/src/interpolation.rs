@@ -72,31 +72,48 @@ pub struct Resampler {
 
 /// `C = A^-1 D2` for the natural spline on `K` uniform knots (rows 0 and K-1 are zero): row `i`
 /// of `C` applied to the knot values gives `h^2 / 6 * M_i`, `M_i` the spline's second derivative.
-fn natural_spline_curvature(k: usize) -> Result<DMatrix<f64>> {
+/// `A = tridiag(1, 4, 1)` is solved for all `K` right-hand sides at once by the Thomas algorithm
+/// (diagonally dominant, so it is stable without pivoting): `O(K^2)`.
+fn natural_spline_curvature(k: usize) -> DMatrix<f64> {
     let mut c = DMatrix::<f64>::zeros(k, k);
     if k <= 2 {
-        return Ok(c);
+        return c;
     }
     let m = k - 2;
-    let a = DMatrix::<f64>::from_fn(m, m, |i, j| match i.abs_diff(j) {
-        0 => 4.0,
-        1 => 1.0,
-        _ => 0.0,
-    });
-    let d2 = DMatrix::<f64>::from_fn(m, k, |i, j| match j as isize - i as isize {
-        0 | 2 => 1.0,
-        1 => -2.0,
-        _ => 0.0,
-    });
-    let chol = a.cholesky().ok_or_else(|| {
-        CoreError::value(
-            "knots",
-            "internal error: spline system is not positive definite",
-        )
-    })?;
-    let interior = chol.solve(&d2);
-    c.rows_mut(1, m).copy_from(&interior);
-    Ok(c)
+    // Interior row i (knot i + 1) of D2: [.., 1, -2, 1, ..] at columns i, i + 1, i + 2.
+    let mut rows: Vec<Vec<f64>> = (0..m)
+        .map(|i| {
+            let mut r = vec![0.0; k];
+            r[i] = 1.0;
+            r[i + 1] = -2.0;
+            r[i + 2] = 1.0;
+            r
+        })
+        .collect();
+    let mut cp = vec![0.0f64; m];
+    cp[0] = 0.25;
+    for v in rows[0].iter_mut() {
+        *v *= 0.25;
+    }
+    for i in 1..m {
+        cp[i] = 1.0 / (4.0 - cp[i - 1]);
+        let (done, rest) = rows.split_at_mut(i);
+        for (v, &prev) in rest[0].iter_mut().zip(done[i - 1].iter()) {
+            *v = (*v - prev) * cp[i];
+        }
+    }
+    for i in (0..m - 1).rev() {
+        let (head, tail) = rows.split_at_mut(i + 1);
+        for (v, &next) in head[i].iter_mut().zip(tail[0].iter()) {
+            *v -= cp[i] * next;
+        }
+    }
+    for (i, r) in rows.iter().enumerate() {
+        for (j, &v) in r.iter().enumerate() {
+            c[(i + 1, j)] = v;
+        }
+    }
+    c
 }
 
 impl Resampler {
@@ -127,27 +144,27 @@ impl Resampler {
         }
         let h = span_s / (knots - 1) as f64;
         let curvature = match method {
-            Interpolation::Cubic => Some(natural_spline_curvature(knots)?),
+            Interpolation::Cubic => Some(natural_spline_curvature(knots)),
             Interpolation::Linear => None,
         };
+        // Rows of C transposed into contiguous columns: ct[(j, i)] = C[(i, j)].
+        let ct = curvature.map(|c| c.transpose());
         let mut weights_t = DMatrix::<f32>::zeros(knots, times_s.len());
         for (n, &t) in times_s.iter().enumerate() {
             let x = (t.clamp(0.0, span_s) / h).clamp(0.0, (knots - 1) as f64);
             let seg = (x.floor() as usize).min(knots - 2);
             let u = x - seg as f64;
-            let mut col = vec![0.0f64; knots];
-            col[seg] += 1.0 - u;
-            col[seg + 1] += u;
-            if let Some(c) = &curvature {
+            let mut col = weights_t.column_mut(n);
+            if let Some(ct) = &ct {
                 let a = (1.0 - u).powi(3) - (1.0 - u);
                 let b = u.powi(3) - u;
-                for (j, w) in col.iter_mut().enumerate() {
-                    *w += a * c[(seg, j)] + b * c[(seg + 1, j)];
+                let (c0, c1) = (ct.column(seg), ct.column(seg + 1));
+                for ((w, &p), &q) in col.iter_mut().zip(c0.iter()).zip(c1.iter()) {
+                    *w = (a * p + b * q) as f32;
                 }
             }
-            for (j, w) in col.into_iter().enumerate() {
-                weights_t[(j, n)] = w as f32;
-            }
+            col[seg] += (1.0 - u) as f32;
+            col[seg + 1] += u as f32;
         }
         let weights = weights_t.transpose();
         Ok(Resampler {

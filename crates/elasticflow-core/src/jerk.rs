@@ -75,13 +75,7 @@ impl JerkAccumulator {
 
     /// Adds one sample. Errors (and records nothing) on a wrong length or a non-finite value.
     pub fn push(&mut self, x: &[f32]) -> Result<()> {
-        if x.len() != self.dim {
-            return Err(CoreError::Shape {
-                arg: "x",
-                expected: format!("({},)", self.dim),
-                got: format!("({},)", x.len()),
-            });
-        }
+        crate::error::check_len("x", x, self.dim)?;
         check_finite("x", x)?;
         let d = self.dim;
         if self.seen >= 3 {

@@ -238,13 +238,7 @@ impl ActionScheduler {
     /// Writes the action due at `t_now_s` into `out` (length `dim`) and says where it came from.
     /// Allocates nothing.
     pub fn pop_into(&self, t_now_s: f64, out: &mut [f32]) -> Result<PopStatus> {
-        if out.len() != self.dim {
-            return Err(CoreError::Shape {
-                arg: "out",
-                expected: format!("({},)", self.dim),
-                got: format!("({},)", out.len()),
-            });
-        }
+        crate::error::check_len("out", out, self.dim)?;
         let k = (self.step_of("t_now_s", t_now_s)? + 1e-6).floor() as i64;
         let dim = self.dim;
         let mut st = self.lock();
@@ -295,13 +289,7 @@ impl ActionScheduler {
     /// Sets the action held on underruns until the next fresh pop (e.g. a zero delta, or the
     /// robot's current command). Starts as zeros.
     pub fn set_hold_action(&self, action: &[f32]) -> Result<()> {
-        if action.len() != self.dim {
-            return Err(CoreError::Shape {
-                arg: "action",
-                expected: format!("({},)", self.dim),
-                got: format!("({},)", action.len()),
-            });
-        }
+        crate::error::check_len("action", action, self.dim)?;
         check_finite("action", action)?;
         self.lock().last.copy_from_slice(action);
         Ok(())
@@ -386,16 +374,21 @@ mod tests {
             == s.dropped + s.truncated + s.overwritten + s.executed + s.skipped + pending_valid
     }
 
-    #[test]
-    fn pops_in_order_then_holds_on_underrun() {
-        let sch = ActionScheduler::new(1, 16, HZ, 0).unwrap();
-        sch.submit(&ramp(3, 10.0), 3, 0.0).unwrap();
-        let got: Vec<(f32, PopStatus)> = (0..5)
+    /// Pops steps `range` of a 1-D scheduler: (value, status) of each.
+    fn pops(sch: &ActionScheduler, range: std::ops::Range<i64>) -> Vec<(f32, PopStatus)> {
+        range
             .map(|i| {
                 let (a, s) = sch.pop(i as f64 / HZ).unwrap();
                 (a[0], s)
             })
-            .collect();
+            .collect()
+    }
+
+    #[test]
+    fn pops_in_order_then_holds_on_underrun() {
+        let sch = ActionScheduler::new(1, 16, HZ, 0).unwrap();
+        sch.submit(&ramp(3, 10.0), 3, 0.0).unwrap();
+        let got = pops(&sch, 0..5);
         use PopStatus::*;
         assert_eq!(
             got,
@@ -454,12 +447,7 @@ mod tests {
         let sch = ActionScheduler::new(1, 32, HZ, 2).unwrap();
         sch.submit(&[5.0; 2], 2, 0.0).unwrap(); // steps 0, 1
         sch.submit(&[7.0; 2], 2, 0.4).unwrap(); // steps 4, 5: steps 2, 3 are a gap
-        let got: Vec<(f32, PopStatus)> = (0..6)
-            .map(|i| {
-                let (a, s) = sch.pop(i as f64 / HZ).unwrap();
-                (a[0], s)
-            })
-            .collect();
+        let got = pops(&sch, 0..6);
         use PopStatus::*;
         assert_eq!(
             got,
