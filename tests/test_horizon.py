@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 from scipy.interpolate import CubicSpline
 
-from elasticflow import ChunkResampler, horizon_labels, resample_chunk
+from elasticflow import ChunkResampler, horizon_labels, interpolate, resample_chunk
 
 
 def knots_16x7() -> np.ndarray:
@@ -146,3 +146,20 @@ def test_horizon_labels_bad_input() -> None:
         horizon_labels(np.full((5, 2), np.inf, np.float32), 0.0125, 8, g, 0.01)
     with pytest.raises(ValueError, match=r"^method:"):
         horizon_labels(a, 0.0125, 8, g, 0.01, method="nearest")
+
+
+def test_interpolate_at_arbitrary_times_is_the_same_spline() -> None:
+    k = knots_16x7()
+    t = np.array([0.0, 0.013, 0.5, 0.77, 1.0, 1.3, -0.2])
+    spline = CubicSpline(np.linspace(0, 1.0, 16), k.astype(np.float64), bc_type="natural")
+    expected = spline(np.clip(t, 0.0, 1.0))
+    np.testing.assert_allclose(interpolate(k, 1.0, t), expected, atol=2e-5)
+    # resample_chunk is interpolate at start_s + i / control_hz.
+    grid = sample_times(1.0, 100.0, 0.1)
+    np.testing.assert_array_equal(interpolate(k, 1.0, grid), resample_chunk(k, 1.0, 100.0, 0.1))
+    lin = interpolate(k, 1.0, t, method="linear")
+    np.testing.assert_allclose(lin[:, 0], np.interp(t, np.linspace(0, 1.0, 16), k[:, 0]), atol=1e-6)
+    with pytest.raises(ValueError, match=r"^span_s:"):
+        interpolate(k, 0.0, t)
+    with pytest.raises(ValueError, match=r"^times_s:"):
+        interpolate(k, 1.0, np.array([np.nan]))

@@ -16,6 +16,7 @@ __all__ = [
     "__version__",
     "fourier_features",
     "horizon_labels",
+    "interpolate",
     "jerk",
     "resample_chunk",
 ]
@@ -36,6 +37,11 @@ def resample_chunk(
     method: str = "cubic",
 ) -> _F32:
     """``knots`` ``[K, D]`` over ``horizon_s`` -> float32 ``[round(horizon_s*control_hz), D]``."""
+
+def interpolate(
+    knots: _FloatArray, span_s: float, times_s: _FloatArray, method: str = "cubic"
+) -> _F32:
+    """``knots`` ``[K, D]`` uniform over ``[0, span_s]``, evaluated at ``times_s`` -> ``[N, D]``."""
 
 def horizon_labels(
     actions: _FloatArray,

@@ -1,33 +1,38 @@
-"""The ``elasticflow`` command line."""
+"""The ``elasticflow`` command line: ``elasticflow <command> [args]``."""
 
 from __future__ import annotations
 
-import argparse
+import importlib
 import sys
+
+# command -> (module with a main(argv) -> int, one-line help)
+COMMANDS: dict[str, tuple[str, str]] = {
+    "train": ("elasticflow.train", "train a policy (or a baseline) on HDF5 demonstrations"),
+    "loop-demo": ("elasticflow.loop_demo", "real-time loop of the Rust hot path, synthetic policy"),
+}
+
+
+def _usage() -> str:
+    lines = ["usage: elasticflow <command> [args]", "", "commands:"]
+    lines += [f"  {name:10s} {help_}" for name, (_, help_) in COMMANDS.items()]
+    lines += ["", "`elasticflow <command> --help` describes a command."]
+    return "\n".join(lines)
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Dispatches ``elasticflow <command> ...``."""
+    """Dispatches ``elasticflow <command> ...`` to the command's module."""
     argv = list(sys.argv[1:] if argv is None else argv)
-    commands = {
-        "loop-demo": "real-time loop of the Rust hot path with a synthetic policy",
-    }
-    if not argv or argv[0] in ("-h", "--help") or argv[0] not in commands:
-        p = argparse.ArgumentParser(prog="elasticflow", description="ElasticFlow command line")
-        p.add_argument(
-            "command",
-            choices=sorted(commands),
-            help="; ".join(f"{k}: {v}" for k, v in commands.items()),
-        )
-        if argv and argv[0] not in ("-h", "--help"):
-            p.error(f"unknown command {argv[0]!r}; choose from {', '.join(sorted(commands))}")
-        p.print_help()
+    if not argv or argv[0] in ("-h", "--help"):
+        print(_usage())
         return 0 if argv else 2
-    if argv[0] == "loop-demo":
-        from elasticflow.loop_demo import main as loop_demo
-
-        return loop_demo(argv[1:])
-    return 2
+    name, rest = argv[0], argv[1:]
+    if name not in COMMANDS:
+        print(f"elasticflow: unknown command {name!r}; choose from {', '.join(COMMANDS)}",
+              file=sys.stderr)  # fmt: skip
+        print(_usage(), file=sys.stderr)
+        return 2
+    module = importlib.import_module(COMMANDS[name][0])
+    return int(module.main(rest))
 
 
 if __name__ == "__main__":

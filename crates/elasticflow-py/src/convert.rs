@@ -83,6 +83,28 @@ pub fn read_floats(obj: &Bound<'_, PyAny>, arg: &str, ndims: &[usize]) -> PyResu
     Ok(arr)
 }
 
+/// Reads a 1-D array of times (or any float/int sequence) as `f64`, without rounding to f32.
+pub fn read_f64_vector(obj: &Bound<'_, PyAny>, arg: &str) -> PyResult<Vec<f64>> {
+    let np = obj.py().import("numpy")?;
+    let arr = np.call_method1("asarray", (obj, "float64")).map_err(|e| {
+        PyTypeError::new_err(format!(
+            "{arg}: expected a 1-D float array or sequence: {e}"
+        ))
+    })?;
+    let arr = arr
+        .cast::<PyArrayDyn<f64>>()
+        .map_err(|_| PyTypeError::new_err(format!("{arg}: could not read as float64")))?;
+    let ro = arr.readonly();
+    let view = ro.as_array();
+    if view.ndim() != 1 {
+        return Err(PyValueError::new_err(format!(
+            "{arg}: expected a 1-D array, got shape {:?}",
+            view.shape()
+        )));
+    }
+    Ok(view.iter().copied().collect())
+}
+
 /// Reads a 2-D array `[rows, cols]`; a 1-D array is taken as one column when `allow_1d`.
 pub fn read_matrix(
     obj: &Bound<'_, PyAny>,

@@ -5,7 +5,8 @@
 mod convert;
 
 use convert::{
-    core_err, payload_to_json, read_matrix, read_vector, to_matrix, to_vector, DETACH_ABOVE,
+    core_err, payload_to_json, read_f64_vector, read_matrix, read_vector, to_matrix, to_vector,
+    DETACH_ABOVE,
 };
 use elasticflow_core as core;
 use numpy::{PyArray1, PyArray2, PyReadwriteArray1};
@@ -66,6 +67,31 @@ fn resample_chunk<'py>(
     .map_err(core_err)?;
     let n = out.len() / dim.max(1);
     to_matrix(py, out, n, dim)
+}
+
+/// Evaluates the trajectory through `knots` (`[K, D]`, uniformly spaced over `[0, span_s]`:
+/// knot `k` at `k span_s / (K - 1)`) at arbitrary `times_s` (`[N]`, seconds, clamped to the
+/// span): float32 `[N, D]`. The same interpolation as `resample_chunk` (which is this function
+/// at `start_s + i / control_hz`).
+#[pyfunction]
+#[pyo3(signature = (knots, span_s, times_s, method = "cubic"))]
+fn interpolate<'py>(
+    py: Python<'py>,
+    knots: &Bound<'py, PyAny>,
+    span_s: f64,
+    times_s: &Bound<'py, PyAny>,
+    method: &str,
+) -> PyResult<Bound<'py, PyArray2<f32>>> {
+    let m = self::method(method)?;
+    core::error::check_positive("span_s", span_s).map_err(core_err)?;
+    let (k, rows, dim) = read_matrix(knots, "knots", false)?;
+    let times = read_f64_vector(times_s, "times_s")?;
+    let big = times.len() * dim > DETACH_ABOVE;
+    let out = run(py, big, || {
+        core::Resampler::new(rows, span_s, &times, m)?.apply_checked(&k, dim)
+    })
+    .map_err(core_err)?;
+    to_matrix(py, out, times.len(), dim)
 }
 
 /// Elastic-horizon label of every step of a demonstration `actions` (`[L, D]`, one row every
@@ -481,6 +507,7 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(fourier_features, m)?)?;
     m.add_function(wrap_pyfunction!(resample_chunk, m)?)?;
     m.add_function(wrap_pyfunction!(horizon_labels, m)?)?;
+    m.add_function(wrap_pyfunction!(interpolate, m)?)?;
     m.add_function(wrap_pyfunction!(jerk, m)?)?;
     m.add_class::<ChunkResampler>()?;
     m.add_class::<JerkAccumulator>()?;

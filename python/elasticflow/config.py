@@ -1,0 +1,268 @@
+"""Typed configuration: model, objective and training settings, loaded from YAML.
+
+Every field has a default; a YAML file sets any subset (``model:``, ``objective:``, ``train:``
+sections), and ``key=value`` overrides (``model.hidden=256``, ``train.steps=1000``) are applied
+on top, with values parsed as YAML scalars and checked against the field's type.
+Built-in configs live in ``elasticflow/configs/*.yaml`` and can be named without a path.
+"""
+
+from __future__ import annotations
+
+import types
+import typing
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
+from typing import Any, Literal
+
+CONFIG_DIR = Path(__file__).parent / "configs"
+
+ObjectiveKind = Literal["meanflow", "cfm", "diffusion", "regression"]
+
+
+@dataclass
+class ModelConfig:
+    """The policy network. Sizes from tiny (< 1M parameters, CPU) to the paper's ~150M."""
+
+    action_dim: int = 4
+    state_dim: int = 39
+    num_knots: int = 16  # K knots per chunk
+    hidden: int = 128
+    depth: int = 4
+    heads: int = 4
+    mlp_ratio: float = 4.0
+    dropout: float = 0.0
+    qk_norm: bool = True
+    fourier_freqs: int = 64  # M frequencies per Fourier table (features 2M)
+    fourier_sigma: float = 4.0  # B ~ N(0, sigma^2)
+    t_min: float = 0.2  # control horizon range, seconds
+    t_max: float = 1.0
+    horizon_input: bool = True  # ablation: False drops the FF(T / T_max) input
+    language_encoder: str = "minilm"  # "minilm" | "hash[:DIM]" | "t5:/local/dir"
+    vision_encoder: str | None = None  # None | "cnn" | "siglip:/local/dir"
+    image_dim: int = 128  # token size of the small CNN
+    seed: int = 0  # Fourier frequencies
+
+    def validate(self) -> None:
+        """Raises ValueError naming the first invalid field."""
+        for name in ("action_dim", "state_dim", "hidden", "depth", "heads", "fourier_freqs"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"model.{name}: must be >= 1, got {getattr(self, name)}")
+        if self.num_knots < 2:
+            raise ValueError(f"model.num_knots: must be >= 2, got {self.num_knots}")
+        if self.hidden % self.heads:
+            raise ValueError(
+                f"model.hidden: {self.hidden} must be divisible by model.heads={self.heads}"
+            )
+        if not 0 < self.t_min <= self.t_max:
+            raise ValueError(
+                f"model.t_min/t_max: need 0 < t_min <= t_max, got {self.t_min}, {self.t_max}"
+            )
+        if not 0.0 <= self.dropout < 1.0:
+            raise ValueError(f"model.dropout: must be in [0, 1), got {self.dropout}")
+
+
+@dataclass
+class ObjectiveConfig:
+    """Training objective and sampler (the same network serves every kind)."""
+
+    kind: ObjectiveKind = "meanflow"
+    # MeanFlow (DESIGN.md section 2)
+    r_neq_t_fraction: float = 0.5  # fraction of samples with r != t
+    logit_normal_mean: float = -0.4
+    logit_normal_std: float = 1.0
+    adaptive_p: float = 1.0  # loss weight 1 / (err + eps)^p; 0 = plain MSE
+    adaptive_eps: float = 1e-3
+    # Classifier-free guidance (DESIGN.md section 3)
+    p_drop: float = 0.1  # instruction dropout in training
+    cfg_scale: float = 2.0  # inference guidance w (1 = no guidance)
+    guidance: Literal["inference", "folded"] = "inference"
+    folded_w: float = 2.0  # training-time guidance omega (MeanFlow paper)
+    folded_kappa: float = 0.0  # and kappa
+    # Diffusion baseline (epsilon prediction)
+    diffusion_steps: int = 100  # training timesteps of the discrete schedule
+    # Sampling
+    nfe: int = 1  # network evaluations per chunk (1 for MeanFlow; k for the baselines)
+
+    def validate(self) -> None:
+        """Raises ValueError naming the first invalid field."""
+        if not 0.0 <= self.r_neq_t_fraction <= 1.0:
+            raise ValueError(
+                f"objective.r_neq_t_fraction: must be in [0, 1], got {self.r_neq_t_fraction}"
+            )
+        if not 0.0 <= self.p_drop < 1.0:
+            raise ValueError(f"objective.p_drop: must be in [0, 1), got {self.p_drop}")
+        if self.nfe < 1:
+            raise ValueError(f"objective.nfe: must be >= 1, got {self.nfe}")
+        if self.diffusion_steps < 2:
+            raise ValueError(f"objective.diffusion_steps: must be >= 2, got {self.diffusion_steps}")
+        if self.logit_normal_std <= 0:
+            raise ValueError(
+                f"objective.logit_normal_std: must be > 0, got {self.logit_normal_std}"
+            )
+
+
+@dataclass
+class TrainConfig:
+    """Data, optimisation, checkpoints and logs."""
+
+    data: list[str] = field(default_factory=list)  # HDF5 files (robomimic / LIBERO layout)
+    state_keys: list[str] | None = None  # None: every low-dim obs key
+    image_keys: list[str] = field(default_factory=list)
+    filter_key: str | None = None
+    horizon: str = "label"  # "label" (elastic labels) | "uniform" | a number of seconds
+    label_tol: float = 0.02
+    out_dir: str = "runs/default"
+    steps: int = 1000
+    batch_size: int = 64
+    lr: float = 3e-4
+    weight_decay: float = 1e-4
+    warmup_steps: int = 100
+    grad_clip: float = 1.0
+    ema_decay: float = 0.999
+    horizon_loss_weight: float = 0.1
+    seed: int = 0
+    log_every: int = 50
+    ckpt_every: int = 500
+    num_workers: int = 0
+    device: str = "auto"  # "auto" | "cpu" | "cuda"
+    threads: int = 0  # torch CPU threads (0: torch's default)
+
+
+@dataclass
+class Config:
+    """A whole run: ``model``, ``objective``, ``train``."""
+
+    model: ModelConfig = field(default_factory=ModelConfig)
+    objective: ObjectiveConfig = field(default_factory=ObjectiveConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+
+    def validate(self) -> None:
+        """Validates every section."""
+        self.model.validate()
+        self.objective.validate()
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain nested dict (YAML / JSON-able)."""
+        return asdict(self)
+
+
+def _coerce(value: Any, tp: Any, where: str) -> Any:
+    """Checks (and lightly converts) ``value`` against the annotation ``tp``."""
+    origin = typing.get_origin(tp)
+    args = typing.get_args(tp)
+    if origin in (typing.Union, types.UnionType):
+        if value is None and type(None) in args:
+            return None
+        errors = []
+        for a in args:
+            if a is type(None):
+                continue
+            try:
+                return _coerce(value, a, where)
+            except ValueError as e:
+                errors.append(str(e))
+        raise ValueError(errors[0] if errors else f"{where}: invalid value {value!r}")
+    if origin is Literal:
+        if value not in args:
+            raise ValueError(f"{where}: must be one of {list(args)}, got {value!r}")
+        return value
+    if origin is list:
+        if not isinstance(value, list):
+            raise ValueError(f"{where}: expected a list, got {value!r}")
+        return [_coerce(v, args[0], f"{where}[{i}]") for i, v in enumerate(value)]
+    if tp is bool:
+        if not isinstance(value, bool):
+            raise ValueError(f"{where}: expected true/false, got {value!r}")
+        return value
+    if tp is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ValueError(f"{where}: expected an integer, got {value!r}")
+        return value
+    if tp is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ValueError(f"{where}: expected a number, got {value!r}")
+        return float(value)
+    if tp is str:
+        if not isinstance(value, (str, int, float)) or isinstance(value, bool):
+            raise ValueError(f"{where}: expected a string, got {value!r}")
+        return str(value)
+    return value
+
+
+def _section(cls: type, values: dict[str, Any], where: str) -> Any:
+    hints = typing.get_type_hints(cls)
+    known = {f.name for f in fields(cls)}
+    unknown = sorted(set(values) - known)
+    if unknown:
+        raise ValueError(f"{where}: unknown key(s) {unknown}; valid keys: {sorted(known)}")
+    return cls(**{k: _coerce(v, hints[k], f"{where}.{k}") for k, v in values.items()})
+
+
+def config_from_dict(d: dict[str, Any]) -> Config:
+    """Builds and validates a :class:`Config` from nested dicts (unknown keys are errors)."""
+    sections = {"model": ModelConfig, "objective": ObjectiveConfig, "train": TrainConfig}
+    unknown = sorted(set(d) - set(sections))
+    if unknown:
+        raise ValueError(f"config: unknown section(s) {unknown}; valid: {sorted(sections)}")
+    cfg = Config(**{name: _section(cls, d.get(name) or {}, name) for name, cls in sections.items()})
+    cfg.validate()
+    return cfg
+
+
+def resolve_config_path(name: str | Path) -> Path:
+    """A path as given, or the name of a built-in config (``tiny``, ``metaworld``, ...)."""
+    p = Path(name)
+    if p.exists():
+        return p
+    builtin = CONFIG_DIR / f"{name}.yaml"
+    if builtin.exists():
+        return builtin
+    names = sorted(f.stem for f in CONFIG_DIR.glob("*.yaml"))
+    raise FileNotFoundError(
+        f"config: no file {str(name)!r} and no built-in config of that name ({names})"
+    )
+
+
+def load_config(path: str | Path | None = None, overrides: list[str] | None = None) -> Config:
+    """Reads a YAML config (or the defaults) and applies ``section.key=value`` overrides."""
+    import yaml
+
+    d: dict[str, Any] = {}
+    if path is not None:
+        p = resolve_config_path(path)
+        try:
+            loaded = yaml.safe_load(p.read_text())
+        except yaml.YAMLError as e:
+            raise ValueError(f"config: {p} is not valid YAML: {e}") from e
+        if loaded is not None and not isinstance(loaded, dict):
+            raise ValueError(f"config: {p} must hold a mapping of sections")
+        d = loaded or {}
+    for item in overrides or []:
+        key, sep, raw = item.partition("=")
+        if not sep or "." not in key:
+            raise ValueError(f"override {item!r}: expected section.key=value, e.g. train.steps=100")
+        section, _, name = key.partition(".")
+        d.setdefault(section, {})
+        if not isinstance(d[section], dict):
+            raise ValueError(f"config: section {section!r} must be a mapping")
+        d[section][name] = yaml.safe_load(raw)
+    return config_from_dict(d)
+
+
+def replace(cfg: Config, **sections: dict[str, Any]) -> Config:
+    """A copy of ``cfg`` with some fields of some sections replaced (validated)."""
+    d = cfg.to_dict()
+    for name, values in sections.items():
+        d[name].update(values)
+    return config_from_dict(d)
+
+
+__all__ = [
+    "Config",
+    "ModelConfig",
+    "ObjectiveConfig",
+    "TrainConfig",
+    "config_from_dict",
+    "load_config",
+    "replace",
+]

@@ -1,0 +1,19 @@
+# The method paper's scale: a ~150M-parameter DiT (train on GPUs: torchrun --nproc_per_node N).
+# The paper conditions on SigLIP image tokens and T5 language tokens; point the encoders at
+# local checkpoints, e.g. vision_encoder: siglip:/models/siglip-base, language_encoder: t5:/models/t5-base.
+model:
+  num_knots: 16
+  hidden: 768
+  depth: 10
+  heads: 12
+  language_encoder: minilm
+objective:
+  kind: meanflow
+train:
+  steps: 200000
+  batch_size: 256
+  lr: 1.0e-4
+  warmup_steps: 2000
+  ema_decay: 0.9999
+  log_every: 100
+  ckpt_every: 5000

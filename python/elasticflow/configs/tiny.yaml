@@ -1,0 +1,19 @@
+# A tiny CPU model for tests and smoke runs (< 100k parameters, dependency-free text encoder).
+model:
+  num_knots: 8
+  hidden: 32
+  depth: 2
+  heads: 2
+  fourier_freqs: 16
+  language_encoder: hash:32
+objective:
+  kind: meanflow
+train:
+  steps: 30
+  batch_size: 16
+  lr: 1.0e-3
+  warmup_steps: 5
+  log_every: 5
+  ckpt_every: 10
+  ema_decay: 0.9
+  threads: 1

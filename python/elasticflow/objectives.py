@@ -1,0 +1,261 @@
+"""Training objectives and samplers; one network, selected by :class:`ObjectiveConfig.kind`.
+
+Conventions (DESIGN.md sections 2 and 3): ``t = 0`` is data, ``t = 1`` is noise,
+``z_t = (1 - t) x + t eps``, ``v = eps - x``; the network is called as
+``model(z, r, t, horizon_s, ctx)`` on chunks ``[B, K, D]``.
+
+- ``meanflow``: the network is the average velocity ``u(z, r, t)``. Target
+  ``u_tgt = sg(v - (t - r) du/dt)`` with ``du/dt`` the forward-mode JVP of ``u`` along
+  ``(dz, dr, dt) = (v, 0, 1)`` (``torch.func.jvp``); per-sample squared error summed over the
+  chunk, divided by ``sg((err + eps) ** p)``. ``(r, t)`` logit-normal, a fraction with ``r = t``.
+  One step: ``x = z_1 - u(z_1, 0, 1)``; k steps walk a decreasing grid.
+- ``cfm``: conditional flow matching, the network is the instantaneous velocity ``v(z, t)``
+  (called with ``r = t``); Euler with k steps.
+- ``diffusion``: DDPM epsilon prediction on a cosine schedule of ``diffusion_steps`` steps
+  (network time ``(k + 1) / N``, ``r = t``); DDIM (deterministic) sampling with k steps.
+- ``regression``: plain MSE regression of the chunk (the network sees zeros instead of noise).
+
+Classifier-free guidance: at inference ``u_g = u(.|null) + w (u(.|instr) - u(.|null))`` as one
+batched forward pass of conditional and null rows; or training-time ("folded") guidance, where
+the MeanFlow target velocity becomes ``w' v + kappa u(z,t,t|c) + (1 - w' - kappa) u(z,t,t|null)``
+so a single unguided call gives guided actions.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+
+from elasticflow.config import ObjectiveConfig
+from elasticflow.policy import Context
+
+VelocityFn = Callable[[torch.Tensor, torch.Tensor, torch.Tensor], torch.Tensor]
+"""``(z [B, K, D], r [B], t [B]) -> [B, K, D]``: the network with its conditioning bound."""
+
+
+@dataclass
+class GuidanceContext:
+    """What training-time (folded) guidance needs besides the training context: the same rows
+    conditioned (``cond``) and unconditioned (``null``), and which rows were dropped."""
+
+    cond: Context
+    null: Context
+    dropped: torch.Tensor  # [B] bool
+
+
+def _bcast(s: torch.Tensor) -> torch.Tensor:
+    return s[:, None, None]
+
+
+def sample_flow_times(
+    batch: int,
+    cfg: ObjectiveConfig,
+    device: torch.device | str = "cpu",
+    generator: torch.Generator | None = None,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(r, t)`` ``[B]`` each: two logit-normal draws ordered ``t >= r``; a fraction
+    ``1 - r_neq_t_fraction`` of the rows gets ``r = t`` (the flow-matching case)."""
+    n = torch.randn(2, batch, generator=generator, device=device)
+    s = torch.sigmoid(n * cfg.logit_normal_std + cfg.logit_normal_mean)
+    t, r = s.max(dim=0).values, s.min(dim=0).values
+    keep = torch.rand(batch, generator=generator, device=device) < cfg.r_neq_t_fraction
+    return torch.where(keep, r, t), t
+
+
+def meanflow_target(
+    u_fn: VelocityFn, z: torch.Tensor, r: torch.Tensor, t: torch.Tensor, v: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(u, u_tgt)``: the prediction ``u(z, r, t)`` (differentiable) and the MeanFlow target
+    ``sg(v - (t - r) * du/dt)``, ``du/dt`` by one forward-mode JVP along ``(v, 0, 1)``."""
+    out = torch.func.jvp(u_fn, (z, r, t), (v, torch.zeros_like(r), torch.ones_like(t)))
+    u, dudt = out[0], out[1]
+    u_tgt = (v - _bcast(t - r) * dudt).detach()
+    return u, u_tgt
+
+
+def guided(
+    model: nn.Module,
+    horizon_s: torch.Tensor,
+    ctx: Context,
+    null_ctx: Context | None = None,
+    cfg_scale: float = 1.0,
+) -> VelocityFn:
+    """The network with its conditioning bound, guided with scale ``cfg_scale`` when a null
+    context is given: conditional and null rows go through one batched forward pass."""
+    if null_ctx is None or cfg_scale == 1.0:
+
+        def plain(z: torch.Tensor, r: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+            out: torch.Tensor = model(z, r, t, horizon_s, ctx)
+            return out
+
+        return plain
+    both = Context.cat(ctx, null_ctx)
+    h2 = horizon_s.repeat(2)
+
+    def fn(z: torch.Tensor, r: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+        out: torch.Tensor = model(z.repeat(2, 1, 1), r.repeat(2), t.repeat(2), h2, both)
+        cond, null = out.chunk(2)
+        return null + cfg_scale * (cond - null)
+
+    return fn
+
+
+def _cosine_alpha_bar(steps: int) -> torch.Tensor:
+    """``alpha_bar[k]``, ``k = 0..steps-1``, of the cosine schedule (Nichol & Dhariwal)."""
+    s = 0.008
+    x = torch.arange(steps + 1, dtype=torch.float64) / steps
+    f = torch.cos((x + s) / (1 + s) * math.pi / 2) ** 2
+    betas = (1 - f[1:] / f[:-1]).clamp(max=0.999)
+    return torch.cumprod(1 - betas, dim=0).float()
+
+
+class Objective:
+    """Loss and sampler of one objective kind (see the module docstring)."""
+
+    def __init__(self, cfg: ObjectiveConfig) -> None:
+        cfg.validate()
+        self.cfg = cfg
+        self.alpha_bar = _cosine_alpha_bar(cfg.diffusion_steps)
+
+    # ----------------------------------------------------------------------------------------
+    # Training
+    # ----------------------------------------------------------------------------------------
+    def loss(
+        self,
+        model: nn.Module,
+        x: torch.Tensor,
+        horizon_s: torch.Tensor,
+        ctx: Context,
+        guidance: GuidanceContext | None = None,
+        generator: torch.Generator | None = None,
+    ) -> tuple[torch.Tensor, dict[str, float]]:
+        """Scalar loss of a batch of target chunks ``x`` ``[B, K, D]`` and its metrics."""
+        kind = self.cfg.kind
+        if kind == "meanflow":
+            return self._meanflow_loss(model, x, horizon_s, ctx, guidance, generator)
+        b = x.shape[0]
+        if kind == "regression":
+            t1 = torch.ones(b, device=x.device)
+            pred = model(torch.zeros_like(x), t1, t1, horizon_s, ctx)
+            err = ((pred - x) ** 2).flatten(1).sum(1)
+            return err.mean(), {"mse": float(err.mean().detach())}
+        eps = torch.randn(x.shape, generator=generator, device=x.device, dtype=x.dtype)
+        if kind == "cfm":
+            _, t = sample_flow_times(b, self.cfg, x.device, generator)
+            z = (1 - _bcast(t)) * x + _bcast(t) * eps
+            pred = model(z, t, t, horizon_s, ctx)
+            err = ((pred - (eps - x)) ** 2).flatten(1).sum(1)
+            return err.mean(), {"mse": float(err.mean().detach())}
+        # diffusion (epsilon prediction)
+        n = self.cfg.diffusion_steps
+        k = torch.randint(0, n, (b,), generator=generator, device=x.device)
+        ab = self.alpha_bar.to(x.device)[k]
+        z = _bcast(ab.sqrt()) * x + _bcast((1 - ab).sqrt()) * eps
+        tk = (k.float() + 1) / n
+        pred = model(z, tk, tk, horizon_s, ctx)
+        err = ((pred - eps) ** 2).flatten(1).sum(1)
+        return err.mean(), {"mse": float(err.mean().detach())}
+
+    def _meanflow_loss(
+        self,
+        model: nn.Module,
+        x: torch.Tensor,
+        horizon_s: torch.Tensor,
+        ctx: Context,
+        guidance: GuidanceContext | None,
+        generator: torch.Generator | None,
+    ) -> tuple[torch.Tensor, dict[str, float]]:
+        cfg = self.cfg
+        b = x.shape[0]
+        r, t = sample_flow_times(b, cfg, x.device, generator)
+        eps = torch.randn(x.shape, generator=generator, device=x.device, dtype=x.dtype)
+        z = (1 - _bcast(t)) * x + _bcast(t) * eps
+        v = eps - x
+        if cfg.guidance == "folded":
+            if guidance is None:
+                raise ValueError("objective.guidance='folded' needs the GuidanceContext")
+            with torch.no_grad():
+                u_c = model(z, t, t, horizon_s, guidance.cond)
+                u_n = model(z, t, t, horizon_s, guidance.null)
+            v_g = cfg.folded_w * v + cfg.folded_kappa * u_c
+            v_g = v_g + (1 - cfg.folded_w - cfg.folded_kappa) * u_n
+            v = torch.where(_bcast(guidance.dropped), v, v_g)  # null rows keep the plain v
+        u, u_tgt = meanflow_target(lambda z_, r_, t_: model(z_, r_, t_, horizon_s, ctx), z, r, t, v)
+        err = ((u - u_tgt) ** 2).flatten(1).sum(1)
+        if cfg.adaptive_p > 0:
+            w = 1.0 / (err.detach() + cfg.adaptive_eps) ** cfg.adaptive_p
+            loss = (w * err).mean()
+        else:
+            loss = err.mean()
+        return loss, {"mse": float(err.mean().detach()), "r_neq_t": float((r < t).float().mean())}
+
+    # ----------------------------------------------------------------------------------------
+    # Sampling
+    # ----------------------------------------------------------------------------------------
+    @torch.no_grad()
+    def sample(
+        self,
+        model: nn.Module,
+        horizon_s: torch.Tensor,
+        ctx: Context,
+        null_ctx: Context | None = None,
+        nfe: int | None = None,
+        cfg_scale: float | None = None,
+        noise: torch.Tensor | None = None,
+        shape: tuple[int, int, int] | None = None,
+        generator: torch.Generator | None = None,
+    ) -> torch.Tensor:
+        """Chunks ``[B, K, D]`` (normalised) with ``nfe`` network evaluations per chunk.
+
+        ``noise`` ``[B, K, D]`` is ``z_1`` (drawn when None, with ``shape``); guidance uses
+        ``null_ctx`` with scale ``cfg_scale`` (default: the config's; folded guidance: 1).
+        """
+        cfg = self.cfg
+        k = cfg.nfe if nfe is None else nfe
+        if k < 1:
+            raise ValueError(f"nfe: must be >= 1, got {k}")
+        if cfg_scale is None:
+            cfg_scale = 1.0 if cfg.guidance == "folded" else cfg.cfg_scale
+        fn = guided(model, horizon_s, ctx, null_ctx, cfg_scale)
+        if noise is None:
+            if shape is None:
+                raise ValueError("shape: needed when no noise is given")
+            noise = torch.randn(shape, generator=generator, device=horizon_s.device)
+        z = noise
+        b = z.shape[0]
+        ones = torch.ones(b, device=z.device, dtype=z.dtype)
+        if cfg.kind == "regression":
+            return fn(torch.zeros_like(z), ones, ones)
+        if cfg.kind == "diffusion":
+            return self._ddim(fn, z, k)
+        grid = torch.linspace(1.0, 0.0, k + 1, device=z.device, dtype=z.dtype)
+        for i in range(k):
+            t, r = grid[i] * ones, grid[i + 1] * ones
+            if cfg.kind == "meanflow":
+                z = z - _bcast(t - r) * fn(z, r, t)
+            else:  # cfm: Euler on the instantaneous velocity
+                z = z - _bcast(t - r) * fn(z, t, t)
+        return z
+
+    def _ddim(self, fn: VelocityFn, z: torch.Tensor, k: int) -> torch.Tensor:
+        n = self.cfg.diffusion_steps
+        k = min(k, n)
+        ab = self.alpha_bar.to(z.device)
+        steps = torch.linspace(n - 1, 0, k, device=z.device).round().long()
+        b = z.shape[0]
+        for i, s in enumerate(steps.tolist()):
+            tk = torch.full((b,), (s + 1) / n, device=z.device, dtype=z.dtype)
+            eps = fn(z, tk, tk)
+            a = ab[s]
+            x0 = ((z - (1 - a).sqrt() * eps) / a.sqrt()).clamp(-1.0, 1.0)
+            if i + 1 < len(steps):
+                a_next = ab[int(steps[i + 1])]
+                eps = (z - a.sqrt() * x0) / (1 - a).sqrt()
+                z = a_next.sqrt() * x0 + (1 - a_next).sqrt() * eps
+            else:
+                z = x0
+        return z

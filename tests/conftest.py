@@ -1,0 +1,59 @@
+"""Shared fixtures: small demonstration files in the robomimic / LIBERO HDF5 layout."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+try:  # tiny models run fastest single-threaded, and parallel test processes don't oversubscribe
+    import torch
+
+    torch.set_num_threads(1)
+except ImportError:  # pragma: no cover - torch is part of the test extra
+    pass
+
+TASKS = {
+    "reach the red button": 0.6,
+    "push the block to the left": -0.4,
+    "open the drawer slowly": 0.1,
+}
+
+
+def write_demo_file(
+    path: Path, demos_per_task: int = 3, length: int = 60, hz: float = 20.0, seed: int = 0
+) -> Path:
+    """Writes ``data/demo_<i>/{actions, obs/state, obs/goal}`` with a per-demo instruction and
+    ``data.attrs["control_hz"]``: each task's actions are a smooth task-specific curve."""
+    import h5py
+
+    rng = np.random.default_rng(seed)
+    with h5py.File(path, "w") as f:
+        data = f.create_group("data")
+        data.attrs["control_hz"] = hz
+        i = 0
+        for instruction, offset in TASKS.items():
+            for _ in range(demos_per_task):
+                t = np.arange(length) / hz
+                phase = rng.uniform(0, 0.3)
+                actions = np.stack(
+                    [np.sin(2 * t + phase) + offset, np.cos(1.5 * t) * offset, 0.2 * t - offset],
+                    axis=1,
+                ).astype(np.float32)
+                g = data.create_group(f"demo_{i}")
+                g.attrs["instruction"] = instruction
+                g.attrs["num_samples"] = length
+                g.create_dataset("actions", data=actions)
+                state = np.concatenate([actions * 0.5, rng.normal(0, 0.1, (length, 1))], axis=1)
+                g.create_dataset("obs/state", data=state.astype(np.float32))
+                g.create_dataset("obs/goal", data=np.full((length, 1), offset, np.float32))
+                i += 1
+        data.attrs["total"] = i * length
+    return path
+
+
+@pytest.fixture
+def demo_file(tmp_path: Path) -> Path:
+    """Three tasks x three demos, 3-D actions, 5-D state (obs/goal + obs/state), 20 Hz."""
+    return write_demo_file(tmp_path / "demos.hdf5")
