@@ -20,6 +20,16 @@ held-out sets of the same size is reported as the noise floor (``reference_swd``
 
 JSON: ``{"<objective>": {"<nfe>": {"swd": float}}, ...}`` plus the top-level keys ``swd_kind``,
 ``reference_swd``, ``config`` and ``timing_s``.
+
+Settings (shared by all objectives unless named): AdamW lr 1e-3 (100 warmup steps, cosine decay
+to 5%), batch 256, gradient clipping 1.0, EMA 0.999, 6000 steps with ``--quick`` (about 2 min on
+2 cores) and 25000 otherwise. Flow times: meanflow ``(r, t)`` and cfm ``t`` are drawn from
+logit-normal(mean -0.8, std 2.0) instead of the library default (-0.4, 1.0): the default almost
+never draws ``t`` near 1 with ``r`` near 0, so MeanFlow's one-step map ``u(z, 0, 1)`` is an
+extrapolation there and came out unstable across learning rates (SWD 0.11 to 0.56 at 3000
+steps), while the wider draw was at least as good as the default for cfm in the runs tried.
+``r_neq_t_fraction`` 0.5 and ``adaptive_p`` 1 are the ObjectiveConfig defaults (0.25 and 0.75
+were not better). Diffusion uses its own discrete cosine schedule (100 steps).
 """
 
 from __future__ import annotations
@@ -87,20 +97,33 @@ def dummy_context(batch: int) -> Context:
 # ---------------------------------------------------------------------------------------------
 class ToyNet(nn.Module):
     """``model(z [B, K, D], r [B], t [B], horizon_s [B], ctx) -> [B, K, D]``: an MLP on
-    ``concat(z flattened, Emb(r, t))``; the same architecture serves every objective."""
+    ``concat(z flattened, Emb(r, t))``; the same architecture serves every objective.
+
+    The first layer is a linear map of the concatenation, stored as two blocks (``in_z`` for
+    ``z``, ``in_t`` for the embedding) so that each block gets PyTorch's default init for its own
+    fan-in: with one ``Linear(2 + emb_dim)`` the two ``z`` columns start ``sqrt(1 + emb_dim / 2)``
+    times smaller and every objective learns the spatial structure far more slowly.
+    """
 
     def __init__(
-        self, k: int = 1, d: int = 2, width: int = 256, depth: int = 4, emb_dim: int = 64
+        self,
+        k: int = 1,
+        d: int = 2,
+        width: int = 256,
+        depth: int = 4,
+        emb_dim: int = 64,
+        num_freqs: int = 32,
+        sigma: float = 2.0,
     ) -> None:
         super().__init__()
         self.k, self.d = k, d
-        self.emb = FlowTimeEmbedding(emb_dim, num_freqs=32, sigma=2.0)
-        layers: list[nn.Module] = []
-        n_in = k * d + emb_dim
-        for _ in range(depth):
-            layers += [nn.Linear(n_in, width), nn.SiLU()]
-            n_in = width
-        layers.append(nn.Linear(n_in, k * d))
+        self.emb = FlowTimeEmbedding(emb_dim, num_freqs=num_freqs, sigma=sigma)
+        self.in_z = nn.Linear(k * d, width)
+        self.in_t = nn.Linear(emb_dim, width, bias=False)
+        layers: list[nn.Module] = [nn.SiLU()]
+        for _ in range(depth - 1):
+            layers += [nn.Linear(width, width), nn.SiLU()]
+        layers.append(nn.Linear(width, k * d))
         self.mlp = nn.Sequential(*layers)
 
     def forward(
@@ -112,7 +135,7 @@ class ToyNet(nn.Module):
         ctx: Context,
     ) -> torch.Tensor:
         del horizon_s, ctx  # unconditional toy
-        h = torch.cat([z.flatten(1), self.emb(r, t)], dim=-1)
+        h = self.in_z(z.flatten(1)) + self.in_t(self.emb(r, t))
         out: torch.Tensor = self.mlp(h)
         return out.view(-1, self.k, self.d)
 
@@ -160,9 +183,11 @@ class BenchConfig:
     n_dirs: int = 256
     seed: int = 0
     threads: int = 2
-    # MeanFlow (r, t) sampling; the other fields of ObjectiveConfig keep their defaults.
+    # Flow-time sampling (meanflow r, t; cfm t); other ObjectiveConfig fields: defaults.
     r_neq_t_fraction: float = 0.5
     adaptive_p: float = 1.0
+    logit_normal_mean: float = -0.8  # also the t distribution of cfm
+    logit_normal_std: float = 2.0
 
 
 def lr_at(step: int, cfg: BenchConfig) -> float:
@@ -182,6 +207,8 @@ def make_objective(kind: str, cfg: BenchConfig) -> Objective:
             p_drop=0.0,
             r_neq_t_fraction=cfg.r_neq_t_fraction,
             adaptive_p=cfg.adaptive_p,
+            logit_normal_mean=cfg.logit_normal_mean,
+            logit_normal_std=cfg.logit_normal_std,
         )
     )
 
@@ -200,8 +227,8 @@ def train(kind: str, cfg: BenchConfig) -> tuple[nn.Module, dict[str, float]]:
     b = cfg.batch_size
     ctx = dummy_context(b)
     horizon = torch.ones(b)
-    ema_params = list(ema.parameters())
-    params = list(model.parameters())
+    ema_params: list[torch.Tensor] = list(ema.parameters())
+    params: list[torch.Tensor] = list(model.parameters())
     t0 = time.perf_counter()
     mse_tail: list[float] = []
     for step in range(cfg.steps):
@@ -210,7 +237,7 @@ def train(kind: str, cfg: BenchConfig) -> tuple[nn.Module, dict[str, float]]:
         x = sample_data(cfg.dataset, b, g_data)[:, None, :]
         loss, metrics = obj.loss(model, x, horizon, ctx, generator=g_loss)
         opt.zero_grad(set_to_none=True)
-        loss.backward()
+        loss.backward()  # type: ignore[no-untyped-call]
         nn.utils.clip_grad_norm_(params, cfg.grad_clip)
         opt.step()
         decay = min(cfg.ema_decay, (1 + step) / (10 + step))
@@ -224,7 +251,9 @@ def train(kind: str, cfg: BenchConfig) -> tuple[nn.Module, dict[str, float]]:
 
 
 @torch.no_grad()
-def generate(kind: str, model: nn.Module, noise: torch.Tensor, nfe: int, cfg: BenchConfig) -> Any:
+def generate(
+    kind: str, model: nn.Module, noise: torch.Tensor, nfe: int, cfg: BenchConfig
+) -> torch.Tensor:
     obj = make_objective(kind, cfg)
     n = noise.shape[0]
     out = obj.sample(
@@ -314,6 +343,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument(
         "--r-neq-t-fraction", type=float, default=0.5, help="MeanFlow fraction with r != t"
     )
+    ap.add_argument(
+        "--adaptive-p", type=float, default=1.0, help="MeanFlow adaptive loss weight power"
+    )
+    ap.add_argument("--logit-normal-mean", type=float, default=-0.8, help="flow-time draw mean")
+    ap.add_argument("--logit-normal-std", type=float, default=2.0, help="flow-time draw std")
     args = ap.parse_args(argv)
     if args.plot is not None:
         check_matplotlib()
@@ -323,8 +357,11 @@ def main(argv: list[str] | None = None) -> int:
         seed=args.seed,
         threads=args.threads,
         r_neq_t_fraction=args.r_neq_t_fraction,
+        adaptive_p=args.adaptive_p,
+        logit_normal_mean=args.logit_normal_mean,
+        logit_normal_std=args.logit_normal_std,
     )
-    cfg.steps = 3000 if args.quick else 20000
+    cfg.steps = 6000 if args.quick else 25000
     if args.steps is not None:
         cfg.steps = args.steps
     torch.set_num_threads(cfg.threads)
@@ -339,7 +376,8 @@ def main(argv: list[str] | None = None) -> int:
     print(
         f"toy_2d: dataset={cfg.dataset} steps={cfg.steps} batch={cfg.batch_size} lr={cfg.lr} "
         f"net={cfg.depth}x{cfg.width} threads={cfg.threads} "
-        f"r_neq_t_fraction={cfg.r_neq_t_fraction}",
+        f"r_neq_t_fraction={cfg.r_neq_t_fraction} adaptive_p={cfg.adaptive_p} "
+        f"logit_normal=({cfg.logit_normal_mean}, {cfg.logit_normal_std})",
         flush=True,
     )
     results: dict[str, Any] = {}

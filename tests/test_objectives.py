@@ -203,6 +203,6 @@ def test_folded_guidance_with_unit_weight_is_plain_meanflow() -> None:
     torch.testing.assert_close(l1, l2)
     strong = Objective(ObjectiveConfig(kind="meanflow", guidance="folded", folded_w=2.0))
     l3, _ = strong.loss(model, x, horizon, ctx, gctx, generator=torch.Generator().manual_seed(3))
-    assert abs(float(l3) - float(l1)) > 1e-6
+    assert abs(float(l3.detach()) - float(l1.detach())) > 1e-6
     with pytest.raises(ValueError, match="GuidanceContext"):
         folded.loss(model, x, horizon, ctx)
