@@ -28,8 +28,13 @@ logit-normal(mean -0.8, std 2.0) instead of the library default (-0.4, 1.0): the
 never draws ``t`` near 1 with ``r`` near 0, so MeanFlow's one-step map ``u(z, 0, 1)`` is an
 extrapolation there and came out unstable across learning rates (SWD 0.11 to 0.56 at 3000
 steps), while the wider draw was at least as good as the default for cfm in the runs tried.
-``r_neq_t_fraction`` 0.5 and ``adaptive_p`` 1 are the ObjectiveConfig defaults (0.25 and 0.75
-were not better). Diffusion uses its own discrete cosine schedule (100 steps).
+``r_neq_t_fraction`` 0.5 and ``adaptive_p`` 1 are the ObjectiveConfig defaults (``r_neq_t_fraction``
+0.25 and 0.75 were not better). ``--adaptive-p 0.5`` is better here: with ``p = 1`` the weight
+``1 / (err + eps)`` makes the regression robust rather than mean-seeking, the samples shrink
+towards the mode centres, and the full (25000-step) run got worse than the quick one (1-NFE SWD
+0.051 after 6000 steps, 0.106 after 25000), while ``p = 0.5`` gave 0.036 and about 0.018 (the
+latter from a meanflow-only run with another evaluation draw). Diffusion uses its own discrete
+cosine schedule (100 steps).
 """
 
 from __future__ import annotations
