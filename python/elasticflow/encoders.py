@@ -481,7 +481,7 @@ def _images_to_unit_float(images: Tensor) -> Tensor:
     return images.to(torch.float32)
 
 
-class VisionEncoder(nn.Module):
+class VisionEncoder(nn.Module, abc.ABC):
     """Image encoder: ``forward(images [B, C, H, W]) -> tokens float32 [B, N, dim]``.
 
     Images are uint8 in ``[0, 255]`` or floating point in ``[0, 1]``, channels first.
@@ -496,9 +496,9 @@ class VisionEncoder(nn.Module):
     dim: int
     num_tokens: int
 
-    def forward(self, images: Tensor) -> Tensor:  # pragma: no cover - abstract
+    @abc.abstractmethod
+    def forward(self, images: Tensor) -> Tensor:
         """``[B, C, H, W]`` images -> ``[B, N, dim]`` float32 tokens."""
-        raise NotImplementedError
 
 
 def _groups(channels: int, most: int = 8) -> int:
