@@ -8,6 +8,9 @@ import sys
 # command -> (module with a main(argv) -> int, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
     "train": ("elasticflow.train", "train a policy (or a baseline) on HDF5 demonstrations"),
+    "data": ("elasticflow.demos", "record scripted-expert demonstrations (data metaworld ...)"),
+    "eval": ("elasticflow.evaluate", "closed-loop evaluation of a policy on a benchmark"),
+    "export": ("elasticflow.export", "package a trained policy for deployment (models/)"),
     "loop-demo": ("elasticflow.loop_demo", "real-time loop of the Rust hot path, synthetic policy"),
 }
 

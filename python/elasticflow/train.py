@@ -298,6 +298,7 @@ def train(
     ema = EMA(model, t.ema_decay)
     out = Path(t.out_dir)
     step = 0
+    trained_before = 0.0
     if resume is not None:
         ck_path = out / "last.pt" if str(resume) == "auto" else Path(resume)
         ck = load_checkpoint(ck_path)
@@ -305,6 +306,7 @@ def train(
         ema.model.load_state_dict(ck["ema"])
         opt.load_state_dict(ck["optimizer"])
         step = int(ck["step"])
+        trained_before = float(ck.get("train_seconds", 0.0))
         if env.world == 1 and "rng" in ck:
             torch.set_rng_state(ck["rng"]["torch"])
     broadcast_parameters(model, env)
@@ -337,6 +339,7 @@ def train(
             "instructions": ds.instructions,
             "language_encoder": language.name,
             "parameters": model.num_parameters(),
+            "train_seconds": trained_before + time.monotonic() - t0,
             "commit": git_commit(),
             "rng": {"torch": torch.get_rng_state()},
         }

@@ -1,0 +1,28 @@
+# Meta-World MT50 benchmark policy (docs/results.md): state + instruction, 80 Hz, 4-D actions.
+# The shipped default policy (models/) is this config trained with the meanflow objective; the
+# baselines use the same file with objective.kind=regression|cfm|diffusion (same network, data,
+# steps and batch).
+model:
+  action_dim: 4
+  state_dim: 39
+  num_knots: 16
+  hidden: 96
+  depth: 3
+  heads: 4
+  fourier_freqs: 32
+  t_min: 0.2
+  t_max: 1.0
+  language_encoder: minilm
+objective:
+  kind: meanflow
+train:
+  data: [data/metaworld_mt50.hdf5]
+  horizon: label
+  steps: 4000
+  batch_size: 128
+  lr: 1.0e-3
+  warmup_steps: 200
+  ema_decay: 0.999
+  log_every: 100
+  ckpt_every: 1000
+  threads: 1

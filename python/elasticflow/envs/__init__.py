@@ -1,0 +1,1 @@
+"""Simulated robots and benchmarks (Meta-World on MuJoCo) with their instruction phrasings."""
