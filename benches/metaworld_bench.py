@@ -44,6 +44,11 @@ METHODS: dict[str, tuple[str, str, list[str]]] = {
     "cfm-1": ("Flow matching 1-NFE, w=2", "runs/mt50-cfm/last.pt", ["--nfe", "1"]),
     "cfm-10": ("Flow matching 10-NFE, w=2", "runs/mt50-cfm/last.pt", ["--nfe", "10"]),
     "ddim-16": ("DDIM 16 steps, w=2", "runs/mt50-diffusion/last.pt", ["--nfe", "16"]),
+    "elasticflow-6000": (
+        "ElasticFlow 1-NFE, no guidance, 6,000 steps (shipped)",
+        "runs/mt50-meanflow-long/ckpt_0006000.pt",
+        ["--nfe", "1", "--cfg-scale", "1"],
+    ),
     "expert": ("Scripted expert (reference)", "expert", []),
 }
 MODES: dict[str, list[str]] = {
@@ -147,9 +152,9 @@ def table(args: argparse.Namespace) -> int:
             f"| {_sci(std['jerk_ee_mean'])} | {_sci(std['latency_ms']['p50'])} "
             f"| {_sci(std['latency_ms']['p99'])} |"
         )
-        if std["latency_ms"]["p50"] is not None and lat is not None:
+        if std["latency_ms"]["p50"] is not None:
             points.append((label, std["latency_ms"]["p50"], std["mean_success"],
-                           lat["mean_success"]))  # fmt: skip
+                           lat["mean_success"] if lat else None))  # fmt: skip
     paper = [(m, _load(m, "paper-latency")) for m in PAPER_LATENCY]
     if any(r for _, r in paper):
         lines += ["", "Simulated at the method paper's latencies (150M model on an RTX 4090):", "",
@@ -193,26 +198,41 @@ def table(args: argparse.Namespace) -> int:
     (OUT / "summary.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
     if points:
-        _plot_latency(points, OUT / "success_vs_latency.png")
+        simulated = [
+            (METHODS[m][0], float(PAPER_LATENCY[m]), r["mean_success"]) for m, r in paper if r
+        ]
+        _plot_latency(points, simulated, OUT / "success_vs_latency.png")
     return 0
 
 
-def _plot_latency(points: list[tuple[str, float, float, float]], path: Path) -> None:
+def _plot_latency(
+    points: list[tuple[str, float, float, float | None]],
+    simulated: list[tuple[str, float, float]],
+    path: Path,
+) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(6.4, 4.2))
+    fig, ax = plt.subplots(figsize=(7.2, 4.6))
+    colors = {}
     for label, ms, std, lat in points:
         (line,) = ax.plot([ms], [100 * std], "o")
-        ax.plot([ms], [100 * lat], "x", color=line.get_color())
-        ax.annotate(label, (ms, 100 * std), fontsize=7, xytext=(4, 3), textcoords="offset points")
+        colors[label] = line.get_color()
+        if lat is not None:
+            ax.plot([ms], [100 * lat], "x", color=line.get_color(), ms=8)
+        ax.annotate(label, (ms, 100 * std), fontsize=6.5, xytext=(4, 3), textcoords="offset points")
+    for label, ms, success in simulated:
+        ax.plot([ms], [100 * success], "^", color=colors.get(label, "k"), ms=7)
+        ax.annotate(f"{label} at {ms:.0f} ms (simulated)", (ms, 100 * success), fontsize=6.5,
+                    xytext=(4, -9), textcoords="offset points")  # fmt: skip
     ax.set_xscale("log")
+    ax.set_xlim(1.5, 400)
     ax.set_xlabel("policy latency p50, batch 1, 1 CPU thread (ms, log)")
     ax.set_ylabel("MT50 success (%)")
-    ax.set_title("o: standard mode   x: latency mode (simulation runs while the policy thinks)",
-                 fontsize=8)  # fmt: skip
+    ax.set_title("o: standard mode   x: latency mode (measured latency)   ^: latency mode at the "
+                 "method paper's latencies", fontsize=7.5)  # fmt: skip
     ax.grid(alpha=0.3)
     fig.tight_layout()
     fig.savefig(path, dpi=130)
