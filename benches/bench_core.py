@@ -8,6 +8,12 @@ Every Rust function is timed next to a plain NumPy (or pure-Python) implementati
 definition on the same inputs (float32 arrays, the dtype the Rust API works in). Before timing,
 the script checks once that both give the same result, so the comparison is like for like.
 
+The last section times one whole control-loop iteration of the runner at 80 Hz (pop the due
+action, clip it to the bounds, push it to the streaming jerk, log ``/action`` (4-D) and
+``/observation`` (39-D), a chunk submitted every 8 ticks) through the Rust core and as the same
+loop in plain Python / NumPy with the official ``mcap`` writer, and reports the Rust iteration as a
+fraction of the 12.5 ms control period.
+
 Per-call times are medians over repeats of timeit-style loops (``timeit.Timer``, garbage
 collector off during a loop), in microseconds; ``numpy/rust`` > 1 means the Rust call is faster.
 The figures are wall-clock times on a shared machine: treat them as noisy.
@@ -682,6 +688,208 @@ def bench_logger(s: Settings, n: int, tmp: Path) -> tuple[list[Row], dict[str, A
 
 
 # ---------------------------------------------------------------------------------------------
+# One control-loop iteration (the runner's tick, DESIGN.md section 6)
+# ---------------------------------------------------------------------------------------------
+
+LOOP_HZ = 80.0  # Meta-World control rate
+LOOP_PERIOD_NS = 12_500_000
+LOOP_ACTION_DIM, LOOP_STATE_DIM = 4, 39
+LOOP_SUBMIT_EVERY, LOOP_DELAY = 8, 2  # a chunk every 8 ticks, stamped 2 ticks in the past
+LOOP_CHUNK_STEPS = 40  # 0.5 s at 80 Hz
+
+
+@dataclass
+class LoopInputs:
+    """The same inputs for both loops: chunks (with values outside the bounds, so the clip acts),
+    39-D float64 observations, tick times and the action bounds."""
+
+    ticks: int
+    chunks: list[F32]
+    states: F64
+    times: list[float]
+    lo: F32
+    hi: F32
+
+    @classmethod
+    def make(cls, ticks: int) -> LoopInputs:
+        n_chunks = -(-ticks // LOOP_SUBMIT_EVERY)
+        shape = (LOOP_CHUNK_STEPS, LOOP_ACTION_DIM)
+        return cls(
+            ticks=ticks,
+            chunks=[RNG.uniform(-1.2, 1.2, shape).astype(np.float32) for _ in range(n_chunks)],
+            states=RNG.standard_normal((ticks, LOOP_STATE_DIM)),
+            times=[i / LOOP_HZ for i in range(ticks)],
+            lo=np.full(LOOP_ACTION_DIM, -1.0, dtype=np.float32),
+            hi=np.full(LOOP_ACTION_DIM, 1.0, dtype=np.float32),
+        )
+
+
+def loop_rust(
+    inp: LoopInputs, path: Path, record: list[tuple[bool, F32]] | None = None
+) -> tuple[float, float | None]:
+    """The tick through the Rust core: ``ActionScheduler.pop_into``, ``np.clip``,
+    ``JerkAccumulator.push``, ``McapLogger.log`` of ``/action`` and ``/observation``; an
+    ``ActionScheduler.submit`` every 8 ticks. Returns the loop's wall time (s; logger open and
+    close outside it) and the jerk."""
+    sch = ef.ActionScheduler(LOOP_ACTION_DIM, 256, LOOP_HZ)
+    acc = ef.JerkAccumulator(LOOP_ACTION_DIM, 1.0 / LOOP_HZ)
+    logger = ef.McapLogger(path, compression="zstd")
+    out = np.zeros(LOOP_ACTION_DIM, dtype=np.float32)
+    a = np.zeros(LOOP_ACTION_DIM, dtype=np.float32)
+    submit, pop_into, push, log, clip = sch.submit, sch.pop_into, acc.push, logger.log, np.clip
+    chunks, states, times, lo, hi = inp.chunks, inp.states, inp.times, inp.lo, inp.hi
+    every, delay, hz = LOOP_SUBMIT_EVERY, LOOP_DELAY, LOOP_HZ
+    t0 = time.perf_counter()
+    for i, t in enumerate(times):
+        if i % every == 0:
+            submit(chunks[i // every], (i - delay) / hz)
+        fresh = pop_into(t, out)
+        clip(out, lo, hi, out=a)
+        push(a)
+        t_ns = i * LOOP_PERIOD_NS
+        log("/action", t_ns, {"action": a, "t": t})
+        log("/observation", t_ns, {"state": states[i], "t": t})
+        if record is not None:
+            record.append((fresh, a.copy()))
+    elapsed = time.perf_counter() - t0
+    logger.close()
+    return elapsed, acc.value
+
+
+def _loop_schema(key: str) -> bytes:
+    return json.dumps(
+        {
+            "type": "object",
+            "properties": {
+                key: {"type": "array", "items": {"type": "number"}},
+                "t": {"type": "number"},
+            },
+        }
+    ).encode()
+
+
+def loop_python(
+    inp: LoopInputs, path: Path, record: list[tuple[bool, F32]] | None = None
+) -> tuple[float, float | None]:
+    """The same tick in plain Python / NumPy: :class:`PyScheduler`, ``np.clip``,
+    :class:`PyJerkAccumulator`, the official ``mcap`` Writer (``json.dumps`` per message, zstd
+    chunks, compressed inline). Returns the loop's wall time (s; open and finish outside it)
+    and the jerk."""
+    sch = PyScheduler(LOOP_ACTION_DIM, 256, LOOP_HZ)
+    acc = PyJerkAccumulator(LOOP_ACTION_DIM, 1.0 / LOOP_HZ)
+    out = np.zeros(LOOP_ACTION_DIM, dtype=np.float32)
+    a = np.zeros(LOOP_ACTION_DIM, dtype=np.float32)
+    with open(path, "wb") as f:
+        w = Writer(f, compression=CompressionType.ZSTD)
+        w.start(profile="", library="bench")
+        ch_a = w.register_channel(
+            "/action", "json", w.register_schema("/action", "jsonschema", _loop_schema("action"))
+        )
+        ch_o = w.register_channel(
+            "/observation",
+            "json",
+            w.register_schema("/observation", "jsonschema", _loop_schema("state")),
+        )
+        submit, pop_into, push, add, dumps = (
+            sch.submit,
+            sch.pop_into,
+            acc.push,
+            w.add_message,
+            json.dumps,
+        )
+        clip = np.clip
+        chunks, states, times, lo, hi = inp.chunks, inp.states, inp.times, inp.lo, inp.hi
+        every, delay, hz = LOOP_SUBMIT_EVERY, LOOP_DELAY, LOOP_HZ
+        t0 = time.perf_counter()
+        for i, t in enumerate(times):
+            if i % every == 0:
+                submit(chunks[i // every], (i - delay) / hz)
+            fresh = pop_into(t, out)
+            clip(out, lo, hi, out=a)
+            push(a)
+            t_ns = i * LOOP_PERIOD_NS
+            add(ch_a, t_ns, dumps({"action": a.tolist(), "t": t}).encode(), t_ns, 2 * i)
+            add(ch_o, t_ns, dumps({"state": states[i].tolist(), "t": t}).encode(), t_ns, 2 * i + 1)
+            if record is not None:
+                record.append((fresh, a.copy()))
+        elapsed = time.perf_counter() - t0
+        w.finish()  # type: ignore[no-untyped-call,unused-ignore]
+        f.flush()
+        os.fsync(f.fileno())
+    return elapsed, acc.value
+
+
+def read_back_topics(path: Path) -> dict[str, list[tuple[int, dict[str, Any]]]]:
+    out: dict[str, list[tuple[int, dict[str, Any]]]] = {}
+    with open(path, "rb") as f:
+        for _, channel, m in make_reader(f).iter_messages(log_time_order=True):
+            out.setdefault(channel.topic, []).append((m.log_time, json.loads(m.data)))
+    return out
+
+
+def bench_control_loop(s: Settings, ticks: int, tmp: Path) -> tuple[list[Row], dict[str, Any]]:
+    """One control-loop iteration at 80 Hz, Rust core against plain Python / NumPy."""
+    inp = LoopInputs.make(ticks)
+    period_us = 1e6 / LOOP_HZ
+    res: dict[str, Any] = {"ticks": ticks, "control_hz": LOOP_HZ, "period_us": period_us}
+    if mcap is None:
+        return [], res
+    rec_r: list[tuple[bool, F32]] = []
+    rec_p: list[tuple[bool, F32]] = []
+    _, jr = loop_rust(inp, tmp / "loop_check_rust.mcap", rec_r)
+    _, jp = loop_python(inp, tmp / "loop_check_py.mcap", rec_p)
+    same = all(
+        fr == fp and np.array_equal(ar, ap) for (fr, ar), (fp, ap) in zip(rec_r, rec_p, strict=True)
+    )
+    n_fresh = sum(f for f, _ in rec_r)
+    n_clipped = sum(int(np.any(np.abs(a) == 1.0)) for _, a in rec_r)
+    check(
+        "control loop: Rust vs Python actions",
+        same and n_fresh > 0 and n_clipped > 0,
+        f"{ticks} ticks, {n_fresh} fresh pops, {n_clipped} clipped; identical actions and flags",
+    )
+    assert jr is not None and jp is not None
+    check(
+        "control loop: JerkAccumulator vs Python accumulator",
+        math.isclose(jr, jp, rel_tol=1e-9),
+        f"rust {jr:.6e} python {jp:.6e}",
+    )
+    got, ref = (
+        read_back_topics(tmp / "loop_check_rust.mcap"),
+        read_back_topics(tmp / "loop_check_py.mcap"),
+    )
+    same_log = sorted(got) == sorted(ref) == ["/action", "/observation"] and all(
+        len(got[k]) == len(ref[k]) == ticks
+        and all(tg == tr and g == r for (tg, g), (tr, r) in zip(got[k], ref[k], strict=True))
+        for k in got
+    )
+    check(
+        "control loop: McapLogger file vs mcap.writer file",
+        same_log,
+        f"/action and /observation, {ticks} messages each, identical payloads and log times",
+    )
+    reps = max(s.slow_repeat, 3)
+    t_rust = [loop_rust(inp, tmp / f"loop_rust{i}.mcap")[0] for i in range(reps)]
+    t_py = [loop_python(inp, tmp / f"loop_py{i}.mcap")[0] for i in range(reps)]
+    rust_us, py_us = median_us(t_rust, ticks), median_us(t_py, ticks)
+    res |= {
+        "rust_us": rust_us,
+        "python_us": py_us,
+        "ratio": py_us / rust_us,
+        "rust_pct_of_period": 100.0 * rust_us / period_us,
+        "python_pct_of_period": 100.0 * py_us / period_us,
+    }
+    row = Row(
+        "control-loop iteration (pop_into+clip+jerk+log act4+obs39, submit/8)",
+        rust_us,
+        "PyScheduler+py jerk+mcap Writer",
+        py_us,
+        f"per tick, {ticks}-tick loop; Rust = {res['rust_pct_of_period']:.2f} % of 12.5 ms",
+    )
+    return [row], res
+
+
+# ---------------------------------------------------------------------------------------------
 # Main
 # ---------------------------------------------------------------------------------------------
 
@@ -743,7 +951,9 @@ def main(argv: list[str] | None = None) -> int:
     rows += bench_scheduler(s)
     with tempfile.TemporaryDirectory() as tmp:
         log_rows, log_res = bench_logger(s, 20000, Path(tmp))
+        loop_rows, loop_res = bench_control_loop(s, 2000 if args.quick else 8000, Path(tmp))
     rows += log_rows
+    rows += loop_rows
 
     print("\nper-call time (median), numpy/rust > 1: Rust faster")
     print_table(rows)
@@ -764,6 +974,23 @@ def main(argv: list[str] | None = None) -> int:
         f" individually timed p50 {log_res['rust_log_us_p50']:.3f} us,"
         f" p99 {log_res['rust_log_us_p99']:.3f} us, max {log_res['rust_log_us_max']:.1f} us"
     )
+    if "rust_us" in loop_res:
+        print(
+            f"\none control-loop iteration at {loop_res['control_hz']:.0f} Hz"
+            f" ({loop_res['ticks']} ticks; pop_into + clip + jerk push + log /action 4-D and"
+            f" /observation 39-D, a {LOOP_CHUNK_STEPS}x4 chunk submitted every"
+            f" {LOOP_SUBMIT_EVERY} ticks):"
+        )
+        print(
+            f"  Rust core (from Python) : {loop_res['rust_us']:>8.2f} us per tick"
+            f" = {loop_res['rust_pct_of_period']:.2f} % of the {loop_res['period_us'] / 1e3:.1f} ms"
+            " period"
+        )
+        print(
+            f"  plain Python / NumPy    : {loop_res['python_us']:>8.2f} us per tick"
+            f" = {loop_res['python_pct_of_period']:.2f} % of the period"
+            f"   ratio python/rust {loop_res['ratio']:.1f}x"
+        )
     failed = [c["name"] for c in CHECKS if not c["ok"]]
     print(
         f"\nchecks: {len(CHECKS) - len(failed)}/{len(CHECKS)} ok"
@@ -782,6 +1009,7 @@ def main(argv: list[str] | None = None) -> int:
                     "checks": CHECKS,
                     "rows": [asdict(r) for r in rows],
                     "logger": log_res,
+                    "control_loop": loop_res,
                 },
                 indent=2,
             )

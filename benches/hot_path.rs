@@ -17,9 +17,14 @@
 //!   outside the timed region; the writer thread runs in the background and is drained (flushed)
 //!   between timed blocks so its queue stays bounded. `mcap_logger/build_payload` is the cost of
 //!   building that `serde_json::Value` (done per tick, outside `log`).
-//! * `tick/pop_log_jerk`: one control tick: `pop_into` + building the log payload from the popped
-//!   action + `log` + `JerkAccumulator::push`, the per-tick Rust cost of the real-time loop.
+//! * `tick/*`: one control tick of the runner at 80 Hz with 4-D actions: `pop_into` (always a
+//!   fresh buffered action), clipping to the action bounds `[-1, 1]`, `JerkAccumulator::push` of
+//!   the clipped action, building the `/action` payload `{"action": [4], "t": ..}` and `log`.
+//!   `pop_log_jerk_4d` is that; `pop_log_jerk_4d_obs39` also builds and logs the `/observation`
+//!   payload `{"state": [39], "t": ..}` (a Meta-World state), as the runner does every tick. The
+//!   writer thread is drained between timed blocks, as in `mcap_logger/*`.
 
+use criterion::measurement::WallTime;
 use criterion::{criterion_group, criterion_main, Criterion, Throughput};
 use elasticflow_core::{
     chunk_resampler, fourier_features_into, jerk, resample_chunk, ActionScheduler, Interpolation,
@@ -184,7 +189,9 @@ fn bench_scheduler(c: &mut Criterion) {
     g.bench_function("submit_80x4_replace_blend8", |bench| {
         bench.iter(|| sch.submit(black_box(&chunk), 80, black_box(0.0)).unwrap())
     });
-    assert!(sch.stats().overwritten > 0);
+    // Only when the benchmark ran (a `cargo bench -- FILTER` that excludes it skips the closure).
+    let st = sch.stats();
+    assert!(st.chunks == 1 || st.overwritten > 0);
     g.finish();
 }
 
@@ -229,32 +236,53 @@ fn bench_logger(c: &mut Criterion) {
     assert_eq!(log.stats().written, log.stats().logged);
 }
 
-fn bench_tick(c: &mut Criterion) {
+fn observation_payload(state: &[f32], t: f64) -> Value {
+    json!({"state": state, "t": t})
+}
+
+/// One runner tick (see the module docs); logs a `obs_dim`-D observation too when `Some`.
+fn tick_bench(g: &mut criterion::BenchmarkGroup<'_, WallTime>, name: &str, obs_dim: Option<usize>) {
     const D: usize = 4;
-    const HZ: f64 = 100.0;
+    const HZ: f64 = 80.0;
+    const PERIOD_NS: u64 = 12_500_000;
     let dir = tempfile::tempdir().unwrap();
     let log = McapLogger::create(dir.path().join("tick.mcap"), LoggerOptions::default()).unwrap();
     let sch = ActionScheduler::new(D, BLOCK, HZ, 0).unwrap();
-    let chunk = smooth_traj(BLOCK, D, 1.0 / HZ);
+    // A smooth plan that leaves the bounds now and then, so the clip does something.
+    let chunk: Vec<f32> = smooth_traj(BLOCK, D, 1.0 / HZ)
+        .iter()
+        .map(|v| v * 2.5)
+        .collect();
+    let obs_dim = obs_dim.unwrap_or(0);
+    let observations = values(BLOCK * obs_dim.max(1), 7);
     let mut acc = JerkAccumulator::new(D, 1.0 / HZ).unwrap();
     let mut out = [0.0f32; D];
     let mut step: u64 = 0;
     let mut fresh: u64 = 0;
+    let mut clipped: u64 = 0;
     let mut ticks: u64 = 0;
-    let mut g = c.benchmark_group("tick");
-    g.throughput(Throughput::Elements(1));
-    g.bench_function("pop_log_jerk_4d", |bench| {
+    g.bench_function(name, |bench| {
         bench.iter_custom(|iters| {
             in_blocks(iters, |n| {
                 sch.submit(&chunk, BLOCK, step as f64 / HZ).unwrap();
                 let start = Instant::now();
-                for _ in 0..n {
+                for i in 0..n as usize {
                     let t = step as f64 / HZ;
+                    let t_ns = step * PERIOD_NS;
                     let st = sch.pop_into(black_box(t), &mut out).unwrap();
                     fresh += u64::from(st == PopStatus::Fresh);
-                    log.log("/action", step * 10_000_000, action_payload(&out, t))
-                        .unwrap();
+                    for a in out.iter_mut() {
+                        let c = a.clamp(-1.0, 1.0);
+                        clipped += u64::from(c != *a);
+                        *a = c;
+                    }
                     acc.push(&out).unwrap();
+                    log.log("/action", t_ns, action_payload(&out, t)).unwrap();
+                    if obs_dim > 0 {
+                        let state = &observations[i * obs_dim..(i + 1) * obs_dim];
+                        log.log("/observation", t_ns, observation_payload(state, t))
+                            .unwrap();
+                    }
                     step += 1;
                 }
                 let elapsed = start.elapsed();
@@ -264,10 +292,20 @@ fn bench_tick(c: &mut Criterion) {
             })
         })
     });
-    g.finish();
     assert_eq!(fresh, ticks, "every measured tick must pop a fresh action");
+    assert!(ticks == 0 || clipped > 0, "the clip must be exercised");
     black_box(acc.value());
     log.close().unwrap();
+    let per_tick = if obs_dim > 0 { 2 } else { 1 };
+    assert_eq!(log.stats().written, ticks * per_tick);
+}
+
+fn bench_tick(c: &mut Criterion) {
+    let mut g = c.benchmark_group("tick");
+    g.throughput(Throughput::Elements(1));
+    tick_bench(&mut g, "pop_log_jerk_4d", None);
+    tick_bench(&mut g, "pop_log_jerk_4d_obs39", Some(39));
+    g.finish();
 }
 
 fn config() -> Criterion {

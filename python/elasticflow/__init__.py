@@ -10,15 +10,27 @@ The real-time hot path is Rust (``elasticflow._core``), re-exported here:
 - :func:`jerk`, :class:`JerkAccumulator` -- the jerk metric, batch and streaming.
 - :class:`ActionScheduler` -- the ring buffer between inference and the control tick.
 - :class:`McapLogger` -- MCAP logging from a background writer thread.
+- :class:`ControlTick` -- one control step: pop, clamp, jerk, log (two calls per tick).
+- :class:`Ticker` -- the precise periodic timer of the control tick (sleep, then spin).
+
+Deployment (imported on first use; they need PyTorch, ``pip install 'elasticflow[deploy]'``):
+
+- :class:`RealtimeRunner`, :class:`RunReport` -- drive a :class:`Robot` with an exported policy.
+- :class:`ExportedPolicy` -- an exported model file (``elasticflow export``), loaded.
+- :class:`Robot`, :class:`Observation` -- the robot protocol.
 
 Conventions (time, units, shapes) are those of the project's DESIGN.md.
 """
 
+from typing import Any
+
 from elasticflow._core import (
     ActionScheduler,
     ChunkResampler,
+    ControlTick,
     JerkAccumulator,
     McapLogger,
+    Ticker,
     __version__,
     fourier_features,
     horizon_labels,
@@ -30,8 +42,15 @@ from elasticflow._core import (
 __all__ = [
     "ActionScheduler",
     "ChunkResampler",
+    "ControlTick",
+    "ExportedPolicy",
     "JerkAccumulator",
     "McapLogger",
+    "Observation",
+    "RealtimeRunner",
+    "Robot",
+    "RunReport",
+    "Ticker",
     "__version__",
     "fourier_features",
     "horizon_labels",
@@ -39,3 +58,21 @@ __all__ = [
     "jerk",
     "resample_chunk",
 ]
+
+_LAZY = {
+    "RealtimeRunner": "elasticflow.runner",
+    "RunReport": "elasticflow.runner",
+    "ExportedPolicy": "elasticflow.exported",
+    "Robot": "elasticflow.robot",
+    "Observation": "elasticflow.robot",
+}
+
+
+def __getattr__(name: str) -> Any:
+    """Imports the deployment classes on first use (they pull in PyTorch)."""
+    module = _LAZY.get(name)
+    if module is None:
+        raise AttributeError(f"module 'elasticflow' has no attribute {name!r}")
+    import importlib
+
+    return getattr(importlib.import_module(module), name)

@@ -11,8 +11,10 @@ import numpy.typing as npt
 __all__ = [
     "ActionScheduler",
     "ChunkResampler",
+    "ControlTick",
     "JerkAccumulator",
     "McapLogger",
+    "Ticker",
     "__version__",
     "fourier_features",
     "horizon_labels",
@@ -156,3 +158,62 @@ class McapLogger:
         traceback: TracebackType | None,
         /,
     ) -> bool: ...
+
+@final
+class Ticker:
+    """Periodic control-tick timer: tick ``k`` is due ``k / control_hz`` s after ``start()``."""
+
+    def __new__(cls, control_hz: float, spin_s: float = 0.0005) -> Ticker: ...
+    def start(self) -> None:
+        """(Re)starts the timer now: tick 0 is due at once; ``index``, ``skipped`` back to 0."""
+    def wait(self) -> tuple[int, float, int]:
+        """Blocks (GIL released) until the next tick: ``(index, lateness_s, skipped)``."""
+    def now_s(self) -> float:
+        """Seconds since ``start()`` (0.0 before the timer is started)."""
+    @property
+    def period_s(self) -> float:
+        """``1 / control_hz``, seconds."""
+    @property
+    def control_hz(self) -> float:
+        """Tick rate, Hz."""
+    @property
+    def spin_s(self) -> float:
+        """Busy-wait window before each deadline, seconds."""
+    @property
+    def index(self) -> int:
+        """Index of the next tick."""
+    @property
+    def skipped(self) -> int:
+        """Ticks skipped since the start."""
+
+@final
+class ControlTick:
+    """One control step in Rust: ``begin`` (pop, clamp, jerk), ``log_step`` (action,
+    observation, timing)."""
+
+    def __new__(
+        cls,
+        scheduler: ActionScheduler,
+        low: _FloatArray,
+        high: _FloatArray,
+        logger: McapLogger | None = None,
+    ) -> ControlTick: ...
+    def begin(self, step: int, out: _F32) -> bool: ...
+    def log_step(
+        self,
+        step: int,
+        t_ns: int,
+        state: _FloatArray,
+        success: bool | None,
+        late_s: float,
+        robot_s: float,
+        prev_overhead_s: float,
+    ) -> None: ...
+    @property
+    def jerk(self) -> float | None: ...
+    @property
+    def ticks(self) -> int: ...
+    @property
+    def fresh(self) -> int: ...
+    @property
+    def dim(self) -> int: ...

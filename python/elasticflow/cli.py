@@ -10,7 +10,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "train": ("elasticflow.train", "train a policy (or a baseline) on HDF5 demonstrations"),
     "data": ("elasticflow.demos", "record scripted-expert demonstrations (data metaworld ...)"),
     "eval": ("elasticflow.evaluate", "closed-loop evaluation of a policy on a benchmark"),
-    "export": ("elasticflow.export", "package a trained policy for deployment (models/)"),
+    "export": ("elasticflow.export", "export a trained policy for deployment (TorchScript, pt2)"),
+    "run": ("elasticflow.runner", "run an exported policy on a MuJoCo task in real time"),
     "loop-demo": ("elasticflow.loop_demo", "real-time loop of the Rust hot path, synthetic policy"),
 }
 

@@ -225,6 +225,16 @@ class Objective:
             if shape is None:
                 raise ValueError("shape: needed when no noise is given")
             noise = torch.randn(shape, generator=generator, device=horizon_s.device)
+        return self.integrate(fn, noise, k)
+
+    def integrate(self, fn: VelocityFn, noise: torch.Tensor, nfe: int) -> torch.Tensor:
+        """Chunks ``[B, K, D]`` (normalised) from ``noise`` ``z_1`` with ``nfe`` calls of the
+        bound network ``fn`` (already guided, if wanted): the sampler of :meth:`sample`, without
+        the conditioning. Traceable (the export traces it with ``nfe`` unrolled)."""
+        cfg = self.cfg
+        k = nfe
+        if k < 1:
+            raise ValueError(f"nfe: must be >= 1, got {k}")
         z = noise
         b = z.shape[0]
         ones = torch.ones(b, device=z.device, dtype=z.dtype)

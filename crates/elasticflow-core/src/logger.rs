@@ -18,7 +18,7 @@ use std::fs::File;
 use std::io::{BufWriter, Write};
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicU64, Ordering};
-use std::sync::mpsc::{self, Receiver, RecvTimeoutError, Sender};
+use std::sync::mpsc::{self, Receiver, RecvTimeoutError, Sender, TryRecvError};
 use std::sync::{Arc, Mutex, MutexGuard};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
@@ -432,26 +432,51 @@ fn writer_loop(
     let fail = |e: &dyn std::fmt::Display| {
         shared.set_error(format!("writing MCAP file {} failed: {e}", path.display()))
     };
-    loop {
-        let timeout = if st.dirty {
-            flush_every.saturating_sub(st.last_flush.elapsed())
-        } else {
-            Duration::from_secs(3600)
-        };
-        match rx.recv_timeout(timeout) {
-            Ok(cmd) => {
-                if let Some(msg) = shared.error() {
-                    if let Command::Flush(ack) = cmd {
-                        let _ = ack.send(Err(msg));
-                    }
-                    continue; // keep draining so loggers never block; the error is reported
-                }
-                if let Err(e) = handle(&mut w, &mut st, cmd, shared) {
-                    fail(&e);
-                }
+    // While messages keep coming, the writer polls the queue every POLL instead of blocking on
+    // it: a sender then never has to wake this thread (a futex syscall, and on a VM often an
+    // inter-processor interrupt) for every message it logs from the control tick. After IDLE
+    // without messages it blocks again.
+    const POLL: Duration = Duration::from_millis(2);
+    const IDLE: Duration = Duration::from_millis(200);
+    let mut last_msg = Instant::now();
+    let process = |cmd: Command, st: &mut WriterState, w: &mut FileWriter| {
+        if let Some(msg) = shared.error() {
+            if let Command::Flush(ack) = cmd {
+                let _ = ack.send(Err(msg));
             }
-            Err(RecvTimeoutError::Timeout) => {}
-            Err(RecvTimeoutError::Disconnected) => break,
+            return; // keep draining so loggers never block; the error is reported
+        }
+        if let Err(e) = handle(w, st, cmd, shared) {
+            fail(&e);
+        }
+    };
+    'outer: loop {
+        if last_msg.elapsed() < IDLE {
+            std::thread::sleep(POLL);
+        } else {
+            let timeout = if st.dirty {
+                flush_every.saturating_sub(st.last_flush.elapsed())
+            } else {
+                Duration::from_secs(3600)
+            };
+            match rx.recv_timeout(timeout) {
+                Ok(cmd) => {
+                    last_msg = Instant::now();
+                    process(cmd, &mut st, &mut w);
+                }
+                Err(RecvTimeoutError::Timeout) => {}
+                Err(RecvTimeoutError::Disconnected) => break,
+            }
+        }
+        loop {
+            match rx.try_recv() {
+                Ok(cmd) => {
+                    last_msg = Instant::now();
+                    process(cmd, &mut st, &mut w);
+                }
+                Err(TryRecvError::Empty) => break,
+                Err(TryRecvError::Disconnected) => break 'outer,
+            }
         }
         if st.dirty && st.last_flush.elapsed() >= flush_every && shared.error().is_none() {
             match w.flush() {

@@ -171,7 +171,8 @@ fn float_array_values(obj: &Bound<'_, PyAny>) -> PyResult<Option<(Vec<f64>, Vec<
 fn nested(data: &[f64], shape: &[usize], path: &str, offset: &mut usize) -> PyResult<Value> {
     match shape.split_first() {
         None => {
-            let v = json_number(data[*offset], &format!("{path}[{}]", *offset))?;
+            let i = *offset;
+            let v = json_number(data[i], || format!("{path}[{i}]"))?;
             *offset += 1;
             Ok(v)
         }
@@ -185,10 +186,12 @@ fn nested(data: &[f64], shape: &[usize], path: &str, offset: &mut usize) -> PyRe
     }
 }
 
-fn json_number(x: f64, path: &str) -> PyResult<Value> {
+/// `x` as a JSON number; `path` (built only on error) names it in the message.
+fn json_number(x: f64, path: impl FnOnce() -> String) -> PyResult<Value> {
     Number::from_f64(x).map(Value::Number).ok_or_else(|| {
         PyValueError::new_err(format!(
-            "{path}: non-finite float {x} cannot be logged as JSON"
+            "{}: non-finite float {x} cannot be logged as JSON",
+            path()
         ))
     })
 }
@@ -211,7 +214,7 @@ pub fn to_json(obj: &Bound<'_, PyAny>, path: &str) -> PyResult<Value> {
             )))
         }
     } else if let Ok(f) = obj.cast::<PyFloat>() {
-        json_number(f.value(), path)
+        json_number(f.value(), || path.to_owned())
     } else if let Ok(s) = obj.cast::<PyString>() {
         Ok(Value::String(s.to_str()?.to_owned()))
     } else if let Ok(d) = obj.cast::<PyDict>() {
@@ -272,7 +275,7 @@ pub fn payload_to_json(obj: &Bound<'_, PyAny>) -> PyResult<Value> {
         };
         let mut data = Vec::with_capacity(values.len());
         for (i, &v) in values.iter().enumerate() {
-            data.push(json_number(v, &format!("payload[{i}]"))?);
+            data.push(json_number(v, || format!("payload[{i}]"))?);
         }
         let shape: Vec<Value> = shape.iter().map(|&s| Value::from(s as u64)).collect();
         let mut map = Map::new();

@@ -10,11 +10,12 @@ use convert::{
 };
 use elasticflow_core as core;
 use numpy::{PyArray1, PyArray2, PyReadwriteArray1};
-use pyo3::exceptions::PyValueError;
+use pyo3::exceptions::{PyRuntimeError, PyValueError};
 use pyo3::prelude::*;
 use pyo3::types::{PyDict, PyTuple};
 use std::collections::BTreeMap;
 use std::path::PathBuf;
+use std::sync::Mutex;
 use std::time::Duration;
 
 fn run<T: Send>(py: Python<'_>, big: bool, f: impl FnOnce() -> T + Send) -> T {
@@ -501,6 +502,228 @@ impl McapLogger {
     }
 }
 
+/// Precise periodic timer of the control tick: tick `k` is due at `k / control_hz` seconds after
+/// `start()` on the monotonic clock. `wait()` sleeps until `spin_s` seconds before the deadline,
+/// then busy-waits; the GIL is released meanwhile. A timer a whole period or more behind skips
+/// to the latest passed deadline instead of catching up.
+#[pyclass(module = "elasticflow._core", frozen)]
+struct Ticker {
+    inner: Mutex<core::Ticker>,
+    control_hz: f64,
+    period_s: f64,
+    spin_s: f64,
+}
+
+impl Ticker {
+    /// Runs `f` on the locked timer with the GIL released (the lock may be held by a `wait` in
+    /// another thread for up to a period). A poisoned lock is a `RuntimeError`, never a panic.
+    fn with<T: Send>(
+        &self,
+        py: Python<'_>,
+        f: impl FnOnce(&mut core::Ticker) -> T + Send,
+    ) -> PyResult<T> {
+        py.detach(|| self.inner.lock().map(|mut t| f(&mut t)).map_err(|_| ()))
+            .map_err(|()| {
+                PyRuntimeError::new_err("Ticker: internal lock poisoned by an earlier failure")
+            })
+    }
+}
+
+#[pymethods]
+impl Ticker {
+    #[new]
+    #[pyo3(signature = (control_hz, spin_s = 0.0005))]
+    fn new(control_hz: f64, spin_s: f64) -> PyResult<Self> {
+        let t = core::Ticker::new(control_hz, spin_s).map_err(core_err)?;
+        Ok(Ticker {
+            control_hz: t.control_hz(),
+            period_s: t.period_s(),
+            spin_s: t.spin_s(),
+            inner: Mutex::new(t),
+        })
+    }
+
+    /// (Re)starts the timer now: tick 0 is due immediately; `index` and `skipped` go back to 0.
+    fn start(&self, py: Python<'_>) -> PyResult<()> {
+        self.with(py, |t| t.start())
+    }
+
+    /// Blocks (GIL released) until the next tick's deadline and returns
+    /// `(index, lateness_s, skipped)`: the tick index, how late the return is in seconds
+    /// (>= 0), and the number of ticks skipped by this call because the timer was a whole
+    /// period or more behind (then it returns at once with the latest passed tick). Starts the
+    /// timer if `start()` was not called.
+    fn wait(&self, py: Python<'_>) -> PyResult<(u64, f64, u64)> {
+        let info = self.with(py, |t| t.wait())?;
+        Ok((info.index, info.lateness_s, info.skipped))
+    }
+
+    /// Seconds since `start()` on the monotonic clock (0.0 before the timer is started).
+    fn now_s(&self, py: Python<'_>) -> PyResult<f64> {
+        self.with(py, |t| t.now_s())
+    }
+
+    /// The tick period `1 / control_hz`, in seconds.
+    #[getter]
+    fn period_s(&self) -> f64 {
+        self.period_s
+    }
+    /// The tick rate, in Hz.
+    #[getter]
+    fn control_hz(&self) -> f64 {
+        self.control_hz
+    }
+    /// The busy-wait window before each deadline, in seconds.
+    #[getter]
+    fn spin_s(&self) -> f64 {
+        self.spin_s
+    }
+    /// Index of the next tick (the one the next `wait()` returns unless it has to skip).
+    #[getter]
+    fn index(&self, py: Python<'_>) -> PyResult<u64> {
+        self.with(py, |t| t.index())
+    }
+    /// Total number of ticks skipped since the start.
+    #[getter]
+    fn skipped(&self, py: Python<'_>) -> PyResult<u64> {
+        self.with(py, |t| t.total_skipped())
+    }
+    fn __repr__(&self, py: Python<'_>) -> PyResult<String> {
+        let (index, skipped) = self.with(py, |t| (t.index(), t.total_skipped()))?;
+        Ok(format!(
+            "Ticker(control_hz={}, spin_s={}, index={index}, skipped={skipped})",
+            self.control_hz, self.spin_s
+        ))
+    }
+}
+
+/// The control tick's Rust path for one run: `begin` pops the action due at a step from the
+/// scheduler, clamps it to the robot's bounds and adds it to the jerk metric; `log_step` logs the
+/// step's action, the observation read after it and the tick's timing. Two calls per tick.
+#[pyclass(module = "elasticflow._core")]
+struct ControlTick {
+    inner: core::ControlTick,
+    scheduler: Py<ActionScheduler>,
+    logger: Option<Py<McapLogger>>,
+}
+
+#[pymethods]
+impl ControlTick {
+    #[new]
+    #[pyo3(signature = (scheduler, low, high, logger = None))]
+    fn new(
+        scheduler: Py<ActionScheduler>,
+        low: &Bound<'_, PyAny>,
+        high: &Bound<'_, PyAny>,
+        logger: Option<Py<McapLogger>>,
+    ) -> PyResult<Self> {
+        let low = read_vector(low, "low")?;
+        let high = read_vector(high, "high")?;
+        let sch = &scheduler.get().inner;
+        if low.len() != sch.dim() {
+            return Err(PyValueError::new_err(format!(
+                "low: expected {} values (the scheduler's action size), got {}",
+                sch.dim(),
+                low.len()
+            )));
+        }
+        let inner = core::ControlTick::new(&low, &high, sch.control_hz()).map_err(core_err)?;
+        Ok(ControlTick {
+            inner,
+            scheduler,
+            logger,
+        })
+    }
+
+    /// Pops the action of control step `step` into `out` (float32 `[dim]`, writable), clamped
+    /// to the bounds, and adds it to the jerk metric. Returns True for a planned action, False
+    /// on an underrun (the last action held) or a repeat.
+    fn begin(&mut self, step: u64, mut out: PyReadwriteArray1<'_, f32>) -> PyResult<bool> {
+        let slice = out
+            .as_slice_mut()
+            .map_err(|_| PyValueError::new_err("out: must be a contiguous float32 array"))?;
+        if slice.len() != self.inner.dim() {
+            return Err(PyValueError::new_err(format!(
+                "out: expected shape ({},), got ({},)",
+                self.inner.dim(),
+                slice.len()
+            )));
+        }
+        let (a, status) = self
+            .inner
+            .begin(&self.scheduler.get().inner, step)
+            .map_err(core_err)?;
+        slice.copy_from_slice(a);
+        Ok(status == core::PopStatus::Fresh)
+    }
+
+    /// Logs step `step` at `t_ns` (int, ns): `/action`, `/observation` (`state`, float
+    /// `[S]`, the state at step `step + 1`; `success` bool or None) and `/timing` (`late_s`,
+    /// `robot_s`, `prev_overhead_s` in seconds, logged as ms / ms / us). No-op without a logger.
+    #[pyo3(signature = (step, t_ns, state, success, late_s, robot_s, prev_overhead_s))]
+    #[allow(clippy::too_many_arguments)]
+    fn log_step(
+        &self,
+        step: u64,
+        t_ns: u64,
+        state: &Bound<'_, PyAny>,
+        success: Option<bool>,
+        late_s: f64,
+        robot_s: f64,
+        prev_overhead_s: f64,
+    ) -> PyResult<()> {
+        let Some(logger) = &self.logger else {
+            return Ok(());
+        };
+        let state = read_vector(state, "state")?;
+        self.inner
+            .log_step(
+                &logger.get().inner,
+                step,
+                t_ns,
+                &state,
+                success,
+                late_s,
+                robot_s,
+                prev_overhead_s,
+            )
+            .map_err(core_err)
+    }
+
+    /// Jerk of the executed (clamped) actions ((action unit)^2 / s^6), None before 4 ticks.
+    #[getter]
+    fn jerk(&self) -> Option<f64> {
+        self.inner.jerk()
+    }
+
+    /// Ticks so far.
+    #[getter]
+    fn ticks(&self) -> u64 {
+        self.inner.ticks()
+    }
+
+    /// Ticks that executed a planned action.
+    #[getter]
+    fn fresh(&self) -> u64 {
+        self.inner.fresh()
+    }
+
+    /// Action size.
+    #[getter]
+    fn dim(&self) -> usize {
+        self.inner.dim()
+    }
+
+    fn __repr__(&self) -> String {
+        format!(
+            "ControlTick(dim={}, ticks={}, fresh={})",
+            self.inner.dim(),
+            self.inner.ticks(),
+            self.inner.fresh()
+        )
+    }
+}
+
 #[pymodule]
 fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add("__version__", env!("CARGO_PKG_VERSION"))?;
@@ -513,5 +736,7 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<JerkAccumulator>()?;
     m.add_class::<ActionScheduler>()?;
     m.add_class::<McapLogger>()?;
+    m.add_class::<Ticker>()?;
+    m.add_class::<ControlTick>()?;
     Ok(())
 }

@@ -18,6 +18,8 @@ from typing import Any, Literal
 import numpy as np
 import numpy.typing as npt
 
+from elasticflow.robot import Observation
+
 __all__ = [
     "ACTION_DIM",
     "CONTROL_HZ",
@@ -27,6 +29,7 @@ __all__ = [
     "MT10",
     "MT50",
     "STATE_DIM",
+    "MetaWorldRobot",
     "MetaWorldTask",
     "group_of",
     "require_metaworld",
@@ -217,6 +220,7 @@ class MetaWorldTask:
         self.env._freeze_rand_vec = False  # new object / goal positions at every reset
         self.env.seeded_rand_vec = True  # ... drawn from the env's seeded generator
         self.env.max_path_length = MAX_EPISODE_STEPS
+        self.max_steps = MAX_EPISODE_STEPS  #: steps per episode before step() refuses
         self.steps = 0
         self._free_joints = self._object_free_joints()
 
@@ -242,8 +246,8 @@ class MetaWorldTask:
     def step(self, action: npt.ArrayLike) -> StepResult:
         """Applies one action (clipped to ``[-1, 1]``) for one control step (12.5 ms)."""
         a = np.clip(np.asarray(action, dtype=np.float64).reshape(ACTION_DIM), -1.0, 1.0)
-        if self.steps >= MAX_EPISODE_STEPS:
-            raise RuntimeError(f"{self.task}: episode is over ({MAX_EPISODE_STEPS} steps)")
+        if self.steps >= self.max_steps:
+            raise RuntimeError(f"{self.task}: episode is over ({self.max_steps} steps)")
         obs, reward, _, _, info = self.env.step(a)
         self.steps += 1
         return StepResult(np.asarray(obs, dtype=np.float64), bool(info["success"]), float(reward))
@@ -293,3 +297,103 @@ class MetaWorldTask:
             self._renderer.close()
             self._renderer = None
         self.env.close()
+
+
+#: MuJoCo step of every Meta-World task (s); a control step is ``frame_skip`` of them.
+PHYSICS_DT_S = 0.0025
+
+
+class MetaWorldRobot:
+    """A Meta-World task as a :class:`~elasticflow.robot.Robot` (the runner's MuJoCo backend).
+
+    ``act`` applies one 4-D action (end-effector delta xyz, gripper; bounds ``[-1, 1]``) for one
+    control step; ``observe`` returns the 39-D state, Meta-World's success flag, and ``done``
+    when the episode has run ``episode_steps`` steps. ``reset`` draws the initial state from
+    ``seed`` (then ``seed + 1``, ... on later resets).
+
+    ``control_hz``: 80 (Meta-World's rate, 5 physics steps of 2.5 ms) or another rate whose
+    period is a whole number of physics steps (400 / n Hz). Meta-World actions are per-step
+    position deltas, so at another rate the arm moves faster or slower per second than in
+    training.
+
+    The simulation advances exactly one control step per ``act``: paced by the runner's clock it
+    runs in real time.
+    """
+
+    def __init__(
+        self,
+        task: str,
+        *,
+        seed: int = 0,
+        control_hz: float = CONTROL_HZ,
+        episode_steps: int = MAX_EPISODE_STEPS,
+        render: bool = False,
+    ) -> None:
+        frames = round(1.0 / (control_hz * PHYSICS_DT_S)) if control_hz > 0 else 0
+        if frames < 1 or abs(frames * PHYSICS_DT_S * control_hz - 1.0) > 1e-9:
+            raise ValueError(
+                f"control_hz: Meta-World steps whole 2.5 ms physics steps; {control_hz} Hz is not"
+                f" 400 / n Hz (80 = 400 / 5 is the trained rate)"
+            )
+        if episode_steps < 1:
+            raise ValueError(f"episode_steps: must be >= 1, got {episode_steps}")
+        self._task = MetaWorldTask(task, render=render)
+        self._task.env.frame_skip = frames
+        self._task.env.max_path_length = max(episode_steps, MAX_EPISODE_STEPS)
+        self._task.max_steps = max(episode_steps, MAX_EPISODE_STEPS)
+        self.task = self._task.task
+        self.episode_steps = int(episode_steps)
+        self._hz = float(control_hz)
+        self._seed = int(seed)
+        self._resets = 0
+        self._obs: Observation | None = None
+        self._low = -np.ones(ACTION_DIM, dtype=np.float32)
+        self._high = np.ones(ACTION_DIM, dtype=np.float32)
+
+    @property
+    def action_dim(self) -> int:
+        return ACTION_DIM
+
+    @property
+    def state_dim(self) -> int:
+        return STATE_DIM
+
+    @property
+    def control_hz(self) -> float:
+        return self._hz
+
+    @property
+    def steps(self) -> int:
+        """Control steps since the last reset."""
+        return self._task.steps
+
+    def action_bounds(self) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.float32]]:
+        return self._low, self._high
+
+    def reset(self) -> Observation:
+        state = self._task.reset(self._seed + self._resets)
+        self._resets += 1
+        self._obs = Observation(state.astype(np.float32), False, False)
+        return self._obs
+
+    def observe(self) -> Observation:
+        if self._obs is None:
+            raise RuntimeError(f"{self.task}: observe() before reset()")
+        return self._obs
+
+    def act(self, action: npt.NDArray[np.float32]) -> None:
+        if self._obs is None:
+            raise RuntimeError(f"{self.task}: act() before reset()")
+        r = self._task.step(action)
+        done = self._task.steps >= self.episode_steps
+        self._obs = Observation(r.state.astype(np.float32), r.success, done)
+
+    def perturb(self, rng: np.random.Generator, distance_m: float = 0.04) -> str:
+        """Disturbs the scene (see :meth:`MetaWorldTask.perturb`)."""
+        return self._task.perturb(rng, distance_m)
+
+    def close(self) -> None:
+        self._task.close()
+
+    def __repr__(self) -> str:
+        return f"MetaWorldRobot({self.task!r}, {self._hz:g} Hz)"

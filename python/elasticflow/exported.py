@@ -1,0 +1,296 @@
+"""Loading and calling an exported policy (``elasticflow export``): the deployment side.
+
+:class:`ExportedPolicy` opens a TorchScript (``.pt``) or ``torch.export`` (``.pt2``) file written
+by :func:`elasticflow.export.export_model`, reads its metadata, checks it, and runs one policy call
+per :meth:`~ExportedPolicy.plan`: observation state in robot units and an instruction in, the
+chunk's ``K`` knots in robot units and its horizon ``T`` (seconds) out. Instruction embeddings
+come from the language encoder named in the metadata and are computed once per instruction.
+
+Nothing here imports the training code (policy network, objectives, trainer): the network is
+the exported graph.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import threading
+import warnings
+import zipfile
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+import torch
+
+__all__ = [
+    "DEFAULT_EXPORTED_MODEL",
+    "ExportedPolicy",
+    "ModelFileError",
+    "Plan",
+    "resolve_exported_path",
+]
+
+EXPORT_FORMAT = "elasticflow-export-v1"  # = elasticflow.export.EXPORT_FORMAT
+METADATA_FILE = "elasticflow.json"
+
+_HERE = Path(__file__).resolve().parent
+#: The shipped, exported default policy: inside the installed package (wheel), or ``models/`` of
+#: a source checkout.
+_DEFAULT_NAME = "elasticflow-mt50.torchscript.pt"
+DEFAULT_EXPORTED_MODEL = (
+    _HERE / "models" / _DEFAULT_NAME
+    if (_HERE / "models" / _DEFAULT_NAME).is_file()
+    else _HERE.parents[1] / "models" / _DEFAULT_NAME
+)
+
+
+class ModelFileError(ValueError):
+    """The model file is missing, corrupt, foreign, or does not fit what it is used for."""
+
+
+def resolve_exported_path(spec: str | Path) -> Path:
+    """``"default"`` -> the shipped exported policy; anything else must be an existing file."""
+    if str(spec) == "default":
+        if not DEFAULT_EXPORTED_MODEL.is_file():
+            raise ModelFileError(
+                f"model: the shipped default policy {DEFAULT_EXPORTED_MODEL} is missing"
+            )
+        return DEFAULT_EXPORTED_MODEL
+    p = Path(spec)
+    if not p.is_file():
+        raise ModelFileError(f"model: no file {p}")
+    return p
+
+
+@dataclass(frozen=True)
+class Plan:
+    """One policy call's result: ``knots`` float32 ``[K, D]`` in robot units over
+    ``horizon_s`` seconds (knot ``k`` at ``k T / (K - 1)``)."""
+
+    knots: npt.NDArray[np.float32]
+    horizon_s: float
+
+
+def _read_metadata(path: Path) -> tuple[str, dict[str, Any]]:
+    """``(kind, metadata)`` of an exported file; ``kind`` is ``"torchscript"`` or ``"pt2"``."""
+    try:
+        with zipfile.ZipFile(path) as z:
+            names = z.namelist()
+            hit = [n for n in names if n.endswith("/extra/" + METADATA_FILE)]
+            if not hit:
+                raise ModelFileError(
+                    f"model: {path} is not an exported ElasticFlow model (no {METADATA_FILE};"
+                    " a training checkpoint? export it with `elasticflow export`)"
+                )
+            meta = json.loads(z.read(hit[0]))
+            kind = "pt2" if any(n.endswith("/models/model.json") for n in names) else "torchscript"
+    except zipfile.BadZipFile as e:
+        raise ModelFileError(f"model: {path} is not a readable model file ({e})") from e
+    except (OSError, json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise ModelFileError(f"model: {path}: unreadable metadata ({e})") from e
+    if not isinstance(meta, dict) or meta.get("format") != EXPORT_FORMAT:
+        got = meta.get("format") if isinstance(meta, dict) else type(meta).__name__
+        raise ModelFileError(
+            f"model: {path} has metadata format {got!r}, expected {EXPORT_FORMAT!r}"
+        )
+    for key in ("action_dim", "state_dim", "num_knots", "t_min_s", "t_max_s", "control_hz",
+                "language_encoder", "cfg_scale", "norm_stats"):  # fmt: skip
+        if key not in meta:
+            raise ModelFileError(f"model: {path}: metadata lacks {key!r}")
+    return kind, meta
+
+
+class ExportedPolicy:
+    """An exported policy, ready to call from a control loop's inference thread.
+
+    Args:
+        path: an exported file (``.pt`` TorchScript or ``.pt2``), or ``"default"``.
+        cfg_scale: guidance scale ``w`` (default: the export's); ``w = 1`` runs unguided.
+        horizon_s: fixed control horizon ``T`` (s) within the model's range; ``None``: the
+            model's own choice (elastic horizon head).
+        threads: torch intra-op threads for the calls (``None``: leave torch's setting).
+        seed: seed of the sampler noise.
+
+    Raises:
+        ModelFileError: missing, corrupt or foreign file, or a setting the model cannot take.
+    """
+
+    def __init__(
+        self,
+        path: str | Path,
+        *,
+        cfg_scale: float | None = None,
+        horizon_s: float | None = None,
+        threads: int | None = None,
+        seed: int = 0,
+    ) -> None:
+        self.path = resolve_exported_path(path)
+        self.kind, self.metadata = _read_metadata(self.path)
+        m = self.metadata
+        try:
+            with warnings.catch_warnings():
+                warnings.filterwarnings("ignore", category=FutureWarning)
+                if self.kind == "pt2":
+                    ep = torch.export.load(str(self.path))
+                    self._module: Any = ep.module()
+                    self._guided_fn = self._unguided_fn = self._module
+                else:
+                    self._module = torch.jit.load(  # type: ignore[no-untyped-call]
+                        str(self.path), map_location="cpu"
+                    )
+                    self._guided_fn = self._module.forward
+                    self._unguided_fn = self._module.forward_unguided
+        except ModelFileError:
+            raise
+        except Exception as e:  # torch raises RuntimeError / various on corrupt archives
+            raise ModelFileError(f"model: {self.path} could not be loaded ({e})") from e
+        self.action_dim = int(m["action_dim"])
+        self.state_dim = int(m["state_dim"])
+        self.num_knots = int(m["num_knots"])
+        self.t_min_s = float(m["t_min_s"])
+        self.t_max_s = float(m["t_max_s"])
+        self.control_hz = float(m["control_hz"])
+        stats = m["norm_stats"]
+        self.action_min = np.asarray(stats["action_min"], dtype=np.float32)
+        self.action_max = np.asarray(stats["action_max"], dtype=np.float32)
+        w = float(m["cfg_scale"] if cfg_scale is None else cfg_scale)
+        if not (math.isfinite(w) and w > 0):
+            raise ModelFileError(f"cfg_scale: must be a finite number > 0, got {w}")
+        if self.kind == "pt2" and (w != 1.0) != bool(m.get("guided_entry")):
+            have = "guided" if m.get("guided_entry") else "unguided"
+            raise ModelFileError(
+                f"cfg_scale: this pt2 file has only its {have} entry point (exported at"
+                f" w = {m['cfg_scale']}); re-export with --cfg-scale {w} or use TorchScript"
+            )
+        self.cfg_scale = w
+        if horizon_s is not None:
+            if not (math.isfinite(horizon_s) and self.t_min_s <= horizon_s <= self.t_max_s):
+                raise ModelFileError(
+                    f"horizon: {horizon_s} s is outside the model's range"
+                    f" [{self.t_min_s}, {self.t_max_s}] s"
+                )
+        self.horizon_s = horizon_s
+        self.threads = threads
+        self._generator = torch.Generator().manual_seed(seed)
+        self._language: Any = None
+        self._cache: dict[str, tuple[torch.Tensor, torch.Tensor]] = {}
+        self._lock = threading.Lock()
+        self._horizon_in = torch.full((1,), -1.0 if horizon_s is None else float(horizon_s))
+        self._w = torch.tensor(w)
+
+    # ------------------------------------------------------------------------------------------
+    def describe(self) -> dict[str, Any]:
+        """Model facts for reports and logs (JSON-able)."""
+        m = self.metadata
+        return {
+            "model": str(self.path),
+            "format": self.kind,
+            "objective": m.get("objective"),
+            "nfe": m.get("nfe"),
+            "cfg_scale": self.cfg_scale,
+            "horizon_s": self.horizon_s if self.horizon_s is not None else "auto",
+            "parameters": m.get("parameters"),
+            "num_knots": self.num_knots,
+            "t_range_s": [self.t_min_s, self.t_max_s],
+            "control_hz": self.control_hz,
+            "language_encoder": m.get("language_encoder"),
+            "train_steps": m.get("train_steps"),
+            "train_commit": m.get("train_commit"),
+        }
+
+    def embed(self, instruction: str) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(tokens [1, L, E], mask [1, L])`` of an instruction, computed once and cached.
+
+        Raises:
+            ValueError: empty instruction.
+        """
+        if not isinstance(instruction, str) or not instruction.strip():
+            raise ValueError("instruction: empty instruction")
+        with self._lock:
+            hit = self._cache.get(instruction)
+            if hit is not None:
+                return hit
+            if self._language is None:
+                from elasticflow.encoders import make_language_encoder
+
+                self._language = make_language_encoder(str(self.metadata["language_encoder"]))
+            tokens, mask = self._language.encode([instruction])
+            want = self.metadata.get("lang_dim")
+            if want is not None and tokens.shape[-1] != int(want):
+                raise ModelFileError(
+                    f"model: the language encoder gives {tokens.shape[-1]}-D tokens, the model"
+                    f" takes {want}"
+                )
+            out = (tokens.float().contiguous(), mask.bool().contiguous())
+            self._cache[instruction] = out
+            return out
+
+    def noise(self) -> torch.Tensor:
+        """Fresh sampler noise ``z_1`` ``[1, K, D]`` (standard normal, seeded)."""
+        return torch.randn(1, self.num_knots, self.action_dim, generator=self._generator)
+
+    def warmup(self, instruction: str, calls: int = 3) -> None:
+        """A few calls on a zero state: TorchScript optimises its graph on the first calls
+        (those take tens of ms to seconds), so a control loop warms up before its clock starts.
+        The sampler's generator is restored afterwards."""
+        g = self._generator.get_state()
+        for _ in range(calls):
+            self.plan(np.zeros(self.state_dim, np.float32), instruction)
+        self._generator.set_state(g)
+
+    @torch.no_grad()
+    def plan(
+        self,
+        state: npt.ArrayLike,
+        instruction: str,
+        noise: torch.Tensor | None = None,
+    ) -> Plan:
+        """One policy call: ``state`` ``[S]`` (robot units) and an instruction -> :class:`Plan`.
+
+        ``noise`` ``[1, K, D]``: the sampler's ``z_1`` (fresh from the seeded generator when
+        None).
+        """
+        s = np.asarray(state, dtype=np.float32).reshape(-1)
+        if s.shape[0] != self.state_dim:
+            raise ValueError(f"state: expected {self.state_dim} values, got {s.shape[0]}")
+        tokens, mask = self.embed(instruction)
+        z = self.noise() if noise is None else noise.reshape(1, self.num_knots, self.action_dim)
+        if self.threads is not None and torch.get_num_threads() != self.threads:
+            torch.set_num_threads(self.threads)
+        fn = self._unguided_fn if self.cfg_scale == 1.0 else self._guided_fn
+        knots, horizon = fn(torch.from_numpy(s)[None], tokens, mask, z, self._horizon_in, self._w)
+        return Plan(knots[0].numpy().astype(np.float32, copy=False), float(horizon[0]))
+
+    @torch.no_grad()
+    def plan_batch(
+        self,
+        states: npt.ArrayLike,
+        instructions: list[str],
+        noise: torch.Tensor,
+        horizon_s: float | None = None,
+    ) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.float64]]:
+        """Batched call (tests, benchmarks): ``states`` ``[B, S]``, ``noise`` ``[B, K, D]`` ->
+        ``(knots [B, K, D], horizon_s [B])``; instructions are padded to one length."""
+        s = torch.as_tensor(np.asarray(states, dtype=np.float32))
+        embs = [self.embed(t) for t in instructions]
+        length = max(t.shape[1] for t, _ in embs)
+        dim = embs[0][0].shape[2]
+        tokens = torch.zeros(len(embs), length, dim)
+        mask = torch.zeros(len(embs), length, dtype=torch.bool)
+        for i, (t, m) in enumerate(embs):
+            tokens[i, : t.shape[1]] = t[0]
+            mask[i, : m.shape[1]] = m[0]
+        h = self.horizon_s if horizon_s is None else horizon_s
+        hin = torch.full((s.shape[0],), -1.0 if h is None else float(h))
+        fn = self._unguided_fn if self.cfg_scale == 1.0 else self._guided_fn
+        knots, horizon = fn(s, tokens, mask, noise, hin, self._w)
+        return knots.numpy().astype(np.float32), horizon.double().numpy()
+
+    def __repr__(self) -> str:
+        return (
+            f"ExportedPolicy({str(self.path)!r}, {self.kind}, w={self.cfg_scale},"
+            f" horizon={self.horizon_s if self.horizon_s is not None else 'auto'})"
+        )

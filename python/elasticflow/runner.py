@@ -1,0 +1,796 @@
+"""``RealtimeRunner``: drive a robot with an exported one-step policy at a fixed control rate.
+
+Two threads (DESIGN.md section 6):
+
+- the **control tick** (the thread that calls :meth:`RealtimeRunner.run`, or a background thread
+  after :meth:`~RealtimeRunner.start`) waits for its deadline on the Rust :class:`Ticker` (the
+  GIL is released while it waits), pops the action due now from the Rust
+  :class:`ActionScheduler`, clamps it to the robot's bounds, sends it (``robot.act``), reads the
+  observation, feeds the streaming Rust :class:`JerkAccumulator` and logs through the Rust
+  :class:`McapLogger` (a background writer thread: no file I/O on the tick). It never calls the
+  model and never waits for it.
+- the **inference thread** takes the newest observation every ``replan_every`` control steps,
+  runs the exported model once (1-NFE, guided), discretises the knots over ``T`` to control steps
+  (Rust :func:`resample_chunk`) and submits them stamped with that observation's step. The
+  scheduler drops the steps that passed while the model ran and cross-fades the overlap with the
+  plan it replaces.
+
+Clocks: tick ``k`` is due at ``k / control_hz`` seconds after the start; the observation read on
+tick ``k`` (after its action) is the state at step ``k + 1``, so a chunk planned from it starts
+at step ``k + 1``.
+
+Faults: a model call that raises, returns NaN/inf, or takes longer than
+``inference_timeout_s`` is discarded, logged (``/events``) and counted; the tick keeps executing
+the plan it has, then holds the last action (an underrun). After ``max_failures`` consecutive
+failures the runner stops (``stop_reason="model_failures"``). A robot that raises stops the run;
+the log is flushed and closed either way, and SIGINT/SIGTERM (when :meth:`run` is on the main
+thread) stop the run cleanly with a complete log.
+"""
+
+from __future__ import annotations
+
+import gc
+import math
+import signal
+import sys
+import threading
+import time
+import traceback
+from collections.abc import Iterator
+from contextlib import contextmanager
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from types import FrameType, TracebackType
+from typing import Any, Protocol
+
+import numpy as np
+import numpy.typing as npt
+
+from elasticflow._core import (
+    ActionScheduler,
+    ControlTick,
+    McapLogger,
+    Ticker,
+    resample_chunk,
+)
+from elasticflow.exported import ExportedPolicy, ModelFileError, Plan
+from elasticflow.robot import Observation, Robot, check_robot
+
+__all__ = ["ChunkModel", "RealtimeRunner", "RunReport", "format_report"]
+
+
+class ChunkModel(Protocol):
+    """What the runner needs of a model (:class:`~elasticflow.exported.ExportedPolicy` is one)."""
+
+    action_dim: int
+    state_dim: int
+    num_knots: int
+    t_min_s: float
+    t_max_s: float
+    control_hz: float
+    action_min: npt.NDArray[np.float32]
+    action_max: npt.NDArray[np.float32]
+
+    def plan(self, state: npt.ArrayLike, instruction: str) -> Plan: ...
+
+    def embed(self, instruction: str) -> Any: ...
+
+    def describe(self) -> dict[str, Any]: ...
+
+
+@dataclass
+class RunReport:
+    """The outcome and timing of one run. Milliseconds unless a name says otherwise.
+
+    - ``control_hz_achieved``: ticks per second of wall time between the first and last tick.
+    - ``tick_jitter_ms``: how late each tick started against its deadline (p50/p99/max).
+    - ``tick_overhead_us``: the runner's own work per tick (scheduler pop, clamp, jerk, logging),
+      the robot's ``act``/``observe`` excluded (``robot_ms``); ``tick_overhead_pct_of_period`` is
+      its p50 as a share of the control period.
+    - ``inference_ms``: wall time of the model calls (observation in, chunk out), p50/p99/max.
+    - ``deadline_misses``: ticks that finished after the next tick's deadline, plus ticks skipped
+      after falling a whole period behind; ``underruns``: ticks with no planned action (the last
+      action was held); ``dropped``: planned steps that arrived too late to execute.
+    - ``failures``: discarded model calls by kind (``error``, ``nonfinite``, ``timeout``).
+    - ``jerk``: mean squared jerk of the executed (clamped) actions, (action units)^2/s^6.
+    - ``success``: whether the robot reported success during the run (``None``: it cannot tell).
+    - ``stop_reason``: ``seconds``, ``success``, ``episode_end``, ``stopped``, ``SIGINT``,
+      ``SIGTERM``, ``model_failures`` or ``robot_error`` (then ``error`` says what happened).
+    """
+
+    instruction: str
+    robot: str
+    model: dict[str, Any]
+    steps: int
+    seconds: float
+    control_hz_target: float
+    control_hz_achieved: float
+    tick_jitter_ms: dict[str, float]
+    tick_overhead_us: dict[str, float]
+    tick_overhead_pct_of_period: float
+    robot_ms: dict[str, float]
+    inference_ms: dict[str, float]
+    chunks: int
+    deadline_misses: int
+    underruns: int
+    dropped: int
+    overwritten: int
+    failures: dict[str, int]
+    jerk: float | None
+    success: bool | None
+    first_success_step: int | None
+    stop_reason: str
+    error: str | None = None
+    log_path: str | None = None
+    log_messages: int = 0
+    settings: dict[str, Any] = field(default_factory=dict)
+
+    def to_dict(self) -> dict[str, Any]:
+        """The report as JSON-able values."""
+        return asdict(self)
+
+
+def _pct(x: npt.NDArray[np.float64], scale: float = 1.0) -> dict[str, float]:
+    if x.size == 0:
+        return {"p50": float("nan"), "p99": float("nan"), "max": float("nan")}
+    return {
+        "p50": float(np.percentile(x, 50) * scale),
+        "p99": float(np.percentile(x, 99) * scale),
+        "max": float(x.max() * scale),
+    }
+
+
+class _Samples:
+    """A growable float64 buffer (doubling): no per-tick allocation in the steady state."""
+
+    def __init__(self, capacity: int = 4096) -> None:
+        self._a = np.zeros(capacity)
+        self.n = 0
+
+    def add(self, v: float) -> None:
+        if self.n == self._a.shape[0]:
+            self._a = np.concatenate([self._a, np.zeros_like(self._a)])
+        self._a[self.n] = v
+        self.n += 1
+
+    def values(self) -> npt.NDArray[np.float64]:
+        out: npt.NDArray[np.float64] = self._a[: self.n].copy()
+        return out
+
+
+@dataclass
+class _Failures:
+    error: int = 0
+    nonfinite: int = 0
+    timeout: int = 0
+    consecutive: int = 0
+
+
+class RealtimeRunner:
+    """Runs an exported policy on a robot in real time; see the module docstring.
+
+    Args:
+        model: an exported model file (``elasticflow export``), ``"default"`` (the shipped
+            policy), or a loaded :class:`~elasticflow.exported.ExportedPolicy` (or any
+            :class:`ChunkModel`).
+        robot: a :class:`~elasticflow.robot.Robot`.
+        control_hz: tick rate (Hz); default: the robot's rate, else the model's training rate.
+        horizon: fixed control horizon ``T`` (s) within the model's range; ``None``: the model's
+            own choice per call (elastic horizon).
+        cfg_scale: guidance scale ``w`` (default: the export's).
+        log: write an MCAP log of the run here (observations, actions, chunks, timing,
+            instruction, events); ``None``: no log.
+        replan_every: control steps between model calls (default 8: 10 Hz replanning at 80 Hz).
+        blend_steps: steps over which a new chunk cross-fades into the current plan.
+        max_failures: consecutive failed model calls after which the run stops.
+        inference_timeout_s: a model call slower than this is discarded as a failure.
+        threads: torch threads of the model (default 1: the other core stays with the tick).
+        seed: seed of the sampler noise (a loaded model keeps its own).
+        flush_every_s: the log's flush interval (what a killed process can lose at most).
+
+    Raises:
+        ModelFileError: the model file is missing/corrupt/foreign, or does not fit the robot
+            (state or action size, action range outside the robot's bounds), or the horizon is
+            outside the model's range.
+        ValueError: bad settings (rates, counts).
+    """
+
+    def __init__(
+        self,
+        model: str | Path | ChunkModel,
+        robot: Robot,
+        control_hz: float | None = None,
+        horizon: float | None = None,
+        cfg_scale: float | None = None,
+        log: str | Path | None = None,
+        *,
+        replan_every: int = 8,
+        blend_steps: int = 4,
+        max_failures: int = 5,
+        inference_timeout_s: float = 0.25,
+        threads: int | None = 1,
+        seed: int = 0,
+        flush_every_s: float = 0.1,
+    ) -> None:
+        self.low, self.high = check_robot(robot)
+        self.robot = robot
+        if isinstance(model, (str, Path)):
+            self.model: ChunkModel = ExportedPolicy(
+                model, cfg_scale=cfg_scale, horizon_s=horizon, threads=threads, seed=seed
+            )
+        else:
+            if cfg_scale is not None or horizon is not None:
+                raise ValueError(
+                    "cfg_scale/horizon: set them on the loaded model (ExportedPolicy(...)),"
+                    " not on the runner"
+                )
+            self.model = model
+        m = self.model
+        if m.action_dim != robot.action_dim:
+            raise ModelFileError(
+                f"model: it outputs {m.action_dim}-D actions, the robot takes {robot.action_dim}-D"
+            )
+        if m.state_dim != robot.state_dim:
+            raise ModelFileError(
+                f"model: it takes a {m.state_dim}-D state, the robot observes {robot.state_dim}-D"
+            )
+        tol = 1e-5
+        if np.any(m.action_min < self.low - tol) or np.any(m.action_max > self.high + tol):
+            raise ModelFileError(
+                f"model: its actions span [{_fmt(m.action_min)}, {_fmt(m.action_max)}], outside"
+                f" the robot's bounds [{_fmt(self.low)}, {_fmt(self.high)}]"
+            )
+        hz = control_hz if control_hz is not None else (robot.control_hz or m.control_hz)
+        if not (math.isfinite(hz) and hz > 0):
+            raise ValueError(f"control_hz: must be a finite rate > 0 Hz, got {hz}")
+        if robot.control_hz is not None and abs(robot.control_hz - hz) > 1e-9:
+            raise ValueError(
+                f"control_hz: the robot runs at {robot.control_hz:g} Hz, not {hz:g} Hz"
+                " (configure the robot's rate)"
+            )
+        if replan_every < 1 or blend_steps < 0 or max_failures < 1:
+            raise ValueError(
+                "replan_every and max_failures must be >= 1, blend_steps >= 0; got"
+                f" {replan_every}, {max_failures}, {blend_steps}"
+            )
+        if not (inference_timeout_s > 0 and flush_every_s > 0):
+            raise ValueError("inference_timeout_s and flush_every_s must be > 0")
+        self.control_hz = float(hz)
+        self.replan_every = int(replan_every)
+        self.blend_steps = int(blend_steps)
+        self.max_failures = int(max_failures)
+        self.inference_timeout_s = float(inference_timeout_s)
+        self.log_path = None if log is None else Path(log)
+        self.flush_every_s = float(flush_every_s)
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._report: RunReport | None = None
+        self._run_error: BaseException | None = None
+        self._stop_reason: str | None = None
+
+    # ---------------------------------------------------------------------------------------
+    # Public API
+    # ---------------------------------------------------------------------------------------
+    def run(
+        self, instruction: str, seconds: float | None = None, until_success: bool = False
+    ) -> RunReport:
+        """Runs until ``seconds`` of wall time have passed, the robot reports success (with
+        ``until_success``), its episode ends, :meth:`stop` is called, a signal arrives, or a
+        fault stops it; returns the :class:`RunReport`.
+
+        On the main thread, SIGINT and SIGTERM stop the run cleanly (the previous handlers are
+        restored afterwards).
+
+        Raises:
+            ValueError: empty instruction, or ``seconds`` not > 0 (before anything runs).
+        """
+        self._check_run_args(instruction, seconds)
+        self._stop.clear()
+        self._stop_reason = None
+        with self._signals():
+            return self._run(instruction, seconds, until_success)
+
+    def start(
+        self, instruction: str, seconds: float | None = None, until_success: bool = False
+    ) -> None:
+        """Starts :meth:`run` in a background thread; :meth:`stop` or :meth:`wait` ends it."""
+        if self._thread is not None and self._thread.is_alive():
+            raise RuntimeError("start: the runner is already running")
+        self._check_run_args(instruction, seconds)
+        self._stop.clear()
+        self._stop_reason = None
+        self._report = None
+        self._run_error = None
+
+        def target() -> None:
+            try:
+                self._report = self._run(instruction, seconds, until_success)
+            except BaseException as e:  # surfaced by wait()
+                self._run_error = e
+
+        self._thread = threading.Thread(target=target, name="elasticflow-tick", daemon=True)
+        self._thread.start()
+
+    def stop(self) -> RunReport | None:
+        """Asks the run to stop and waits for its report (``None`` if nothing was started)."""
+        self._request_stop("stopped")
+        return self.wait() if self._thread is not None else self._report
+
+    def wait(self, timeout: float | None = None) -> RunReport | None:
+        """Waits for a background run to end; returns its report (``None`` on timeout)."""
+        if self._thread is None:
+            return self._report
+        self._thread.join(timeout)
+        if self._thread.is_alive():
+            return None
+        if self._run_error is not None:
+            raise self._run_error
+        return self._report
+
+    @property
+    def running(self) -> bool:
+        """Whether a background run is in progress."""
+        return self._thread is not None and self._thread.is_alive()
+
+    def __enter__(self) -> RealtimeRunner:
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        if self.running:
+            self.stop()
+
+    # ---------------------------------------------------------------------------------------
+    # Internals
+    # ---------------------------------------------------------------------------------------
+    def _check_run_args(self, instruction: str, seconds: float | None) -> None:
+        if not isinstance(instruction, str) or not instruction.strip():
+            raise ValueError("instruction: empty instruction")
+        if seconds is not None and not (math.isfinite(seconds) and seconds > 0):
+            raise ValueError(f"seconds: must be > 0, got {seconds}")
+
+    def _request_stop(self, reason: str) -> None:
+        if self._stop_reason is None:
+            self._stop_reason = reason
+        self._stop.set()
+
+    @contextmanager
+    def _signals(self) -> Iterator[None]:
+        if threading.current_thread() is not threading.main_thread():
+            yield
+            return
+
+        def handler(signum: int, frame: FrameType | None) -> None:
+            self._request_stop(signal.Signals(signum).name)
+
+        old = {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}
+        try:
+            yield
+        finally:
+            for s, h in old.items():
+                signal.signal(s, h)
+
+    def _run(self, instruction: str, seconds: float | None, until_success: bool) -> RunReport:
+        model, robot, hz = self.model, self.robot, self.control_hz
+        period = 1.0 / hz
+        dim = robot.action_dim
+        model.embed(instruction)  # instruction embedding: computed once, before the loop
+        warm = getattr(model, "warmup", None)
+        if callable(warm):
+            warm(instruction)
+        max_steps = round(model.t_max_s * hz) + 1
+        sched = ActionScheduler(dim, 4 * max_steps + 4 * self.replan_every, hz, self.blend_steps)
+        logger = (
+            McapLogger(str(self.log_path), flush_every_s=self.flush_every_s)
+            if self.log_path is not None
+            else None
+        )
+        t0_ns = time.time_ns()
+        failures = _Failures()
+        fail_lock = threading.Lock()
+        inference_ms = _Samples(1024)
+        chunks = 0
+        error: str | None = None
+        old_switch = sys.getswitchinterval()
+
+        def log(topic: str, t_ns: int, payload: dict[str, Any]) -> None:
+            if logger is not None:
+                logger.log(topic, t_ns, payload)
+
+        def event(kind: str, **info: Any) -> None:
+            log("/events", time.time_ns(), {"event": kind, **info})
+
+        def fail(kind: str, step: int, detail: str) -> None:
+            with fail_lock:
+                setattr(failures, kind, getattr(failures, kind) + 1)
+                failures.consecutive += 1
+                n = failures.consecutive
+            event("model_" + kind, step=step, detail=detail, consecutive=n)
+            if n >= self.max_failures:
+                event("stop", reason="model_failures", consecutive=n)
+                self._request_stop("model_failures")
+
+        def plan_chunk(state: npt.NDArray[np.float32], step: int) -> bool:
+            """One model call from the state at ``step``; submits its chunk. False if failed."""
+            nonlocal chunks
+            t_call = time.perf_counter()
+            inflight[0] = t_call
+            try:
+                p = model.plan(state, instruction)
+                ok = bool(np.all(np.isfinite(p.knots))) and math.isfinite(p.horizon_s)
+                why = "" if ok else "NaN/inf in the model's output"
+            except Exception as e:
+                inflight[0] = None
+                fail("error", step, f"{type(e).__name__}: {e}")
+                return False
+            dt = time.perf_counter() - t_call
+            inflight[0] = None
+            if timed_out[0] == t_call:  # the tick already counted this call as a timeout
+                return False
+            if dt > self.inference_timeout_s:
+                fail("timeout", step, f"call took {dt * 1e3:.1f} ms")
+                return False
+            if not ok:
+                fail("nonfinite", step, why)
+                return False
+            horizon = min(max(p.horizon_s, model.t_min_s), model.t_max_s)
+            rows = resample_chunk(p.knots, horizon, hz)
+            accepted = sched.submit(rows, step / hz)
+            inference_ms.add(dt * 1e3)
+            chunks += 1
+            with fail_lock:
+                failures.consecutive = 0
+            log(
+                "/chunk",
+                time.time_ns(),
+                {
+                    "obs_step": step,
+                    "horizon_s": horizon,
+                    "knots": p.knots,
+                    "steps": int(rows.shape[0]),
+                    "accepted": accepted,
+                    "inference_ms": dt * 1e3,
+                },
+            )
+            return True
+
+        inflight: list[float | None] = [None]
+        timed_out: list[float | None] = [None]
+        timed_out_n = [0]
+        latest: list[tuple[npt.NDArray[np.float32], int]] = []
+        new_obs = threading.Event()
+
+        next_plan = [self.replan_every]  # the step of the next model call
+
+        def infer() -> None:
+            while not self._stop.is_set():
+                new_obs.wait(0.05)
+                new_obs.clear()
+                if self._stop.is_set():
+                    break
+                state, step = latest[-1]
+                if step < next_plan[0]:
+                    continue
+                next_plan[0] = step + self.replan_every
+                plan_chunk(state, step)
+
+        ticks = _Samples()
+        late = _Samples()
+        overhead = _Samples()
+        robot_s = _Samples()
+        misses = 0
+        success_step: int | None = None
+        any_success: bool | None = None
+        step = 0
+        tick_times: list[float] = []
+        worker: threading.Thread | None = None
+        ticker = Ticker(hz)
+        tick = ControlTick(sched, self.low, self.high, logger)
+        action = np.zeros(dim, dtype=np.float32)
+        try:
+            if logger is not None:
+                logger.add_metadata("model", {k: str(v) for k, v in model.describe().items()})
+                logger.add_metadata("run", self._settings(instruction, seconds, until_success))
+            obs = robot.reset()
+            state = self._state(obs)
+            event("reset")
+            log("/instruction", time.time_ns(), {"instruction": instruction, "step": 0})
+            # The first plan before the clock starts: the run opens on a planned action, and
+            # nothing is sent to the robot unless the model works (up to max_failures tries).
+            while not plan_chunk(state, 0):
+                if self._stop.is_set():
+                    raise _Abort
+            latest.append((state, 0))
+            worker = threading.Thread(target=infer, name="elasticflow-inference", daemon=True)
+            sys.setswitchinterval(min(old_switch, 0.0005))
+            gc.freeze()  # everything allocated so far: out of the collector's way on the tick
+            worker.start()
+            limit = None if seconds is None else max(1, round(seconds * hz))
+            ticker.start()
+            event("start", control_hz=hz)
+            prev_overhead = 0.0
+            while not self._stop.is_set():
+                k, lateness, skipped = ticker.wait()
+                t_tick = time.perf_counter()
+                if skipped:
+                    misses += skipped
+                    event("ticks_skipped", step=k, skipped=skipped)
+                late.add(lateness)
+                tick_times.append(ticker.now_s())
+                tick.begin(k, action)  # pop step k, clamp to the bounds, jerk (Rust)
+                t_robot = time.perf_counter()
+                try:
+                    robot.act(action)
+                    obs = robot.observe()
+                    state = self._state(obs)
+                except Exception as e:
+                    error = f"{type(e).__name__}: {e}"
+                    event("robot_error", step=k, detail=error, trace=traceback.format_exc())
+                    self._request_stop("robot_error")
+                    break
+                t_back = time.perf_counter()
+                robot_s.add(t_back - t_robot)
+                step = k + 1
+                latest.append((state, step))
+                if len(latest) > 2:
+                    del latest[0]
+                t_ns = t0_ns + int((k * period + lateness) * 1e9)
+                success = None if obs.success is None else bool(obs.success)
+                tick.log_step(k, t_ns, state, success, lateness, t_back - t_robot, prev_overhead)
+                if obs.success is not None:
+                    any_success = bool(any_success) or bool(obs.success)
+                    if obs.success and success_step is None:
+                        success_step = step
+                        event("success", step=step)
+                        if until_success:
+                            self._request_stop("success")
+                if obs.done:
+                    self._request_stop("episode_end")
+                if limit is not None and step >= limit:
+                    self._request_stop("seconds")
+                t_call = inflight[0]
+                if t_call is not None:
+                    # A call past its timeout counts once per timeout interval while it hangs.
+                    over = int((time.perf_counter() - t_call) / self.inference_timeout_s)
+                    if over > 0:
+                        if timed_out[0] != t_call:
+                            timed_out[0], timed_out_n[0] = t_call, 0
+                        while timed_out_n[0] < over:
+                            timed_out_n[0] += 1
+                            fail("timeout", k, "model call still running past the timeout")
+                if step >= next_plan[0]:
+                    new_obs.set()  # wake the inference thread only when a plan is due
+                work = time.perf_counter() - t_tick
+                prev_overhead = work - (t_back - t_robot)
+                overhead.add(prev_overhead)
+                ticks.add(work)
+                if lateness + work > period:
+                    misses += 1
+        except _Abort:
+            pass
+        except BaseException as e:
+            error = f"{type(e).__name__}: {e}"
+            event("runner_error", detail=error, trace=traceback.format_exc())
+            self._request_stop("runner_error")
+            raise
+        finally:
+            self._stop.set()
+            new_obs.set()
+            if worker is not None:
+                worker.join(timeout=max(1.0, 2 * self.inference_timeout_s))
+                if worker.is_alive():
+                    event("inference_thread_hung")
+            sys.setswitchinterval(old_switch)
+            reason = self._stop_reason or "stopped"
+            event("stop", reason=reason, steps=step)
+            messages = 0
+            if logger is not None:
+                messages = logger.stats()["logged"]
+                logger.close()
+        stats = sched.stats()
+        tt = np.asarray(tick_times)
+        achieved = (tt.size - 1) / (tt[-1] - tt[0]) if tt.size > 1 else float("nan")
+        oh = overhead.values()
+        return RunReport(
+            instruction=instruction,
+            robot=repr(robot),
+            model=model.describe(),
+            steps=step,
+            seconds=float(tt[-1] - tt[0] + period) if tt.size else 0.0,
+            control_hz_target=hz,
+            control_hz_achieved=float(achieved),
+            tick_jitter_ms=_pct(late.values(), 1e3),
+            tick_overhead_us=_pct(oh, 1e6),
+            tick_overhead_pct_of_period=float(np.median(oh) / period * 100) if oh.size else 0.0,
+            robot_ms=_pct(robot_s.values(), 1e3),
+            inference_ms=_pct(inference_ms.values()),
+            chunks=chunks,
+            deadline_misses=misses,
+            underruns=stats["underruns"],
+            dropped=stats["dropped"],
+            overwritten=stats["overwritten"],
+            failures={
+                "error": failures.error,
+                "nonfinite": failures.nonfinite,
+                "timeout": failures.timeout,
+            },
+            jerk=tick.jerk,
+            success=any_success,
+            first_success_step=success_step,
+            stop_reason=reason,
+            error=error,
+            log_path=None if self.log_path is None else str(self.log_path),
+            log_messages=messages,
+            settings=self._settings(instruction, seconds, until_success),
+        )
+
+    def _state(self, obs: Observation) -> npt.NDArray[np.float32]:
+        s = np.asarray(obs.state, dtype=np.float32).reshape(-1)
+        if s.shape[0] != self.model.state_dim:
+            raise ValueError(
+                f"robot: observed a {s.shape[0]}-D state, the model takes {self.model.state_dim}"
+            )
+        if not np.isfinite(s).all():
+            raise ValueError("robot: observed a state with NaN/inf")
+        return s
+
+    def _settings(self, instruction: str, seconds: float | None, until: bool) -> dict[str, str]:
+        return {
+            "instruction": instruction,
+            "seconds": str(seconds),
+            "until_success": str(until),
+            "control_hz": str(self.control_hz),
+            "replan_every": str(self.replan_every),
+            "blend_steps": str(self.blend_steps),
+            "max_failures": str(self.max_failures),
+            "inference_timeout_s": str(self.inference_timeout_s),
+            "robot": repr(self.robot),
+        }
+
+
+class _Abort(Exception):
+    """The run stopped before its loop started (e.g. the first model calls all failed)."""
+
+
+def _fmt(a: npt.NDArray[np.floating]) -> str:
+    return ", ".join(f"{float(v):.3g}" for v in np.asarray(a).reshape(-1))
+
+
+def format_report(r: RunReport) -> str:
+    """Human-readable summary of a :class:`RunReport`."""
+    jit, oh, inf, rb = r.tick_jitter_ms, r.tick_overhead_us, r.inference_ms, r.robot_ms
+    jerk = "n/a" if r.jerk is None else f"{r.jerk:.3g} (action units^2/s^6, executed actions)"
+    succ = {None: "n/a", True: f"yes (step {r.first_success_step})", False: "no"}[r.success]
+    f = r.failures
+    lines = [
+        f"ElasticFlow run: {r.robot}, {r.model.get('model')} ({r.model.get('format')},"
+        f" w={r.model.get('cfg_scale')}, horizon {r.model.get('horizon_s')})",
+        f"  instruction       {r.instruction!r}",
+        f"  control rate      {r.control_hz_achieved:8.2f} Hz achieved / {r.control_hz_target:g}"
+        f" Hz target  ({r.steps} steps in {r.seconds:.2f} s)",
+        f"  tick jitter       p50 {jit['p50']:.3f} ms  p99 {jit['p99']:.3f} ms"
+        f"  max {jit['max']:.3f} ms",
+        f"  tick overhead     p50 {oh['p50']:.1f} us  p99 {oh['p99']:.1f} us"
+        f"  ({r.tick_overhead_pct_of_period:.2f} % of the period; robot step"
+        f" p50 {rb['p50']:.2f} ms)",
+        f"  inference         p50 {inf['p50']:.2f} ms  p99 {inf['p99']:.2f} ms"
+        f"  ({r.chunks} chunks)",
+        f"  deadline misses   {r.deadline_misses}",
+        f"  scheduler         {r.underruns} underruns, {r.dropped} dropped (late),"
+        f" {r.overwritten} overwritten",
+        f"  model failures    {f['error']} errors, {f['nonfinite']} NaN/inf,"
+        f" {f['timeout']} timeouts",
+        f"  jerk              {jerk}",
+        f"  success           {succ}",
+        f"  stopped           {r.stop_reason}" + (f": {r.error}" if r.error else ""),
+    ]
+    if r.log_path:
+        lines.append(f"  log               {r.log_path} ({r.log_messages} messages)")
+    return "\n".join(lines)
+
+
+# ---------------------------------------------------------------------------------------------
+# `elasticflow run`
+# ---------------------------------------------------------------------------------------------
+#: Exit codes of ``elasticflow run`` besides 0: bad input (nothing ran), a fault stopped the run,
+#: a signal stopped it (128 + signal number, as shells report).
+EXIT_BAD_INPUT = 2
+EXIT_FAULT = 1
+
+
+def _write_json(path: Path, data: dict[str, Any]) -> None:
+    import json
+    import os
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(data, indent=2, default=str))
+    os.replace(tmp, path)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``elasticflow run``: the shipped (or any exported) policy on a MuJoCo task, in real time."""
+    import argparse
+
+    ap = argparse.ArgumentParser(
+        prog="elasticflow run",
+        description="Run an exported policy on a Meta-World task (MuJoCo) in real time with the"
+        " RealtimeRunner, and print its report.",
+    )
+    ap.add_argument("--model", default="default", help="exported model file, or 'default'")
+    ap.add_argument("--task", required=True, help="Meta-World v3 task, e.g. reach-v3")
+    ap.add_argument("--instruction", default=None, help="instruction (default: the task's own)")
+    ap.add_argument(
+        "--seconds", type=float, default=None, help="wall time (default: one 500-step episode)"
+    )
+    ap.add_argument("--until-success", action="store_true", help="stop at the first success")
+    ap.add_argument("--control-hz", type=float, default=None, help="control rate (Hz; 400/n)")
+    ap.add_argument("--horizon", type=float, default=None, help="fixed horizon T (s)")
+    ap.add_argument("--cfg-scale", type=float, default=None, help="guidance scale w")
+    ap.add_argument("--seed", type=int, default=0, help="initial-state and noise seed")
+    ap.add_argument("--replan-every", type=int, default=8, help="control steps between calls")
+    ap.add_argument("--max-failures", type=int, default=5, help="consecutive model failures")
+    ap.add_argument(
+        "--inference-timeout-ms", type=float, default=250.0, help="slowest acceptable call (ms)"
+    )
+    ap.add_argument("--episode-steps", type=int, default=500, help="steps before the episode ends")
+    ap.add_argument("--log", type=Path, default=None, help="write an MCAP log here")
+    ap.add_argument("--json", type=Path, default=None, help="write the report as JSON here")
+    args = ap.parse_args(argv)
+
+    def bad(msg: str) -> int:
+        print(f"elasticflow run: error: {msg}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+
+    try:
+        from elasticflow.envs.instructions import canonical
+        from elasticflow.envs.metaworld import CONTROL_HZ, MetaWorldRobot, _check_task
+
+        task = _check_task(args.task)
+        instruction = canonical(task) if args.instruction is None else args.instruction
+        if not instruction.strip():
+            return bad("instruction: empty instruction")
+        for p in (args.log, args.json):
+            if p is not None and p.exists() and p.is_dir():
+                return bad(f"{p} is a directory")
+        robot = MetaWorldRobot(
+            task,
+            seed=args.seed,
+            control_hz=CONTROL_HZ if args.control_hz is None else args.control_hz,
+            episode_steps=args.episode_steps,
+        )
+    except (ValueError, ImportError, ModuleNotFoundError) as e:
+        return bad(str(e))
+    try:
+        runner = RealtimeRunner(
+            args.model,
+            robot,
+            control_hz=args.control_hz,
+            horizon=args.horizon,
+            cfg_scale=args.cfg_scale,
+            log=args.log,
+            replan_every=args.replan_every,
+            max_failures=args.max_failures,
+            inference_timeout_s=args.inference_timeout_ms / 1e3,
+            seed=args.seed,
+        )
+        if args.seconds is not None and not args.seconds > 0:
+            raise ValueError(f"seconds: must be > 0, got {args.seconds}")
+        report = runner.run(instruction, seconds=args.seconds, until_success=args.until_success)
+    except (ValueError, TypeError, FileNotFoundError) as e:
+        robot.close()
+        return bad(str(e))
+    robot.close()
+    print(format_report(report))
+    if args.json is not None:
+        _write_json(args.json, report.to_dict())
+        print(f"  report            {args.json}")
+    if report.stop_reason in ("SIGINT", "SIGTERM"):
+        return 128 + int(signal.Signals[report.stop_reason])
+    if report.stop_reason in ("model_failures", "robot_error", "runner_error"):
+        return EXIT_FAULT
+    return 0

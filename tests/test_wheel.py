@@ -1,0 +1,68 @@
+"""The wheel a deploy script installs: the Rust extension, the runner and the shipped exported
+policy inside the package, usable from outside the source checkout."""
+
+from __future__ import annotations
+
+import shutil
+import subprocess
+import sys
+import zipfile
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _maturin() -> str:
+    exe = Path(sys.executable).with_name("maturin")
+    if exe.is_file():
+        return str(exe)
+    found = shutil.which("maturin")
+    if found is None:
+        pytest.skip("maturin is not installed")
+    return found
+
+
+@pytest.fixture(scope="module")
+def wheel(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("wheel")
+    # --release reuses the build of the editable install (same profile), so this is quick.
+    p = subprocess.run([_maturin(), "build", "--release", "--out", str(out), "--quiet"],
+                       cwd=ROOT, capture_output=True, text=True, timeout=1800)  # fmt: skip
+    assert p.returncode == 0, p.stderr[-3000:]
+    (whl,) = out.glob("elasticflow-*.whl")
+    return whl
+
+
+def test_wheel_carries_the_shipped_policy(wheel: Path) -> None:
+    names = zipfile.ZipFile(wheel).namelist()
+    assert "elasticflow/models/elasticflow-mt50.torchscript.pt" in names
+    info = zipfile.ZipFile(wheel).getinfo("elasticflow/models/elasticflow-mt50.torchscript.pt")
+    assert info.file_size == (ROOT / "models" / "elasticflow-mt50.torchscript.pt").stat().st_size
+    assert any(n.startswith("elasticflow/_core") and n.endswith(".so") for n in names)
+    for module in ("runner", "exported", "robot", "envs/metaworld"):
+        assert f"elasticflow/{module}.py" in names
+
+
+def test_installed_wheel_runs_the_default_policy(wheel: Path, tmp_path: Path) -> None:
+    target = tmp_path / "site"
+    p = subprocess.run([sys.executable, "-m", "pip", "install", "--no-deps", "--quiet",
+                        "--target", str(target), str(wheel)],
+                       capture_output=True, text=True, timeout=600)  # fmt: skip
+    assert p.returncode == 0, p.stderr[-3000:]
+    code = f"""
+import sys
+sys.path.insert(0, {str(target)!r})
+import elasticflow
+from elasticflow import RealtimeRunner
+from elasticflow.exported import DEFAULT_EXPORTED_MODEL, ExportedPolicy
+assert elasticflow.__file__.startswith({str(target)!r}), elasticflow.__file__
+assert str(DEFAULT_EXPORTED_MODEL).startswith({str(target)!r}), DEFAULT_EXPORTED_MODEL
+plan = ExportedPolicy("default").plan([0.0] * 39, "open the drawer")
+print("ok", plan.knots.shape, RealtimeRunner.__name__)
+"""
+    run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         cwd=tmp_path, timeout=600)  # fmt: skip
+    assert run.returncode == 0, run.stderr[-3000:]
+    assert "ok (16, 4) RealtimeRunner" in run.stdout
