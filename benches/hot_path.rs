@@ -27,8 +27,8 @@
 use criterion::measurement::WallTime;
 use criterion::{criterion_group, criterion_main, Criterion, Throughput};
 use elasticflow_core::{
-    chunk_resampler, fourier_features_into, jerk, resample_chunk, ActionScheduler, Interpolation,
-    JerkAccumulator, LoggerOptions, McapLogger, PopStatus,
+    chunk_resampler, fourier_features_into, jerk, resample_chunk, ActionScheduler, ControlTick,
+    Interpolation, JerkAccumulator, LoggerOptions, McapLogger, PopStatus,
 };
 use serde_json::{json, Value};
 use std::hint::black_box;
@@ -300,11 +300,68 @@ fn tick_bench(g: &mut criterion::BenchmarkGroup<'_, WallTime>, name: &str, obs_d
     assert_eq!(log.stats().written, ticks * per_tick);
 }
 
+/// The runner's actual tick path: `ControlTick::begin` (pop, clamp, jerk) and
+/// `ControlTick::log_step` (`/action`, 39-D `/observation`, `/timing`).
+fn control_tick_bench(g: &mut criterion::BenchmarkGroup<'_, WallTime>) {
+    const D: usize = 4;
+    const S: usize = 39;
+    const HZ: f64 = 80.0;
+    const PERIOD_NS: u64 = 12_500_000;
+    let dir = tempfile::tempdir().unwrap();
+    let log = McapLogger::create(dir.path().join("ct.mcap"), LoggerOptions::default()).unwrap();
+    let sch = ActionScheduler::new(D, BLOCK, HZ, 0).unwrap();
+    let chunk: Vec<f32> = smooth_traj(BLOCK, D, 1.0 / HZ)
+        .iter()
+        .map(|v| v * 2.5)
+        .collect();
+    let observations = values(BLOCK * S, 11);
+    let mut tick = ControlTick::new(&[-1.0; D], &[1.0; D], HZ).unwrap();
+    let mut step: u64 = 0;
+    let mut ticks: u64 = 0;
+    g.bench_function("control_tick_4d_obs39", |bench| {
+        bench.iter_custom(|iters| {
+            in_blocks(iters, |n| {
+                sch.submit(&chunk, BLOCK, step as f64 / HZ).unwrap();
+                let start = Instant::now();
+                for i in 0..n as usize {
+                    let (a, st) = tick.begin(&sch, black_box(step)).unwrap();
+                    black_box((a[0], st));
+                    let state = &observations[i * S..(i + 1) * S];
+                    tick.log_step(
+                        &log,
+                        step,
+                        step * PERIOD_NS,
+                        state,
+                        Some(false),
+                        1e-5,
+                        6e-4,
+                        4e-5,
+                    )
+                    .unwrap();
+                    step += 1;
+                }
+                let elapsed = start.elapsed();
+                log.flush().unwrap(); // drain the writer outside the timed region
+                ticks += n;
+                elapsed
+            })
+        })
+    });
+    assert_eq!(
+        tick.fresh(),
+        tick.ticks(),
+        "every measured tick must pop a fresh action"
+    );
+    log.close().unwrap();
+    assert_eq!(log.stats().written, ticks * 3);
+}
+
 fn bench_tick(c: &mut Criterion) {
     let mut g = c.benchmark_group("tick");
     g.throughput(Throughput::Elements(1));
     tick_bench(&mut g, "pop_log_jerk_4d", None);
     tick_bench(&mut g, "pop_log_jerk_4d_obs39", Some(39));
+    control_tick_bench(&mut g);
     g.finish();
 }
 
