@@ -330,3 +330,19 @@ def test_sigkill_keeps_everything_up_to_the_last_flush(tmp_path: Path) -> None:
     actions = contents.topic("/action")
     assert len(actions) >= seen
     assert [m.data["step"] for m in actions] == list(range(len(actions)))
+
+
+def test_histogram_percentiles_are_close_and_memory_is_fixed() -> None:
+    from elasticflow.runner import Histogram
+
+    rng = np.random.default_rng(0)
+    x = rng.lognormal(np.log(2e-3), 0.8, 20_000)  # inference-like durations (s)
+    h = Histogram()
+    size = h.counts.nbytes
+    for v in x:
+        h.add(float(v))
+    h.add(0.0)
+    for q in (50, 99):
+        assert h.percentile(q) == pytest.approx(np.percentile(np.append(x, 0.0), q), rel=0.03)
+    assert h.max == x.max() and h.n == x.size + 1 and h.counts.nbytes == size
+    assert Histogram().summary()["p50"] != Histogram().summary()["p50"]  # NaN when empty

@@ -36,6 +36,7 @@ import sys
 import threading
 import time
 import traceback
+import warnings
 from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field
@@ -130,32 +131,56 @@ class RunReport:
         return asdict(self)
 
 
-def _pct(x: npt.NDArray[np.float64], scale: float = 1.0) -> dict[str, float]:
-    if x.size == 0:
-        return {"p50": float("nan"), "p99": float("nan"), "max": float("nan")}
-    return {
-        "p50": float(np.percentile(x, 50) * scale),
-        "p99": float(np.percentile(x, 99) * scale),
-        "max": float(x.max() * scale),
-    }
+class Histogram:
+    """Fixed-size log-spaced histogram of durations (seconds): percentiles in constant memory.
 
+    Bins cover 10 ns to 100 s at 64 per decade (each bin spans 3.7 %; a percentile is reported
+    at its bin's geometric middle, so within 1.8 % of the exact sample), values under 10 ns
+    count as 0; the maximum and the count are exact. A run of any length keeps the same
+    ~5 KB per metric, so a long run's memory stays flat.
+    """
 
-class _Samples:
-    """A growable float64 buffer (doubling): no per-tick allocation in the steady state."""
+    LO_S = 1e-8
+    PER_DECADE = 64
+    DECADES = 10
 
-    def __init__(self, capacity: int = 4096) -> None:
-        self._a = np.zeros(capacity)
+    def __init__(self) -> None:
+        self.counts = np.zeros(self.PER_DECADE * self.DECADES + 2, dtype=np.int64)
         self.n = 0
+        self.max = 0.0
+        self._top = len(self.counts) - 1
 
     def add(self, v: float) -> None:
-        if self.n == self._a.shape[0]:
-            self._a = np.concatenate([self._a, np.zeros_like(self._a)])
-        self._a[self.n] = v
+        """Counts one duration ``v`` (s)."""
         self.n += 1
+        if v > self.max:
+            self.max = v
+        if v <= self.LO_S:
+            self.counts[0] += 1
+        else:
+            i = 1 + int(math.log10(v / self.LO_S) * self.PER_DECADE)
+            self.counts[min(i, self._top)] += 1
 
-    def values(self) -> npt.NDArray[np.float64]:
-        out: npt.NDArray[np.float64] = self._a[: self.n].copy()
-        return out
+    def percentile(self, q: float) -> float:
+        """The ``q``-th percentile (0-100) in seconds (NaN when empty)."""
+        if self.n == 0:
+            return float("nan")
+        k = max(1, math.ceil(q / 100.0 * self.n))
+        i = int(np.searchsorted(np.cumsum(self.counts), k))
+        if i == 0:
+            return 0.0
+        mid = self.LO_S * 10.0 ** ((i - 0.5) / self.PER_DECADE)
+        return float(min(mid, self.max))
+
+    def summary(self, scale: float = 1.0) -> dict[str, float]:
+        """``{"p50", "p99", "max"}`` times ``scale`` (e.g. 1e3 for milliseconds)."""
+        if self.n == 0:
+            return {"p50": float("nan"), "p99": float("nan"), "max": float("nan")}
+        return {
+            "p50": self.percentile(50) * scale,
+            "p99": self.percentile(99) * scale,
+            "max": self.max * scale,
+        }
 
 
 @dataclass
@@ -255,6 +280,13 @@ class RealtimeRunner:
             )
         if not (inference_timeout_s > 0 and flush_every_s > 0):
             raise ValueError("inference_timeout_s and flush_every_s must be > 0")
+        if abs(hz - m.control_hz) > 1e-9:
+            warnings.warn(
+                f"control_hz: running at {hz:g} Hz, the model was trained at {m.control_hz:g} Hz"
+                " (its horizon is in seconds, so chunks are resampled to the new rate; actions"
+                " that are per-step deltas change speed)",
+                stacklevel=2,
+            )
         self.control_hz = float(hz)
         self.replan_every = int(replan_every)
         self.blend_steps = int(blend_steps)
@@ -392,7 +424,7 @@ class RealtimeRunner:
         t0_ns = time.time_ns()
         failures = _Failures()
         fail_lock = threading.Lock()
-        inference_ms = _Samples(1024)
+        inference_s = Histogram()
         chunks = 0
         error: str | None = None
         old_switch = sys.getswitchinterval()
@@ -440,7 +472,7 @@ class RealtimeRunner:
             horizon = min(max(p.horizon_s, model.t_min_s), model.t_max_s)
             rows = resample_chunk(p.knots, horizon, hz)
             accepted = sched.submit(rows, step / hz)
-            inference_ms.add(dt * 1e3)
+            inference_s.add(dt)
             chunks += 1
             with fail_lock:
                 failures.consecutive = 0
@@ -478,15 +510,16 @@ class RealtimeRunner:
                 next_plan[0] = step + self.replan_every
                 plan_chunk(state, step)
 
-        ticks = _Samples()
-        late = _Samples()
-        overhead = _Samples()
-        robot_s = _Samples()
+        late = Histogram()
+        overhead = Histogram()
+        robot_s = Histogram()
         misses = 0
         success_step: int | None = None
         any_success: bool | None = None
         step = 0
-        tick_times: list[float] = []
+        first_tick_s: float | None = None
+        last_tick_s = 0.0
+        n_ticks = 0
         worker: threading.Thread | None = None
         ticker = Ticker(hz)
         tick = ControlTick(sched, self.low, self.high, logger)
@@ -520,7 +553,10 @@ class RealtimeRunner:
                     misses += skipped
                     event("ticks_skipped", step=k, skipped=skipped)
                 late.add(lateness)
-                tick_times.append(ticker.now_s())
+                last_tick_s = ticker.now_s()
+                if first_tick_s is None:
+                    first_tick_s = last_tick_s
+                n_ticks += 1
                 tick.begin(k, action)  # pop step k, clamp to the bounds, jerk (Rust)
                 t_robot = time.perf_counter()
                 try:
@@ -567,7 +603,6 @@ class RealtimeRunner:
                 work = time.perf_counter() - t_tick
                 prev_overhead = work - (t_back - t_robot)
                 overhead.add(prev_overhead)
-                ticks.add(work)
                 if lateness + work > period:
                     misses += 1
         except _Abort:
@@ -592,22 +627,22 @@ class RealtimeRunner:
                 messages = logger.stats()["logged"]
                 logger.close()
         stats = sched.stats()
-        tt = np.asarray(tick_times)
-        achieved = (tt.size - 1) / (tt[-1] - tt[0]) if tt.size > 1 else float("nan")
-        oh = overhead.values()
+        span = 0.0 if first_tick_s is None else last_tick_s - first_tick_s
+        achieved = (n_ticks - 1) / span if n_ticks > 1 and span > 0 else float("nan")
+        oh_p50 = overhead.percentile(50) if overhead.n else 0.0
         return RunReport(
             instruction=instruction,
             robot=repr(robot),
             model=model.describe(),
             steps=step,
-            seconds=float(tt[-1] - tt[0] + period) if tt.size else 0.0,
+            seconds=span + period if n_ticks else 0.0,
             control_hz_target=hz,
             control_hz_achieved=float(achieved),
-            tick_jitter_ms=_pct(late.values(), 1e3),
-            tick_overhead_us=_pct(oh, 1e6),
-            tick_overhead_pct_of_period=float(np.median(oh) / period * 100) if oh.size else 0.0,
-            robot_ms=_pct(robot_s.values(), 1e3),
-            inference_ms=_pct(inference_ms.values()),
+            tick_jitter_ms=late.summary(1e3),
+            tick_overhead_us=overhead.summary(1e6),
+            tick_overhead_pct_of_period=oh_p50 / period * 100,
+            robot_ms=robot_s.summary(1e3),
+            inference_ms=inference_s.summary(1e3),
             chunks=chunks,
             deadline_misses=misses,
             underruns=stats["underruns"],
