@@ -11,8 +11,9 @@ Every (method, format) pair is measured in interleaved rounds (round-robin, ``--
   ``--cfm CHECKPOINT`` when given (e.g. ``runs/mt50-cfm/last.pt`` from docs/results.md), else the
   shipped network's own weights driven by the flow-matching sampler: same architecture, same
   number of network calls, so the same latency (its actions are meaningless; only time counts).
-- formats: eager (:class:`elasticflow.inference.ChunkPolicy`), TorchScript and ``torch.export``
-  (pt2) files written by :func:`elasticflow.export.export_model` (:class:`ExportedPolicy`).
+- formats: eager (:class:`elasticflow.inference.ChunkPolicy`), TorchScript, ``torch.export``
+  (pt2) and AOTInductor (aoti, compiled at the start: about a minute per method) files written
+  by :func:`elasticflow.export.export_model` (:class:`ExportedPolicy`).
 
     .venv/bin/python benches/bench_exported_latency.py [--threads 1] [--json OUT]
 """
@@ -40,6 +41,7 @@ from elasticflow.inference import DEFAULT_MODEL, ChunkPolicy
 from elasticflow.train import load_checkpoint, save_checkpoint
 
 HZ = 80.0
+FORMATS = ("torchscript", "pt2", "aoti")
 
 
 def cfm_checkpoint(src: Path | None, tmp: Path) -> tuple[Path, str]:
@@ -85,8 +87,9 @@ def main() -> int:
             return resample_chunk(c.knots[0], float(c.horizon_s[0]), HZ)
 
         calls[(label, "eager")] = eager_call
-        for fmt in ("torchscript", "pt2"):
-            path = export_model(ck, tmp / f"{label[:6]}-{nfe}-{w}.{fmt}", fmt=fmt, cfg_scale=w,
+        for fmt in FORMATS:
+            name = f"{label[:6]}-{nfe}-{w}.{fmt}" + (".pt2" if fmt == "aoti" else "")
+            path = export_model(ck, tmp / name, fmt=fmt, cfg_scale=w,
                                 nfe=nfe)  # fmt: skip
             model = ExportedPolicy(path, cfg_scale=w)
 
@@ -119,7 +122,7 @@ def main() -> int:
               f" {row['speedup_vs_eager']:10.2f}x")  # fmt: skip
     ratios = {
         fmt: p50[("Flow matching 10-NFE, w=2", fmt)] / p50[("ElasticFlow 1-NFE, w=2", fmt)]
-        for fmt in ("eager", "torchscript", "pt2")
+        for fmt in ("eager", *FORMATS)
     }
     for fmt, r in ratios.items():
         print(f"flow matching 10-NFE / ElasticFlow 1-NFE (both w=2), {fmt:11s}: {r:5.2f}x")

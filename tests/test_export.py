@@ -25,11 +25,12 @@ INSTRUCTIONS = [
 
 @pytest.fixture(scope="module")
 def exported(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
-    """The shipped checkpoint exported as TorchScript and as pt2 (guided, w = 2)."""
+    """The shipped checkpoint exported as TorchScript, and as pt2 and AOTInductor (w = 2)."""
     d = tmp_path_factory.mktemp("export")
     ts = export.export_model(DEFAULT_MODEL, d / "m.pt")
     pt2 = export.export_model(DEFAULT_MODEL, d / "m.pt2", fmt="pt2", cfg_scale=2.0)
-    return {"torchscript": ts, "pt2": pt2}
+    aoti = export.export_model(DEFAULT_MODEL, d / "m_aoti.pt2", fmt="aoti", cfg_scale=2.0)
+    return {"torchscript": ts, "pt2": pt2, "aoti": aoti}
 
 
 def _inputs(batch: int = 3) -> tuple[np.ndarray, torch.Tensor]:
@@ -41,6 +42,7 @@ def _inputs(batch: int = 3) -> tuple[np.ndarray, torch.Tensor]:
 
 def test_metadata_travels_inside_the_file(exported: dict[str, Path]) -> None:
     ck = torch.load(DEFAULT_MODEL, weights_only=False)
+    metas = {}
     for kind, path in exported.items():
         with zipfile.ZipFile(path) as z:
             name = next(n for n in z.namelist() if n.endswith("extra/elasticflow.json"))
@@ -54,12 +56,13 @@ def test_metadata_travels_inside_the_file(exported: dict[str, Path]) -> None:
         assert meta["language_encoder"] == "minilm" and meta["lang_dim"] == 384
         assert meta["train_commit"] == ck["commit"] and meta["train_steps"] == ck["step"]
         assert meta["objective"] == "meanflow" and meta["nfe"] == 1
-    assert json.loads(zipfile.ZipFile(exported["pt2"]).read(
-        next(n for n in zipfile.ZipFile(exported["pt2"]).namelist() if n.endswith(".json")
-             and "extra" in n)))["cfg_scale"] == 2.0  # fmt: skip
+        metas[kind] = meta
+    assert [metas[k]["cfg_scale"] for k in ("torchscript", "pt2", "aoti")] == [1.0, 2.0, 2.0]
 
 
-@pytest.mark.parametrize(("kind", "w"), [("torchscript", 1.0), ("torchscript", 2.0), ("pt2", 2.0)])
+@pytest.mark.parametrize(
+    ("kind", "w"), [("torchscript", 1.0), ("torchscript", 2.0), ("pt2", 2.0), ("aoti", 2.0)]
+)
 def test_exported_actions_equal_the_eager_model(
     exported: dict[str, Path], kind: str, w: float
 ) -> None:

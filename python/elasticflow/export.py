@@ -11,6 +11,9 @@ Formats (``--format``):
 - ``pt2``: the same call through ``torch.export`` (an ``ExportedProgram`` saved with
   ``torch.export.save``, dynamic batch and instruction length), the format that outlives
   TorchScript; it holds one entry point, guided iff the export's guidance scale is not 1.
+- ``aoti``: the ``pt2`` program compiled ahead of time by AOTInductor into a package with a
+  native library (C++ compiler needed at export, about a minute on 2 cores): the fastest format
+  on the CPU, but tied to the platform and the torch version it was compiled with.
 - ``checkpoint``: a slim training checkpoint (EMA or raw weights, config, statistics; no
   optimiser state) for :class:`elasticflow.inference.ChunkPolicy` and ``elasticflow eval``.
 
@@ -66,7 +69,7 @@ __all__ = [
 EXPORT_FORMAT = "elasticflow-export-v1"
 #: Name of the metadata record inside an exported file.
 METADATA_FILE = "elasticflow.json"
-FORMATS = ("torchscript", "pt2", "checkpoint")
+FORMATS = ("torchscript", "pt2", "aoti", "checkpoint")
 
 _DROP = ("optimizer", "rng")
 
@@ -242,7 +245,7 @@ def export_metadata(ck: dict[str, Any], fmt: str, cfg_scale: float, nfe: int) ->
         "objective": obj.kind,
         "nfe": int(nfe),
         "cfg_scale": float(cfg_scale),
-        "guided_entry": fmt != "pt2" or cfg_scale != 1.0,
+        "guided_entry": fmt == "torchscript" or cfg_scale != 1.0,
         "action_dim": m.action_dim,
         "state_dim": m.state_dim,
         "action_keys": ["actions"],
@@ -340,6 +343,8 @@ def export_model(
         if nfe is not None:
             raise ValueError("nfe: a checkpoint keeps the sampler open; --nfe is for exports")
         return slim_checkpoint(src, dst, weights, cfg_scale)
+    if fmt == "aoti" and Path(dst).suffix != ".pt2":
+        raise ValueError(f"out: an AOTInductor package must be named *.pt2, got {dst}")
     ck = load_checkpoint(src)
     cfg = config_from_dict(ck["config"])
     w = float(cfg.objective.cfg_scale if cfg_scale is None else cfg_scale)
@@ -355,7 +360,8 @@ def export_model(
     example = _example_inputs(deploy.policy, lang_dim, batch=2, length=5)
     p = Path(dst)
     p.parent.mkdir(parents=True, exist_ok=True)
-    tmp = p.with_name(p.name + ".tmp")
+    # (AOTInductor insists on a .pt2 package name)
+    tmp = p.with_name(p.name + ".tmp") if fmt != "aoti" else p.with_name(p.stem + ".tmp.pt2")
     with torch.no_grad(), warnings.catch_warnings():
         # torch >= 2.9 marks torch.jit deprecated (FutureWarning); it still works on < 2.15.
         warnings.filterwarnings("ignore", category=FutureWarning, module=r"torch\.jit")
@@ -379,11 +385,34 @@ def export_model(
                 None,
             )
             ep = torch.export.export(entry, example, dynamic_shapes=shapes, strict=False)
-            buf = io.BytesIO()
-            torch.export.save(ep, buf, extra_files=extra)
-            tmp.write_bytes(buf.getvalue())
+            if fmt == "pt2":
+                buf = io.BytesIO()
+                torch.export.save(ep, buf, extra_files=extra)
+                tmp.write_bytes(buf.getvalue())
+            else:
+                _compile_aoti(ep, tmp, extra)
     os.replace(tmp, p)
     return p
+
+
+def _compile_aoti(ep: Any, path: Path, extra: dict[str, str]) -> None:
+    """AOTInductor package of ``ep`` at ``path`` with ``extra`` files added under ``extra/``."""
+    import zipfile
+
+    try:
+        from torch._inductor import aoti_compile_and_package
+    except ImportError as e:  # pragma: no cover - torch without inductor
+        raise ValueError(f"format: aoti needs torch._inductor ({e})") from e
+    if path.exists():
+        path.unlink()
+    try:
+        aoti_compile_and_package(ep, package_path=str(path))
+    except Exception as e:  # the C++ toolchain is missing or failed
+        raise ValueError(f"format: AOTInductor compilation failed ({type(e).__name__}: {e})") from e
+    with zipfile.ZipFile(path, "a") as z:
+        root = z.namelist()[0].split("/")[0]
+        for name, text in extra.items():
+            z.writestr(f"{root}/extra/{name}", text)
 
 
 def main(argv: list[str] | None = None) -> int:

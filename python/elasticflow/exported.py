@@ -1,6 +1,7 @@
 """Loading and calling an exported policy (``elasticflow export``): the deployment side.
 
-:class:`ExportedPolicy` opens a TorchScript (``.pt``) or ``torch.export`` (``.pt2``) file written
+:class:`ExportedPolicy` opens a TorchScript (``.pt``), ``torch.export`` (``.pt2``) or
+AOTInductor (``.pt2`` package) file written
 by :func:`elasticflow.export.export_model`, reads its metadata, checks it, and runs one policy call
 per :meth:`~ExportedPolicy.plan`: observation state in robot units and an instruction in, the
 chunk's ``K`` knots in robot units and its horizon ``T`` (seconds) out. Instruction embeddings
@@ -51,18 +52,24 @@ class ModelFileError(ValueError):
     """The model file is missing, corrupt, foreign, or does not fit what it is used for."""
 
 
-def resolve_exported_path(spec: str | Path) -> Path:
-    """``"default"`` -> the shipped exported policy; anything else must be an existing file."""
+def resolve_model_file(
+    spec: str | Path, default: Path, error: type[Exception] = ModelFileError
+) -> Path:
+    """``"default"`` -> ``default`` (a shipped model); anything else must be an existing file.
+    Raises ``error`` naming the missing file."""
     if str(spec) == "default":
-        if not DEFAULT_EXPORTED_MODEL.is_file():
-            raise ModelFileError(
-                f"model: the shipped default policy {DEFAULT_EXPORTED_MODEL} is missing"
-            )
-        return DEFAULT_EXPORTED_MODEL
+        if not default.is_file():
+            raise error(f"model: the shipped default policy {default} is missing from this install")
+        return default
     p = Path(spec)
     if not p.is_file():
-        raise ModelFileError(f"model: no file {p}")
+        raise error(f"model: no file {p}")
     return p
+
+
+def resolve_exported_path(spec: str | Path) -> Path:
+    """``"default"`` -> the shipped exported policy; anything else must be an existing file."""
+    return resolve_model_file(spec, DEFAULT_EXPORTED_MODEL)
 
 
 @dataclass(frozen=True)
@@ -75,7 +82,7 @@ class Plan:
 
 
 def _read_metadata(path: Path) -> tuple[str, dict[str, Any]]:
-    """``(kind, metadata)`` of an exported file; ``kind`` is ``"torchscript"`` or ``"pt2"``."""
+    """``(kind, metadata)`` of an exported file; ``kind``: ``torchscript``, ``pt2`` or ``aoti``."""
     try:
         with zipfile.ZipFile(path) as z:
             names = z.namelist()
@@ -86,7 +93,12 @@ def _read_metadata(path: Path) -> tuple[str, dict[str, Any]]:
                     " a training checkpoint? export it with `elasticflow export`)"
                 )
             meta = json.loads(z.read(hit[0]))
-            kind = "pt2" if any(n.endswith("/models/model.json") for n in names) else "torchscript"
+            if any("/data/aotinductor/" in n for n in names):
+                kind = "aoti"
+            elif any(n.endswith("/models/model.json") for n in names):
+                kind = "pt2"
+            else:
+                kind = "torchscript"
     except zipfile.BadZipFile as e:
         raise ModelFileError(f"model: {path} is not a readable model file ({e})") from e
     except (OSError, json.JSONDecodeError, UnicodeDecodeError) as e:
@@ -133,9 +145,14 @@ class ExportedPolicy:
         try:
             with warnings.catch_warnings():
                 warnings.filterwarnings("ignore", category=FutureWarning)
-                if self.kind == "pt2":
+                if self.kind == "aoti":
+                    from torch._inductor import aoti_load_package
+
+                    self._module: Any = aoti_load_package(str(self.path))
+                    self._guided_fn = self._unguided_fn = self._module
+                elif self.kind == "pt2":
                     ep = torch.export.load(str(self.path))
-                    self._module: Any = ep.module()
+                    self._module = ep.module()
                     self._guided_fn = self._unguided_fn = self._module
                 else:
                     self._module = torch.jit.load(  # type: ignore[no-untyped-call]
@@ -159,10 +176,10 @@ class ExportedPolicy:
         w = float(m["cfg_scale"] if cfg_scale is None else cfg_scale)
         if not (math.isfinite(w) and w > 0):
             raise ModelFileError(f"cfg_scale: must be a finite number > 0, got {w}")
-        if self.kind == "pt2" and (w != 1.0) != bool(m.get("guided_entry")):
+        if self.kind in ("pt2", "aoti") and (w != 1.0) != bool(m.get("guided_entry")):
             have = "guided" if m.get("guided_entry") else "unguided"
             raise ModelFileError(
-                f"cfg_scale: this pt2 file has only its {have} entry point (exported at"
+                f"cfg_scale: this {self.kind} file has only its {have} entry point (exported at"
                 f" w = {m['cfg_scale']}); re-export with --cfg-scale {w} or use TorchScript"
             )
         self.cfg_scale = w

@@ -28,6 +28,7 @@ import torch
 from elasticflow.config import Config, config_from_dict
 from elasticflow.data import NormStats
 from elasticflow.encoders import LanguageEncoder, make_language_encoder
+from elasticflow.exported import resolve_model_file
 from elasticflow.objectives import Objective
 from elasticflow.policy import Context, ElasticFlowPolicy
 
@@ -39,16 +40,7 @@ DEFAULT_MODEL = Path(__file__).resolve().parents[2] / "models" / "elasticflow-mt
 
 def resolve_model_path(spec: str | Path) -> Path:
     """``"default"`` -> the shipped policy; anything else is a path that must exist."""
-    if str(spec) == "default":
-        if not DEFAULT_MODEL.is_file():
-            raise FileNotFoundError(
-                f"model: the shipped default policy {DEFAULT_MODEL} is missing from this install"
-            )
-        return DEFAULT_MODEL
-    p = Path(spec)
-    if not p.is_file():
-        raise FileNotFoundError(f"model: no file {p}")
-    return p
+    return resolve_model_file(spec, DEFAULT_MODEL, FileNotFoundError)
 
 
 @dataclass
