@@ -188,7 +188,7 @@ def test_export_slim_checkpoint_acts_like_the_training_one(mw_model: Path, tmp_p
     from elasticflow.inference import ChunkPolicy
 
     slim = tmp_path / "slim.pt"
-    assert export_main([str(mw_model), "--out", str(slim)]) == 0
+    assert export_main([str(mw_model), "--out", str(slim), "--format", "checkpoint"]) == 0
     ck = torch.load(slim, map_location="cpu", weights_only=False)
     assert "optimizer" not in ck and ck["weights"] == "ema"
     assert slim.stat().st_size < mw_model.stat().st_size
@@ -199,9 +199,13 @@ def test_export_slim_checkpoint_acts_like_the_training_one(mw_model: Path, tmp_p
     cb = b(state, ["reach the goal", "press the button"], noise=noise)
     np.testing.assert_array_equal(ca.knots, cb.knots)
     np.testing.assert_array_equal(ca.horizon_s, cb.horizon_s)
-    assert export_main([str(tmp_path / "nope.pt"), "--out", str(slim)]) == 2
+    assert export_main([str(tmp_path / "nope.pt"), "--out", str(slim), "--format",
+                        "checkpoint"]) == 2  # fmt: skip
     unguided = tmp_path / "w1.pt"
-    assert export_main([str(mw_model), "--out", str(unguided), "--cfg-scale", "1"]) == 0
+    assert (
+        export_main([str(mw_model), "--out", str(unguided), "--cfg-scale", "1", "--format",
+                     "checkpoint"]) == 0
+    )  # fmt: skip
     assert a.cfg_scale == 2.0 and ChunkPolicy(unguided).cfg_scale == 1.0
 
 
