@@ -443,7 +443,6 @@ class RealtimeRunner:
                 n = failures.consecutive
             event("model_" + kind, step=step, detail=detail, consecutive=n)
             if n >= self.max_failures:
-                event("stop", reason="model_failures", consecutive=n)
                 self._request_stop("model_failures")
 
         def plan_chunk(state: npt.NDArray[np.float32], step: int) -> bool:
