@@ -305,7 +305,15 @@ class MiniLMEncoder(LanguageEncoder):
             raise ImportError(
                 f"MiniLMEncoder needs 'sentence-transformers': {_TRAIN_EXTRA}"
             ) from exc
-        model = SentenceTransformer(str(path), device=str(self.device), local_files_only=True)
+        from transformers.utils import logging as hf_logging
+
+        bars = hf_logging.is_progress_bar_enabled()
+        hf_logging.disable_progress_bar()  # type: ignore[no-untyped-call]  # local load: no bar
+        try:
+            model = SentenceTransformer(str(path), device=str(self.device), local_files_only=True)
+        finally:
+            if bars:
+                hf_logging.enable_progress_bar()  # type: ignore[no-untyped-call]
         model.eval()
         model.requires_grad_(False)
         self.model = model
