@@ -746,6 +746,22 @@ def _write_json(path: Path, data: dict[str, Any]) -> None:
     os.replace(tmp, path)
 
 
+def _make_runner(args: Any, robot: Robot) -> RealtimeRunner:
+    """The runner of ``elasticflow run``'s arguments."""
+    return RealtimeRunner(
+        args.model,
+        robot,
+        control_hz=args.control_hz,
+        horizon=args.horizon,
+        cfg_scale=args.cfg_scale,
+        log=args.log,
+        replan_every=args.replan_every,
+        max_failures=args.max_failures,
+        inference_timeout_s=args.inference_timeout_ms / 1e3,
+        seed=args.seed,
+    )
+
+
 def main(argv: list[str] | None = None) -> int:
     """``elasticflow run``: the shipped (or any exported) policy on a MuJoCo task, in real time."""
     import argparse
@@ -800,18 +816,11 @@ def main(argv: list[str] | None = None) -> int:
     except (ValueError, ImportError, ModuleNotFoundError) as e:
         return bad(str(e))
     try:
-        runner = RealtimeRunner(
-            args.model,
-            robot,
-            control_hz=args.control_hz,
-            horizon=args.horizon,
-            cfg_scale=args.cfg_scale,
-            log=args.log,
-            replan_every=args.replan_every,
-            max_failures=args.max_failures,
-            inference_timeout_s=args.inference_timeout_ms / 1e3,
-            seed=args.seed,
-        )
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always", UserWarning)
+            runner = _make_runner(args, robot)
+        for w in caught:
+            print(f"elasticflow run: warning: {w.message}", file=sys.stderr)
         if args.seconds is not None and not args.seconds > 0:
             raise ValueError(f"seconds: must be > 0, got {args.seconds}")
         report = runner.run(instruction, seconds=args.seconds, until_success=args.until_success)
