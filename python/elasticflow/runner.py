@@ -552,7 +552,7 @@ class RealtimeRunner:
                     misses += skipped
                     event("ticks_skipped", step=k, skipped=skipped)
                 late.add(lateness)
-                last_tick_s = ticker.now_s()
+                last_tick_s = k * period + lateness  # when this tick started (s)
                 if first_tick_s is None:
                     first_tick_s = last_tick_s
                 n_ticks += 1
