@@ -1,8 +1,7 @@
 """Real-time loop demo of the Rust hot path, without a learned policy.
 
-This is what the README's main-job command runs until the ``RealtimeRunner`` (with the shipped
-policy and a MuJoCo robot) exists. It drives the same Rust pieces that runner will use, at a real
-control rate on the wall clock:
+It drives the Rust pieces the :class:`~elasticflow.runner.RealtimeRunner` uses, at a real control
+rate on the wall clock, without a model or a robot (``elasticflow run`` is the real thing):
 
 - a background "inference" thread produces a chunk of ``K`` knots every ``replan_s`` seconds from
   a *synthetic* smooth reference trajectory (no network is evaluated: it sleeps for
