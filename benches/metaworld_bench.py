@@ -5,9 +5,10 @@ the checkpoints of ``runs/mt50-<objective>/last.pt`` trained by::
 
     elasticflow data metaworld --tasks mt50 --episodes-per-task 10 --seed 0 \\
         --out data/metaworld_mt50.hdf5
-    elasticflow train --config metaworld train.out_dir=runs/mt50-meanflow
+    elasticflow train --config metaworld-dit train.steps=4000 train.out_dir=runs/mt50-meanflow
     for k in regression cfm diffusion; do
-        elasticflow train --config metaworld objective.kind=$k train.out_dir=runs/mt50-$k
+        elasticflow train --config metaworld-dit train.steps=4000 objective.kind=$k \\
+            train.out_dir=runs/mt50-$k
     done
 
 Usage::

@@ -206,3 +206,155 @@ def test_folded_guidance_with_unit_weight_is_plain_meanflow() -> None:
     assert abs(float(l3.detach()) - float(l1.detach())) > 1e-6
     with pytest.raises(ValueError, match="GuidanceContext"):
         folded.loss(model, x, horizon, ctx)
+
+
+# --------------------------------------------------------------------------------------------
+# Output parameterisation, flow-time options, Improved MeanFlow (issue 10)
+# --------------------------------------------------------------------------------------------
+def test_x_prediction_one_step_returns_the_clean_estimate() -> None:
+    """With ``prediction="x"`` one MeanFlow step is ``x_hat(z_1, 0, 1)`` itself, and k steps
+    are the DDIM-like convex blends ``z_r = (r/t) z_t + (1 - r/t) x_hat``."""
+    model = tiny_policy()
+    randomise(model)
+    obj = Objective(ObjectiveConfig(kind="meanflow", prediction="x"))
+    state, lang, mask, horizon = batch()
+    ctx = model.encode_context(state, lang, mask)
+    z1 = torch.randn(B, K, D)
+    zeros, ones = torch.zeros(B), torch.ones(B)
+    x = obj.sample(model, horizon, ctx, nfe=1, noise=z1)
+    torch.testing.assert_close(x, model(z1, zeros, ones, horizon, ctx))
+    x2 = obj.sample(model, horizon, ctx, nfe=2, noise=z1)
+    half = torch.full((B,), 0.5)
+    z_half = 0.5 * z1 + 0.5 * model(z1, half, ones, horizon, ctx)
+    torch.testing.assert_close(x2, model(z_half, zeros, half, horizon, ctx), rtol=1e-5, atol=1e-5)
+
+
+def test_x_prediction_loss_is_the_velocity_error_in_data_units() -> None:
+    """cfm with x-prediction regresses the clean chunk: its loss is ``||x_hat - x||^2``, which
+    is ``t^2`` times the error of the implied velocity ``(z - x_hat) / t``."""
+    model = tiny_policy()
+    randomise(model)
+    state, lang, mask, horizon = batch()
+    ctx = model.encode_context(state, lang, mask)
+    x = torch.randn(B, K, D).clamp(-1, 1)
+    cfg = ObjectiveConfig(kind="cfm", prediction="x")
+    loss, _ = Objective(cfg).loss(
+        model, x, horizon, ctx, generator=torch.Generator().manual_seed(4)
+    )
+    g = torch.Generator().manual_seed(4)
+    eps = torch.randn(x.shape, generator=g)  # the loss's own draw order
+    _, t = sample_flow_times(B, cfg, generator=g)
+    z = (1 - t)[:, None, None] * x + t[:, None, None] * eps
+    x_hat = model(z, t, t, horizon, ctx)
+    v_err = (((z - x_hat) / t[:, None, None] - (eps - x)) ** 2).flatten(1).sum(1)
+    torch.testing.assert_close(loss, (v_err * t**2).mean(), rtol=1e-4, atol=1e-6)
+    torch.testing.assert_close(loss, ((x_hat - x) ** 2).flatten(1).sum(1).mean())
+
+
+@pytest.mark.parametrize(
+    ("opts", "check"),
+    [
+        ({"time_dist": "uniform", "gap_dist": "uniform", "r_neq_t_fraction": 0.0}, "uniform"),
+        ({"gap_dist": "uniform", "r_neq_t_fraction": 1.0}, "gap"),
+        ({"endpoint_fraction": 0.3}, "endpoint"),
+    ],
+)
+def test_flow_time_options(opts: dict, check: str) -> None:
+    cfg = ObjectiveConfig(**opts)
+    r, t = sample_flow_times(40000, cfg, generator=torch.Generator().manual_seed(0))
+    assert torch.all((0 <= r) & (r <= t) & (t <= 1))
+    if check == "uniform":  # t uniform on [0, 1], every row r = t
+        assert (
+            abs(float(t.mean()) - 0.5) < 0.01 and abs(float((t < 0.1).float().mean()) - 0.1) < 0.01
+        )
+        assert torch.equal(r, t)
+    elif check == "gap":  # (t - r) / t uniform on [0, 1]
+        frac = (t - r) / t
+        assert (
+            abs(float(frac.mean()) - 0.5) < 0.01
+            and abs(float((frac < 0.2).float().mean()) - 0.2) < 0.01
+        )
+    else:
+        end = (r == 0) & (t == 1)
+        assert abs(float(end.float().mean()) - 0.3) < 0.01
+
+
+def test_imf_compound_velocity_of_the_true_field_is_the_marginal_velocity() -> None:
+    """Improved MeanFlow's ``V = u + (t - r) sg(du/dt)``, with the tangent taken from the field's
+    own ``u(z, t, t)``, is exactly the marginal velocity when ``u`` is the true average
+    velocity (Gaussian data, where both are known in closed form); a wrong ``u`` is not."""
+    from elasticflow.objectives import imf_compound_velocity
+
+    torch.set_default_dtype(torch.float64)
+    try:
+        mu, s = torch.tensor([0.5, -1.0, 2.0]).reshape(1, 1, 3), 0.3
+
+        def m(tau: torch.Tensor) -> torch.Tensor:
+            return (1 - tau)[:, None, None] * mu
+
+        def sd(tau: torch.Tensor) -> torch.Tensor:
+            return torch.sqrt((1 - tau) ** 2 * s**2 + tau**2)[:, None, None]
+
+        def v_true(z: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+            dsd = ((t - 1) * s**2 + t) / sd(t).squeeze() ** 2
+            return -mu + dsd[:, None, None] * (z - m(t))
+
+        def u_true(z: torch.Tensor, r: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+            z_r = m(r) + sd(r) / sd(t) * (z - m(t))
+            gap = (t - r)[:, None, None]
+            return torch.where(gap > 0, (z - z_r) / gap.clamp(min=1e-12), v_true(z, t))
+
+        g = torch.Generator().manual_seed(0)
+        t = torch.rand(64, generator=g) * 0.8 + 0.15
+        r = t * torch.rand(64, generator=g) * 0.9
+        z = m(t) + sd(t) * torch.randn(64, 2, 3, generator=g)
+        u, big_v = imf_compound_velocity(u_true, z, r, t)
+        torch.testing.assert_close(u, u_true(z, r, t))
+        torch.testing.assert_close(big_v, v_true(z, t), rtol=1e-7, atol=1e-7)
+
+        def u_bad(z: torch.Tensor, r: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+            return u_true(z, r, t) * (1 + 0.2 * (t - r))[:, None, None]
+
+        _, bad = imf_compound_velocity(u_bad, z, r, t)
+        assert (bad - v_true(z, t)).abs().max() > 1e-2
+    finally:
+        torch.set_default_dtype(torch.float32)
+
+
+def _guidance_input_policy() -> ElasticFlowPolicy:
+    torch.manual_seed(0)
+    cfg = ModelConfig(action_dim=D, state_dim=S, num_knots=K, hidden=32, depth=2, heads=2,
+                      guidance_input=True)  # fmt: skip
+    return ElasticFlowPolicy(cfg, lang_dim=LANG)
+
+
+def test_imf_loss_falls_and_its_guidance_is_one_pass_at_any_scale() -> None:
+    model = _guidance_input_policy()
+    obj = Objective(ObjectiveConfig(kind="imf", prediction="x", adaptive_p=0.0))
+    state, lang, mask, horizon = batch()
+    g = torch.Generator().manual_seed(7)
+    target = torch.sin(torch.linspace(0, 3, K))[None, :, None] * state[:, :D].unsqueeze(1) * 0.3
+    opt = torch.optim.Adam(model.parameters(), lr=3e-3)
+    losses = []
+    drop = torch.zeros(B, dtype=torch.bool)
+    drop[0] = True
+    for _ in range(150):
+        ctx = model.encode_context(state, lang, mask, drop_language=drop)
+        null = model.encode_context(state, lang, mask, drop_language=torch.ones_like(drop))
+        loss, _ = obj.loss(model, target, horizon, ctx, GuidanceContext(ctx, null, drop), g)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        losses.append(float(loss.detach()))
+    assert np.mean(losses[-10:]) < 0.5 * np.mean(losses[:10])
+    with pytest.raises(ValueError, match="GuidanceContext"):
+        obj.loss(model, target, horizon, model.encode_context(state, lang, mask))
+    # Inference: one forward pass told w, no null rows.
+    ctx = model.encode_context(state, lang, mask)
+    calls: list[int] = []
+    model.register_forward_hook(lambda mod, args, out: calls.append(args[0].shape[0]))
+    z1 = torch.randn(B, K, D)
+    a = obj.sample(model, horizon, ctx, None, nfe=1, cfg_scale=1.0, noise=z1)
+    b = obj.sample(model, horizon, ctx, None, nfe=1, cfg_scale=3.0, noise=z1)
+    assert calls == [B, B]  # batch B each: no doubled conditional/null batch
+    assert (a - b).abs().max() > 1e-4

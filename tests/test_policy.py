@@ -104,3 +104,20 @@ def test_horizon_head_stays_in_range() -> None:
 def test_bad_model_configs(kw: dict, message: str) -> None:
     with pytest.raises(ValueError, match=message.replace("(", r"\(").replace(")", r"\)")):
         make(**kw)
+
+
+def test_state_in_the_conditioning_vector() -> None:
+    """``state_to_cond``: the state also enters the AdaLN vector (and the horizon head) through
+    its own MLP; without it the network is the original one, parameter for parameter."""
+    plain, fixed = make(), make(state_to_cond=True)
+    extra = {n for n, _ in fixed.named_parameters()} - {n for n, _ in plain.named_parameters()}
+    assert extra and all(n.startswith("state_cond.") for n in extra)
+    state, lang, mask, z = inputs()
+    r, t, h = torch.zeros(B), torch.ones(B), torch.full((B,), 0.5)
+    ctx = fixed.encode_context(state, lang, mask)
+    base = fixed(z, r, t, h, ctx)
+    with torch.no_grad():
+        fixed.state_cond[-1].bias.add_(1.0)  # only the conditioning path of the state changes
+    ctx2 = fixed.encode_context(state, lang, mask)
+    assert (fixed(z, r, t, h, ctx2) - base).abs().max() > 1e-4
+    assert (fixed.predict_horizon(ctx2) - fixed.predict_horizon(ctx)).abs().max() > 1e-6

@@ -99,8 +99,11 @@ def test_missing_data_and_unknown_config(tmp_path: Path) -> None:
 
 
 def test_builtin_configs_load_and_paper_size_is_about_150m() -> None:
-    for name in ("tiny", "paper"):
+    for name in ("tiny", "paper", "metaworld", "metaworld-dit"):
         load_config(name)
+    # The shipped Meta-World recipe is the MLP backbone; the recipe before it the DiT.
+    assert load_config("metaworld").model.backbone == "mlp"
+    assert load_config("metaworld-dit").model.backbone == "dit"
     cfg = load_config("paper")
     with torch.device("meta"):
         model = ElasticFlowPolicy(cfg.model, lang_dim=384)

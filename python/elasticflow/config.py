@@ -16,13 +16,23 @@ from typing import Any, Literal
 
 CONFIG_DIR = Path(__file__).parent / "configs"
 
-ObjectiveKind = Literal["meanflow", "cfm", "diffusion", "regression"]
+ObjectiveKind = Literal["meanflow", "imf", "cfm", "diffusion", "regression"]
+Backbone = Literal["dit", "mlp"]
+Prediction = Literal["u", "x"]
 
 
 @dataclass
 class ModelConfig:
-    """The policy network. Sizes from tiny (< 1M parameters, CPU) to the paper's ~150M."""
+    """The policy network. Sizes from tiny (< 1M parameters, CPU) to the paper's ~150M.
 
+    ``backbone``: ``"dit"`` (a transformer over the K knot tokens with cross-attention to the
+    context tokens; for images and large models) or ``"mlp"`` (a residual FiLM-MLP over the
+    flattened chunk, :mod:`elasticflow.mlp_policy`; the best-measured state policy). Both use
+    ``hidden`` (width), ``depth`` (blocks), ``mlp_ratio`` and ``dropout``; ``heads`` and
+    ``qk_norm`` are the DiT's only.
+    """
+
+    backbone: Backbone = "dit"
     action_dim: int = 4
     state_dim: int = 39
     num_knots: int = 16  # K knots per chunk
@@ -37,6 +47,12 @@ class ModelConfig:
     t_min: float = 0.2  # control horizon range, seconds
     t_max: float = 1.0
     horizon_input: bool = True  # ablation: False drops the FF(T / T_max) input
+    # DiT only: the state also enters the AdaLN conditioning vector directly (c += MLP(state)),
+    # besides being one context token (False: only the token, the design before issue 10).
+    state_to_cond: bool = False
+    # The guidance scale w as a network input (MLP(FF(w)) added to c): set for objective
+    # kind "imf", whose one unguided call gives guided actions at any w chosen at inference.
+    guidance_input: bool = False
     language_encoder: str = "minilm"  # "minilm" | "hash[:DIM]" | "t5:/local/dir"
     vision_encoder: str | None = None  # None | "cnn" | "siglip:/local/dir"
     image_dim: int = 128  # token size of the small CNN
@@ -59,6 +75,8 @@ class ModelConfig:
             )
         if not 0.0 <= self.dropout < 1.0:
             raise ValueError(f"model.dropout: must be in [0, 1), got {self.dropout}")
+        if not self.mlp_ratio > 0:
+            raise ValueError(f"model.mlp_ratio: must be > 0, got {self.mlp_ratio}")
 
 
 @dataclass
@@ -66,8 +84,20 @@ class ObjectiveConfig:
     """Training objective and sampler (the same network serves every kind)."""
 
     kind: ObjectiveKind = "meanflow"
-    # MeanFlow (DESIGN.md section 2)
+    # Output parameterisation (meanflow, imf, cfm; DESIGN.md section 2): "u" the network is the
+    # (average) velocity; "x" it is a clean-chunk estimate x_hat and u = (z - x_hat) / t, with t
+    # clamped to >= x_t_floor, and the loss is measured in data units (the u-error times t^2).
+    prediction: Prediction = "u"
+    x_t_floor: float = 0.05
+    # Flow times (DESIGN.md section 2): t from time_dist ("logit_normal" with the mean / std
+    # below, or "uniform" on [0, 1]); r from gap_dist ("pair": the smaller of two draws of
+    # time_dist; "uniform": t - r uniform on [0, t]); a fraction r_neq_t_fraction keeps r != t,
+    # the rest r = t; endpoint_fraction of the rows are then set to the one-step endpoint
+    # (r, t) = (0, 1).
+    time_dist: Literal["logit_normal", "uniform"] = "logit_normal"
+    gap_dist: Literal["pair", "uniform"] = "pair"
     r_neq_t_fraction: float = 0.5  # fraction of samples with r != t
+    endpoint_fraction: float = 0.0
     logit_normal_mean: float = -0.4
     logit_normal_std: float = 1.0
     adaptive_p: float = 1.0  # loss weight 1 / (err + eps)^p; 0 = plain MSE
@@ -78,6 +108,9 @@ class ObjectiveConfig:
     guidance: Literal["inference", "folded"] = "inference"
     folded_w: float = 2.0  # training-time guidance omega (MeanFlow paper)
     folded_kappa: float = 0.0  # and kappa
+    # Improved MeanFlow (kind "imf"): the guidance scale w of each training row is drawn
+    # uniformly from [1, imf_w_max] (null-instruction rows: w = 1) and fed to the network.
+    imf_w_max: float = 4.0
     # Diffusion baseline (epsilon prediction)
     diffusion_steps: int = 100  # training timesteps of the discrete schedule
     # Sampling
@@ -98,6 +131,18 @@ class ObjectiveConfig:
         if self.logit_normal_std <= 0:
             raise ValueError(
                 f"objective.logit_normal_std: must be > 0, got {self.logit_normal_std}"
+            )
+        if not 0.0 <= self.endpoint_fraction <= 1.0:
+            raise ValueError(
+                f"objective.endpoint_fraction: must be in [0, 1], got {self.endpoint_fraction}"
+            )
+        if not 0.0 < self.x_t_floor < 1.0:
+            raise ValueError(f"objective.x_t_floor: must be in (0, 1), got {self.x_t_floor}")
+        if not self.imf_w_max >= 1.0:
+            raise ValueError(f"objective.imf_w_max: must be >= 1, got {self.imf_w_max}")
+        if self.prediction == "x" and self.kind in ("diffusion", "regression"):
+            raise ValueError(
+                f"objective.prediction: 'x' applies to meanflow, imf and cfm, not {self.kind!r}"
             )
 
 
@@ -125,7 +170,7 @@ class TrainConfig:
     ckpt_every: int = 500
     num_workers: int = 0
     device: str = "auto"  # "auto" | "cpu" | "cuda"
-    threads: int = 0  # torch CPU threads (0: torch's default)
+    threads: int = 0  # torch CPU threads (0: every core, os.cpu_count())
 
 
 @dataclass
@@ -137,9 +182,16 @@ class Config:
     train: TrainConfig = field(default_factory=TrainConfig)
 
     def validate(self) -> None:
-        """Validates every section."""
+        """Validates every section and how they fit together."""
         self.model.validate()
         self.objective.validate()
+        imf = self.objective.kind == "imf"
+        if imf != self.model.guidance_input:
+            raise ValueError(
+                "model.guidance_input: must be true exactly when objective.kind is 'imf' (the "
+                f"guidance scale is a network input there); got {self.model.guidance_input} "
+                f"with kind {self.objective.kind!r}"
+            )
 
     def to_dict(self) -> dict[str, Any]:
         """Plain nested dict (YAML / JSON-able)."""

@@ -92,6 +92,9 @@ class EvalSettings:
     nfe: int | None = None
     cfg_scale: float | None = None
     horizon_s: float | None = None
+    # Horizon-mismatch ablation: the shortest horizon on the long-group tasks, the longest on
+    # the short-group tasks, the model's own choice on the medium ones.
+    horizon_mismatch: bool = False
     instruction: str | None = None
     instructions: str = "train"  # "train" | "paraphrase"
     latency: str = "none"  # "none" | "measured" | milliseconds
@@ -146,11 +149,15 @@ class _LearnedPolicy:
             horizon_s=settings.horizon_s,
             seed=settings.seed,
         )
+        self.settings = settings
         self.control_hz = CONTROL_HZ
         self.horizons: list[float] = []
 
     def describe(self) -> dict[str, Any]:
-        return self.policy.describe()
+        d = self.policy.describe()
+        if self.settings.horizon_mismatch:
+            d["horizon_s"] = "mismatch"
+        return d
 
     def plan(
         self,
@@ -163,6 +170,12 @@ class _LearnedPolicy:
         ``z_1`` (None: fresh draws)."""
         from elasticflow._core import resample_chunk
 
+        if self.settings.horizon_mismatch:
+            m = self.policy.config.model
+            group = {group_of(t) for t in tasks}
+            if len(group) != 1:
+                raise ValueError("horizon mismatch: one planning batch spans several groups")
+            self.policy.horizon_s = {"long": m.t_min, "short": m.t_max}.get(group.pop())
         c = self.policy(states, instructions, noise=noise)
         self.horizons.extend(c.horizon_s.tolist())
         pairs = zip(c.knots, c.horizon_s, strict=True)
@@ -443,6 +456,11 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--nfe", type=int, default=None, help="network evaluations per chunk")
     p.add_argument("--cfg-scale", type=float, default=None, help="guidance scale (1 = none)")
     p.add_argument("--horizon", type=float, default=None, help="force the control horizon T, s")
+    p.add_argument(
+        "--horizon-mismatch",
+        action="store_true",
+        help="ablation: shortest T on long-group tasks, longest on short-group tasks",
+    )
     p.add_argument("--latency", default="none", help="none | measured | MILLISECONDS")
     p.add_argument("--perturb", action="store_true", help="displace the object once mid-episode")
     p.add_argument("--replan-every", type=int, default=8, help="control steps between requests")
@@ -469,6 +487,8 @@ def _validate(args: argparse.Namespace) -> None:
         raise ValueError(f"--lockstep: must be >= 1, got {args.lockstep}")
     if args.replan_every < 1:
         raise ValueError(f"--replan-every: must be >= 1, got {args.replan_every}")
+    if args.horizon_mismatch and args.horizon is not None:
+        raise ValueError("--horizon-mismatch: chooses T itself; drop --horizon")
     if args.latency not in ("none", "measured"):
         try:
             ms = float(args.latency)
@@ -496,6 +516,7 @@ def main(argv: list[str] | None = None) -> int:
             nfe=args.nfe,
             cfg_scale=args.cfg_scale,
             horizon_s=args.horizon,
+            horizon_mismatch=args.horizon_mismatch,
             instruction=args.instruction,
             instructions=args.instructions,
             latency=args.latency,

@@ -50,8 +50,9 @@ from torch import nn
 
 from elasticflow.config import Config, config_from_dict
 from elasticflow.data import STD_FLOOR, NormStats
+from elasticflow.mlp_policy import PolicyNetwork
 from elasticflow.objectives import Objective
-from elasticflow.policy import Context, ElasticFlowPolicy
+from elasticflow.policy import Context
 from elasticflow.train import load_checkpoint, save_checkpoint
 
 __all__ = [
@@ -116,7 +117,7 @@ class DeployPolicy(nn.Module):
 
     def __init__(
         self,
-        policy: ElasticFlowPolicy,
+        policy: PolicyNetwork,
         objective: Objective,
         stats: NormStats,
         nfe: int,
@@ -163,7 +164,14 @@ class DeployPolicy(nn.Module):
             auto = torch.zeros_like(horizon_s) + self.t_mid
         h = torch.where(horizon_s > 0, horizon_s, auto)
         policy = self.policy
-        if guided:
+        if policy.cfg.guidance_input:  # the scale is a network input: one unguided pass
+            w = torch.zeros_like(h) + (cfg_scale if guided else 1.0)
+
+            def fn(z: torch.Tensor, r: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+                out: torch.Tensor = policy(z, r, t, h, ctx, cfg_scale=w)
+                return out
+
+        elif guided:
             drop = torch.ones_like(horizon_s, dtype=torch.bool)
             both = Context.cat(ctx, policy.encode_context(s, lang_tokens, lang_mask, None, drop))
             h2 = h.repeat(2)
@@ -243,6 +251,9 @@ def export_metadata(ck: dict[str, Any], fmt: str, cfg_scale: float, nfe: int) ->
         "format": EXPORT_FORMAT,
         "export_format": fmt,
         "objective": obj.kind,
+        "backbone": m.backbone,
+        "prediction": obj.prediction,
+        "guidance_input": m.guidance_input,
         "nfe": int(nfe),
         "cfg_scale": float(cfg_scale),
         "guided_entry": fmt == "torchscript" or cfg_scale != 1.0,
@@ -278,7 +289,7 @@ def export_metadata(ck: dict[str, Any], fmt: str, cfg_scale: float, nfe: int) ->
 
 
 def _example_inputs(
-    policy: ElasticFlowPolicy, lang_dim: int, batch: int, length: int
+    policy: PolicyNetwork, lang_dim: int, batch: int, length: int
 ) -> tuple[torch.Tensor, ...]:
     m = policy.cfg
     g = torch.Generator().manual_seed(0)

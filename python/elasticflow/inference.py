@@ -29,8 +29,9 @@ from elasticflow.config import Config, config_from_dict
 from elasticflow.data import NormStats
 from elasticflow.encoders import LanguageEncoder, make_language_encoder
 from elasticflow.exported import resolve_model_file
+from elasticflow.mlp_policy import PolicyNetwork
 from elasticflow.objectives import Objective
-from elasticflow.policy import Context, ElasticFlowPolicy
+from elasticflow.policy import Context
 
 __all__ = ["DEFAULT_MODEL", "ChunkPolicy", "Chunks", "resolve_model_path"]
 
@@ -87,7 +88,7 @@ class ChunkPolicy:
         self.device = torch.device(device)
         from elasticflow.train import build_policy
 
-        self.model: ElasticFlowPolicy = build_policy(self.config, self.language)
+        self.model: PolicyNetwork = build_policy(self.config, self.language)
         key = {"ema": "ema", "raw": "model"}.get(weights)
         if key is None or key not in ck:
             raise ValueError(f"weights: must be 'ema' or 'raw' (in the file), got {weights!r}")
@@ -147,7 +148,7 @@ class ChunkPolicy:
         tokens, mask = tokens.to(self.device), mask.to(self.device)
         ctx = self.model.encode_context(state, tokens, mask)
         null = None
-        if self.cfg_scale != 1.0:
+        if self.cfg_scale != 1.0 and not self.config.model.guidance_input:
             drop = torch.ones(state.shape[0], dtype=torch.bool, device=self.device)
             null = self.model.encode_context(state, tokens, mask, drop_language=drop)
         return ctx, null

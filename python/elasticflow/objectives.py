@@ -19,6 +19,21 @@ Classifier-free guidance: at inference ``u_g = u(.|null) + w (u(.|instr) - u(.|n
 batched forward pass of conditional and null rows; or training-time ("folded") guidance, where
 the MeanFlow target velocity becomes ``w' v + kappa u(z,t,t|c) + (1 - w' - kappa) u(z,t,t|null)``
 so a single unguided call gives guided actions.
+
+- ``imf``: Improved MeanFlow (Geng et al. 2025). The network is still the average velocity
+  ``u(z, r, t | c, w)`` and takes the guidance scale ``w`` as an input (``model.guidance_input``).
+  The loss is on the instantaneous velocity, re-parameterised through ``u``:
+  ``V = u(z, r, t) + (t - r) sg(du/dt)``, ``du/dt`` the JVP along ``(dz, dr, dt) = (sg(u(z, t,
+  t)), 0, 1)`` (the network's own marginal velocity as the tangent, not the sampled ``v``),
+  regressed on the guided conditional velocity ``v_g = w (eps - x) + (1 - w) sg(u(z, t, t |
+  null, 1))``, with ``w ~ U[1, imf_w_max]`` per row (``w = 1`` on null-instruction rows). One
+  unguided call at inference gives guided actions at whatever ``w`` it is given.
+
+Output parameterisation (``prediction``, DESIGN.md section 2), for meanflow, imf and cfm: ``u``
+(the network is the velocity) or ``x`` (the network is a clean-chunk estimate ``x_hat`` and
+``u = (z - x_hat) / max(t, x_t_floor)``; the loss is the velocity error times ``t^2``, i.e.
+measured in data units). Every sampler sees the velocity, so the identity and the samplers are
+the same for both; with ``x``, one MeanFlow step returns ``x_hat(z_1, 0, 1)`` itself.
 """
 
 from __future__ import annotations
@@ -57,13 +72,44 @@ def sample_flow_times(
     device: torch.device | str = "cpu",
     generator: torch.Generator | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """``(r, t)`` ``[B]`` each: two logit-normal draws ordered ``t >= r``; a fraction
-    ``1 - r_neq_t_fraction`` of the rows gets ``r = t`` (the flow-matching case)."""
-    n = torch.randn(2, batch, generator=generator, device=device)
-    s = torch.sigmoid(n * cfg.logit_normal_std + cfg.logit_normal_mean)
-    t, r = s.max(dim=0).values, s.min(dim=0).values
+    """``(r, t)`` ``[B]`` each, ``0 <= r <= t <= 1`` (options in :class:`ObjectiveConfig`).
+
+    ``t`` from ``time_dist``; ``r`` the smaller of two draws (``gap_dist="pair"``, ``t`` the
+    larger) or ``t - r ~ U[0, t]`` (``"uniform"``); a fraction ``1 - r_neq_t_fraction`` of the
+    rows gets ``r = t`` (the flow-matching case), and ``endpoint_fraction`` of the rows is set
+    to ``(r, t) = (0, 1)``."""
+
+    def draw(n: int) -> torch.Tensor:
+        if cfg.time_dist == "uniform":
+            return torch.rand(n, batch, generator=generator, device=device)
+        g = torch.randn(n, batch, generator=generator, device=device)
+        return torch.sigmoid(g * cfg.logit_normal_std + cfg.logit_normal_mean)
+
+    if cfg.gap_dist == "pair":
+        s = draw(2)
+        t, r = s.max(dim=0).values, s.min(dim=0).values
+    else:
+        t = draw(1)[0]
+        r = t * torch.rand(batch, generator=generator, device=device)
     keep = torch.rand(batch, generator=generator, device=device) < cfg.r_neq_t_fraction
-    return torch.where(keep, r, t), t
+    r = torch.where(keep, r, t)
+    if cfg.endpoint_fraction > 0:
+        end = torch.rand(batch, generator=generator, device=device) < cfg.endpoint_fraction
+        r = torch.where(end, torch.zeros_like(r), r)
+        t = torch.where(end, torch.ones_like(t), t)
+    return r, t
+
+
+def as_velocity(fn: VelocityFn, prediction: str, t_floor: float) -> VelocityFn:
+    """The velocity field of a network output: ``fn`` itself for ``prediction="u"``; for
+    ``"x"`` (``fn`` is a clean-chunk estimate) ``(z - fn(z, r, t)) / max(t, t_floor)``."""
+    if prediction == "u":
+        return fn
+
+    def velocity(z: torch.Tensor, r: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+        return (z - fn(z, r, t)) / _bcast(t.clamp(min=t_floor))
+
+    return velocity
 
 
 def meanflow_target(
@@ -77,6 +123,25 @@ def meanflow_target(
     return u, u_tgt
 
 
+def imf_compound_velocity(
+    u_fn: VelocityFn,
+    z: torch.Tensor,
+    r: torch.Tensor,
+    t: torch.Tensor,
+    v_own: torch.Tensor | None = None,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(u, V)``: Improved MeanFlow's prediction ``u(z, r, t)`` (differentiable) and its
+    instantaneous velocity ``V = u + (t - r) sg(du/dt)``, ``du/dt`` the JVP along
+    ``(sg(u(z, t, t)), 0, 1)``: the field's own marginal velocity as the tangent (``v_own``,
+    computed here when not given)."""
+    if v_own is None:
+        with torch.no_grad():
+            v_own = u_fn(z, t, t)
+    out = torch.func.jvp(u_fn, (z, r, t), (v_own, torch.zeros_like(r), torch.ones_like(t)))
+    u, dudt = out[0], out[1]
+    return u, u + _bcast(t - r) * dudt.detach()
+
+
 def guided(
     model: nn.Module,
     horizon_s: torch.Tensor,
@@ -84,8 +149,18 @@ def guided(
     null_ctx: Context | None = None,
     cfg_scale: float = 1.0,
 ) -> VelocityFn:
-    """The network with its conditioning bound, guided with scale ``cfg_scale`` when a null
-    context is given: conditional and null rows go through one batched forward pass."""
+    """The network with its conditioning bound, guided with scale ``cfg_scale``: conditional
+    and null rows in one batched forward pass when a null context is given, or, for a network
+    that takes the guidance scale as an input (``model.cfg.guidance_input``), one unguided pass
+    told ``w = cfg_scale``. Returns the raw network output (see :func:`as_velocity`)."""
+    if getattr(getattr(model, "cfg", None), "guidance_input", False):
+        w = torch.full_like(horizon_s, float(cfg_scale))
+
+        def conditioned(z: torch.Tensor, r: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+            out: torch.Tensor = model(z, r, t, horizon_s, ctx, cfg_scale=w)
+            return out
+
+        return conditioned
     if null_ctx is None or cfg_scale == 1.0:
 
         def plain(z: torch.Tensor, r: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
@@ -137,6 +212,8 @@ class Objective:
         kind = self.cfg.kind
         if kind == "meanflow":
             return self._meanflow_loss(model, x, horizon_s, ctx, guidance, generator)
+        if kind == "imf":
+            return self._imf_loss(model, x, horizon_s, ctx, guidance, generator)
         b = x.shape[0]
         if kind == "regression":
             t1 = torch.ones(b, device=x.device)
@@ -148,7 +225,10 @@ class Objective:
             _, t = sample_flow_times(b, self.cfg, x.device, generator)
             z = (1 - _bcast(t)) * x + _bcast(t) * eps
             pred = model(z, t, t, horizon_s, ctx)
-            err = ((pred - (eps - x)) ** 2).flatten(1).sum(1)
+            if self.cfg.prediction == "x":  # (t^2 times the v-error) = the x-error
+                err = ((pred - x) ** 2).flatten(1).sum(1)
+            else:
+                err = ((pred - (eps - x)) ** 2).flatten(1).sum(1)
             return err.mean(), {"mse": float(err.mean().detach())}
         # diffusion (epsilon prediction)
         n = self.cfg.diffusion_steps
@@ -159,6 +239,19 @@ class Objective:
         pred = model(z, tk, tk, horizon_s, ctx)
         err = ((pred - eps) ** 2).flatten(1).sum(1)
         return err.mean(), {"mse": float(err.mean().detach())}
+
+    def _velocity(self, fn: VelocityFn) -> VelocityFn:
+        return as_velocity(fn, self.cfg.prediction, self.cfg.x_t_floor)
+
+    def _weighted(self, err: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+        """Per-sample errors ``[B]`` of the velocity -> the scalar loss: times ``t^2`` (data
+        units) for ``prediction="x"``, then the adaptive weight ``1 / sg(err + eps)^p``."""
+        if self.cfg.prediction == "x":
+            err = err * t.clamp(min=self.cfg.x_t_floor) ** 2
+        if self.cfg.adaptive_p > 0:
+            w = 1.0 / (err.detach() + self.cfg.adaptive_eps) ** self.cfg.adaptive_p
+            return (w * err).mean()
+        return err.mean()
 
     def _meanflow_loss(
         self,
@@ -179,18 +272,52 @@ class Objective:
             if guidance is None:
                 raise ValueError("objective.guidance='folded' needs the GuidanceContext")
             with torch.no_grad():
-                u_c = model(z, t, t, horizon_s, guidance.cond)
-                u_n = model(z, t, t, horizon_s, guidance.null)
-            v_g = cfg.folded_w * v + cfg.folded_kappa * u_c
-            v_g = v_g + (1 - cfg.folded_w - cfg.folded_kappa) * u_n
+                u_c = self._velocity(lambda z_, r_, t_: model(z_, r_, t_, horizon_s, guidance.cond))
+                u_n = self._velocity(lambda z_, r_, t_: model(z_, r_, t_, horizon_s, guidance.null))
+                vc, vn = u_c(z, t, t), u_n(z, t, t)
+            v_g = cfg.folded_w * v + cfg.folded_kappa * vc
+            v_g = v_g + (1 - cfg.folded_w - cfg.folded_kappa) * vn
             v = torch.where(_bcast(guidance.dropped), v, v_g)  # null rows keep the plain v
-        u, u_tgt = meanflow_target(lambda z_, r_, t_: model(z_, r_, t_, horizon_s, ctx), z, r, t, v)
+        u_fn = self._velocity(lambda z_, r_, t_: model(z_, r_, t_, horizon_s, ctx))
+        u, u_tgt = meanflow_target(u_fn, z, r, t, v)
         err = ((u - u_tgt) ** 2).flatten(1).sum(1)
-        if cfg.adaptive_p > 0:
-            w = 1.0 / (err.detach() + cfg.adaptive_eps) ** cfg.adaptive_p
-            loss = (w * err).mean()
-        else:
-            loss = err.mean()
+        loss = self._weighted(err, t)
+        return loss, {"mse": float(err.mean().detach()), "r_neq_t": float((r < t).float().mean())}
+
+    def _imf_loss(
+        self,
+        model: nn.Module,
+        x: torch.Tensor,
+        horizon_s: torch.Tensor,
+        ctx: Context,
+        guidance: GuidanceContext | None,
+        generator: torch.Generator | None,
+    ) -> tuple[torch.Tensor, dict[str, float]]:
+        cfg = self.cfg
+        if guidance is None:
+            raise ValueError("objective.kind='imf' needs the GuidanceContext (null rows)")
+        b = x.shape[0]
+        r, t = sample_flow_times(b, cfg, x.device, generator)
+        eps = torch.randn(x.shape, generator=generator, device=x.device, dtype=x.dtype)
+        z = (1 - _bcast(t)) * x + _bcast(t) * eps
+        draw = 1.0 + (cfg.imf_w_max - 1.0) * torch.rand(b, generator=generator, device=x.device)
+        w = torch.where(guidance.dropped, torch.ones_like(draw), draw)
+        ones = torch.ones_like(w)
+        u_fn = self._velocity(lambda z_, r_, t_: model(z_, r_, t_, horizon_s, ctx, cfg_scale=w))
+        with torch.no_grad():
+            # The tangent (the network's own marginal velocity at this row's w) and the null
+            # velocity of the guided target, in one batched pass.
+            both = Context.cat(ctx, guidance.null)
+            h2, z2, t2 = horizon_s.repeat(2), z.repeat(2, 1, 1), t.repeat(2)
+            w2 = torch.cat([w, ones])
+            out = self._velocity(lambda z_, r_, t_: model(z_, r_, t_, h2, both, cfg_scale=w2))(
+                z2, t2, t2
+            )
+            v_tan, v_null = out.chunk(2)
+        v_tgt = _bcast(w) * (eps - x) + _bcast(1 - w) * v_null
+        _, big_v = imf_compound_velocity(u_fn, z, r, t, v_own=v_tan)
+        err = ((big_v - v_tgt) ** 2).flatten(1).sum(1)
+        loss = self._weighted(err, t)
         return loss, {"mse": float(err.mean().detach()), "r_neq_t": float((r < t).float().mean())}
 
     # ----------------------------------------------------------------------------------------
@@ -230,8 +357,11 @@ class Objective:
     def integrate(self, fn: VelocityFn, noise: torch.Tensor, nfe: int) -> torch.Tensor:
         """Chunks ``[B, K, D]`` (normalised) from ``noise`` ``z_1`` with ``nfe`` calls of the
         bound network ``fn`` (already guided, if wanted): the sampler of :meth:`sample`, without
-        the conditioning. Traceable (the export traces it with ``nfe`` unrolled)."""
+        the conditioning. Traceable (the export traces it with ``nfe`` unrolled). ``fn`` is the
+        raw network output; with ``prediction="x"`` it is turned into the velocity here."""
         cfg = self.cfg
+        if cfg.kind in ("meanflow", "imf", "cfm"):
+            fn = self._velocity(fn)
         k = nfe
         if k < 1:
             raise ValueError(f"nfe: must be >= 1, got {k}")
@@ -245,7 +375,7 @@ class Objective:
         grid = torch.linspace(1.0, 0.0, k + 1, device=z.device, dtype=z.dtype)
         for i in range(k):
             t, r = grid[i] * ones, grid[i + 1] * ones
-            if cfg.kind == "meanflow":
+            if cfg.kind in ("meanflow", "imf"):
                 z = z - _bcast(t - r) * fn(z, r, t)
             else:  # cfm: Euler on the instantaneous velocity
                 z = z - _bcast(t - r) * fn(z, t, t)

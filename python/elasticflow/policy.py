@@ -5,9 +5,10 @@ at flow times ``r <= t``, the MeanFlow average velocity ``u(z, r, t)`` (or, for 
 instantaneous velocity / the noise, with ``r = t``), shaped like the chunk.
 
 - Knot tokens: ``Linear(D -> H)`` plus a learned position embedding per knot.
-- Conditioning vector ``c = Emb(r, t) + MLP(FF(T / T_max)) + MLP(pooled context)`` drives
-  AdaLN-Zero modulation (shift, scale, gate) of every sub-layer; ``Emb(r, t) = MLP([FF(t),
-  FF(t - r)])``.
+- Conditioning vector ``c = Emb(r, t) + MLP(FF(T / T_max)) + MLP(pooled context)`` (+
+  ``MLP(state)`` with ``model.state_to_cond``, + ``MLP(FF(w))`` with ``model.guidance_input``)
+  drives AdaLN-Zero modulation (shift, scale, gate) of every sub-layer; ``Emb(r, t) =
+  MLP([FF(t), FF(t - r)])``.
 - Each block: self-attention over knots, cross-attention to the context tokens, MLP.
 - Context tokens (:class:`Context`): one state/proprio token, optional image tokens, language
   tokens. Classifier-free guidance swaps the language tokens for a learned null token.
@@ -26,7 +27,7 @@ from torch import nn
 
 from elasticflow.config import ModelConfig
 from elasticflow.encoders import VisionEncoder
-from elasticflow.time_embedding import FlowTimeEmbedding, HorizonEmbedding
+from elasticflow.time_embedding import FlowTimeEmbedding, GuidanceEmbedding, HorizonEmbedding
 
 
 @dataclass
@@ -34,7 +35,9 @@ class Context:
     """Encoded conditioning of a batch.
 
     ``tokens`` ``[B, L, H]`` (state, image, language tokens projected to the model width),
-    ``mask`` ``[B, L]`` bool (True = real token), ``pooled`` ``[B, H]`` (masked mean).
+    ``mask`` ``[B, L]`` bool (True = real token), ``pooled`` ``[B, H]`` (the DiT: the masked mean
+    of the tokens, plus ``MLP(state)`` with ``model.state_to_cond``; the MLP backbone: its
+    context vector).
     """
 
     tokens: torch.Tensor
@@ -148,8 +151,14 @@ class ElasticFlowPolicy(nn.Module):
         self.knot_pos = nn.Parameter(torch.randn(1, cfg.num_knots, h) * 0.02)
         self.time_emb = FlowTimeEmbedding(h, cfg.fourier_freqs, cfg.fourier_sigma, cfg.seed)
         self.horizon_emb = HorizonEmbedding(h, cfg.t_max, seed=cfg.seed + 2)
+        self.guidance_emb = GuidanceEmbedding(h, seed=cfg.seed + 3) if cfg.guidance_input else None
         self.ctx_emb = nn.Sequential(nn.Linear(h, h), nn.SiLU(), nn.Linear(h, h))
         self.state_in = nn.Sequential(nn.Linear(cfg.state_dim, h), nn.SiLU(), nn.Linear(h, h))
+        self.state_cond = (
+            nn.Sequential(nn.Linear(cfg.state_dim, h), nn.SiLU(), nn.Linear(h, h))
+            if cfg.state_to_cond
+            else None
+        )
         self.lang_in = nn.Linear(lang_dim, h)
         self.vision = vision
         self.image_in = nn.Linear(vision.dim, h) if vision is not None else None
@@ -215,6 +224,8 @@ class ElasticFlowPolicy(nn.Module):
         full_mask = torch.cat(masks, dim=1)
         weights = full_mask.to(tokens.dtype).unsqueeze(-1)
         pooled = (tokens * weights).sum(1) / weights.sum(1).clamp(min=1.0)
+        if self.state_cond is not None:  # the state straight into c (and the horizon head)
+            pooled = pooled + self.state_cond(state)
         return Context(tokens, full_mask, pooled)
 
     def forward(
@@ -224,13 +235,20 @@ class ElasticFlowPolicy(nn.Module):
         t: torch.Tensor,
         horizon_s: torch.Tensor,
         ctx: Context,
+        cfg_scale: torch.Tensor | None = None,
     ) -> torch.Tensor:
-        """``z`` ``[B, K, D]``, ``r``/``t`` ``[B]`` flow times, ``horizon_s`` ``[B]`` seconds ->
-        ``[B, K, D]`` (average velocity for MeanFlow; velocity / noise for the baselines)."""
+        """``z`` ``[B, K, D]``, ``r``/``t`` ``[B]`` flow times, ``horizon_s`` ``[B]`` seconds,
+        ``cfg_scale`` ``[B]`` (guidance-conditioned models only; default 1) -> ``[B, K, D]``
+        (average velocity or clean-chunk estimate for MeanFlow; velocity / noise for the
+        baselines)."""
         x = self.knot_in(z) + self.knot_pos
         c = self.time_emb(r, t) + self.ctx_emb(ctx.pooled)
         if self.cfg.horizon_input:
             c = c + self.horizon_emb(horizon_s)
+        if self.guidance_emb is not None:
+            if cfg_scale is None:
+                cfg_scale = torch.ones_like(t)
+            c = c + self.guidance_emb(cfg_scale)
         for block in self.blocks:
             x = block(x, c, ctx)
         shift, scale = self.final_ada(c).chunk(2, dim=-1)
@@ -240,5 +258,5 @@ class ElasticFlowPolicy(nn.Module):
     def predict_horizon(self, ctx: Context) -> torch.Tensor:
         """Elastic horizon ``T*`` ``[B]`` in seconds, within ``[t_min, t_max]``."""
         cfg = self.cfg
-        frac = torch.sigmoid(self.horizon_head(ctx.pooled).squeeze(-1))
+        frac = torch.sigmoid(self.horizon_head(ctx.pooled).squeeze(-1))  # [B]
         return cfg.t_min + (cfg.t_max - cfg.t_min) * frac

@@ -82,3 +82,20 @@ class HorizonEmbedding(nn.Module):
         """``horizon_s`` ``[B]`` seconds -> ``[B, dim]``."""
         out: torch.Tensor = self.mlp(self.ff(horizon_s / self.t_max))
         return out
+
+
+class GuidanceEmbedding(nn.Module):
+    """``MLP(FF((w - 1) / 4))`` of the classifier-free guidance scale ``w`` -> ``[B, dim]``.
+
+    For guidance-conditioned networks (Improved MeanFlow): ``w = 1`` is no guidance; the
+    features are smooth in ``w`` over the trained range (``sigma = 1``)."""
+
+    def __init__(self, dim: int, num_freqs: int = 16, sigma: float = 1.0, seed: int = 3) -> None:
+        super().__init__()
+        self.ff = GaussianFourierFeatures(num_freqs, sigma, seed)
+        self.mlp = nn.Sequential(nn.Linear(self.ff.out_dim, dim), nn.SiLU(), nn.Linear(dim, dim))
+
+    def forward(self, w: torch.Tensor) -> torch.Tensor:
+        """``w`` ``[B]`` guidance scales -> ``[B, dim]``."""
+        out: torch.Tensor = self.mlp(self.ff((w - 1.0) / 4.0))
+        return out

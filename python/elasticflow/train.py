@@ -36,15 +36,19 @@ from torch import nn
 from elasticflow.config import Config
 from elasticflow.data import ChunkSampler, DemoDataset, NormStats, collate
 from elasticflow.encoders import LanguageEncoder, make_language_encoder, make_vision_encoder
+from elasticflow.mlp_policy import MLPPolicy, PolicyNetwork
 from elasticflow.objectives import GuidanceContext, Objective
 from elasticflow.policy import ElasticFlowPolicy
 
 CHECKPOINT_FORMAT = "elasticflow-checkpoint-v1"
 
 
-def build_policy(cfg: Config, language: LanguageEncoder) -> ElasticFlowPolicy:
-    """The policy network of ``cfg`` for a language encoder (and the configured vision one)."""
+def build_policy(cfg: Config, language: LanguageEncoder) -> PolicyNetwork:
+    """The policy network of ``cfg`` (its ``model.backbone``) for a language encoder (and the
+    configured vision one)."""
     vision = make_vision_encoder(cfg.model.vision_encoder, cfg.model.image_dim)
+    if cfg.model.backbone == "mlp":
+        return MLPPolicy(cfg.model, language.dim, vision)
     return ElasticFlowPolicy(cfg.model, language.dim, vision)
 
 
@@ -208,9 +212,76 @@ def make_dataset(cfg: Config) -> tuple[DemoDataset, NormStats, ChunkSampler]:
     return ds, stats, sampler
 
 
+class PrecomputedBatches:
+    """Training batches drawn from tensors built once: every sample of a deterministic
+    :class:`ChunkSampler` (fixed horizon or elastic labels, no images) is resampled to its
+    knots up front, and every instruction embedded once, so a training step indexes tensors
+    instead of running the per-sample spline, the collate and the language encoder.
+
+    Each epoch is a fresh permutation of all samples (seeded with ``seed + epoch``); the last
+    partial batch is dropped when there is at least one full batch. Yields the dict of
+    :func:`elasticflow.data.collate` plus ``"tokens"`` ``[B, L, dim]`` and ``"mask"`` ``[B, L]``.
+    """
+
+    def __init__(
+        self,
+        sampler: ChunkSampler,
+        language: LanguageEncoder,
+        batch_size: int,
+        seed: int,
+        start_epoch: int = 0,
+    ) -> None:
+        n = len(sampler)
+        samples = [sampler[i] for i in range(n)]
+        batch = collate(samples)
+        self.state: torch.Tensor = batch["state"]
+        self.actions: torch.Tensor = batch["actions"]
+        self.horizon: torch.Tensor = batch["horizon"]
+        texts = sorted(set(batch["instruction"]))
+        index = {text: i for i, text in enumerate(texts)}
+        self.instructions: list[str] = list(batch["instruction"])
+        self.instruction_id = torch.tensor([index[s] for s in self.instructions])
+        self.tokens, self.mask = language.encode(texts)
+        self.batch_size = batch_size
+        self.seed = seed
+        self.epoch = start_epoch
+
+    def __len__(self) -> int:
+        return int(self.state.shape[0])
+
+    def __iter__(self) -> Iterator[dict[str, Any]]:
+        n = len(self)
+        bs = min(self.batch_size, n)
+        while True:
+            g = torch.Generator().manual_seed(self.seed + self.epoch)
+            perm = torch.randperm(n, generator=g)
+            for lo in range(0, n - bs + 1, bs):
+                idx = perm[lo : lo + bs]
+                ids = self.instruction_id[idx]
+                yield {
+                    "state": self.state[idx],
+                    "actions": self.actions[idx],
+                    "horizon": self.horizon[idx],
+                    "instruction": [self.instructions[int(i)] for i in idx],
+                    "tokens": self.tokens[ids],
+                    "mask": self.mask[ids],
+                }
+            self.epoch += 1
+
+
 def _batches(
-    sampler: ChunkSampler, cfg: Config, env: DistEnv, start_epoch: int
+    sampler: ChunkSampler,
+    cfg: Config,
+    env: DistEnv,
+    start_epoch: int,
+    language: LanguageEncoder | None = None,
 ) -> Iterator[dict[str, Any]]:
+    precomputable = sampler.mode in ("label", "fixed") and not cfg.train.image_keys
+    if language is not None and env.world == 1 and cfg.train.num_workers == 0 and precomputable:
+        yield from PrecomputedBatches(
+            sampler, language, cfg.train.batch_size, cfg.train.seed, start_epoch
+        )
+        return
     dsampler: torch.utils.data.Sampler[int]
     if env.world > 1:
         dsampler = torch.utils.data.distributed.DistributedSampler(
@@ -239,8 +310,8 @@ def _batches(
 class TrainResult:
     """What :func:`train` returns: the trained module, its EMA, and where things were written."""
 
-    model: ElasticFlowPolicy
-    ema: ElasticFlowPolicy
+    model: PolicyNetwork
+    ema: PolicyNetwork
     checkpoint: Path | None
     steps: int
     final_loss: float
@@ -283,8 +354,7 @@ def train(
     t = cfg.train
     env = init_distributed("cuda" if pick_device(t.device, DistEnv()).type == "cuda" else "cpu")
     device = pick_device(t.device, env)
-    if t.threads > 0:
-        torch.set_num_threads(t.threads)
+    torch.set_num_threads(t.threads if t.threads > 0 else max(1, os.cpu_count() or 1))
     random.seed(t.seed + env.rank)
     np.random.seed(t.seed + env.rank)
     torch.manual_seed(t.seed)  # identical init on every rank
@@ -348,7 +418,7 @@ def train(
         save_checkpoint(out / "last.pt", state)
         return path
 
-    batches = _batches(sampler, cfg, env, start_epoch=step)
+    batches = _batches(sampler, cfg, env, start_epoch=step, language=language)
     bar = None
     if progress and env.main:
         from tqdm import tqdm
@@ -359,7 +429,9 @@ def train(
     last_ckpt: Path | None = None
     loss_value = float("nan")
     model.train()
-    fold = cfg.objective.guidance == "folded" and cfg.objective.kind == "meanflow"
+    fold = cfg.objective.kind == "imf" or (
+        cfg.objective.guidance == "folded" and cfg.objective.kind == "meanflow"
+    )
     while step < t.steps:
         batch = next(batches)
         state = batch["state"].to(device)
@@ -367,8 +439,11 @@ def train(
         horizon = batch["horizon"].to(device)
         images = batch.get("images")
         images = images.to(device) if images is not None else None
-        tokens, mask = language.encode(batch["instruction"])
-        tokens, mask = tokens.to(device), mask.to(device)
+        if "tokens" in batch:
+            tokens, mask = batch["tokens"].to(device), batch["mask"].to(device)
+        else:
+            tokens, mask = language.encode(batch["instruction"])
+            tokens, mask = tokens.to(device), mask.to(device)
         b = x.shape[0]
         drop = torch.rand(b, generator=gen, device=device) < cfg.objective.p_drop
         ctx = model.encode_context(state, tokens, mask, images, drop_language=drop)
@@ -428,7 +503,7 @@ def train(
         log_file.close()
     if env.world > 1:
         dist.barrier()
-    ema_model = typing.cast(ElasticFlowPolicy, ema.model)
+    ema_model = typing.cast(PolicyNetwork, ema.model)
     return TrainResult(model, ema_model, last_ckpt, step, loss_value, time.monotonic() - t0)
 
 

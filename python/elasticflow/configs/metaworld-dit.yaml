@@ -1,0 +1,28 @@
+# The Meta-World MT50 recipe before issue 10 (the DiT; docs/results.md, "ablation ladder"): the
+# base that benches/recipe_bench.py changes one setting at a time. State + instruction, 80 Hz.
+# Until issue 10 the shipped default policy was this config trained with the meanflow objective
+# (6,000 steps); its baselines used objective.kind=regression|cfm|diffusion.
+model:
+  action_dim: 4
+  state_dim: 39
+  num_knots: 16
+  hidden: 96
+  depth: 3
+  heads: 4
+  fourier_freqs: 32
+  t_min: 0.2
+  t_max: 1.0
+  language_encoder: minilm
+objective:
+  kind: meanflow
+train:
+  data: [data/metaworld_mt50.hdf5]
+  horizon: label
+  steps: 4000
+  batch_size: 128
+  lr: 1.0e-3
+  warmup_steps: 200
+  ema_decay: 0.999
+  log_every: 100
+  ckpt_every: 1000
+  threads: 0  # every core
