@@ -110,6 +110,9 @@ class Row:
 
 
 W1 = ["--nfe", "1", "--cfg-scale", "1"]
+#: The shipped policy's rows replan every 4 steps, as it is deployed (the ladder's "shipped" row
+#: and "new" rows keep the evaluation protocol's 8).
+SHIPPED_REPLAN = ["--replan-every", "4"]
 ROWS: dict[str, Row] = {
     "l1-mlp": Row(
         "l1-mlp", "MLP backbone", W1, "backbone DiT -> residual FiLM-MLP (and batch 128 -> 256)"
@@ -170,6 +173,8 @@ for _mode, _flags in (
         if f"{_training}-{_mode}" in ROWS:
             continue
         _w1 = ["--nfe", "1"] + (["--cfg-scale", "1"] if not _mode.startswith("w") else [])
+        if _training == "shipped" and _mode != "replan4":
+            _w1 += SHIPPED_REPLAN  # the shipped policy is deployed replanning every 4 steps
         ROWS[f"{_training}-{_mode}"] = Row(
             _training, f"ElasticFlow ({_training}) [{_mode}]", _w1 + _flags, f"{_mode} mode"
         )
@@ -267,6 +272,7 @@ LADDER = [
     ("new-replan4", "+ replan every 4 steps (evaluation)"),
     ("shipped", "+ 24,000 training steps (shipped)"),
     ("shipped-replan4", "shipped, replan every 4 steps"),
+    ("shipped-zero-noise", "shipped, replan every 4 steps, zero sampler noise"),
 ]  # fmt: skip
 VARIANTS = [
     ("new", "new recipe (reference)"), ("new-zero-noise", "zero sampler noise at inference"),
@@ -304,8 +310,8 @@ def _main_rows() -> list[str]:
         ("Flow matching, x-prediction, 1-NFE", "main-cfm-x-1", None, None),
         ("Flow matching, x-prediction, 10-NFE", "main-cfm-x-10", None, None),
         ("DDIM 16", "main-ddim-16", "main-ddim-16-latency", None),
-        ("ElasticFlow 1-NFE, shipped (24,000 steps)", "shipped", "shipped-latency",
-         "shipped-perturb"),
+        ("ElasticFlow 1-NFE, shipped (24,000 steps), replan every 4", "shipped-replan4",
+         "shipped-latency", "shipped-perturb"),
     ]  # fmt: skip
     out = [
         "| method | NFE | train steps | train s | standard | short | medium | long | latency "
@@ -331,7 +337,8 @@ def _main_rows() -> list[str]:
 def _sweep(prefix: str) -> tuple[list[str], list[tuple[float, float]]]:
     out = ["| w | MT50 | short | medium | long | action jerk |", "|---|---|---|---|---|---|"]
     points = []
-    for w, name in ((1.0, prefix), (1.5, f"{prefix}-w1.5"), (2.0, f"{prefix}-w2"),
+    base = f"{prefix}-replan4" if prefix == "shipped" else prefix
+    for w, name in ((1.0, base), (1.5, f"{prefix}-w1.5"), (2.0, f"{prefix}-w2"),
                     (3.0, f"{prefix}-w3"), (4.0, f"{prefix}-w4")):  # fmt: skip
         d = _load(name)
         if d is None:
@@ -346,7 +353,7 @@ def _sweep(prefix: str) -> tuple[list[str], list[tuple[float, float]]]:
 
 def _horizon(prefix: str, no_input: str | None) -> list[str]:
     rows = [
-        ("automatic (horizon head)", prefix),
+        ("automatic (horizon head)", f"{prefix}-replan4" if prefix == "shipped" else prefix),
         ("fixed short, T = 0.2 s", f"{prefix}-horizon-short"),
         ("fixed long, T = 1.0 s", f"{prefix}-horizon-long"),
         ("mismatched (0.2 s on long tasks, 1.0 s on short)", f"{prefix}-horizon-mismatch"),

@@ -34,8 +34,12 @@ def exported(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
 
 
 def _inputs(batch: int = 3) -> tuple[np.ndarray, torch.Tensor]:
+    """States near the training data (the shipped model's state mean, +- 0.3 std), so the
+    actions are not all clamped to the action bounds, and a fixed noise draw."""
+    stats = torch.load(DEFAULT_MODEL, weights_only=False)["norm_stats"]
+    mean, std = np.asarray(stats["state_mean"]), np.asarray(stats["state_std"])
     rng = np.random.default_rng(0)
-    states = rng.normal(0.0, 0.3, (batch, 39)).astype(np.float32)
+    states = (mean + 0.3 * std * rng.normal(0.0, 1.0, (batch, 39))).astype(np.float32)
     noise = torch.randn(batch, 16, 4, generator=torch.Generator().manual_seed(1))
     return states, noise
 
