@@ -323,8 +323,9 @@ def test_imf_compound_velocity_of_the_true_field_is_the_marginal_velocity() -> N
 
 def _guidance_input_policy() -> ElasticFlowPolicy:
     torch.manual_seed(0)
+    # sigma 1, as in the shipped recipe: sigma 4's fast time features make the JVP blow up
     cfg = ModelConfig(action_dim=D, state_dim=S, num_knots=K, hidden=32, depth=2, heads=2,
-                      guidance_input=True)  # fmt: skip
+                      guidance_input=True, fourier_sigma=1.0)  # fmt: skip
     return ElasticFlowPolicy(cfg, lang_dim=LANG)
 
 
