@@ -8,7 +8,7 @@ machine. The backbones are those of ``benches/recipe_bench.py``: the DiT of the 
 (hidden 96, depth 3) and the recipe's MLP (hidden 256, depth 3, mlp_ratio 2).
 
     .venv/bin/python benches/bench_train_step.py [--quick] [--batch 256] [--threads N]
-        [--no-compile] [--backbones dit,mlp] [--device cpu|cuda] [--json OUT]
+        [--no-compile | --compile mlp/meanflow,...|all] [--backbones dit,mlp] [--json OUT]
 
 ``torch.compile`` is tried on the network (``mode="default"``); where a combination fails to
 compile, or compiles to something that does not run under ``torch.func.jvp``, the row says so
@@ -98,6 +98,12 @@ def main() -> int:
     p.add_argument("--batch", type=int, default=256)
     p.add_argument("--threads", type=int, default=0, help="torch threads (0: every core)")
     p.add_argument("--no-compile", action="store_true", help="eager only")
+    p.add_argument(
+        "--compile",
+        default="mlp/regression,mlp/cfm,mlp/meanflow",
+        help="backbone/objective pairs also timed under torch.compile (compiling costs minutes "
+        "on 2 cores, so not every pair by default); 'all' for every pair",
+    )
     p.add_argument("--backbones", default=",".join(BACKBONES), help="comma-separated subset")
     p.add_argument("--json", type=Path, default=None)
     args = p.parse_args()
@@ -116,9 +122,13 @@ def main() -> int:
     for backbone in chosen:
         for kind in OBJECTIVES:
             eager = step_time(backbone, kind, args.batch, repeats, device, False)
+            pair = f"{backbone}/{kind}"
+            skip = args.no_compile or (
+                args.compile != "all" and pair not in args.compile.split(",")
+            )
             comp = (
-                {"error": "not run (--no-compile)"}
-                if args.no_compile
+                {"error": "not run"}
+                if skip
                 else step_time(backbone, kind, args.batch, repeats, device, True)
             )
             row = {"eager": eager, "compiled": comp}
@@ -127,12 +137,12 @@ def main() -> int:
             out["rows"][f"{backbone}/{kind}"] = row
             es = f"{eager['steps_per_s']:14.2f}" if "median_s" in eager else f"{'failed':>14s}"
             cs = f"{comp['steps_per_s']:17.2f}" if "median_s" in comp else f"{'failed':>17s}"
-            if args.no_compile:
+            if skip:
                 cs = f"{'-':>17s}"
             ratio = row.get("compiled_over_eager")
             rs = f"{ratio:14.2f}x" if ratio else f"{'-':>15s}"
             print(f"{backbone:8s} {kind:10s} {eager.get('parameters', 0):9d} {es} {cs} {rs}")
-            if "error" in comp and not args.no_compile:
+            if "error" in comp and not skip:
                 print(f"    compile: {comp['error']}")
         base = out["rows"][f"{backbone}/cfm"]["eager"]
         for kind in ("meanflow", "imf"):
