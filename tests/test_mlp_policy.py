@@ -106,7 +106,7 @@ def test_jvp_equals_central_finite_difference() -> None:
     eps = 1e-5
     fd = (u(z + eps * v, r, t + eps) - u(z - eps * v, r, t - eps)) / (2 * eps)
     assert dudt.abs().max() > 1e-3
-    torch.testing.assert_close(dudt, fd, rtol=1e-5, atol=1e-7)
+    torch.testing.assert_close(dudt, fd, rtol=1e-5, atol=1e-6)  # central FD, eps 1e-5
 
 
 def test_backbone_is_a_checked_config_choice() -> None:

@@ -28,7 +28,7 @@ from torch import nn
 
 from elasticflow.config import ModelConfig
 from elasticflow.encoders import VisionEncoder
-from elasticflow.policy import Context, ElasticFlowPolicy
+from elasticflow.policy import Context, ElasticFlowPolicy, PolicyBase, zero_init_output
 from elasticflow.time_embedding import (
     FlowTimeEmbedding,
     GuidanceEmbedding,
@@ -59,7 +59,7 @@ class FiLMBlock(nn.Module):
         return x + gate * h
 
 
-class MLPPolicy(nn.Module):
+class MLPPolicy(PolicyBase):
     """Residual FiLM-MLP over the flattened chunk; the interface of the DiT (module docstring).
 
     ``lang_dim``: feature size of the language encoder's tokens. ``vision``: an image encoder
@@ -90,17 +90,8 @@ class MLPPolicy(nn.Module):
             FiLMBlock(h, cfg.mlp_ratio, cfg.dropout) for _ in range(cfg.depth)
         )
         self.final_norm = nn.LayerNorm(h, elementwise_affine=False, eps=1e-6)
-        final_ada = nn.Linear(h, 2 * h)
-        self.out = nn.Linear(h, flat)
-        for m in (final_ada, self.out):
-            nn.init.zeros_(m.weight)
-            nn.init.zeros_(m.bias)
-        self.final_ada = nn.Sequential(nn.SiLU(), final_ada)
+        self.final_ada, self.out = zero_init_output(h, flat)
         self.horizon_head = nn.Sequential(nn.Linear(h, h), nn.SiLU(), nn.Linear(h, 1))
-
-    def num_parameters(self) -> int:
-        """Number of trainable parameters."""
-        return sum(p.numel() for p in self.parameters() if p.requires_grad)
 
     def encode_context(
         self,
@@ -160,12 +151,6 @@ class MLPPolicy(nn.Module):
         shift, scale = self.final_ada(c).chunk(2, dim=-1)
         out: torch.Tensor = self.out(self.final_norm(x) * (1 + scale) + shift)
         return out.reshape(z.shape)
-
-    def predict_horizon(self, ctx: Context) -> torch.Tensor:
-        """Elastic horizon ``T*`` ``[B]`` in seconds, within ``[t_min, t_max]``."""
-        cfg = self.cfg
-        frac = torch.sigmoid(self.horizon_head(ctx.pooled).squeeze(-1))
-        return cfg.t_min + (cfg.t_max - cfg.t_min) * frac
 
 
 PolicyNetwork = ElasticFlowPolicy | MLPPolicy

@@ -253,6 +253,14 @@ class Objective:
             return (w * err).mean()
         return err.mean()
 
+    def _noised(
+        self, x: torch.Tensor, generator: torch.Generator | None
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """``(r, t, eps, z_t)`` of a batch of chunks ``x`` for the MeanFlow losses."""
+        r, t = sample_flow_times(x.shape[0], self.cfg, x.device, generator)
+        eps = torch.randn(x.shape, generator=generator, device=x.device, dtype=x.dtype)
+        return r, t, eps, (1 - _bcast(t)) * x + _bcast(t) * eps
+
     def _meanflow_loss(
         self,
         model: nn.Module,
@@ -263,10 +271,7 @@ class Objective:
         generator: torch.Generator | None,
     ) -> tuple[torch.Tensor, dict[str, float]]:
         cfg = self.cfg
-        b = x.shape[0]
-        r, t = sample_flow_times(b, cfg, x.device, generator)
-        eps = torch.randn(x.shape, generator=generator, device=x.device, dtype=x.dtype)
-        z = (1 - _bcast(t)) * x + _bcast(t) * eps
+        r, t, eps, z = self._noised(x, generator)
         v = eps - x
         if cfg.guidance == "folded":
             if guidance is None:
@@ -297,9 +302,7 @@ class Objective:
         if guidance is None:
             raise ValueError("objective.kind='imf' needs the GuidanceContext (null rows)")
         b = x.shape[0]
-        r, t = sample_flow_times(b, cfg, x.device, generator)
-        eps = torch.randn(x.shape, generator=generator, device=x.device, dtype=x.dtype)
-        z = (1 - _bcast(t)) * x + _bcast(t) * eps
+        r, t, eps, z = self._noised(x, generator)
         draw = 1.0 + (cfg.imf_w_max - 1.0) * torch.rand(b, generator=generator, device=x.device)
         w = torch.where(guidance.dropped, torch.ones_like(draw), draw)
         ones = torch.ones_like(w)

@@ -132,7 +132,36 @@ class DiTBlock(nn.Module):
         return x + g3.unsqueeze(1) * mlp
 
 
-class ElasticFlowPolicy(nn.Module):
+def zero_init_output(dim: int, out_features: int) -> tuple[nn.Sequential, nn.Linear]:
+    """The final AdaLN ``SiLU -> Linear(dim, 2 dim)`` (shift, scale) and the output layer,
+    both zero-initialised, so a fresh network outputs zeros (AdaLN-Zero)."""
+    final_ada = nn.Linear(dim, 2 * dim)
+    out = nn.Linear(dim, out_features)
+    for m in (final_ada, out):
+        nn.init.zeros_(m.weight)
+        nn.init.zeros_(m.bias)
+    return nn.Sequential(nn.SiLU(), final_ada), out
+
+
+class PolicyBase(nn.Module):
+    """What both backbones share: the config, the parameter count and the horizon head that
+    reads the context vector ``Context.pooled``."""
+
+    cfg: ModelConfig
+    horizon_head: nn.Module
+
+    def num_parameters(self) -> int:
+        """Number of trainable parameters."""
+        return sum(p.numel() for p in self.parameters() if p.requires_grad)
+
+    def predict_horizon(self, ctx: Context) -> torch.Tensor:
+        """Elastic horizon ``T*`` ``[B]`` in seconds, within ``[t_min, t_max]``."""
+        cfg = self.cfg
+        frac = torch.sigmoid(self.horizon_head(ctx.pooled).squeeze(-1))  # [B]
+        return cfg.t_min + (cfg.t_max - cfg.t_min) * frac
+
+
+class ElasticFlowPolicy(PolicyBase):
     """DiT predicting the (average) velocity of an action chunk; see the module docstring.
 
     ``lang_dim``: feature size of the language encoder's tokens. ``vision``: the image encoder
@@ -169,17 +198,8 @@ class ElasticFlowPolicy(nn.Module):
             for _ in range(cfg.depth)
         )
         self.final_norm = nn.LayerNorm(h, elementwise_affine=False, eps=1e-6)
-        final_ada = nn.Linear(h, 2 * h)
-        self.out = nn.Linear(h, cfg.action_dim)
-        for m in (final_ada, self.out):
-            nn.init.zeros_(m.weight)
-            nn.init.zeros_(m.bias)
-        self.final_ada = nn.Sequential(nn.SiLU(), final_ada)
+        self.final_ada, self.out = zero_init_output(h, cfg.action_dim)
         self.horizon_head = nn.Sequential(nn.Linear(h, h), nn.SiLU(), nn.Linear(h, 1))
-
-    def num_parameters(self) -> int:
-        """Number of trainable parameters."""
-        return sum(p.numel() for p in self.parameters() if p.requires_grad)
 
     def encode_context(
         self,
@@ -254,9 +274,3 @@ class ElasticFlowPolicy(nn.Module):
         shift, scale = self.final_ada(c).chunk(2, dim=-1)
         u: torch.Tensor = self.out(_modulate(self.final_norm(x), shift, scale))
         return u
-
-    def predict_horizon(self, ctx: Context) -> torch.Tensor:
-        """Elastic horizon ``T*`` ``[B]`` in seconds, within ``[t_min, t_max]``."""
-        cfg = self.cfg
-        frac = torch.sigmoid(self.horizon_head(ctx.pooled).squeeze(-1))  # [B]
-        return cfg.t_min + (cfg.t_max - cfg.t_min) * frac
