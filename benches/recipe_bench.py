@@ -92,8 +92,9 @@ TRAININGS: dict[str, list[str]] = {
     "diffusion": _with(
         NEW, "objective.kind=diffusion", "objective.prediction=u", f"train.steps={EQUAL}"
     ),
-    # horizon ablation: no horizon input
+    # horizon ablation: no horizon input; every chunk 0.2 s long (no elastic labels)
     "no-horizon": _with(NEW, "model.horizon_input=false"),
+    "fixed-short": _with(NEW, "train.horizon=0.2"),
     # the shipped default: the new recipe trained 4x longer
     "shipped": _with(NEW, "train.steps=24000", "train.ckpt_every=2000"),
 }
@@ -132,12 +133,14 @@ for _name, _label, _flags in (
     ("main-regression", "Regression (MSE)", []),
     ("main-regression-latency", "Regression (MSE) [latency]", ["--latency", "measured"]),
     ("main-regression-perturb", "Regression (MSE) [perturb]", ["--perturb"]),
+    ("main-regression-replan4", "Regression (MSE) [replan 4]", ["--replan-every", "4"]),
     ("main-cfm-1", "Flow matching 1-NFE", ["--nfe", "1"]),
     (
         "main-cfm-1-latency",
         "Flow matching 1-NFE [latency]",
         ["--nfe", "1", "--latency", "measured"],
     ),
+    ("main-cfm-1-perturb", "Flow matching 1-NFE [perturb]", ["--nfe", "1", "--perturb"]),
     ("main-cfm-10", "Flow matching 10-NFE", ["--nfe", "10"]),
     (
         "main-cfm-10-latency",
@@ -149,6 +152,7 @@ for _name, _label, _flags in (
     ("main-cfm-x-10", "Flow matching x-prediction 10-NFE", ["--nfe", "10"]),
     ("main-ddim-16", "DDIM 16", ["--nfe", "16"]),
     ("main-ddim-16-latency", "DDIM 16 [latency]", ["--nfe", "16", "--latency", "measured"]),
+    ("main-ddim-16-perturb", "DDIM 16 [perturb]", ["--nfe", "16", "--perturb"]),
 ):
     _training = _name.split("-")[1]
     _training = {"ddim": "diffusion"}.get(_training, _training)
@@ -167,17 +171,24 @@ for _mode, _flags in (
     ("w3", ["--cfg-scale", "3"]),
     ("w4", ["--cfg-scale", "4"]),
     ("replan4", ["--replan-every", "4"]),
+    ("replan2", ["--replan-every", "2"]),
+    ("replan1", ["--replan-every", "1"]),
     ("zero-noise", ["--noise", "zero"]),
 ):
     for _training in ("new", "imf", "shipped"):
         if f"{_training}-{_mode}" in ROWS:
             continue
         _w1 = ["--nfe", "1"] + (["--cfg-scale", "1"] if not _mode.startswith("w") else [])
-        if _training == "shipped" and _mode != "replan4":
+        if _training == "shipped" and not _mode.startswith("replan"):
             _w1 += SHIPPED_REPLAN  # the shipped policy is deployed replanning every 4 steps
         ROWS[f"{_training}-{_mode}"] = Row(
             _training, f"ElasticFlow ({_training}) [{_mode}]", _w1 + _flags, f"{_mode} mode"
         )
+ROWS["fixed-short-replan4"] = Row(
+    "fixed-short", "trained on 0.2 s chunks only, replan every 4",
+    [*W1, "--horizon", "0.2", "--replan-every", "4"],
+    "every training chunk 0.2 s (no elastic labels); replan every 4 steps",
+)
 ROWS["shipped"] = Row(
     "shipped", "ElasticFlow shipped (24,000 steps)", W1, "train 6,000 -> 24,000 steps"
 )
@@ -307,11 +318,11 @@ def _main_rows() -> list[str]:
         ("ElasticFlow 1-NFE (new recipe, 6,000 steps)", "new", "new-latency", "new-perturb"),
         ("Regression (MSE)", "main-regression", "main-regression-latency",
          "main-regression-perturb"),
-        ("Flow matching 1-NFE", "main-cfm-1", "main-cfm-1-latency", None),
+        ("Flow matching 1-NFE", "main-cfm-1", "main-cfm-1-latency", "main-cfm-1-perturb"),
         ("Flow matching 10-NFE", "main-cfm-10", "main-cfm-10-latency", "main-cfm-10-perturb"),
         ("Flow matching, x-prediction, 1-NFE", "main-cfm-x-1", None, None),
         ("Flow matching, x-prediction, 10-NFE", "main-cfm-x-10", None, None),
-        ("DDIM 16", "main-ddim-16", "main-ddim-16-latency", None),
+        ("DDIM 16", "main-ddim-16", "main-ddim-16-latency", "main-ddim-16-perturb"),
         ("ElasticFlow 1-NFE, shipped (24,000 steps), replan every 4", "shipped-replan4",
          "shipped-latency", "shipped-perturb"),
     ]  # fmt: skip

@@ -141,3 +141,22 @@ def test_torchrun_ddp_synchronises_gradients_on_the_jvp_path(
         results[sync] = float((p0 - p1).abs().max())
     assert results[1] == 0.0, results
     assert results[0] > 1e-4, results
+
+
+def test_compiled_training_follows_the_eager_run(demo_file: Path, tmp_path: Path) -> None:
+    """``train.compile=true`` compiles the network under the JVP and trains the same model."""
+    common = [
+        *DIMS, f"train.data=[{demo_file}]", "model.backbone=mlp", "objective.kind=meanflow",
+        "objective.prediction=x", "model.fourier_sigma=1", "train.steps=6", "train.log_every=1",
+        "train.ckpt_every=6",
+    ]  # fmt: skip
+    losses = {}
+    for flag in (False, True):
+        out = tmp_path / f"compile-{flag}"
+        cfg = load_config("tiny", [*common, f"train.compile={str(flag).lower()}",
+                                   f"train.out_dir={out}"])  # fmt: skip
+        result = train(cfg, progress=False)
+        assert result.steps == 6
+        losses[flag] = [float(r["loss"]) for r in rows(out / "log.csv")]
+    assert len(losses[True]) == 6
+    assert losses[True] == pytest.approx(losses[False], rel=1e-3, abs=1e-5)

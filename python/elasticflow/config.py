@@ -171,6 +171,9 @@ class TrainConfig:
     num_workers: int = 0
     device: str = "auto"  # "auto" | "cpu" | "cuda"
     threads: int = 0  # torch CPU threads (0: every core, os.cpu_count())
+    # torch.compile the network for the loss (JVP included); 1.2-1.5x more steps/s for the MLP
+    # on 2 CPU cores (benches/bench_train_step.py), after about a minute of compiling
+    compile: bool = False
 
 
 @dataclass

@@ -363,6 +363,8 @@ def train(
     language = make_language_encoder(cfg.model.language_encoder)
     model = build_policy(cfg, language).to(device)
     objective = Objective(cfg.objective)
+    # The loss calls the (optionally compiled) network; checkpoints and the EMA use the module.
+    net: nn.Module = torch.compile(model) if t.compile else model  # type: ignore[assignment]
     params = [p for p in model.parameters() if p.requires_grad]
     opt = torch.optim.AdamW(params, lr=t.lr, weight_decay=t.weight_decay, betas=(0.9, 0.99))
     ema = EMA(model, t.ema_decay)
@@ -458,7 +460,7 @@ def train(
             )
         for g in opt.param_groups:
             g["lr"] = lr_at(step, cfg)
-        loss, metrics = objective.loss(model, x, horizon, ctx, guidance, generator=gen)
+        loss, metrics = objective.loss(net, x, horizon, ctx, guidance, generator=gen)
         h_loss = torch.zeros((), device=device)
         if t.horizon == "label" and t.horizon_loss_weight > 0:
             pred = model.predict_horizon(ctx)
