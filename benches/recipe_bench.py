@@ -202,6 +202,34 @@ for _name, _change in (
 ):
     ROWS[_name] = Row(_name, _change, W1, _change)
 
+#: Every row again with a plan at every control step (``-r1``): one network call per 12.5 ms
+#: step, which 1-NFE policies afford (DESIGN.md section 7) and the deployed runner does.
+R1 = ["--replan-every", "1"]
+
+
+def _replan1(flags: list[str]) -> list[str]:
+    out, skip = [], False
+    for f in flags:
+        if skip:
+            skip = False
+            continue
+        if f == "--replan-every":
+            skip = True
+            continue
+        out.append(f)
+    return out + R1
+
+
+for _name, _row in list(ROWS.items()):
+    if "replan" in _name or _row.training not in (
+        "regression", "cfm", "cfm-x", "diffusion", "new", "shipped", "no-horizon", "fixed-short"
+    ):
+        continue
+    ROWS[f"{_name}-r1"] = Row(
+        _row.training, f"{_row.label} [replan 1]", _replan1(_row.flags),
+        f"{_row.change}; a plan every control step",
+    )  # fmt: skip
+
 
 def train_command(training: str) -> list[str]:
     out = RUNS / training
