@@ -185,7 +185,8 @@ for _mode, _flags in (
             _training, f"ElasticFlow ({_training}) [{_mode}]", _w1 + _flags, f"{_mode} mode"
         )
 ROWS["fixed-short-replan4"] = Row(
-    "fixed-short", "trained on 0.2 s chunks only, replan every 4",
+    "fixed-short",
+    "trained on 0.2 s chunks only, replan every 4",
     [*W1, "--horizon", "0.2", "--replan-every", "4"],
     "every training chunk 0.2 s (no elastic labels); replan every 4 steps",
 )
@@ -222,7 +223,14 @@ def _replan1(flags: list[str]) -> list[str]:
 
 for _name, _row in list(ROWS.items()):
     if "replan" in _name or _row.training not in (
-        "regression", "cfm", "cfm-x", "diffusion", "new", "shipped", "no-horizon", "fixed-short"
+        "regression",
+        "cfm",
+        "cfm-x",
+        "diffusion",
+        "new",
+        "shipped",
+        "no-horizon",
+        "fixed-short",
     ):
         continue
     ROWS[f"{_name}-r1"] = Row(
@@ -320,6 +328,10 @@ VARIANTS = [
     ("t-endpoint", "25 % of rows at (r, t) = (0, 1)"), ("imf", "Improved MeanFlow"),
     ("no-horizon", "no horizon input (trained without FF(T))"),
     ("dit-state", "DiT, old recipe, state in the conditioning vector"),
+    ("new-r1", "new recipe, a plan every control step (reference)"),
+    ("no-horizon-r1", "no horizon input, a plan every control step"),
+    ("fixed-short-replan4", "every chunk 0.2 s, no elastic labels, replan every 4"),
+    ("fixed-short-r1", "every chunk 0.2 s, no elastic labels, a plan every control step"),
 ]  # fmt: skip
 
 
@@ -341,19 +353,26 @@ def _section_rows(rows: list[tuple[str, str]]) -> list[str]:
     return out
 
 
-def _main_rows() -> list[str]:
-    methods = [
-        ("ElasticFlow 1-NFE (new recipe, 6,000 steps)", "new", "new-latency", "new-perturb"),
-        ("Regression (MSE)", "main-regression", "main-regression-latency",
-         "main-regression-perturb"),
-        ("Flow matching 1-NFE", "main-cfm-1", "main-cfm-1-latency", "main-cfm-1-perturb"),
-        ("Flow matching 10-NFE", "main-cfm-10", "main-cfm-10-latency", "main-cfm-10-perturb"),
-        ("Flow matching, x-prediction, 1-NFE", "main-cfm-x-1", None, None),
-        ("Flow matching, x-prediction, 10-NFE", "main-cfm-x-10", None, None),
-        ("DDIM 16", "main-ddim-16", "main-ddim-16-latency", "main-ddim-16-perturb"),
-        ("ElasticFlow 1-NFE, shipped (24,000 steps), replan every 4", "shipped-replan4",
-         "shipped-latency", "shipped-perturb"),
-    ]  # fmt: skip
+#: Main-table methods: label, standard row, latency-mode row, perturb row (None: not run).
+MAIN_R8 = [
+    ("ElasticFlow 1-NFE (new recipe, 6,000 steps)", "new", "new-latency", "new-perturb"),
+    ("Regression (MSE)", "main-regression", "main-regression-latency", "main-regression-perturb"),
+    ("Flow matching 1-NFE", "main-cfm-1", "main-cfm-1-latency", "main-cfm-1-perturb"),
+    ("Flow matching 10-NFE", "main-cfm-10", "main-cfm-10-latency", "main-cfm-10-perturb"),
+    ("Flow matching, x-prediction, 1-NFE", "main-cfm-x-1", None, None),
+    ("Flow matching, x-prediction, 10-NFE", "main-cfm-x-10", None, None),
+    ("DDIM 16", "main-ddim-16", "main-ddim-16-latency", "main-ddim-16-perturb"),
+    ("ElasticFlow 1-NFE, shipped (24,000 steps), replan every 4", "shipped-replan4",
+     "shipped-latency", "shipped-perturb"),
+]  # fmt: skip
+MAIN_R1 = [
+    (label, f"{std}-r1", f"{lat}-r1" if lat else None, f"{per}-r1" if per else None)
+    for label, std, lat, per in MAIN_R8[:-1]
+] + [("ElasticFlow 1-NFE, shipped (24,000 steps)", "shipped-replan1", "shipped-latency-r1",
+      "shipped-perturb-r1")]  # fmt: skip
+
+
+def _main_rows(methods: list[tuple[str, str, str | None, str | None]]) -> list[str]:
     out = [
         "| method | NFE | train steps | train s | standard | short | medium | long | latency "
         "mode | perturb | action jerk | p50 ms | p99 ms |",
@@ -371,6 +390,34 @@ def _main_rows() -> list[str]:
             f"{_pct(d, 'short')} | {_pct(d, 'medium')} | {_pct(d, 'long')} | {_pct(lat_d)} | "
             f"{_pct(per_d)} | {d['jerk_mean']:.3g} | {d['latency_ms']['p50']:.2f} | "
             f"{d['latency_ms']['p99']:.2f} |"
+        )
+    return out
+
+
+def _replan_rows() -> list[str]:
+    """MT50 against the replanning interval, per policy."""
+    policies = [
+        ("ElasticFlow shipped (24,000 steps)", "shipped", "shipped-replan4", "shipped-replan2",
+         "shipped-replan1"),
+        ("ElasticFlow new recipe (6,000 steps)", "new", "new-replan4", None, "new-r1"),
+        ("Regression (MSE, 11,000 steps)", "main-regression", "main-regression-replan4", None,
+         "main-regression-r1"),
+        ("Flow matching 1-NFE (11,000 steps)", "main-cfm-1", None, None, "main-cfm-1-r1"),
+        ("Flow matching 10-NFE (11,000 steps)", "main-cfm-10", None, None, "main-cfm-10-r1"),
+        ("DDIM 16 (11,000 steps)", "main-ddim-16", None, None, "main-ddim-16-r1"),
+    ]  # fmt: skip
+    out = [
+        "| policy | every 8 steps | every 4 | every 2 | every step | jerk, every 8 | jerk, every "
+        "step |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for label, *names in policies:
+        ds = [_load(n) if n else None for n in names]
+        if sum(d is not None for d in ds) < 2:
+            continue
+        jerk = [f"{d['jerk_mean']:.3g}" if d else "-" for d in (ds[0], ds[3])]
+        out.append(
+            f"| {label} | " + " | ".join(_pct(d) for d in ds) + f" | {jerk[0]} | {jerk[1]} |"
         )
     return out
 
@@ -426,7 +473,10 @@ def table(args: argparse.Namespace) -> int:
     parts = [BEGIN, "", "*Generated from the JSON files by `benches/recipe_bench.py table`.*", ""]
     parts += ["### Ablation ladder", "", *_section_rows(LADDER), ""]
     parts += ["### Variants of the new recipe", "", *_section_rows(VARIANTS), ""]
-    parts += ["### Main table", "", *_main_rows(), ""]
+    parts += ["### Main table, a plan at every control step", "", *_main_rows(MAIN_R1), ""]
+    parts += ["### Main table, a plan every 8 steps (the evaluation protocol)", ""]
+    parts += [*_main_rows(MAIN_R8), ""]
+    parts += ["### Replanning interval", "", *_replan_rows(), ""]
     curves = {}
     for prefix in ("shipped", "new", "imf"):
         lines, pts = _sweep(prefix)

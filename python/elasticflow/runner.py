@@ -205,9 +205,10 @@ class RealtimeRunner:
         cfg_scale: guidance scale ``w`` (default: the export's).
         log: write an MCAP log of the run here (observations, actions, chunks, timing,
             instruction, events); ``None``: no log.
-        replan_every: control steps between model calls (default 4: 20 Hz replanning at 80 Hz,
-            which measured 2.8 points above every 8 steps for the shipped policy on MT50,
-            docs/results.md).
+        replan_every: control steps between model calls (default 1: a new plan at every
+            control step, which a 1-NFE call of a few ms affords at 80 Hz; the shipped policy
+            measured 91.1 % on MT50 so, against 84.8 % every 4 steps and 82.0 % every 8, with
+            less jerk: docs/results.md).
         blend_steps: steps over which a new chunk cross-fades into the current plan.
         max_failures: consecutive failed model calls after which the run stops.
         inference_timeout_s: a model call slower than this is discarded as a failure.
@@ -231,7 +232,7 @@ class RealtimeRunner:
         cfg_scale: float | None = None,
         log: str | Path | None = None,
         *,
-        replan_every: int = 4,
+        replan_every: int = 1,
         blend_steps: int = 4,
         max_failures: int = 5,
         inference_timeout_s: float = 0.25,
@@ -785,7 +786,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--cfg-scale", type=float, default=None, help="guidance scale w")
     ap.add_argument("--seed", type=int, default=0, help="initial-state and noise seed")
     ap.add_argument(
-        "--replan-every", type=int, default=4, help="control steps between calls (default 4)"
+        "--replan-every", type=int, default=1, help="control steps between calls (default 1)"
     )
     ap.add_argument("--max-failures", type=int, default=5, help="consecutive model failures")
     ap.add_argument(
