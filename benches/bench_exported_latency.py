@@ -6,9 +6,9 @@ control steps out (DESIGN.md section 7; the instruction embedding is cached, as 
 Every (method, format) pair is measured in interleaved rounds (round-robin, ``--rounds`` x
 ``--calls`` calls each after warm-up), so machine noise hits them alike.
 
-- methods: ElasticFlow 1-NFE without guidance (the shipped ``models/elasticflow-mt50.pt``) and
+- methods: ElasticFlow 1-NFE without guidance (the shipped ``models/elasticflow-mt50``) and
   with guidance ``w = 2``; flow matching 10-NFE ``w = 2`` on the same network. Flow matching uses
-  ``--cfm CHECKPOINT`` when given (e.g. ``runs/mt50-cfm/last.pt`` from docs/results.md), else the
+  ``--cfm CHECKPOINT`` when given (e.g. ``runs/mt50-cfm/last`` from docs/results.md), else the
   shipped network's own weights driven by the flow-matching sampler: same architecture, same
   number of network calls, so the same latency (its actions are meaningless; only time counts).
 - formats: eager (:class:`elasticflow.inference.ChunkPolicy`), TorchScript, ``torch.export``
@@ -33,12 +33,12 @@ import numpy as np
 import torch
 
 from elasticflow._core import resample_chunk
+from elasticflow.checkpoint import load_checkpoint, save_checkpoint
 from elasticflow.envs.instructions import canonical
 from elasticflow.envs.metaworld import MetaWorldTask
 from elasticflow.export import export_model
 from elasticflow.exported import ExportedPolicy
 from elasticflow.inference import DEFAULT_MODEL, ChunkPolicy
-from elasticflow.train import load_checkpoint, save_checkpoint
 
 HZ = 80.0
 FORMATS = ("torchscript", "pt2", "aoti")
@@ -50,9 +50,10 @@ def cfm_checkpoint(src: Path | None, tmp: Path) -> tuple[Path, str]:
     if src is not None:
         return src, f"trained ({src})"
     ck = load_checkpoint(DEFAULT_MODEL)
+    ck.pop("format")
     ck["config"]["objective"]["kind"] = "cfm"
     ck["config"]["objective"]["nfe"] = 10
-    out = tmp / "cfm_same_network.pt"
+    out = tmp / "cfm_same_network"
     save_checkpoint(out, ck)
     return out, "the shipped network's weights under the flow-matching sampler (timing only)"
 

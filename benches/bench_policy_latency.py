@@ -28,12 +28,12 @@ from elasticflow.inference import ChunkPolicy
 ROOT = Path(__file__).resolve().parents[1]
 #: label -> (checkpoint, nfe, guidance scale)
 METHODS: dict[str, tuple[str, int | None, float]] = {
-    "ElasticFlow 1-NFE, w=2": ("runs/mt50-meanflow/last.pt", 1, 2.0),
-    "ElasticFlow 1-NFE, no guidance": ("runs/mt50-meanflow/last.pt", 1, 1.0),
-    "Regression": ("runs/mt50-regression/last.pt", None, 1.0),
-    "Flow matching 1-NFE, w=2": ("runs/mt50-cfm/last.pt", 1, 2.0),
-    "Flow matching 10-NFE, w=2": ("runs/mt50-cfm/last.pt", 10, 2.0),
-    "DDIM 16, w=2": ("runs/mt50-diffusion/last.pt", 16, 2.0),
+    "ElasticFlow 1-NFE, w=2": ("runs/mt50-meanflow/last", 1, 2.0),
+    "ElasticFlow 1-NFE, no guidance": ("runs/mt50-meanflow/last", 1, 1.0),
+    "Regression": ("runs/mt50-regression/last", None, 1.0),
+    "Flow matching 1-NFE, w=2": ("runs/mt50-cfm/last", 1, 2.0),
+    "Flow matching 10-NFE, w=2": ("runs/mt50-cfm/last", 10, 2.0),
+    "DDIM 16, w=2": ("runs/mt50-diffusion/last", 16, 2.0),
 }
 
 

@@ -1,7 +1,7 @@
 """Meta-World MT50 results (docs/results.md): runs the evaluation matrix and writes the tables.
 
 Each row is one ``elasticflow eval`` command (printed before it runs and stored in its JSON), on
-the checkpoints of ``runs/mt50-<objective>/last.pt`` trained by::
+the checkpoints of ``runs/mt50-<objective>/last`` trained by::
 
     elasticflow data metaworld --tasks mt50 --episodes-per-task 10 --seed 0 \\
         --out data/metaworld_mt50.hdf5
@@ -35,19 +35,19 @@ OUT = ROOT / "docs" / "metaworld"
 
 #: method -> (label, checkpoint, eval flags)
 METHODS: dict[str, tuple[str, str, list[str]]] = {
-    "elasticflow": ("ElasticFlow 1-NFE, w=2", "runs/mt50-meanflow/last.pt", ["--nfe", "1"]),
+    "elasticflow": ("ElasticFlow 1-NFE, w=2", "runs/mt50-meanflow/last", ["--nfe", "1"]),
     "elasticflow-noguid": (
         "ElasticFlow 1-NFE, no guidance",
-        "runs/mt50-meanflow/last.pt",
+        "runs/mt50-meanflow/last",
         ["--nfe", "1", "--cfg-scale", "1"],
     ),
-    "regression": ("Regression (MSE)", "runs/mt50-regression/last.pt", ["--cfg-scale", "1"]),
-    "cfm-1": ("Flow matching 1-NFE, w=2", "runs/mt50-cfm/last.pt", ["--nfe", "1"]),
-    "cfm-10": ("Flow matching 10-NFE, w=2", "runs/mt50-cfm/last.pt", ["--nfe", "10"]),
-    "ddim-16": ("DDIM 16 steps, w=2", "runs/mt50-diffusion/last.pt", ["--nfe", "16"]),
+    "regression": ("Regression (MSE)", "runs/mt50-regression/last", ["--cfg-scale", "1"]),
+    "cfm-1": ("Flow matching 1-NFE, w=2", "runs/mt50-cfm/last", ["--nfe", "1"]),
+    "cfm-10": ("Flow matching 10-NFE, w=2", "runs/mt50-cfm/last", ["--nfe", "10"]),
+    "ddim-16": ("DDIM 16 steps, w=2", "runs/mt50-diffusion/last", ["--nfe", "16"]),
     "elasticflow-6000": (
         "ElasticFlow 1-NFE, no guidance, 6,000 steps (shipped)",
-        "runs/mt50-meanflow-long/ckpt_0006000.pt",
+        "runs/mt50-meanflow-long/ckpt_0006000",
         ["--nfe", "1", "--cfg-scale", "1"],
     ),
     "expert": ("Scripted expert (reference)", "expert", []),

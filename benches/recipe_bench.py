@@ -2,9 +2,9 @@
 
 Every experiment is a *training* (one ``elasticflow train`` command, written to
 ``runs/recipe/<training>/``) and one or more *rows* (one ``elasticflow eval`` command each, on
-that training's ``last.pt``, written to ``docs/metaworld/recipe/<row>.json`` and ``.png``). A row's
-JSON holds its own eval command (``config.command``) and, added here, the training command,
-steps and wall-clock (``config.train_command``).
+that training's ``last`` checkpoint, written to ``docs/metaworld/recipe/<row>.json`` and
+``.png``). A row's JSON holds its own eval command (``config.command``) and, added here, the
+training command, steps and wall-clock (``config.train_command``).
 
 Usage::
 
@@ -13,8 +13,8 @@ Usage::
     .venv/bin/python benches/recipe_bench.py train TRAINING [...]  # only the trainings
     .venv/bin/python benches/recipe_bench.py table    # the tables of docs/results.md, the plot
 
-``run`` skips a row whose JSON exists and a training whose ``last.pt`` exists (delete them to
-redo). Needs ``data/metaworld_mt50.hdf5`` (``elasticflow data metaworld --tasks mt50
+``run`` skips a row whose JSON exists and a training whose ``last`` checkpoint exists (delete
+them to redo). Needs ``data/metaworld_mt50.hdf5`` (``elasticflow data metaworld --tasks mt50
 --episodes-per-task 10 --seed 0 --out data/metaworld_mt50.hdf5``).
 """
 
@@ -185,7 +185,8 @@ for _mode, _flags in (
             _training, f"ElasticFlow ({_training}) [{_mode}]", _w1 + _flags, f"{_mode} mode"
         )
 ROWS["fixed-short-replan4"] = Row(
-    "fixed-short", "trained on 0.2 s chunks only, replan every 4",
+    "fixed-short",
+    "trained on 0.2 s chunks only, replan every 4",
     [*W1, "--horizon", "0.2", "--replan-every", "4"],
     "every training chunk 0.2 s (no elastic labels); replan every 4 steps",
 )
@@ -210,7 +211,7 @@ def train_command(training: str) -> list[str]:
 
 
 def eval_command(name: str, row: Row, episodes: int) -> list[str]:
-    ck = RUNS / row.training / "last.pt"
+    ck = RUNS / row.training / "last"
     return [BIN, "eval", "--model", str(ck), "--suite", "metaworld", "--tasks", "mt50",
             "--episodes", str(episodes), "--seed", "1", *row.flags,
             "--json", str(OUT.relative_to(ROOT) / f"{name}.json"),
@@ -228,7 +229,7 @@ def ensure_trained(training: str) -> int:
     if training not in TRAININGS:
         print(f"unknown training {training!r}; known: {', '.join(TRAININGS)}", file=sys.stderr)
         return 2
-    if (ROOT / RUNS / training / "last.pt").exists():
+    if (ROOT / RUNS / training / "last" / "config.json").exists():
         return 0
     t0 = time.monotonic()
     rc = _sh(train_command(training))

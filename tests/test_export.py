@@ -13,8 +13,10 @@ import pytest
 import torch
 
 from elasticflow import export
+from elasticflow.checkpoint import load_checkpoint
 from elasticflow.exported import DEFAULT_EXPORTED_MODEL, ExportedPolicy, ModelFileError
 from elasticflow.inference import DEFAULT_MODEL, ChunkPolicy
+from elasticflow.policy import ElasticFlowPolicy
 
 INSTRUCTIONS = [
     "press the button from the top",
@@ -36,7 +38,7 @@ def exported(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
 def _inputs(batch: int = 3) -> tuple[np.ndarray, torch.Tensor]:
     """States near the training data (the shipped model's state mean, +- 0.3 std), so the
     actions are not all clamped to the action bounds, and a fixed noise draw."""
-    stats = torch.load(DEFAULT_MODEL, weights_only=False)["norm_stats"]
+    stats = load_checkpoint(DEFAULT_MODEL)["norm_stats"]
     mean, std = np.asarray(stats["state_mean"]), np.asarray(stats["state_std"])
     rng = np.random.default_rng(0)
     states = (mean + 0.3 * std * rng.normal(0.0, 1.0, (batch, 39))).astype(np.float32)
@@ -45,7 +47,7 @@ def _inputs(batch: int = 3) -> tuple[np.ndarray, torch.Tensor]:
 
 
 def test_metadata_travels_inside_the_file(exported: dict[str, Path]) -> None:
-    ck = torch.load(DEFAULT_MODEL, weights_only=False)
+    ck = load_checkpoint(DEFAULT_MODEL)
     metas = {}
     for kind, path in exported.items():
         with zipfile.ZipFile(path) as z:
@@ -139,7 +141,11 @@ def test_bad_model_files_are_clear_errors(exported: dict[str, Path], tmp_path: P
     with pytest.raises(ModelFileError, match="not an exported ElasticFlow model"):
         ExportedPolicy(foreign)
     with pytest.raises(ModelFileError, match="elasticflow export"):
-        ExportedPolicy(DEFAULT_MODEL)  # a training checkpoint, not an export
+        ExportedPolicy(DEFAULT_MODEL)  # a checkpoint folder, not an export
+    one_file = tmp_path / "policy.safetensors"
+    ElasticFlowPolicy.from_pretrained(DEFAULT_MODEL).save_pretrained(one_file)
+    with pytest.raises(ModelFileError, match="elasticflow export"):
+        ExportedPolicy(one_file)  # a one-file checkpoint, not an export
     truncated = tmp_path / "truncated.pt"
     truncated.write_bytes(exported["torchscript"].read_bytes()[:200_000])
     with pytest.raises(ModelFileError):
@@ -168,7 +174,7 @@ def test_export_cli(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     bogus = tmp_path / "bogus.pt"
     bogus.write_bytes(b"nope")
     assert export.main([str(bogus), "--out", str(tmp_path / "x.pt")]) == 2
-    assert "not a readable torch file" in capsys.readouterr().err
+    assert "not an ElasticFlow checkpoint" in capsys.readouterr().err
     assert not (tmp_path / "x.pt").exists()
 
 
@@ -181,3 +187,39 @@ def test_shipped_exported_default_matches_the_shipped_checkpoint() -> None:
     knots, horizon = model.plan_batch(states, INSTRUCTIONS, noise)
     np.testing.assert_allclose(knots, eager.knots, atol=1e-5, rtol=0)
     np.testing.assert_allclose(horizon, eager.horizon_s, atol=1e-6, rtol=0)
+
+
+def test_pt2_with_pickled_payloads_is_refused(exported: dict[str, Path], tmp_path: Path) -> None:
+    """torch.export.load would unpickle such payloads (code could run): refused before torch
+    reads the file, and the code never runs; the pt2 `elasticflow export` writes loads."""
+    import os
+    import pickle
+
+    src = exported["pt2"]
+    ExportedPolicy(src)
+    with zipfile.ZipFile(src) as z:
+        entries = {n: z.read(n) for n in z.namelist()}
+    config_name = next(n for n in entries if n.endswith("_weights_config.json"))
+    sample = next(n for n in entries if "/data/sample_inputs/" in n)
+    marked = json.loads(entries[config_name])
+    first = next(iter(marked["config"]))
+    marked["config"][first]["use_pickle"] = True
+    marker = tmp_path / "pwned"
+
+    class Evil:
+        def __reduce__(self) -> tuple[object, tuple[str]]:
+            return (os.system, (f"touch {marker}",))
+
+    cases = {
+        "marked.pt2": {**entries, config_name: json.dumps(marked).encode()},
+        "evil_inputs.pt2": {**entries, sample: pickle.dumps(Evil())},
+        "opaque.pt2": {**entries, config_name.rsplit("/", 2)[0] + "/constants/opaque_obj_0": b""},
+    }
+    for name, files in cases.items():
+        bad = tmp_path / name
+        with zipfile.ZipFile(bad, "w") as z:
+            for n, data in files.items():
+                z.writestr(n, data)
+        with pytest.raises(ModelFileError, match="unpickle code"):
+            ExportedPolicy(bad)
+        assert not marker.exists(), name

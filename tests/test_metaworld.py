@@ -166,7 +166,7 @@ def test_eval_errors(demo_file: Path, tmp_path: Path, capsys: pytest.CaptureFixt
     assert evaluate.main(["--model", "expert", "--tasks", "reach,nope", "--json", out]) == 2
     assert "unknown Meta-World task 'nope'" in capsys.readouterr().err
     assert evaluate.main(["--model", str(tmp_path / "missing.pt"), "--json", out]) == 2
-    assert "no file" in capsys.readouterr().err
+    assert "no checkpoint file or folder" in capsys.readouterr().err
     assert evaluate.main(["--model", "expert", "--latency", "soon", "--json", out]) == 2
     assert "--latency" in capsys.readouterr().err
     # a model trained on 3-D actions / 5-D states does not fit Meta-World
@@ -184,14 +184,20 @@ def test_eval_errors(demo_file: Path, tmp_path: Path, capsys: pytest.CaptureFixt
 def test_export_slim_checkpoint_acts_like_the_training_one(mw_model: Path, tmp_path: Path) -> None:
     import torch
 
+    from elasticflow.checkpoint import load_checkpoint
     from elasticflow.export import main as export_main
     from elasticflow.inference import ChunkPolicy
 
-    slim = tmp_path / "slim.pt"
+    slim = tmp_path / "slim"
     assert export_main([str(mw_model), "--out", str(slim), "--format", "checkpoint"]) == 0
-    ck = torch.load(slim, map_location="cpu", weights_only=False)
+    ck = load_checkpoint(slim)
     assert "optimizer" not in ck and ck["weights"] == "ema"
-    assert slim.stat().st_size < mw_model.stat().st_size
+    assert {p.name for p in slim.iterdir()} == {"model.safetensors", "config.json"}
+
+    def size(d: Path) -> int:
+        return sum(f.stat().st_size for f in d.iterdir())
+
+    assert size(slim) < size(mw_model)
     a, b = ChunkPolicy(mw_model), ChunkPolicy(slim)
     state = np.zeros((2, 39))
     noise = torch.randn(2, a.num_knots, 4, generator=torch.Generator().manual_seed(0))
@@ -201,7 +207,7 @@ def test_export_slim_checkpoint_acts_like_the_training_one(mw_model: Path, tmp_p
     np.testing.assert_array_equal(ca.horizon_s, cb.horizon_s)
     assert export_main([str(tmp_path / "nope.pt"), "--out", str(slim), "--format",
                         "checkpoint"]) == 2  # fmt: skip
-    unguided = tmp_path / "w1.pt"
+    unguided = tmp_path / "w1.safetensors"  # the one-file form
     assert (
         export_main([str(mw_model), "--out", str(unguided), "--cfg-scale", "1", "--format",
                      "checkpoint"]) == 0
@@ -212,7 +218,7 @@ def test_export_slim_checkpoint_acts_like_the_training_one(mw_model: Path, tmp_p
 def test_shipped_default_policy_evaluates(tmp_path: Path) -> None:
     from elasticflow.inference import DEFAULT_MODEL, ChunkPolicy
 
-    assert DEFAULT_MODEL.is_file(), "models/ must ship the default Meta-World policy"
+    assert (DEFAULT_MODEL / "model.safetensors").is_file(), "models/ must ship the default policy"
     p = ChunkPolicy("default")
     assert (p.action_dim, p.state_dim, p.control_hz) == (4, 39, 80.0)
     assert p.config.objective.kind == "meanflow" and p.nfe == 1

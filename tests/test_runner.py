@@ -267,7 +267,7 @@ def test_cli_bad_input_is_a_clear_error(tmp_path: Path) -> None:
     cases = [
         (["--task", "fly-to-the-moon-v3"], "unknown Meta-World task"),
         (["--task", TASK, "--model", str(junk)], "not a readable model file"),
-        (["--task", TASK, "--model", "models/elasticflow-mt50.pt"], "elasticflow export"),
+        (["--task", TASK, "--model", "models/elasticflow-mt50"], "elasticflow export"),
         (["--task", TASK, "--horizon", "9"], "outside the model's range"),
         (["--task", TASK, "--instruction", " "], "empty instruction"),
         (["--task", TASK, "--control-hz", "77"], "control_hz"),

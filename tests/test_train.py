@@ -42,10 +42,13 @@ def test_cli_trains_logs_checkpoints_and_resumes(demo_file: Path, tmp_path: Path
     log = rows(out / "log.csv")
     assert [int(x["step"]) for x in log] == [5, 10, 15, 20, 25, 30]
     assert all(float(x["steps_per_s"]) > 0 for x in log)
-    assert {p.name for p in out.glob("*.pt")} == {
-        "ckpt_0000010.pt", "ckpt_0000020.pt", "ckpt_0000030.pt", "last.pt"
+    assert {p.name for p in out.iterdir() if p.is_dir()} == {
+        "ckpt_0000010", "ckpt_0000020", "ckpt_0000030", "last"
     }  # fmt: skip
-    ck = load_checkpoint(out / "last.pt")
+    assert {p.name for p in (out / "last").iterdir()} == {
+        "model.safetensors", "config.json", "training_state.safetensors", "training_state.json"
+    }  # fmt: skip
+    ck = load_checkpoint(out / "last")
     assert ck["step"] == 30 and ck["control_hz"] == 20.0
     assert set(ck["norm_stats"]) >= {"action_min", "action_max", "state_mean", "state_std"}
     assert len(ck["instructions"]) == 3
@@ -56,7 +59,7 @@ def test_cli_trains_logs_checkpoints_and_resumes(demo_file: Path, tmp_path: Path
     r = cli(*common, "train.steps=40", "--resume", "--no-progress")
     assert r.returncode == 0, r.stdout + r.stderr
     assert [int(x["step"]) for x in rows(out / "log.csv")][-2:] == [35, 40]
-    assert load_checkpoint(out / "last.pt")["step"] == 40
+    assert load_checkpoint(out / "last")["step"] == 40
 
 
 def test_loss_falls_and_progress_bar_is_shown(demo_file: Path, tmp_path: Path) -> None:
@@ -136,8 +139,8 @@ def test_torchrun_ddp_synchronises_gradients_on_the_jvp_path(
             capture_output=True, text=True, timeout=600, env=env,
         )  # fmt: skip
         assert r.returncode == 0, r.stdout + r.stderr
-        p0 = torch.load(out / "rank0.pt")
-        p1 = torch.load(out / "rank1.pt")
+        p0 = torch.load(out / "rank0.pt", weights_only=True)
+        p1 = torch.load(out / "rank1.pt", weights_only=True)
         results[sync] = float((p0 - p1).abs().max())
     assert results[1] == 0.0, results
     assert results[0] > 1e-4, results

@@ -12,6 +12,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "eval": ("elasticflow.evaluate", "closed-loop evaluation of a policy on a benchmark"),
     "export": ("elasticflow.export", "export a trained policy for deployment (TorchScript, pt2)"),
     "run": ("elasticflow.runner", "run an exported policy on a MuJoCo task in real time"),
+    "convert": ("elasticflow.checkpoint", "convert a legacy .pt checkpoint to safetensors + JSON"),
     "loop-demo": ("elasticflow.loop_demo", "real-time loop of the Rust hot path, synthetic policy"),
 }
 

@@ -14,8 +14,9 @@ Formats (``--format``):
 - ``aoti``: the ``pt2`` program compiled ahead of time by AOTInductor into a package with a
   native library (C++ compiler needed at export, about a minute on 2 cores): the fastest format
   on the CPU, but tied to the platform and the torch version it was compiled with.
-- ``checkpoint``: a slim training checkpoint (EMA or raw weights, config, statistics; no
-  optimiser state) for :class:`elasticflow.inference.ChunkPolicy` and ``elasticflow eval``.
+- ``checkpoint``: a policy-only checkpoint folder (or one ``.safetensors`` file when ``--out``
+  ends so; :mod:`elasticflow.checkpoint`): EMA or raw weights, config, statistics, no
+  optimiser state, for :class:`elasticflow.inference.ChunkPolicy` and ``elasticflow eval``.
 
 The exported call (shapes: ``B`` batch, ``S`` state size, ``L`` instruction tokens, ``E`` the
 language encoder's width, ``K`` knots, ``D`` action size)::
@@ -48,12 +49,12 @@ import numpy as np
 import torch
 from torch import nn
 
+from elasticflow.checkpoint import load_checkpoint, load_weights, save_checkpoint, select_weights
 from elasticflow.config import Config, config_from_dict
 from elasticflow.data import STD_FLOOR, NormStats
 from elasticflow.mlp_policy import PolicyNetwork
 from elasticflow.objectives import Objective
 from elasticflow.policy import Context
-from elasticflow.train import load_checkpoint, save_checkpoint
 
 __all__ = [
     "EXPORT_FORMAT",
@@ -78,27 +79,24 @@ _DROP = ("optimizer", "rng")
 def slim_checkpoint(
     src: str | Path, dst: str | Path, weights: str = "ema", cfg_scale: float | None = None
 ) -> Path:
-    """Writes the slim checkpoint of ``src`` to ``dst`` (atomically); returns ``dst``.
+    """Writes the policy-only checkpoint of ``src`` to ``dst`` (a folder, or one
+    ``.safetensors`` file; :mod:`elasticflow.checkpoint`): one set of weights, the config and
+    statistics, no optimiser state. Returns ``dst``.
 
     ``cfg_scale``: the guidance scale the exported model uses by default (None: keep the
     training config's ``objective.cfg_scale``).
     """
     ck = load_checkpoint(src)
-    if weights not in ("ema", "raw"):
-        raise ValueError(f"weights: must be 'ema' or 'raw', got {weights!r}")
+    chosen = select_weights(ck, weights)
     if cfg_scale is not None:
         _check_cfg_scale(cfg_scale)
         ck["config"]["objective"]["cfg_scale"] = float(cfg_scale)
-    chosen = ck["ema"] if weights == "ema" else ck["model"]
     out: dict[str, Any] = {k: v for k, v in ck.items() if k not in _DROP}
     out["model"] = chosen
-    out["ema"] = chosen  # the same tensors: stored once
+    out["ema"] = chosen  # the one set of weights
     out["weights"] = weights
-    out["source"] = str(src)
-    p = Path(dst)
-    p.parent.mkdir(parents=True, exist_ok=True)
-    save_checkpoint(p, out)
-    return p
+    out["source"] = ck.get("source") or str(src)
+    return save_checkpoint(Path(dst), out)
 
 
 def _check_cfg_scale(w: float) -> None:
@@ -314,12 +312,10 @@ def build_deploy_policy(
     from elasticflow.train import build_policy
 
     cfg = config_from_dict(ck["config"])
-    key = {"ema": "ema", "raw": "model"}.get(weights)
-    if key is None or key not in ck:
-        raise ValueError(f"weights: must be 'ema' or 'raw' (in the file), got {weights!r}")
+    state = select_weights(ck, weights)
     language = make_language_encoder(str(ck["language_encoder"]))
     policy = build_policy(cfg, language)
-    policy.load_state_dict(ck[key])
+    load_weights(policy, state, str(ck.get("source") or "checkpoint"))
     k = int(cfg.objective.nfe if nfe is None else nfe)
     if k < 1:
         raise ValueError(f"nfe: must be >= 1, got {k}")
@@ -364,7 +360,7 @@ def export_model(
     _check_cfg_scale(w)
     deploy, lang_dim = build_deploy_policy(ck, weights, nfe)
     ck = dict(ck, weights=weights, source=ck.get("source") or str(src))
-    ck["model"] = ck["ema" if weights == "ema" else "model"]
+    ck["model"] = select_weights(ck, weights)
     meta = export_metadata(ck, fmt, w, deploy.nfe)
     meta["lang_dim"] = int(lang_dim)
     extra = {METADATA_FILE: json.dumps(meta)}
@@ -432,8 +428,12 @@ def main(argv: list[str] | None = None) -> int:
         prog="elasticflow export",
         description="Export a trained policy for deployment (see elasticflow.export).",
     )
-    ap.add_argument("checkpoint", help="training checkpoint (runs/NAME/last.pt)")
-    ap.add_argument("--out", required=True, help="output file (e.g. models/NAME.pt)")
+    ap.add_argument("checkpoint", help="checkpoint folder (runs/NAME/last)")
+    ap.add_argument(
+        "--out", required=True,
+        help="output file (e.g. models/NAME.pt; a folder or NAME.safetensors for --format "
+        "checkpoint)",
+    )  # fmt: skip
     ap.add_argument("--format", default="torchscript", choices=list(FORMATS))
     ap.add_argument("--weights", default="ema", choices=["ema", "raw"])
     ap.add_argument("--cfg-scale", type=float, default=None, help="default guidance scale w")

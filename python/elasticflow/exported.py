@@ -62,6 +62,11 @@ def resolve_model_file(
             raise error(f"model: the shipped default policy {default} is missing from this install")
         return default
     p = Path(spec)
+    if p.is_dir():
+        raise error(
+            f"model: {p} is a folder (a checkpoint?), not an exported model file; export it "
+            f"with `elasticflow export {p} --out FILE.pt`"
+        )
     if not p.is_file():
         raise error(f"model: no file {p}")
     return p
@@ -81,6 +86,52 @@ class Plan:
     horizon_s: float
 
 
+def _refuse_pt2_pickles(path: Path, z: zipfile.ZipFile) -> None:
+    """Refuses a pt2 archive whose loading could unpickle code, before torch reads it.
+
+    ``torch.export.load`` fully unpickles (no ``weights_only``) weights and constants marked
+    ``use_pickle`` and "opaque" objects, and it reads the sample inputs and legacy weight files
+    with ``weights_only`` first but falls back to a full unpickle when that fails. So: payloads
+    marked as pickled and opaque / custom objects are refused (``elasticflow export`` writes
+    plain tensors, stored as raw bytes), and every ``.pt`` member must load with
+    ``torch.load(weights_only=True)`` here, which leaves torch no fallback to take.
+    """
+    import io
+
+    def refuse(why: str) -> ModelFileError:
+        return ModelFileError(
+            f"model: {path} {why}; ElasticFlow does not load pt2 files whose loading could "
+            "unpickle code. Re-export the model with `elasticflow export`"
+        )
+
+    for name in z.namelist():
+        parts = name.split("/")
+        rel = "/".join(parts[1:]) if len(parts) > 1 else name
+        base = parts[-1]
+        in_payload = rel.startswith(("data/weights/", "data/constants/"))
+        if in_payload and base.startswith(("custom_obj", "opaque_obj")):
+            raise refuse(f"holds a pickled object ({name})")
+        if name.endswith((".pt", ".pkl")):
+            try:
+                torch.load(io.BytesIO(z.read(name)), map_location="cpu", weights_only=True)
+            except Exception as e:
+                raise refuse(
+                    f"holds a pickled payload that is not plain tensors ({name}: "
+                    f"{type(e).__name__})"
+                ) from e
+        if in_payload and base.endswith(("_weights_config.json", "_constants_config.json")):
+            try:
+                config = json.loads(z.read(name))
+            except (json.JSONDecodeError, UnicodeDecodeError) as e:
+                raise ModelFileError(f"model: {path}: unreadable {name} ({e})") from e
+            entries = config.get("config", {}) if isinstance(config, dict) else {}
+            if not isinstance(entries, dict) or any(
+                not isinstance(m, dict) or m.get("use_pickle") is not False
+                for m in entries.values()
+            ):
+                raise refuse(f"marks payloads in {name} as pickled")
+
+
 def _read_metadata(path: Path) -> tuple[str, dict[str, Any]]:
     """``(kind, metadata)`` of an exported file; ``kind``: ``torchscript``, ``pt2`` or ``aoti``."""
     try:
@@ -97,9 +148,15 @@ def _read_metadata(path: Path) -> tuple[str, dict[str, Any]]:
                 kind = "aoti"
             elif any(n.endswith("/models/model.json") for n in names):
                 kind = "pt2"
+                _refuse_pt2_pickles(path, z)
             else:
                 kind = "torchscript"
     except zipfile.BadZipFile as e:
+        if path.suffix == ".safetensors":
+            raise ModelFileError(
+                f"model: {path} is a checkpoint (safetensors), not an exported model; export "
+                f"it with `elasticflow export {path} --out FILE.pt`"
+            ) from e
         raise ModelFileError(f"model: {path} is not a readable model file ({e})") from e
     except (OSError, json.JSONDecodeError, UnicodeDecodeError) as e:
         raise ModelFileError(f"model: {path}: unreadable metadata ({e})") from e

@@ -28,20 +28,29 @@ import torch
 from elasticflow.config import Config, config_from_dict
 from elasticflow.data import NormStats
 from elasticflow.encoders import LanguageEncoder, make_language_encoder
-from elasticflow.exported import resolve_model_file
 from elasticflow.mlp_policy import PolicyNetwork
 from elasticflow.objectives import Objective
 from elasticflow.policy import Context
 
 __all__ = ["DEFAULT_MODEL", "ChunkPolicy", "Chunks", "resolve_model_path"]
 
-#: The policy shipped with the package (``--model default``).
-DEFAULT_MODEL = Path(__file__).resolve().parents[2] / "models" / "elasticflow-mt50.pt"
+#: The policy shipped with the package (``--model default``): a checkpoint folder.
+DEFAULT_MODEL = Path(__file__).resolve().parents[2] / "models" / "elasticflow-mt50"
 
 
 def resolve_model_path(spec: str | Path) -> Path:
-    """``"default"`` -> the shipped policy; anything else is a path that must exist."""
-    return resolve_model_file(spec, DEFAULT_MODEL, FileNotFoundError)
+    """``"default"`` -> the shipped policy folder; anything else is a checkpoint folder or file
+    that must exist."""
+    if str(spec) == "default":
+        if not DEFAULT_MODEL.is_dir():
+            raise FileNotFoundError(
+                f"model: the shipped default policy {DEFAULT_MODEL} is missing from this install"
+            )
+        return DEFAULT_MODEL
+    p = Path(spec)
+    if not p.exists():
+        raise FileNotFoundError(f"model: no checkpoint file or folder {p}")
+    return p
 
 
 @dataclass
@@ -56,7 +65,8 @@ class ChunkPolicy:
     """A trained policy for inference on the CPU (or ``device``), batch of any size.
 
     Args:
-        path: a training checkpoint (``elasticflow train``), or ``"default"``.
+        path: a checkpoint folder or ``.safetensors`` file (``elasticflow train`` writes
+            ``runs/NAME/last``), or ``"default"`` (the shipped policy).
         nfe: network evaluations per chunk (default: the objective's; MeanFlow: 1).
         cfg_scale: guidance scale ``w`` (1 = no guidance; default: the objective's).
         horizon_s: fixed control horizon ``T`` in seconds; ``None``: the model's own (its
@@ -75,12 +85,14 @@ class ChunkPolicy:
         device: str = "cpu",
         seed: int = 0,
     ) -> None:
-        from elasticflow.train import load_checkpoint
+        from elasticflow.checkpoint import load_checkpoint, load_weights, select_weights
 
         self.path = resolve_model_path(path)
         ck = load_checkpoint(self.path)
         self.config: Config = config_from_dict(ck["config"])
-        self.meta: dict[str, Any] = {k: v for k, v in ck.items() if k not in ("model", "ema")}
+        self.meta: dict[str, Any] = {
+            k: v for k, v in ck.items() if k not in ("model", "ema", "optimizer", "rng")
+        }
         m = self.config.model
         self.language: LanguageEncoder = make_language_encoder(str(ck["language_encoder"]))
         self.stats = NormStats.from_dict(ck["norm_stats"])
@@ -89,10 +101,7 @@ class ChunkPolicy:
         from elasticflow.train import build_policy
 
         self.model: PolicyNetwork = build_policy(self.config, self.language)
-        key = {"ema": "ema", "raw": "model"}.get(weights)
-        if key is None or key not in ck:
-            raise ValueError(f"weights: must be 'ema' or 'raw' (in the file), got {weights!r}")
-        self.model.load_state_dict(ck[key])
+        load_weights(self.model, select_weights(ck, weights), str(self.path))
         self.model.to(self.device).eval()
         self.objective = Objective(self.config.objective)
         self.nfe = int(nfe if nfe is not None else self.config.objective.nfe)

@@ -21,6 +21,8 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
 
 import torch
 from torch import nn
@@ -149,6 +151,54 @@ class PolicyBase(nn.Module):
 
     cfg: ModelConfig
     horizon_head: nn.Module
+    #: The checkpoint record of a loaded or trained network: ``config.json``'s fields
+    #: (:mod:`elasticflow.checkpoint`: config, normalisation statistics, control rate, language
+    #: encoder, ...), which :meth:`save_pretrained` writes next to the weights; ``None`` for a
+    #: network built from a bare :class:`ModelConfig`.
+    checkpoint_info: dict[str, Any] | None = None
+
+    @classmethod
+    def from_pretrained(cls, path: str | Path, weights: str = "ema") -> PolicyBase:
+        """The network of a checkpoint folder (or ``.safetensors`` file), in eval mode.
+
+        It is the backbone the checkpoint's config names (``model.backbone``: the DiT
+        :class:`ElasticFlowPolicy` or :class:`elasticflow.mlp_policy.MLPPolicy`), whichever class
+        this is called on. ``weights``: ``"ema"`` (default) or ``"raw"`` (training checkpoints).
+        Reads safetensors and JSON only; nothing is fetched or unpickled. For observation-in,
+        actions-out inference use :class:`elasticflow.inference.ChunkPolicy` on the same path.
+        """
+        from elasticflow.checkpoint import load_checkpoint, load_weights, select_weights
+        from elasticflow.config import config_from_dict
+        from elasticflow.encoders import make_language_encoder
+        from elasticflow.train import build_policy
+
+        ck = load_checkpoint(path)
+        cfg = config_from_dict(ck["config"])
+        net = build_policy(cfg, make_language_encoder(ck["language_encoder"]))
+        load_weights(net, select_weights(ck, weights), str(path))
+        info = {k: v for k, v in ck.items() if k not in ("model", "ema", "optimizer", "rng")}
+        info["weights"] = weights
+        net.checkpoint_info = info
+        return net.eval()
+
+    def save_pretrained(self, path: str | Path) -> Path:
+        """Writes this network's weights and :attr:`checkpoint_info` as a checkpoint folder
+        (``model.safetensors`` + ``config.json``), or one file when ``path`` ends in
+        ``.safetensors``; returns the path. A folder that holds anything but a checkpoint is not
+        replaced."""
+        from elasticflow.checkpoint import CheckpointError, save_checkpoint
+
+        if self.checkpoint_info is None:
+            raise CheckpointError(
+                "save_pretrained: this network has no checkpoint record (normalisation "
+                "statistics, control rate, ...); use the network that train() returns or that "
+                "from_pretrained() loaded"
+            )
+        state = dict(self.state_dict())
+        ck = dict(self.checkpoint_info, model=state, ema=state)
+        ck["parameters"] = self.num_parameters()
+        ck.pop("format", None)
+        return save_checkpoint(path, ck)
 
     def num_parameters(self) -> int:
         """Number of trainable parameters."""

@@ -8,9 +8,11 @@ through a ``DistributedDataParallel`` wrapper, so the inner module is called and
 by hand (gloo on the CPU, NCCL on GPUs).
 
 A run directory holds ``config.yaml``, ``log.csv`` (step, loss, mse, lr, steps/s, ...), and
-checkpoints ``ckpt_<step>.pt`` / ``last.pt`` with the model, its EMA weights, the optimiser,
-the normalisation statistics and the control rate. ``--resume`` continues from the saved step
-with the saved weights, EMA and optimiser state (the data order after resuming is a new draw).
+checkpoint folders ``ckpt_<step>/`` and ``last/`` (:mod:`elasticflow.checkpoint`: safetensors
+weights, the EMA set as the policy, ``config.json`` with the config, the normalisation
+statistics and the control rate, and the raw weights, optimiser and RNG state for resuming).
+``--resume`` continues from the saved step with the saved weights, EMA and optimiser state (the
+data order after resuming is a new draw).
 """
 
 from __future__ import annotations
@@ -33,14 +35,13 @@ import torch
 import torch.distributed as dist
 from torch import nn
 
+from elasticflow.checkpoint import load_checkpoint, save_checkpoint
 from elasticflow.config import Config
 from elasticflow.data import ChunkSampler, DemoDataset, NormStats, collate
 from elasticflow.encoders import LanguageEncoder, make_language_encoder, make_vision_encoder
 from elasticflow.mlp_policy import MLPPolicy, PolicyNetwork
 from elasticflow.objectives import GuidanceContext, Objective
 from elasticflow.policy import ElasticFlowPolicy
-
-CHECKPOINT_FORMAT = "elasticflow-checkpoint-v1"
 
 
 def build_policy(cfg: Config, language: LanguageEncoder) -> PolicyNetwork:
@@ -318,25 +319,16 @@ class TrainResult:
     seconds: float
 
 
-def save_checkpoint(path: Path, state: dict[str, Any]) -> None:
-    """Writes atomically (a temporary file, then a rename)."""
-    tmp = path.with_suffix(".tmp")
-    torch.save(state, tmp)
-    os.replace(tmp, path)
-
-
-def load_checkpoint(path: str | Path) -> dict[str, Any]:
-    """Reads a training checkpoint, with a clear error for a foreign or corrupt file."""
-    p = Path(path)
-    if not p.is_file():
-        raise FileNotFoundError(f"checkpoint: no file {p}")
-    try:
-        ck = torch.load(p, map_location="cpu", weights_only=False)
-    except Exception as e:
-        raise ValueError(f"checkpoint: {p} is not a readable torch file: {e}") from e
-    if not isinstance(ck, dict) or ck.get("format") != CHECKPOINT_FORMAT:
-        raise ValueError(f"checkpoint: {p} is not an ElasticFlow training checkpoint")
-    return ck
+def _auto_resume_path(out: Path) -> Path:
+    """``out/last``, or the newest ``out/ckpt_<step>`` when ``last`` is missing (a run killed
+    while it replaced ``last``)."""
+    last = out / "last"
+    if last.exists():
+        return last
+    steps = sorted(out.glob("ckpt_*/config.json"))
+    if steps:
+        return steps[-1].parent
+    raise FileNotFoundError(f"resume: no checkpoint in {out} (neither last/ nor ckpt_*/)")
 
 
 def train(
@@ -347,7 +339,7 @@ def train(
 ) -> TrainResult:
     """Trains the policy of ``cfg``; returns the model and the last checkpoint written.
 
-    ``resume``: a checkpoint path (or the run directory's ``last.pt`` when ``"auto"``).
+    ``resume``: a checkpoint folder (or the run directory's ``last`` when ``"auto"``).
     ``sync=False`` skips the gradient all-reduce (only for testing that it matters).
     """
     cfg.validate()
@@ -372,14 +364,19 @@ def train(
     step = 0
     trained_before = 0.0
     if resume is not None:
-        ck_path = out / "last.pt" if str(resume) == "auto" else Path(resume)
+        ck_path = _auto_resume_path(out) if str(resume) == "auto" else Path(resume)
         ck = load_checkpoint(ck_path)
+        if "optimizer" not in ck:
+            raise ValueError(
+                f"resume: {ck_path} holds a policy but no training state "
+                "(training_state.safetensors); resume from a training checkpoint"
+            )
         model.load_state_dict(ck["model"])
         ema.model.load_state_dict(ck["ema"])
         opt.load_state_dict(ck["optimizer"])
         step = int(ck["step"])
         trained_before = float(ck.get("train_seconds", 0.0))
-        if env.world == 1 and "rng" in ck:
+        if env.world == 1 and "torch" in ck.get("rng", {}):
             torch.set_rng_state(ck["rng"]["torch"])
     broadcast_parameters(model, env)
     gen = torch.Generator(device=device).manual_seed(t.seed * 1000 + env.rank + step)
@@ -398,26 +395,32 @@ def train(
         if new:
             writer.writerow(["step", "loss", "mse", "horizon_loss", "lr", "steps_per_s", "time_s"])
 
-    def checkpoint(at: int) -> Path:
-        state = {
-            "format": CHECKPOINT_FORMAT,
+    def info(at: int) -> dict[str, Any]:
+        """The checkpoint record at step ``at`` (config.json's fields)."""
+        return {
             "config": cfg.to_dict(),
-            "model": model.state_dict(),
-            "ema": ema.model.state_dict(),
-            "optimizer": opt.state_dict(),
             "step": at,
             "norm_stats": stats.to_dict(),
-            "control_hz": ds.control_hz,
-            "instructions": ds.instructions,
+            "control_hz": float(ds.control_hz),
+            "instructions": list(ds.instructions),
             "language_encoder": language.name,
+            "weights": "ema",
             "parameters": model.num_parameters(),
             "train_seconds": trained_before + time.monotonic() - t0,
             "commit": git_commit(),
-            "rng": {"torch": torch.get_rng_state()},
         }
-        path = out / f"ckpt_{at:07d}.pt"
+
+    def checkpoint(at: int) -> Path:
+        state = dict(
+            info(at),
+            model=model.state_dict(),
+            ema=ema.model.state_dict(),
+            optimizer=opt.state_dict(),
+            rng={"torch": torch.get_rng_state()},
+        )
+        path = out / f"ckpt_{at:07d}"
         save_checkpoint(path, state)
-        save_checkpoint(out / "last.pt", state)
+        save_checkpoint(out / "last", state)
         return path
 
     batches = _batches(sampler, cfg, env, start_epoch=step, language=language)
@@ -506,6 +509,9 @@ def train(
     if env.world > 1:
         dist.barrier()
     ema_model = typing.cast(PolicyNetwork, ema.model)
+    record = info(step)
+    model.checkpoint_info = dict(record, weights="raw")
+    ema_model.checkpoint_info = record
     return TrainResult(model, ema_model, last_ckpt, step, loss_value, time.monotonic() - t0)
 
 
@@ -525,7 +531,7 @@ def main(argv: list[str] | None = None) -> int:
         nargs="?",
         const="auto",
         default=None,
-        help="continue from a checkpoint (default: <train.out_dir>/last.pt)",
+        help="continue from a checkpoint folder (default: <train.out_dir>/last)",
     )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("overrides", nargs="*", help="section.key=value, e.g. train.steps=100")
