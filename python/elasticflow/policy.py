@@ -159,7 +159,8 @@ class PolicyBase(nn.Module):
 
     @classmethod
     def from_pretrained(cls, path: str | Path, weights: str = "ema") -> PolicyBase:
-        """The network of a checkpoint folder (or ``.safetensors`` file), in eval mode.
+        """The network of a checkpoint folder (or ``.safetensors`` file, or ``"default"``: the
+        shipped policy), in eval mode.
 
         It is the backbone the checkpoint's config names (``model.backbone``: the DiT
         :class:`ElasticFlowPolicy` or :class:`elasticflow.mlp_policy.MLPPolicy`), whichever class
@@ -170,8 +171,10 @@ class PolicyBase(nn.Module):
         from elasticflow.checkpoint import load_checkpoint, load_weights, select_weights
         from elasticflow.config import config_from_dict
         from elasticflow.encoders import make_language_encoder
+        from elasticflow.inference import resolve_model_path
         from elasticflow.train import build_policy
 
+        path = resolve_model_path(path)
         ck = load_checkpoint(path)
         cfg = config_from_dict(ck["config"])
         net = build_policy(cfg, make_language_encoder(ck["language_encoder"]))
