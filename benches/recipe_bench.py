@@ -321,6 +321,8 @@ LADDER = [
     ("shipped", "+ 24,000 training steps (shipped)"),
     ("shipped-replan4", "shipped, replan every 4 steps"),
     ("shipped-zero-noise", "shipped, replan every 4 steps, zero sampler noise"),
+    ("shipped-replan2", "shipped, replan every 2 steps"),
+    ("shipped-replan1", "shipped, a plan at every control step (as deployed)"),
 ]  # fmt: skip
 VARIANTS = [
     ("new", "new recipe (reference)"), ("new-zero-noise", "zero sampler noise at inference"),
@@ -478,14 +480,19 @@ def table(args: argparse.Namespace) -> int:
     parts += [*_main_rows(MAIN_R8), ""]
     parts += ["### Replanning interval", "", *_replan_rows(), ""]
     curves = {}
+    names = {
+        "shipped": "shipped policy, a plan every 4 steps",
+        "new": "new recipe, every 8 steps",
+        "imf": "Improved MeanFlow, every 8 steps",
+    }
     for prefix in ("shipped", "new", "imf"):
         lines, pts = _sweep(prefix)
         if len(pts) > 1:
-            parts += [f"### Guidance sweep ({prefix})", "", *lines, ""]
+            parts += [f"### Guidance sweep ({names[prefix]})", "", *lines, ""]
             curves[prefix] = pts
         hz = _horizon(prefix, None)
         if len(hz) > 3:
-            parts += [f"### Control horizon ({prefix})", "", *hz, ""]
+            parts += [f"### Control horizon ({names[prefix]})", "", *hz, ""]
     parts.append(END)
     text = RESULTS.read_text()
     if BEGIN not in text or END not in text:
