@@ -114,9 +114,7 @@ def test_training_checkpoint_round_trips_optimizer_and_rng(run_dir: Path) -> Non
     for idx, slot in ck["optimizer"]["state"].items():
         for name, v in slot.items():
             assert torch.equal(torch.as_tensor(again["state"][idx][name]), torch.as_tensor(v))
-    assert again["param_groups"][0]["betas"] == (0.9, 0.99) or list(
-        again["param_groups"][0]["betas"]
-    ) == [0.9, 0.99]
+    assert list(again["param_groups"][0]["betas"]) == [0.9, 0.99]
     # the train() result saves itself, and a policy folder has no training state to resume
     policy_only = run_dir / "policy"
     ElasticFlowPolicy.from_pretrained(run_dir / "last").save_pretrained(policy_only)

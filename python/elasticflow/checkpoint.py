@@ -53,7 +53,6 @@ __all__ = [
     "WEIGHTS_FILE",
     "CheckpointError",
     "convert_legacy",
-    "is_checkpoint",
     "load_checkpoint",
     "load_weights",
     "save_checkpoint",
@@ -100,28 +99,19 @@ class CheckpointError(ValueError):
 # ------------------------------------------------------------------------------------------
 
 
-def is_checkpoint(path: str | Path) -> bool:
-    """Whether ``path`` looks like a v2 checkpoint (a folder with ``config.json`` or a
-    ``.safetensors`` file); it is not validated."""
-    p = Path(path)
-    return (p.is_dir() and (p / CONFIG_FILE).is_file()) or (
-        p.is_file() and p.suffix == ".safetensors"
-    )
-
-
-def load_checkpoint(path: str | Path, training_state: bool = True) -> dict[str, Any]:
+def load_checkpoint(path: str | Path) -> dict[str, Any]:
     """Reads a checkpoint folder (or one-file ``.safetensors`` checkpoint) into one dict.
 
     The dict has the keys of ``config.json`` and ``"model"`` / ``"ema"`` (state dicts of
-    float tensors; the same tensors when the file has one set of weights). With
-    ``training_state`` and a training checkpoint, also ``"model"`` = the raw weights,
+    float tensors; the same tensors when the file has one set of weights). For a training
+    checkpoint, also ``"model"`` = the raw weights,
     ``"optimizer"`` (an optimiser ``state_dict``) and ``"rng"`` (``{"torch": uint8 tensor}``).
     Raises :class:`CheckpointError` (a ``ValueError``) naming the file for anything it cannot
     read, and ``FileNotFoundError`` when nothing is there.
     """
     p = Path(path)
     if p.is_dir():
-        return _load_folder(p, training_state)
+        return _load_folder(p)
     if not p.exists():
         raise FileNotFoundError(f"checkpoint: no file or folder {p}")
     if not p.is_file():
@@ -138,7 +128,7 @@ def load_checkpoint(path: str | Path, training_state: bool = True) -> dict[str, 
     raise CheckpointError(_refusal(p))
 
 
-def _load_folder(p: Path, training_state: bool) -> dict[str, Any]:
+def _load_folder(p: Path) -> dict[str, Any]:
     cfg_path, w_path = p / CONFIG_FILE, p / WEIGHTS_FILE
     if not cfg_path.is_file():
         raise CheckpointError(
@@ -155,7 +145,7 @@ def _load_folder(p: Path, training_state: bool) -> dict[str, Any]:
     tensors, _ = _read_safetensors(w_path)
     train = None
     ts_path, tj_path = p / TRAINING_STATE_FILE, p / TRAINING_STATE_META
-    if training_state and (ts_path.exists() or tj_path.exists()):
+    if ts_path.exists() or tj_path.exists():
         train = _read_training_state(ts_path, tj_path)
     return _assemble(meta, tensors, train, w_path)
 
@@ -441,8 +431,6 @@ def convert_legacy(src: str | Path, dst: str | Path) -> Path:
     s, d = Path(src), Path(dst)
     if not s.is_file():
         raise FileNotFoundError(f"convert: no file {s}")
-    if d.exists() and (d.resolve() == s.resolve()):
-        raise CheckpointError(f"convert: the output {d} is the input")
     if d.exists():
         raise CheckpointError(f"convert: {d} exists; choose a new path")
     try:
