@@ -237,6 +237,12 @@ for _name, _row in list(ROWS.items()):
         _row.training, f"{_row.label} [replan 1]", _replan1(_row.flags),
         f"{_row.change}; a plan every control step",
     )  # fmt: skip
+ROWS["fixed-short-r1"] = Row(
+    "fixed-short",
+    "trained on 0.2 s chunks only, a plan every control step",
+    [*W1, "--horizon", "0.2", "--replan-every", "1"],
+    "every training chunk 0.2 s (no elastic labels); a plan every control step",
+)
 
 
 def train_command(training: str) -> list[str]:
