@@ -13,6 +13,7 @@ import pytest
 from mcap.reader import NonSeekingReader, make_reader
 
 from elasticflow import McapLogger
+from elasticflow.cli import main as cli_main
 from elasticflow.logger import read_log
 
 
@@ -161,9 +162,46 @@ def test_sigkill_keeps_everything_up_to_the_last_flush(
     got = [m["i"] for m in streamed_messages(path)]
     assert got[:300] == list(range(300)), "a message logged before the last flush was lost"
     assert got == list(range(len(got)))  # in order, no holes
+    # The killed file is valid MCAP: the official reader, streaming or seeking, in file order
+    # or log-time order, reads every message without an error.
+    for make in (NonSeekingReader, make_reader):
+        for order in (False, True):
+            with open(path, "rb") as f:
+                msgs = list(make(f).iter_messages(log_time_order=order))
+            assert [json.loads(m.data)["i"] for _, _, m in msgs] == got, (make, order)
     contents = read_log(path)
     assert not contents.complete
     assert [m.data["i"] for m in contents.messages] == got
+    # recover-log writes a complete copy with its summary; the killed file is left as it was.
+    before = path.read_bytes()
+    fixed = tmp_path / "fixed.mcap"
+    assert cli_main(["recover-log", str(path), str(fixed)]) == 0
+    assert path.read_bytes() == before
+    assert [m[2]["i"] for m in official_messages(fixed)] == got
+    assert read_log(fixed).complete
+
+
+def test_recover_log_refuses_bad_paths(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    src = tmp_path / "a.mcap"
+    with McapLogger(src) as log:
+        log.log("/a", 1, {"v": 1})
+    before = src.read_bytes()
+    other = tmp_path / "b.mcap"
+    other.write_bytes(b"keep")
+    not_mcap = tmp_path / "c.txt"
+    not_mcap.write_text("hello")
+    for args, needle in [
+        ([str(src), str(src)], "exists"),
+        ([str(src), str(other)], "exists"),
+        ([str(not_mcap), str(tmp_path / "d.mcap")], "not an MCAP file"),
+        ([str(tmp_path / "missing.mcap"), str(tmp_path / "e.mcap")], "not a file"),
+        ([str(src), str(tmp_path)], "exists"),
+    ]:
+        assert cli_main(["recover-log", *args]) == 2
+        err = capsys.readouterr().err
+        assert needle in err and "Traceback" not in err, err
+    assert src.read_bytes() == before and other.read_bytes() == b"keep"
+    assert not (tmp_path / "d.mcap").exists()
 
 
 def test_threads_log_while_another_flushes(tmp_path: Path) -> None:

@@ -175,6 +175,42 @@ def test_until_success_and_background_start_stop(model: ExportedPolicy, tmp_path
     base.close()
 
 
+def test_one_loop_per_runner(model: ExportedPolicy, robot: MetaWorldRobot, tmp_path: Path) -> None:
+    """A second run() or start() while a loop runs is an error; the first run and its log are
+    untouched, and the runner runs again once the loop has ended."""
+    log = tmp_path / "one.mcap"
+    runner = RealtimeRunner(model, robot, log=log)
+    runner.start(INSTRUCTION, seconds=30)
+    try:
+        time.sleep(0.3)
+        with pytest.raises(RuntimeError, match="already running"):
+            runner.run(INSTRUCTION, seconds=0.5)
+        with pytest.raises(RuntimeError, match="already running"):
+            runner.start(INSTRUCTION, seconds=0.5)
+        errors: list[BaseException] = []
+
+        def other_thread() -> None:
+            try:
+                runner.run(INSTRUCTION, seconds=0.5)
+            except RuntimeError as e:
+                errors.append(e)
+
+        import threading
+
+        t = threading.Thread(target=other_thread)
+        t.start()
+        t.join(timeout=30)
+        assert len(errors) == 1 and "already running" in str(errors[0])
+        assert runner.running
+    finally:
+        report = runner.stop()
+    assert report is not None and report.stop_reason == "stopped"
+    steps = [m.data["step"] for m in read_log(log).topic("/action")]
+    assert steps == list(range(report.steps))  # one loop wrote the log, no interleaving
+    again = runner.run(INSTRUCTION, seconds=0.3)
+    assert again.steps > 0
+
+
 @pytest.fixture(scope="module")
 def short_model() -> ExportedPolicy:
     """The shipped policy with a fixed 0.2 s horizon: each plan covers 16 steps."""
@@ -326,10 +362,16 @@ def test_sigkill_keeps_everything_up_to_the_last_flush(tmp_path: Path) -> None:
     proc.communicate(timeout=60)
     assert proc.returncode == -signal.SIGKILL
     contents = read_log(log)
-    assert not contents.complete  # no summary or footer: the writer was killed
+    assert not contents.complete  # no summary: the writer was killed
     actions = contents.topic("/action")
     assert len(actions) >= seen
     assert [m.data["step"] for m in actions] == list(range(len(actions)))
+    # a valid MCAP file: the official reader, seeking and in log-time order, reads it all
+    from mcap.reader import make_reader
+
+    with open(log, "rb") as f:
+        n = sum(1 for _, ch, _ in make_reader(f).iter_messages() if ch.topic == "/action")
+    assert n == len(actions)
 
 
 def test_histogram_percentiles_are_close_and_memory_is_fixed() -> None:

@@ -90,15 +90,15 @@ def test_bad_configs_exit_cleanly(
     base = ["--config", "tiny", *DIMS, f"train.data=[{demo_file}]", f"train.out_dir={tmp_path}"]
     r = cli(*base, *args, "--no-progress")
     assert r.returncode == 2
-    assert message in r.stdout
+    assert message in r.stderr
     assert "Traceback" not in r.stdout + r.stderr
 
 
 def test_missing_data_and_unknown_config(tmp_path: Path) -> None:
     r = cli("--config", "tiny", "train.data=[/no/such/file.hdf5]", "--no-progress")
-    assert r.returncode == 2 and "/no/such/file.hdf5" in r.stdout
+    assert r.returncode == 2 and "/no/such/file.hdf5" in r.stderr
     r = cli("--config", "no-such-config")
-    assert r.returncode == 2 and "no built-in config" in r.stdout
+    assert r.returncode == 2 and "no built-in config" in r.stderr
 
 
 def test_builtin_configs_load_and_paper_size_is_about_150m() -> None:

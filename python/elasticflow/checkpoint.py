@@ -378,12 +378,15 @@ def save_checkpoint(path: str | Path, ck: dict[str, Any]) -> Path:
     if p.suffix == ".safetensors":
         if p.is_dir():
             raise CheckpointError(f"checkpoint: {p} is a folder; a one-file checkpoint is a file")
+        if p.exists() and not p.is_file():
+            raise CheckpointError(f"checkpoint: {p} is not a regular file; not replaced")
+        given, p = p, Path(os.path.realpath(p))  # through a link, never replacing it
         p.parent.mkdir(parents=True, exist_ok=True)
         tmp = p.with_name(f".{p.name}.{os.getpid()}.tmp")
         save_file(weights, str(tmp), metadata={HEADER_KEY: text})
         os.chmod(tmp, _umask_mode())  # safetensors creates files readable by the owner only
         os.replace(tmp, p)
-        return p
+        return given
     if p.exists() and not p.is_dir():
         raise CheckpointError(f"checkpoint: {p} exists and is not a folder; not replaced")
     if p.is_dir() and any(p.iterdir()) and not (p / CONFIG_FILE).is_file():

@@ -14,12 +14,13 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "run": ("elasticflow.runner", "run an exported policy on a MuJoCo task in real time"),
     "convert": ("elasticflow.checkpoint", "convert a legacy .pt checkpoint to safetensors + JSON"),
     "loop-demo": ("elasticflow.loop_demo", "real-time loop of the Rust hot path, synthetic policy"),
+    "recover-log": ("elasticflow.logger", "add the summary to an MCAP log whose run was killed"),
 }
 
 
 def _usage() -> str:
     lines = ["usage: elasticflow <command> [args]", "", "commands:"]
-    lines += [f"  {name:10s} {help_}" for name, (_, help_) in COMMANDS.items()]
+    lines += [f"  {name:12s} {help_}" for name, (_, help_) in COMMANDS.items()]
     lines += ["", "`elasticflow <command> --help` describes a command."]
     return "\n".join(lines)
 

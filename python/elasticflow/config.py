@@ -8,6 +8,7 @@ Built-in configs live in ``elasticflow/configs/*.yaml`` and can be named without
 
 from __future__ import annotations
 
+import math
 import types
 import typing
 from dataclasses import asdict, dataclass, field, fields
@@ -175,6 +176,28 @@ class TrainConfig:
     # on 2 CPU cores (benches/bench_train_step.py), after about a minute of compiling
     compile: bool = False
 
+    def validate(self) -> None:
+        """Raises ValueError naming the first invalid field (every count, rate and interval)."""
+        for name in ("steps", "batch_size", "log_every", "ckpt_every"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"train.{name}: must be >= 1, got {getattr(self, name)}")
+        for name in ("warmup_steps", "num_workers", "threads"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"train.{name}: must be >= 0, got {getattr(self, name)}")
+        if self.steps > 100_000_000:
+            raise ValueError(f"train.steps: must be <= 100,000,000, got {self.steps}")
+        if not 0 < self.lr <= 10:
+            raise ValueError(f"train.lr: must be in (0, 10], got {self.lr}")
+        for name in ("weight_decay", "grad_clip", "horizon_loss_weight", "label_tol"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"train.{name}: must be >= 0, got {getattr(self, name)}")
+        if not 0.0 <= self.ema_decay < 1.0:
+            raise ValueError(f"train.ema_decay: must be in [0, 1), got {self.ema_decay}")
+        if self.device not in ("auto", "cpu", "cuda") and not self.device.startswith("cuda:"):
+            raise ValueError(f"train.device: must be auto, cpu or cuda[:N], got {self.device!r}")
+        if not self.out_dir.strip():
+            raise ValueError("train.out_dir: empty path")
+
 
 @dataclass
 class Config:
@@ -188,6 +211,7 @@ class Config:
         """Validates every section and how they fit together."""
         self.model.validate()
         self.objective.validate()
+        self.train.validate()
         imf = self.objective.kind == "imf"
         if imf != self.model.guidance_input:
             raise ValueError(
@@ -234,8 +258,15 @@ def _coerce(value: Any, tp: Any, where: str) -> Any:
             raise ValueError(f"{where}: expected an integer, got {value!r}")
         return value
     if tp is float:
+        if isinstance(value, str):  # YAML reads 1e30 (no dot) as a string
+            try:
+                value = float(value)
+            except ValueError:
+                raise ValueError(f"{where}: expected a number, got {value!r}") from None
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise ValueError(f"{where}: expected a number, got {value!r}")
+        if not math.isfinite(value):
+            raise ValueError(f"{where}: expected a finite number, got {value!r}")
         return float(value)
     if tp is str:
         if not isinstance(value, (str, int, float)) or isinstance(value, bool):
@@ -278,6 +309,33 @@ def resolve_config_path(name: str | Path) -> Path:
     )
 
 
+def _unique_key_loader() -> Any:
+    """A ``yaml.SafeLoader`` that refuses a key given twice in one mapping (a second
+    ``model:`` section would otherwise silently replace the first)."""
+    import yaml
+
+    class UniqueKeyLoader(yaml.SafeLoader):
+        pass
+
+    def mapping(loader: yaml.SafeLoader, node: yaml.MappingNode, deep: bool = False) -> Any:
+        seen: dict[Any, Any] = {}
+        for key_node, _ in node.value:
+            key = loader.construct_object(key_node, deep=deep)
+            if key in seen:
+                raise yaml.constructor.ConstructorError(
+                    problem=f"duplicate key {key!r} on line {key_node.start_mark.line + 1}"
+                    f" (first on line {seen[key]})"
+                )
+            seen[key] = key_node.start_mark.line + 1
+        return loader.construct_mapping(node, deep=deep)
+
+    UniqueKeyLoader.add_constructor(
+        yaml.resolver.BaseResolver.DEFAULT_MAPPING_TAG,
+        mapping,
+    )
+    return UniqueKeyLoader
+
+
 def load_config(path: str | Path | None = None, overrides: list[str] | None = None) -> Config:
     """Reads a YAML config (or the defaults) and applies ``section.key=value`` overrides."""
     import yaml
@@ -286,7 +344,7 @@ def load_config(path: str | Path | None = None, overrides: list[str] | None = No
     if path is not None:
         p = resolve_config_path(path)
         try:
-            loaded = yaml.safe_load(p.read_text())
+            loaded = yaml.load(p.read_text(), Loader=_unique_key_loader())  # a SafeLoader
         except yaml.YAMLError as e:
             raise ValueError(f"config: {p} is not valid YAML: {e}") from e
         if loaded is not None and not isinstance(loaded, dict):

@@ -37,10 +37,12 @@ from elasticflow.envs.metaworld import (
     CONTROL_HZ,
     MAX_EPISODE_STEPS,
     MetaWorldTask,
+    choose_gl_backend,
     require_metaworld,
     resolve_tasks,
     task_seed,
 )
+from elasticflow.user_input import arg_type, check_count, check_float, check_output
 
 __all__ = ["Episode", "collect_task", "main", "write_hdf5"]
 
@@ -119,6 +121,7 @@ def write_hdf5(path: Path, kept: list[Episode], env_args: dict[str, Any], stats:
     """Writes ``kept`` episodes atomically (a temporary file renamed into place)."""
     import h5py  # type: ignore[import-untyped]
 
+    path = Path(os.path.realpath(path))  # through a link to its target, never replacing it
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + ".tmp")
     with h5py.File(tmp, "w") as f:
@@ -143,22 +146,56 @@ def write_hdf5(path: Path, kept: list[Episode], env_args: dict[str, Any], stats:
     os.replace(tmp, path)
 
 
+#: Largest ``--expert-noise`` (standard deviation, in the action units of [-1, 1]).
+MAX_EXPERT_NOISE = 1.0
+
+
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="elasticflow data metaworld",
         description="Scripted-expert Meta-World demonstrations -> robomimic HDF5.",
     )
     p.add_argument("--tasks", default="mt50", help="mt10 | mt50 | NAME[,NAME...] (default mt50)")
-    p.add_argument("--episodes-per-task", type=int, default=10, help="kept episodes per task")
+    p.add_argument(
+        "--episodes-per-task",
+        type=_count("--episodes-per-task", 1, 100_000),
+        default=10,
+        help="kept episodes per task",
+    )
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", required=True, help="output .hdf5 file")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing --out file")
     p.add_argument("--images", action="store_true", help="also store rendered camera images")
-    p.add_argument("--image-size", type=int, default=64, help="image side in pixels")
+    p.add_argument(
+        "--image-size",
+        type=_count("--image-size", 8, 1024),
+        default=64,
+        help="image side in pixels",
+    )
     p.add_argument("--camera", default="corner2", help="Meta-World camera name")
-    p.add_argument("--expert-noise", type=float, default=0.0, help="std of correlated action noise")
-    p.add_argument("--workers", type=int, default=0, help="processes (0: number of cores)")
-    p.add_argument("--max-tries", type=int, default=3, help="attempts per kept episode, at most")
-    return p
+    p.add_argument(
+        "--expert-noise",
+        type=arg_type(check_float, "--expert-noise", low=0.0, high=MAX_EXPERT_NOISE),
+        default=0.0,
+        help="std of correlated action noise (actions span [-1, 1]; at most 1)",
+    )
+    p.add_argument(
+        "--workers",
+        type=_count("--workers", 0, 1024),
+        default=0,
+        help="processes (0: number of cores)",
+    )
+    p.add_argument(
+        "--max-tries",
+        type=_count("--max-tries", 1, 1000),
+        default=3,
+        help="attempts per kept episode, at most",
+    )
+    return p  # fmt: skip
+
+
+def _count(name: str, low: int, high: int) -> Any:
+    return arg_type(check_count, name, low=low, high=high)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -169,18 +206,21 @@ def main(argv: list[str] | None = None) -> int:
         return 0 if argv and argv[0] in ("-h", "--help") else 2
     args = _parser().parse_args(argv[1:])
     try:
+        out = check_output("--out", args.out)
+        if out.exists() and not args.overwrite:
+            raise ValueError(
+                f"--out: {out} exists; pass --overwrite to replace it, or choose another path"
+            )
+        if args.images:
+            # before anything imports mujoco, which reads MUJOCO_GL once
+            choose_gl_backend()
         require_metaworld()
         tasks = resolve_tasks(args.tasks)
-        if args.episodes_per_task < 1:
-            raise ValueError(f"--episodes-per-task: must be >= 1, got {args.episodes_per_task}")
-        if args.expert_noise < 0:
-            raise ValueError(f"--expert-noise: must be >= 0, got {args.expert_noise}")
-    except (ValueError, ImportError) as e:
+    except (ValueError, ImportError, RuntimeError) as e:
         print(f"elasticflow data: {e}", file=sys.stderr)
         return 2
     from tqdm import tqdm
 
-    out = Path(args.out)
     workers = args.workers or os.cpu_count() or 1
     # Run up to max_tries x the requested episodes, keep the first N successes per task.
     n_run = args.episodes_per_task * max(1, args.max_tries)
@@ -220,6 +260,13 @@ def main(argv: list[str] | None = None) -> int:
         "camera": args.camera,
         "images": bool(args.images),
     }
+    if not kept:
+        print(
+            f"elasticflow data: no expert episode succeeded ({sum(len(r) for r in results)} run"
+            f" with --expert-noise {args.expert_noise:g}); nothing was written to {out}",
+            file=sys.stderr,
+        )
+        return 1
     write_hdf5(out, kept, env_args, stats)
     discarded = sum(int(s["discarded"]) for s in stats.values())
     print(f"{'task':30s} {'kept':>5s} {'discarded':>9s} {'mean steps':>10s}")

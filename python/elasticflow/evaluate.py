@@ -42,7 +42,6 @@ Output JSON::
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import multiprocessing as mp
 import os
@@ -68,6 +67,20 @@ from elasticflow.envs.metaworld import (
     require_metaworld,
     resolve_tasks,
     task_seed,
+)
+from elasticflow.user_input import (
+    MAX_HORIZON_S,
+    MAX_LATENCY_CALLS,
+    MAX_LATENCY_MS,
+    MAX_NFE,
+    arg_type,
+    cfg_scale_check,
+    check_count,
+    check_float,
+    check_output,
+    distinct_outputs,
+    json_text,
+    write_output,
 )
 
 __all__ = ["EvalSettings", "ExpertPolicy", "main", "run_task", "summarize"]
@@ -436,9 +449,12 @@ def plot(result: dict[str, Any], path: Path, title: str) -> None:
     ax.set_title(f"{title}: mean {100 * result['mean_success']:.1f}%", fontsize=10)
     ax.legend(fontsize=7, loc="lower left")
     fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=120)
+    import io
+
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=120)
     plt.close(fig)
+    write_output(path, buf.getvalue(), "--plot")
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -449,13 +465,30 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--model", required=True, help="checkpoint path, 'default' or 'expert'")
     p.add_argument("--suite", default="metaworld", choices=["metaworld"])
     p.add_argument("--tasks", default="mt50", help="mt10 | mt50 | NAME[,NAME...]")
-    p.add_argument("--episodes", type=int, default=20, help="episodes per task")
+    p.add_argument(
+        "--episodes", type=_count("--episodes", 1, 100_000), default=20, help="episodes per task"
+    )
     p.add_argument("--seed", type=int, default=1)
     p.add_argument("--instruction", default=None, help="one instruction for every episode")
     p.add_argument("--instructions", default="train", choices=["train", "paraphrase"])
-    p.add_argument("--nfe", type=int, default=None, help="network evaluations per chunk")
-    p.add_argument("--cfg-scale", type=float, default=None, help="guidance scale (1 = none)")
-    p.add_argument("--horizon", type=float, default=None, help="force the control horizon T, s")
+    p.add_argument(
+        "--nfe",
+        type=_count("--nfe", 1, MAX_NFE),
+        default=None,
+        help="network evaluations per chunk",
+    )
+    p.add_argument(
+        "--cfg-scale",
+        type=arg_type(cfg_scale_check, "--cfg-scale"),
+        default=None,
+        help="guidance scale (1 = none)",
+    )
+    p.add_argument(
+        "--horizon",
+        type=arg_type(check_float, "--horizon", low=0.0, low_open=True, high=MAX_HORIZON_S),
+        default=None,
+        help="force the control horizon T, s",
+    )
     p.add_argument(
         "--horizon-mismatch",
         action="store_true",
@@ -463,30 +496,59 @@ def _parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--latency", default="none", help="none | measured | MILLISECONDS")
     p.add_argument("--perturb", action="store_true", help="displace the object once mid-episode")
-    p.add_argument("--replan-every", type=int, default=8, help="control steps between requests")
-    p.add_argument("--blend-steps", type=int, default=4, help="scheduler cross-fade steps")
-    p.add_argument("--latency-calls", type=int, default=200, help="calls timed for latency")
+    p.add_argument(
+        "--replan-every",
+        type=_count("--replan-every", 1, 10_000),
+        default=8,
+        help="control steps between requests",
+    )
+    p.add_argument(
+        "--blend-steps",
+        type=_count("--blend-steps", 0, SCHEDULER_CAPACITY),
+        default=4,
+        help="scheduler cross-fade steps",
+    )
+    p.add_argument(
+        "--latency-calls",
+        type=_count("--latency-calls", 1, MAX_LATENCY_CALLS),
+        default=200,
+        help="calls timed for latency",
+    )
     p.add_argument(
         "--noise",
         default="fresh",
         choices=["fresh", "episode", "zero"],
         help="sampler noise: a new draw per chunk, one draw per episode, or zero",
     )
-    p.add_argument("--lockstep", type=int, default=5, help="episodes of a task run side by side")
-    p.add_argument("--workers", type=int, default=0, help="processes (0: number of cores)")
+    p.add_argument(
+        "--lockstep",
+        type=_count("--lockstep", 1, 1000),
+        default=5,
+        help="episodes of a task run side by side",
+    )
+    p.add_argument(
+        "--workers",
+        type=_count("--workers", 0, 1024),
+        default=0,
+        help="processes (0: number of cores)",
+    )
     p.add_argument("--json", required=True, help="output JSON")
     p.add_argument("--plot", default=None, help="output PNG (per-task bar chart)")
     p.add_argument("--name", default=None, help="label for plots and tables")
     return p
 
 
+def _count(name: str, low: int, high: int) -> Any:
+    return arg_type(check_count, name, low=low, high=high)
+
+
 def _validate(args: argparse.Namespace) -> None:
-    if args.episodes < 1:
-        raise ValueError(f"--episodes: must be >= 1, got {args.episodes}")
-    if args.lockstep < 1:
-        raise ValueError(f"--lockstep: must be >= 1, got {args.lockstep}")
-    if args.replan_every < 1:
-        raise ValueError(f"--replan-every: must be >= 1, got {args.replan_every}")
+    """Checks what argparse cannot, and the output paths, before any work."""
+    distinct_outputs([("--json", args.json), ("--plot", args.plot)])
+    model = None if args.model in ("default", "expert") else args.model
+    check_output("--json", args.json, inputs=[model])
+    if args.plot is not None:
+        check_output("--plot", args.plot, inputs=[model])
     if args.horizon_mismatch and args.horizon is not None:
         raise ValueError("--horizon-mismatch: chooses T itself; drop --horizon")
     if args.latency not in ("none", "measured"):
@@ -496,8 +558,7 @@ def _validate(args: argparse.Namespace) -> None:
             raise ValueError(
                 f"--latency: must be 'none', 'measured' or milliseconds, got {args.latency!r}"
             ) from None
-        if not math.isfinite(ms) or ms < 0:
-            raise ValueError(f"--latency: must be >= 0 ms, got {args.latency}")
+        check_float("--latency", ms, low=0.0, high=MAX_LATENCY_MS)
     if args.instruction is not None and not args.instruction.strip():
         raise ValueError("--instruction: empty instruction")
 
@@ -584,11 +645,14 @@ def main(argv: list[str] | None = None) -> int:
     cfg["command"] = "elasticflow eval " + " ".join(sys.argv[2:] if argv is None else argv)
     result["config"] = cfg
     out = Path(args.json)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(result, indent=1))
     name = args.name or Path(args.model).stem
-    if args.plot:
-        plot(result, Path(args.plot), name)
+    try:
+        write_output(out, json_text(result), "--json")
+        if args.plot:
+            plot(result, Path(args.plot), name)
+    except (ValueError, OSError) as e:
+        print(f"elasticflow eval: {e}", file=sys.stderr)
+        return 2
     g = "  ".join(f"{k} {100 * v['success_rate']:.1f}%" for k, v in result["groups"].items())
     lat = ""
     if latency["p50"] is not None:

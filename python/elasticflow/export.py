@@ -36,7 +36,6 @@ from __future__ import annotations
 import argparse
 import io
 import json
-import math
 import os
 import platform
 import sys
@@ -55,6 +54,14 @@ from elasticflow.data import STD_FLOOR, NormStats
 from elasticflow.mlp_policy import PolicyNetwork
 from elasticflow.objectives import Objective
 from elasticflow.policy import Context
+from elasticflow.user_input import (
+    MAX_NFE,
+    arg_type,
+    cfg_scale_check,
+    check_cfg_scale,
+    check_count,
+    check_output,
+)
 
 __all__ = [
     "EXPORT_FORMAT",
@@ -89,7 +96,7 @@ def slim_checkpoint(
     ck = load_checkpoint(src)
     chosen = select_weights(ck, weights)
     if cfg_scale is not None:
-        _check_cfg_scale(cfg_scale)
+        cfg_scale = check_cfg_scale(cfg_scale)
         ck["config"]["objective"]["cfg_scale"] = float(cfg_scale)
     out: dict[str, Any] = {k: v for k, v in ck.items() if k not in _DROP}
     out["model"] = chosen
@@ -97,11 +104,6 @@ def slim_checkpoint(
     out["weights"] = weights
     out["source"] = ck.get("source") or str(src)
     return save_checkpoint(Path(dst), out)
-
-
-def _check_cfg_scale(w: float) -> None:
-    if not (math.isfinite(w) and w > 0):
-        raise ValueError(f"cfg_scale: must be a finite number > 0, got {w}")
 
 
 class DeployPolicy(nn.Module):
@@ -346,6 +348,15 @@ def export_model(
     """
     if fmt not in FORMATS:
         raise ValueError(f"format: must be one of {', '.join(FORMATS)}, got {fmt!r}")
+    if cfg_scale is not None:
+        cfg_scale = check_cfg_scale(cfg_scale)
+    if nfe is not None:
+        nfe = check_count("nfe", nfe, low=1, high=MAX_NFE)
+    if not Path(src).exists():
+        raise FileNotFoundError(f"checkpoint: {src} does not exist")
+    # the output is checked before any work, and is never the checkpoint it is made from
+    folder_out = fmt == "checkpoint" and Path(dst).suffix != ".safetensors"
+    check_output("out", dst, inputs=[src], folder=folder_out)
     if fmt == "checkpoint":
         if nfe is not None:
             raise ValueError("nfe: a checkpoint keeps the sampler open; --nfe is for exports")
@@ -357,7 +368,7 @@ def export_model(
     w = float(cfg.objective.cfg_scale if cfg_scale is None else cfg_scale)
     if cfg.objective.guidance == "folded" and cfg_scale is None:
         w = 1.0
-    _check_cfg_scale(w)
+    check_cfg_scale(w)
     deploy, lang_dim = build_deploy_policy(ck, weights, nfe)
     ck = dict(ck, weights=weights, source=ck.get("source") or str(src))
     ck["model"] = select_weights(ck, weights)
@@ -365,7 +376,7 @@ def export_model(
     meta["lang_dim"] = int(lang_dim)
     extra = {METADATA_FILE: json.dumps(meta)}
     example = _example_inputs(deploy.policy, lang_dim, batch=2, length=5)
-    p = Path(dst)
+    p = Path(os.path.realpath(dst))  # through a link to its target, never replacing the link
     p.parent.mkdir(parents=True, exist_ok=True)
     # (AOTInductor insists on a .pt2 package name)
     tmp = p.with_name(p.name + ".tmp") if fmt != "aoti" else p.with_name(p.stem + ".tmp.pt2")
@@ -399,7 +410,7 @@ def export_model(
             else:
                 _compile_aoti(ep, tmp, extra)
     os.replace(tmp, p)
-    return p
+    return Path(dst)
 
 
 def _compile_aoti(ep: Any, path: Path, extra: dict[str, str]) -> None:
@@ -436,16 +447,24 @@ def main(argv: list[str] | None = None) -> int:
     )  # fmt: skip
     ap.add_argument("--format", default="torchscript", choices=list(FORMATS))
     ap.add_argument("--weights", default="ema", choices=["ema", "raw"])
-    ap.add_argument("--cfg-scale", type=float, default=None, help="default guidance scale w")
     ap.add_argument(
-        "--nfe", type=int, default=None, help="network evaluations per call (default: objective's)"
+        "--cfg-scale",
+        type=arg_type(cfg_scale_check, "--cfg-scale"),
+        default=None,
+        help="default guidance scale w",
+    )
+    ap.add_argument(
+        "--nfe",
+        type=arg_type(check_count, "--nfe", low=1, high=MAX_NFE),
+        default=None,
+        help="network evaluations per call (default: objective's)",
     )
     args = ap.parse_args(argv)
     try:
         p = export_model(
             args.checkpoint, args.out, args.format, args.weights, args.cfg_scale, args.nfe
         )
-    except (ValueError, FileNotFoundError) as e:
+    except (ValueError, OSError) as e:
         print(f"elasticflow export: {e}", file=sys.stderr)
         return 2
     mb = p.stat().st_size / 1e6

@@ -26,6 +26,8 @@ import numpy as np
 import numpy.typing as npt
 import torch
 
+from elasticflow.user_input import MAX_CFG_SCALE, MAX_CONTROL_HZ, MAX_HORIZON_S, check_cfg_scale
+
 __all__ = [
     "DEFAULT_EXPORTED_MODEL",
     "ExportedPolicy",
@@ -169,7 +171,62 @@ def _read_metadata(path: Path) -> tuple[str, dict[str, Any]]:
                 "language_encoder", "cfg_scale", "norm_stats"):  # fmt: skip
         if key not in meta:
             raise ModelFileError(f"model: {path}: metadata lacks {key!r}")
+    _check_metadata(path, meta)
     return kind, meta
+
+
+def _check_metadata(path: Path, meta: dict[str, Any]) -> None:
+    """Refuses metadata the model could not run with, naming the key, before torch loads it."""
+
+    def bad(key: str, why: str) -> ModelFileError:
+        return ModelFileError(f"model: {path}: inconsistent metadata: {key} {why}")
+
+    def count(key: str, low: int, high: int) -> int:
+        v = meta[key]
+        if isinstance(v, bool) or not isinstance(v, int) or not low <= v <= high:
+            raise bad(key, f"must be an integer in [{low}, {high}], got {v!r}")
+        return v
+
+    def number(key: str, low: float, high: float) -> float:
+        v = meta[key]
+        ok = isinstance(v, int | float) and not isinstance(v, bool)
+        if not ok or not (math.isfinite(v) and low < v <= high):
+            raise bad(key, f"must be a finite number in ({low:g}, {high:g}], got {v!r}")
+        return float(v)
+
+    action_dim = count("action_dim", 1, 4096)
+    state_dim = count("state_dim", 1, 1 << 20)
+    count("num_knots", 2, 4096)
+    t_min, t_max = number("t_min_s", 0.0, MAX_HORIZON_S), number("t_max_s", 0.0, MAX_HORIZON_S)
+    if t_max < t_min:
+        raise bad("t_max_s", f"({t_max:g} s) is below t_min_s ({t_min:g} s)")
+    number("control_hz", 0.0, MAX_CONTROL_HZ)
+    number("cfg_scale", 0.0, MAX_CFG_SCALE)
+    enc = meta["language_encoder"]
+    if not isinstance(enc, str) or not enc:
+        raise bad("language_encoder", f"must be a non-empty string, got {enc!r}")
+    stats = meta["norm_stats"]
+    if not isinstance(stats, dict):
+        raise bad("norm_stats", f"must be an object, got {type(stats).__name__}")
+    sizes = {"action_min": action_dim, "action_max": action_dim, "state_mean": state_dim,
+             "state_std": state_dim}  # fmt: skip
+    values: dict[str, np.ndarray] = {}
+    for key, n in sizes.items():
+        v = stats.get(key)
+        if not isinstance(v, list) or len(v) != n:
+            got = len(v) if isinstance(v, list) else type(v).__name__
+            raise bad(f"norm_stats.{key}", f"must be a list of {n} numbers, got {got}")
+        try:
+            arr = np.asarray(v, dtype=np.float64)
+        except (TypeError, ValueError):
+            raise bad(f"norm_stats.{key}", "must hold numbers only") from None
+        if not np.all(np.isfinite(arr)):
+            raise bad(f"norm_stats.{key}", "holds NaN or inf")
+        values[key] = arr
+    if np.any(values["action_min"] > values["action_max"]):
+        raise bad("norm_stats.action_min", "exceeds action_max")
+    if np.any(values["state_std"] <= 0):
+        raise bad("norm_stats.state_std", "must be > 0")
 
 
 class ExportedPolicy:
@@ -230,9 +287,10 @@ class ExportedPolicy:
         stats = m["norm_stats"]
         self.action_min = np.asarray(stats["action_min"], dtype=np.float32)
         self.action_max = np.asarray(stats["action_max"], dtype=np.float32)
-        w = float(m["cfg_scale"] if cfg_scale is None else cfg_scale)
-        if not (math.isfinite(w) and w > 0):
-            raise ModelFileError(f"cfg_scale: must be a finite number > 0, got {w}")
+        try:
+            w = check_cfg_scale(m["cfg_scale"] if cfg_scale is None else cfg_scale)
+        except ValueError as e:
+            raise ModelFileError(str(e)) from None
         if self.kind in ("pt2", "aoti") and (w != 1.0) != bool(m.get("guided_entry")):
             have = "guided" if m.get("guided_entry") else "unguided"
             raise ModelFileError(

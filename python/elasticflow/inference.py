@@ -31,6 +31,13 @@ from elasticflow.encoders import LanguageEncoder, make_language_encoder
 from elasticflow.mlp_policy import PolicyNetwork
 from elasticflow.objectives import Objective
 from elasticflow.policy import Context
+from elasticflow.user_input import (
+    MAX_LATENCY_CALLS,
+    MAX_NFE,
+    check_cfg_scale,
+    check_count,
+    check_float,
+)
 
 __all__ = ["DEFAULT_MODEL", "ChunkPolicy", "Chunks", "resolve_model_path"]
 
@@ -104,12 +111,13 @@ class ChunkPolicy:
         load_weights(self.model, select_weights(ck, weights), str(self.path))
         self.model.to(self.device).eval()
         self.objective = Objective(self.config.objective)
-        self.nfe = int(nfe if nfe is not None else self.config.objective.nfe)
-        if self.nfe < 1:
-            raise ValueError(f"nfe: must be >= 1, got {self.nfe}")
+        self.nfe = check_count("nfe", nfe if nfe is not None else self.config.objective.nfe,
+                               high=MAX_NFE)  # fmt: skip
         obj = self.config.objective
         default_w = 1.0 if obj.guidance == "folded" else obj.cfg_scale
-        self.cfg_scale = float(default_w if cfg_scale is None else cfg_scale)
+        self.cfg_scale = check_cfg_scale(default_w if cfg_scale is None else cfg_scale)
+        if horizon_s is not None:
+            horizon_s = check_float("horizon", horizon_s, low=0.0, low_open=True)
         self.elastic = self.config.train.horizon == "label"
         if horizon_s is not None and not m.t_min <= horizon_s <= m.t_max:
             raise ValueError(
@@ -208,8 +216,12 @@ class ChunkPolicy:
         self, state: npt.ArrayLike, instruction: str, calls: int = 200, warmup: int = 20
     ) -> npt.NDArray[np.float64]:
         """Wall time (ms) of ``calls`` batch-1 policy calls after ``warmup``, each one
-        observation in, chunk resampled to control steps out (DESIGN.md section 7)."""
+        observation in, chunk resampled to control steps out (DESIGN.md section 7).
+        ``1 <= calls <= 100,000``, ``0 <= warmup <= 100,000``."""
         from elasticflow._core import resample_chunk
+
+        calls = check_count("latency_calls", calls, low=1, high=MAX_LATENCY_CALLS)
+        warmup = check_count("warmup", warmup, low=0, high=MAX_LATENCY_CALLS)
 
         s = np.asarray(state, dtype=np.float32).reshape(1, -1)
         out = []

@@ -16,8 +16,8 @@ It reports the achieved rate, tick jitter, the Rust tick cost, scheduler counter
 from __future__ import annotations
 
 import argparse
-import json
 import math
+import sys
 import threading
 import time
 from dataclasses import asdict, dataclass
@@ -32,6 +32,23 @@ from elasticflow._core import (
     McapLogger,
     resample_chunk,
 )
+from elasticflow.user_input import (
+    MAX_CONTROL_HZ,
+    MAX_HORIZON_S,
+    MAX_LATENCY_MS,
+    InputError,
+    arg_type,
+    check_count,
+    check_float,
+    check_output,
+    distinct_outputs,
+    json_text,
+    write_output,
+)
+
+#: Longest demo, seconds, and most ticks of one demo (its timing arrays take 24 bytes a tick).
+MAX_DEMO_SECONDS = 3600.0
+MAX_DEMO_TICKS = 10_000_000
 
 
 @dataclass
@@ -77,9 +94,27 @@ def run_loop_demo(
     blend_steps: int = 4,
     log: str | Path | None = None,
 ) -> LoopDemoReport:
-    """Runs the loop for ``seconds`` of wall time and returns its report."""
-    if seconds <= 0 or control_hz <= 0 or horizon_s <= 0 or replan_s <= 0 or latency_ms < 0:
-        raise ValueError("seconds, control_hz, horizon_s, replan_s must be > 0, latency_ms >= 0")
+    """Runs the loop for ``seconds`` of wall time and returns its report.
+
+    Every argument is checked first (:class:`~elasticflow.user_input.InputError`, a
+    ``ValueError`` naming it): ``0 < seconds <= 3600``, ``0 < control_hz <= 10 kHz``, at most
+    10 million ticks, ``0 < horizon_s <= 60``, ``0 < replan_s <= 3600``,
+    ``0 <= latency_ms <= 60,000``. A ``KeyboardInterrupt`` stops the loop; the log is closed
+    (complete) before it propagates.
+    """
+    seconds = check_float("seconds", seconds, low=0.0, low_open=True, high=MAX_DEMO_SECONDS)
+    control_hz = check_float("control_hz", control_hz, low=0, low_open=True, high=MAX_CONTROL_HZ)
+    horizon_s = check_float("horizon_s", horizon_s, low=0.0, low_open=True, high=MAX_HORIZON_S)
+    replan_s = check_float("replan_s", replan_s, low=0.0, low_open=True, high=MAX_DEMO_SECONDS)
+    latency_ms = check_float("latency_ms", latency_ms, low=0.0, high=MAX_LATENCY_MS)
+    knots = check_count("knots", knots, low=2)
+    dim = check_count("dim", dim, low=1, high=4096)
+    blend_steps = check_count("blend_steps", blend_steps, low=0)
+    if seconds * control_hz > MAX_DEMO_TICKS:
+        raise InputError(
+            f"seconds: {seconds:g} s at {control_hz:g} Hz is {seconds * control_hz:.3g} ticks,"
+            f" more than {MAX_DEMO_TICKS:,}"
+        )
     period = 1.0 / control_hz
     n_steps = ChunkResampler(knots, horizon_s, control_hz).num_steps
     scheduler = ActionScheduler(dim, 4 * n_steps, control_hz, blend_steps)
@@ -93,7 +128,8 @@ def run_loop_demo(
     def infer() -> None:
         while not stop.is_set():
             t_obs = time.monotonic() - t0  # "observation" time of this call
-            time.sleep(latency_ms / 1000.0)  # stands in for one policy forward pass
+            if stop.wait(latency_ms / 1000.0):  # stands in for one policy forward pass
+                break
             # Sample the chunk on the control grid: the first step at or after t_obs.
             step0 = math.ceil(t_obs * control_hz - 1e-9)
             offset = step0 / control_hz - t_obs
@@ -194,23 +230,60 @@ def format_report(r: LoopDemoReport) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """``elasticflow loop-demo`` entry point."""
+    """``elasticflow loop-demo`` entry point; returns the exit code (2: bad arguments)."""
     p = argparse.ArgumentParser(prog="elasticflow loop-demo", description=__doc__.splitlines()[0])
-    p.add_argument("--seconds", type=float, default=5.0, help="wall time to run (s)")
-    p.add_argument("--control-hz", type=float, default=80.0, help="control rate (Hz)")
-    p.add_argument("--horizon", type=float, default=0.5, help="chunk horizon T (s)")
-    p.add_argument("--latency-ms", type=float, default=8.0, help="simulated policy latency (ms)")
+    pos = {"low": 0.0, "low_open": True}
+    p.add_argument(
+        "--seconds",
+        type=arg_type(check_float, "--seconds", **pos, high=MAX_DEMO_SECONDS),
+        default=5.0,
+        help="wall time to run (s, <= 3600)",
+    )
+    p.add_argument(
+        "--control-hz",
+        type=arg_type(check_float, "--control-hz", **pos, high=MAX_CONTROL_HZ),
+        default=80.0,
+        help="control rate (Hz)",
+    )
+    p.add_argument(
+        "--horizon",
+        type=arg_type(check_float, "--horizon", **pos, high=MAX_HORIZON_S),
+        default=0.5,
+        help="chunk horizon T (s)",
+    )
+    p.add_argument(
+        "--latency-ms",
+        type=arg_type(check_float, "--latency-ms", low=0.0, high=MAX_LATENCY_MS),
+        default=8.0,
+        help="simulated policy latency (ms)",
+    )
     p.add_argument("--log", type=Path, default=None, help="write an MCAP log here")
     p.add_argument("--json", type=Path, default=None, help="write the report as JSON here")
-    args = p.parse_args(argv)
-    report = run_loop_demo(
-        seconds=args.seconds,
-        control_hz=args.control_hz,
-        horizon_s=args.horizon,
-        latency_ms=args.latency_ms,
-        log=args.log,
-    )
+    args = p.parse_args(argv)  # fmt: skip
+    try:
+        distinct_outputs([("--log", args.log), ("--json", args.json)])
+        if args.log is not None:
+            check_output("--log", args.log)
+        if args.json is not None:
+            check_output("--json", args.json)
+        report = run_loop_demo(
+            seconds=args.seconds,
+            control_hz=args.control_hz,
+            horizon_s=args.horizon,
+            latency_ms=args.latency_ms,
+            log=args.log,
+        )
+    except ValueError as e:
+        print(f"elasticflow loop-demo: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("elasticflow loop-demo: interrupted", file=sys.stderr)
+        return 130
     print(format_report(report))
     if args.json is not None:
-        args.json.write_text(json.dumps(asdict(report), indent=2))
+        try:
+            write_output(args.json, json_text(asdict(report), indent=2), "--json")
+        except (ValueError, OSError) as e:
+            print(f"elasticflow loop-demo: {e}", file=sys.stderr)
+            return 2
     return 0

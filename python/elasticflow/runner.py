@@ -56,6 +56,7 @@ from elasticflow._core import (
 )
 from elasticflow.exported import ExportedPolicy, ModelFileError, Plan
 from elasticflow.robot import Observation, Robot, check_robot
+from elasticflow.user_input import MAX_CONTROL_HZ, MAX_SECONDS, check_float
 
 __all__ = ["ChunkModel", "RealtimeRunner", "RunReport", "format_report"]
 
@@ -269,8 +270,7 @@ class RealtimeRunner:
                 f" the robot's bounds [{_fmt(self.low)}, {_fmt(self.high)}]"
             )
         hz = control_hz if control_hz is not None else (robot.control_hz or m.control_hz)
-        if not (math.isfinite(hz) and hz > 0):
-            raise ValueError(f"control_hz: must be a finite rate > 0 Hz, got {hz}")
+        hz = check_float("control_hz", hz, low=0.0, low_open=True, high=MAX_CONTROL_HZ)
         if robot.control_hz is not None and abs(robot.control_hz - hz) > 1e-9:
             raise ValueError(
                 f"control_hz: the robot runs at {robot.control_hz:g} Hz, not {hz:g} Hz"
@@ -298,6 +298,7 @@ class RealtimeRunner:
         self.log_path = None if log is None else Path(log)
         self.flush_every_s = float(flush_every_s)
         self._stop = threading.Event()
+        self._busy = threading.Lock()  # held while a loop runs: one loop per runner
         self._thread: threading.Thread | None = None
         self._report: RunReport | None = None
         self._run_error: BaseException | None = None
@@ -317,21 +318,28 @@ class RealtimeRunner:
         restored afterwards).
 
         Raises:
-            ValueError: empty instruction, or ``seconds`` not > 0 (before anything runs).
+            ValueError: empty instruction, or ``seconds`` not in ``(0, 1 week]`` (before
+                anything runs).
+            RuntimeError: this runner is already running (from another thread, or
+                :meth:`start`): one runner drives one robot with one loop at a time.
         """
         self._check_run_args(instruction, seconds)
-        self._stop.clear()
-        self._stop_reason = None
-        with self._signals():
-            return self._run(instruction, seconds, until_success)
+        self._claim("run")
+        try:
+            self._stop.clear()
+            self._stop_reason = None
+            with self._signals():
+                return self._run(instruction, seconds, until_success)
+        finally:
+            self._busy.release()
 
     def start(
         self, instruction: str, seconds: float | None = None, until_success: bool = False
     ) -> None:
-        """Starts :meth:`run` in a background thread; :meth:`stop` or :meth:`wait` ends it."""
-        if self._thread is not None and self._thread.is_alive():
-            raise RuntimeError("start: the runner is already running")
+        """Starts :meth:`run` in a background thread; :meth:`stop` or :meth:`wait` ends it.
+        ``RuntimeError`` if this runner is already running."""
         self._check_run_args(instruction, seconds)
+        self._claim("start")
         self._stop.clear()
         self._stop_reason = None
         self._report = None
@@ -342,6 +350,8 @@ class RealtimeRunner:
                 self._report = self._run(instruction, seconds, until_success)
             except BaseException as e:  # surfaced by wait()
                 self._run_error = e
+            finally:
+                self._busy.release()
 
         self._thread = threading.Thread(target=target, name="elasticflow-tick", daemon=True)
         self._thread.start()
@@ -385,8 +395,17 @@ class RealtimeRunner:
     def _check_run_args(self, instruction: str, seconds: float | None) -> None:
         if not isinstance(instruction, str) or not instruction.strip():
             raise ValueError("instruction: empty instruction")
-        if seconds is not None and not (math.isfinite(seconds) and seconds > 0):
-            raise ValueError(f"seconds: must be > 0, got {seconds}")
+        if seconds is not None:
+            check_float("seconds", seconds, low=0.0, low_open=True, high=MAX_SECONDS)
+
+    def _claim(self, what: str) -> None:
+        """Takes the one-loop-at-a-time lock, or raises ``RuntimeError``."""
+        if not self._busy.acquire(blocking=False):
+            raise RuntimeError(
+                f"{what}: this runner is already running a loop; one runner drives one robot"
+                " (and writes one log) at a time: wait for it, stop() it, or build a second"
+                " runner for a second robot"
+            )
 
     def _request_stop(self, reason: str) -> None:
         if self._stop_reason is None:
@@ -740,13 +759,10 @@ EXIT_FAULT = 1
 
 
 def _write_json(path: Path, data: dict[str, Any]) -> None:
-    import json
-    import os
+    """The report as strict JSON (NaN and inf as null), written through a link, atomically."""
+    from elasticflow.user_input import json_text, write_output
 
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(data, indent=2, default=str))
-    os.replace(tmp, path)
+    write_output(path, json_text(data, indent=2), "--json")
 
 
 def _make_runner(args: Any, robot: Robot) -> RealtimeRunner:
@@ -769,6 +785,14 @@ def main(argv: list[str] | None = None) -> int:
     """``elasticflow run``: the shipped (or any exported) policy on a MuJoCo task, in real time."""
     import argparse
 
+    from elasticflow.user_input import (
+        MAX_HORIZON_S,
+        MAX_LATENCY_MS,
+        arg_type,
+        cfg_scale_check,
+        check_count,
+    )
+
     ap = argparse.ArgumentParser(
         prog="elasticflow run",
         description="Run an exported policy on a Meta-World task (MuJoCo) in real time with the"
@@ -778,21 +802,51 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--task", required=True, help="Meta-World v3 task, e.g. reach-v3")
     ap.add_argument("--instruction", default=None, help="instruction (default: the task's own)")
     ap.add_argument(
-        "--seconds", type=float, default=None, help="wall time (default: one 500-step episode)"
-    )
+        "--seconds", type=arg_type(check_float, "--seconds", low=0.0, low_open=True,
+        high=MAX_SECONDS), default=None, help="wall time (default: one 500-step episode)"
+    )  # fmt: skip
     ap.add_argument("--until-success", action="store_true", help="stop at the first success")
-    ap.add_argument("--control-hz", type=float, default=None, help="control rate (Hz; 400/n)")
-    ap.add_argument("--horizon", type=float, default=None, help="fixed horizon T (s)")
-    ap.add_argument("--cfg-scale", type=float, default=None, help="guidance scale w")
+    ap.add_argument(
+        "--control-hz",
+        type=arg_type(check_float, "--control-hz", low=0.0, low_open=True, high=MAX_CONTROL_HZ),
+        default=None,
+        help="control rate (Hz; 400/n)",
+    )
+    ap.add_argument(
+        "--horizon",
+        type=arg_type(check_float, "--horizon", low=0.0, low_open=True, high=MAX_HORIZON_S),
+        default=None,
+        help="fixed horizon T (s)",
+    )
+    ap.add_argument("--cfg-scale", type=arg_type(cfg_scale_check, "--cfg-scale"), default=None,
+                    help="guidance scale w")  # fmt: skip
     ap.add_argument("--seed", type=int, default=0, help="initial-state and noise seed")
     ap.add_argument(
-        "--replan-every", type=int, default=1, help="control steps between calls (default 1)"
+        "--replan-every",
+        type=arg_type(check_count, "--replan-every", low=1, high=10_000),
+        default=1,
+        help="control steps between calls (default 1)",
     )
-    ap.add_argument("--max-failures", type=int, default=5, help="consecutive model failures")
     ap.add_argument(
-        "--inference-timeout-ms", type=float, default=250.0, help="slowest acceptable call (ms)"
+        "--max-failures",
+        type=arg_type(check_count, "--max-failures", low=1, high=1_000_000),
+        default=5,
+        help="consecutive model failures",
     )
-    ap.add_argument("--episode-steps", type=int, default=500, help="steps before the episode ends")
+    ap.add_argument(
+        "--inference-timeout-ms",
+        type=arg_type(
+            check_float, "--inference-timeout-ms", low=0.0, low_open=True, high=MAX_LATENCY_MS
+        ),
+        default=250.0,
+        help="slowest acceptable call (ms)",
+    )
+    ap.add_argument(
+        "--episode-steps",
+        type=arg_type(check_count, "--episode-steps", low=1, high=10_000_000),
+        default=500,
+        help="steps before the episode ends",
+    )
     ap.add_argument("--log", type=Path, default=None, help="write an MCAP log here")
     ap.add_argument("--json", type=Path, default=None, help="write the report as JSON here")
     args = ap.parse_args(argv)
@@ -809,9 +863,13 @@ def main(argv: list[str] | None = None) -> int:
         instruction = canonical(task) if args.instruction is None else args.instruction
         if not instruction.strip():
             return bad("instruction: empty instruction")
-        for p in (args.log, args.json):
-            if p is not None and p.exists() and p.is_dir():
-                return bad(f"{p} is a directory")
+        from elasticflow.user_input import check_output, distinct_outputs
+
+        distinct_outputs([("--log", args.log), ("--json", args.json)])
+        model_file = None if args.model == "default" else args.model
+        for name, p in (("--log", args.log), ("--json", args.json)):
+            if p is not None:
+                check_output(name, p, inputs=[model_file])
         robot = MetaWorldRobot(
             task,
             seed=args.seed,
@@ -826,8 +884,6 @@ def main(argv: list[str] | None = None) -> int:
             runner = _make_runner(args, robot)
         for w in caught:
             print(f"elasticflow run: warning: {w.message}", file=sys.stderr)
-        if args.seconds is not None and not args.seconds > 0:
-            raise ValueError(f"seconds: must be > 0, got {args.seconds}")
         report = runner.run(instruction, seconds=args.seconds, until_success=args.until_success)
     except (ValueError, TypeError, FileNotFoundError) as e:
         robot.close()
@@ -835,7 +891,11 @@ def main(argv: list[str] | None = None) -> int:
     robot.close()
     print(format_report(report))
     if args.json is not None:
-        _write_json(args.json, report.to_dict())
+        try:
+            _write_json(args.json, report.to_dict())
+        except (ValueError, OSError) as e:
+            print(f"elasticflow run: error: {e}; the report above was not saved", file=sys.stderr)
+            return EXIT_FAULT
         print(f"  report            {args.json}")
     if report.stop_reason in ("SIGINT", "SIGTERM"):
         return 128 + int(signal.Signals[report.stop_reason])

@@ -23,6 +23,7 @@ import math
 import os
 import random
 import subprocess
+import sys
 import time
 import typing
 from collections.abc import Iterator
@@ -331,20 +332,64 @@ def _auto_resume_path(out: Path) -> Path:
     raise FileNotFoundError(f"resume: no checkpoint in {out} (neither last/ nor ckpt_*/)")
 
 
+#: What a training run writes in ``train.out_dir`` (and ``overwrite`` removes).
+RUN_FILES = ("config.yaml", "log.csv")
+
+
+def _run_contents(out: Path) -> list[Path]:
+    """The files and checkpoint folders of an earlier run in ``out``."""
+    if not out.is_dir():
+        return []
+    found = [out / n for n in RUN_FILES if (out / n).exists()]
+    found += sorted(p for p in out.iterdir() if p.is_dir() and
+                    (p.name == "last" or p.name.startswith("ckpt_")))  # fmt: skip
+    return found
+
+
+def check_out_dir(out: Path, resume: str | Path | None, overwrite: bool) -> None:
+    """Before any work: ``out`` must be a folder we can write, and must not hold an earlier run
+    unless it is resumed (``resume``) or replaced (``overwrite``)."""
+    from elasticflow.user_input import check_output
+
+    if resume is not None and overwrite:
+        raise ValueError("--overwrite: cannot be combined with --resume")
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"train.out_dir: {out} exists and is not a folder")
+    check_output("train.out_dir", out, folder=True)
+    earlier = _run_contents(out)
+    if earlier and resume is None and not overwrite:
+        names = ", ".join(p.name + ("/" if p.is_dir() else "") for p in earlier[:4])
+        raise FileExistsError(
+            f"train.out_dir: {out} already holds a run ({names}); pass --resume to continue it,"
+            " --overwrite to replace it, or choose another train.out_dir"
+        )
+
+
 def train(
     cfg: Config,
     resume: str | Path | None = None,
     progress: bool = True,
     sync: bool = True,
+    overwrite: bool = False,
 ) -> TrainResult:
     """Trains the policy of ``cfg``; returns the model and the last checkpoint written.
 
     ``resume``: a checkpoint folder (or the run directory's ``last`` when ``"auto"``).
+    ``overwrite``: replace an earlier run in ``train.out_dir`` (its ``config.yaml``,
+    ``log.csv``, ``last/`` and ``ckpt_*/``; nothing else there is touched). Without either, a
+    folder that holds a run is an error (``FileExistsError``) before any work.
     ``sync=False`` skips the gradient all-reduce (only for testing that it matters).
     """
     cfg.validate()
     t = cfg.train
     env = init_distributed("cuda" if pick_device(t.device, DistEnv()).type == "cuda" else "cpu")
+    if env.main:
+        check_out_dir(Path(t.out_dir), resume, overwrite)
+        if overwrite:
+            import shutil
+
+            for old in _run_contents(Path(t.out_dir)):
+                shutil.rmtree(old) if old.is_dir() else old.unlink()
     device = pick_device(t.device, env)
     torch.set_num_threads(t.threads if t.threads > 0 else max(1, os.cpu_count() or 1))
     random.seed(t.seed + env.rank)
@@ -533,14 +578,21 @@ def main(argv: list[str] | None = None) -> int:
         default=None,
         help="continue from a checkpoint folder (default: <train.out_dir>/last)",
     )
+    p.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="replace an earlier run in train.out_dir (its checkpoints, log.csv, config.yaml)",
+    )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("overrides", nargs="*", help="section.key=value, e.g. train.steps=100")
     args = p.parse_args(argv)
     try:
         cfg = load_config(args.config, args.overrides)
-        result = train(cfg, resume=args.resume, progress=not args.no_progress)
-    except (ValueError, FileNotFoundError, FloatingPointError) as e:
-        print(f"elasticflow train: error: {e}")
+        result = train(
+            cfg, resume=args.resume, progress=not args.no_progress, overwrite=args.overwrite
+        )
+    except (ValueError, OSError, FloatingPointError) as e:
+        print(f"elasticflow train: error: {e}", file=sys.stderr)
         return 2
     if result.checkpoint is not None:
         print(

@@ -7,7 +7,7 @@
 use crate::error::{
     check_finite, check_finite_scalar, check_matrix, check_positive, CoreError, Result,
 };
-use crate::interpolation::{Interpolation, Resampler};
+use crate::interpolation::{Interpolation, Resampler, MAX_KNOTS};
 use nalgebra::DMatrix;
 
 /// Elements per block of windows in [`horizon_labels`] (bounds its memory to a few MB).
@@ -110,6 +110,13 @@ pub fn horizon_labels(
         return Err(CoreError::value(
             "knots",
             format!("need at least 2 knots, got {num_knots}"),
+        ));
+    }
+    if num_knots > MAX_KNOTS {
+        // checked before the knot times below are allocated
+        return Err(CoreError::value(
+            "knots",
+            format!("at most {MAX_KNOTS} knots are supported, got {num_knots}"),
         ));
     }
     check_finite_scalar("tol", tol)?;
@@ -331,6 +338,24 @@ mod tests {
         );
         assert_eq!(
             e(horizon_labels(&a, 5, 2, 0.01, 1, &[0.1], 0.01, m)),
+            Some("knots")
+        );
+        // sizes are checked before anything is allocated (10^12 knots would be 8 TB of times)
+        assert_eq!(
+            e(horizon_labels(
+                &a,
+                5,
+                2,
+                0.01,
+                1_000_000_000_000,
+                &[0.1],
+                0.01,
+                m
+            )),
+            Some("knots")
+        );
+        assert_eq!(
+            e(horizon_labels(&a, 5, 2, 0.01, usize::MAX, &[0.1], 0.01, m)),
             Some("knots")
         );
         assert_eq!(

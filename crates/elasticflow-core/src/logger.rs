@@ -6,16 +6,18 @@
 //! the file opens in Foxglove and with the official `mcap` readers.
 //!
 //! Durability: at least every `flush_every` (and on [`McapLogger::flush`]) the writer closes the
-//! current chunk and hands the bytes to the OS. A process killed with SIGKILL therefore leaves a
-//! file whose complete chunks hold every message logged up to the last flush; a streaming reader
-//! reads them and stops at the missing footer. [`McapLogger::close`] writes the summary and footer
-//! and `fsync`s.
+//! current chunk and hands the bytes to the OS. Chunks are built in memory and reach the file
+//! whole, each write followed by a provisional end of file (a `DataEnd` record, a `Footer`
+//! without a summary section and the closing magic) that the next write overwrites. So the file
+//! on disk is a complete MCAP file at every moment: a process killed with SIGKILL leaves one that
+//! every reader opens, with every message logged up to the last flush, only without the index of
+//! the summary section. [`McapLogger::close`] writes the real summary and footer and `fsync`s.
 
 use crate::error::{CoreError, Result};
 use serde_json::{json, Map, Value};
 use std::collections::{BTreeMap, HashMap};
 use std::fs::File;
-use std::io::{BufWriter, Write};
+use std::io::{Seek, SeekFrom, Write};
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::mpsc::{self, Receiver, RecvTimeoutError, Sender, TryRecvError};
@@ -179,14 +181,24 @@ impl McapLogger {
         if path.is_dir() {
             return Err(io_err(&path, "it is a directory"));
         }
+        if let Ok(meta) = std::fs::metadata(&path) {
+            // follows links; a device, FIFO or socket is never truncated or written as a log
+            if !meta.is_file() {
+                return Err(io_err(&path, "it is not a regular file"));
+            }
+        }
         let file = File::create(&path).map_err(|e| io_err(&path, e))?;
-        let writer = mcap::WriteOptions::new()
+        let closing = Arc::new(std::sync::atomic::AtomicBool::new(false));
+        let mut writer = mcap::WriteOptions::new()
             .compression(options.compression.to_mcap())
             .chunk_size(Some(options.chunk_size))
             .compression_threads(0)
+            .disable_seeking(true) // chunks are built in memory and reach the file whole
             .library(concat!("elasticflow/", env!("CARGO_PKG_VERSION")))
-            .create(BufWriter::with_capacity(1 << 16, file))
+            .create(DurableFile::new(file, Arc::clone(&closing)))
             .map_err(|e| io_err(&path, e))?;
+        // the header alone, then the provisional trailer: a valid (empty) MCAP file from here on
+        writer.flush().map_err(|e| io_err(&path, e))?;
         let shared = Arc::new(Shared::default());
         let (tx, rx) = mpsc::channel();
         let worker = {
@@ -195,7 +207,9 @@ impl McapLogger {
             let flush_every = options.flush_every;
             std::thread::Builder::new()
                 .name("elasticflow-mcap".into())
-                .spawn(move || writer_loop(writer, rx, flush_every, &shared, &thread_path))
+                .spawn(move || {
+                    writer_loop(writer, rx, flush_every, &shared, &thread_path, &closing)
+                })
                 .map_err(|e| io_err(&path, format!("cannot start writer thread: {e}")))?
         };
         Ok(McapLogger {
@@ -359,7 +373,104 @@ impl Drop for McapLogger {
     }
 }
 
-type FileWriter = mcap::Writer<BufWriter<File>>;
+type FileWriter = mcap::Writer<DurableFile>;
+
+/// Most bytes [`DurableFile`] holds before it writes them out without waiting for a flush.
+const DURABLE_HOLD_BYTES: usize = 4 << 20;
+
+/// The provisional end of an MCAP file written after every flush: a `DataEnd` record (CRC 0:
+/// not computed), a `Footer` with no summary section (all fields 0) and the magic.
+fn provisional_trailer() -> Vec<u8> {
+    let mut t = Vec::with_capacity(9 + 4 + 9 + 20 + 8);
+    t.push(0x0F); // DataEnd
+    t.extend_from_slice(&4u64.to_le_bytes());
+    t.extend_from_slice(&0u32.to_le_bytes()); // data_section_crc
+    t.push(0x02); // Footer
+    t.extend_from_slice(&20u64.to_le_bytes());
+    t.extend_from_slice(&[0u8; 20]); // summary_start, summary_offset_start, summary_crc
+    t.extend_from_slice(mcap::MAGIC);
+    t
+}
+
+/// The file under the MCAP writer (which runs with seeking disabled, so it builds each chunk in
+/// memory and hands it over whole). Bytes are held until [`Write::flush`] (or until
+/// [`DURABLE_HOLD_BYTES`] accumulate), then written at the end of the data in one call followed
+/// by [`provisional_trailer`]; the next write starts where that trailer starts. Once `closing`
+/// is set (before the writer writes its real summary and footer) no trailer is added, and
+/// [`DurableFile::finish`] cuts the file to the real end.
+struct DurableFile {
+    file: File,
+    /// Bytes of MCAP data in the file (the provisional trailer, if any, follows them).
+    written: u64,
+    /// Bytes from the writer not yet in the file.
+    held: Vec<u8>,
+    closing: Arc<std::sync::atomic::AtomicBool>,
+    trailer: Vec<u8>,
+}
+
+impl DurableFile {
+    fn new(file: File, closing: Arc<std::sync::atomic::AtomicBool>) -> Self {
+        DurableFile {
+            file,
+            written: 0,
+            held: Vec::with_capacity(1 << 16),
+            closing,
+            trailer: provisional_trailer(),
+        }
+    }
+
+    fn write_out(&mut self) -> std::io::Result<()> {
+        let closing = self.closing.load(Ordering::Acquire);
+        if self.held.is_empty() && closing {
+            return Ok(());
+        }
+        let n = self.held.len() as u64;
+        if !closing {
+            self.held.extend_from_slice(&self.trailer);
+        }
+        self.file.seek(SeekFrom::Start(self.written))?;
+        let result = self.file.write_all(&self.held);
+        self.held.clear();
+        result?;
+        self.written += n;
+        Ok(())
+    }
+
+    /// Writes what is held, cuts off a provisional trailer past the real end and `fsync`s.
+    fn finish(mut self) -> std::io::Result<()> {
+        self.closing.store(true, Ordering::Release);
+        self.write_out()?;
+        self.file.set_len(self.written)?;
+        self.file.sync_all()
+    }
+}
+
+impl Write for DurableFile {
+    fn write(&mut self, buf: &[u8]) -> std::io::Result<usize> {
+        self.held.extend_from_slice(buf);
+        if self.held.len() >= DURABLE_HOLD_BYTES {
+            self.write_out()?;
+        }
+        Ok(buf.len())
+    }
+
+    fn flush(&mut self) -> std::io::Result<()> {
+        self.write_out()
+    }
+}
+
+impl Seek for DurableFile {
+    /// Only reports the position (the writer asks for it; with seeking disabled it never moves).
+    fn seek(&mut self, pos: SeekFrom) -> std::io::Result<u64> {
+        match pos {
+            SeekFrom::Current(0) => Ok(self.written + self.held.len() as u64),
+            _ => Err(std::io::Error::new(
+                std::io::ErrorKind::Unsupported,
+                "the MCAP file is written front to back",
+            )),
+        }
+    }
+}
 
 struct WriterState {
     channels: Vec<(u16, u32)>, // (mcap channel id, next sequence)
@@ -423,6 +534,7 @@ fn writer_loop(
     flush_every: Duration,
     shared: &Shared,
     path: &Path,
+    closing: &std::sync::atomic::AtomicBool,
 ) {
     let mut st = WriterState {
         channels: Vec::new(),
@@ -492,16 +604,13 @@ fn writer_loop(
     if shared.error().is_some() {
         return;
     }
+    // from here on the writer's own DataEnd, summary and footer end the file
+    closing.store(true, Ordering::Release);
     if let Err(e) = w.finish() {
         fail(&e);
         return;
     }
-    let mut buf = w.into_inner();
-    if let Err(e) = buf.flush() {
-        fail(&e);
-        return;
-    }
-    if let Err(e) = buf.get_ref().sync_all() {
+    if let Err(e) = w.into_inner().finish() {
         fail(&e);
     }
 }
@@ -634,6 +743,13 @@ mod tests {
     }
 
     #[test]
+    #[cfg(unix)]
+    fn devices_are_never_opened_as_logs() {
+        let err = McapLogger::create("/dev/null", LoggerOptions::default()).unwrap_err();
+        assert!(err.to_string().contains("not a regular file"), "{err}");
+    }
+
+    #[test]
     fn periodic_flush_makes_messages_readable_before_close() {
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("live.mcap");
@@ -661,6 +777,51 @@ mod tests {
             .count();
         assert_eq!(n, 50);
         log.close().unwrap();
+    }
+
+    /// Every message and the footer of `data`, failing on any error (a valid MCAP file).
+    fn strict_messages(data: &[u8]) -> Vec<u64> {
+        mcap::MessageStream::new(data)
+            .unwrap()
+            .map(|m| m.expect("the file on disk must be valid MCAP").log_time)
+            .collect()
+    }
+
+    #[test]
+    fn the_file_is_valid_mcap_at_every_flush() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("open.mcap");
+        let log = McapLogger::create(&path, LoggerOptions::default()).unwrap();
+        // Right after creation: a valid, empty file.
+        assert!(strict_messages(&std::fs::read(&path).unwrap()).is_empty());
+        let mut expected = Vec::new();
+        for round in 0..5u64 {
+            for i in 0..40u64 {
+                let t = round * 100 + i;
+                log.log("/obs", t, json!({"i": t})).unwrap();
+                expected.push(t);
+            }
+            log.flush().unwrap();
+            // Not closed: the provisional end of file makes it complete, without a summary.
+            let data = std::fs::read(&path).unwrap();
+            assert_eq!(strict_messages(&data), expected);
+            assert!(mcap::Summary::read(&data).unwrap().is_none());
+        }
+        log.close().unwrap();
+        let data = std::fs::read(&path).unwrap();
+        assert_eq!(strict_messages(&data), expected);
+        let summary = mcap::Summary::read(&data)
+            .unwrap()
+            .expect("closed files have a summary");
+        assert_eq!(summary.stats.unwrap().message_count, expected.len() as u64);
+        // No provisional trailer is left after the real footer.
+        assert!(data.ends_with(mcap::MAGIC));
+        assert_eq!(
+            data.windows(mcap::MAGIC.len())
+                .filter(|w| *w == mcap::MAGIC)
+                .count(),
+            2
+        );
     }
 
     #[test]

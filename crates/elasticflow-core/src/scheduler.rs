@@ -109,6 +109,12 @@ impl ActionScheduler {
         }
         crate::error::check_size("capacity", capacity, dim, 1)?;
         check_positive("control_hz", control_hz)?;
+        if blend_steps > capacity {
+            return Err(CoreError::value(
+                "blend_steps",
+                format!("must be <= capacity ({capacity}), got {blend_steps}"),
+            ));
+        }
         Ok(ActionScheduler {
             dim,
             capacity,
@@ -499,6 +505,10 @@ mod tests {
             ActionScheduler::new(1, 4, 0.0, 0).unwrap_err().arg(),
             Some("control_hz")
         );
+        assert_eq!(
+            ActionScheduler::new(1, 4, HZ, 5).unwrap_err().arg(),
+            Some("blend_steps")
+        );
         let sch = ActionScheduler::new(2, 4, HZ, 0).unwrap();
         sch.submit(&[1.0, 2.0], 1, 0.0).unwrap();
         assert_eq!(
@@ -579,7 +589,7 @@ mod tests {
             capacity in 1usize..20,
             blend in 0usize..4,
         ) {
-            let sch = ActionScheduler::new(1, capacity, HZ, blend).unwrap();
+            let sch = ActionScheduler::new(1, capacity, HZ, blend.min(capacity)).unwrap();
             let mut now = 0i64;
             for (is_pop, t, rows) in ops {
                 if is_pop {

@@ -196,9 +196,21 @@ fn json_number(x: f64, path: impl FnOnce() -> String) -> PyResult<Value> {
     })
 }
 
+/// Deepest nesting of dicts and lists a log payload may have. Bounds the recursion of
+/// [`to_json`], so a self-referencing dict (`d["s"] = d`) or a very deep one is a `ValueError`
+/// rather than a stack overflow.
+pub const MAX_PAYLOAD_DEPTH: usize = 64;
+
 /// Converts a Python value (None, bool, int, float, str, dict with str keys, list, tuple,
-/// numpy arrays and scalars) to JSON. `path` names the value in error messages.
-pub fn to_json(obj: &Bound<'_, PyAny>, path: &str) -> PyResult<Value> {
+/// numpy arrays and scalars) to JSON. `path` names the value in error messages; `depth` is the
+/// nesting level of `obj` (0 for the payload itself), at most [`MAX_PAYLOAD_DEPTH`].
+pub fn to_json(obj: &Bound<'_, PyAny>, path: &str, depth: usize) -> PyResult<Value> {
+    if depth > MAX_PAYLOAD_DEPTH {
+        return Err(PyValueError::new_err(format!(
+            "{}: nested more than {MAX_PAYLOAD_DEPTH} levels deep (or it contains itself)",
+            path.split('[').next().unwrap_or(path)
+        )));
+    }
     if obj.is_none() {
         Ok(Value::Null)
     } else if let Ok(b) = obj.cast::<PyBool>() {
@@ -230,14 +242,14 @@ pub fn to_json(obj: &Bound<'_, PyAny>, path: &str) -> PyResult<Value> {
                 ))
             })?;
             let key = key.to_str()?.to_owned();
-            let value = to_json(&v, &format!("{path}[{key:?}]"))?;
+            let value = to_json(&v, &format!("{path}[{key:?}]"), depth + 1)?;
             map.insert(key, value);
         }
         Ok(Value::Object(map))
     } else if obj.is_instance_of::<PyList>() || obj.is_instance_of::<PyTuple>() {
         let mut out = Vec::new();
         for (i, item) in obj.try_iter()?.enumerate() {
-            out.push(to_json(&item?, &format!("{path}[{i}]"))?);
+            out.push(to_json(&item?, &format!("{path}[{i}]"), depth + 1)?);
         }
         Ok(Value::Array(out))
     } else if let Some((data, shape)) = float_array_values(obj)? {
@@ -246,7 +258,7 @@ pub fn to_json(obj: &Bound<'_, PyAny>, path: &str) -> PyResult<Value> {
         || obj.hasattr("dtype")? && obj.hasattr("tolist")?
     {
         // other numpy arrays and numpy scalars
-        to_json(&obj.call_method0("tolist")?, path)
+        to_json(&obj.call_method0("tolist")?, path, depth + 1)
     } else {
         Err(PyTypeError::new_err(format!(
             "{path}: cannot log a value of type {} as JSON",
@@ -258,7 +270,7 @@ pub fn to_json(obj: &Bound<'_, PyAny>, path: &str) -> PyResult<Value> {
 /// A log payload: a dict as it is, or a numpy array as `{"shape": [...], "data": [flat]}`.
 pub fn payload_to_json(obj: &Bound<'_, PyAny>) -> PyResult<Value> {
     if obj.is_instance_of::<PyDict>() {
-        return to_json(obj, "payload");
+        return to_json(obj, "payload", 0);
     }
     if obj.is_instance_of::<PyUntypedArray>() {
         let (values, shape) = match float_array_values(obj)? {

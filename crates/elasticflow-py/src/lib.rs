@@ -10,7 +10,7 @@ use convert::{
 };
 use elasticflow_core as core;
 use numpy::{PyArray1, PyArray2, PyReadwriteArray1};
-use pyo3::exceptions::{PyRuntimeError, PyValueError};
+use pyo3::exceptions::{PyRuntimeError, PyTypeError, PyValueError};
 use pyo3::prelude::*;
 use pyo3::types::{PyDict, PyTuple};
 use std::collections::BTreeMap;
@@ -446,7 +446,14 @@ impl McapLogger {
                 t_ns.repr().map(|r| r.to_string()).unwrap_or_default()
             ))
         })?;
-        let value = payload_to_json(payload)?;
+        let value = payload_to_json(payload).map_err(|e| {
+            let msg = format!("{} (topic {topic:?})", e.value(payload.py()));
+            if e.is_instance_of::<PyValueError>(payload.py()) {
+                PyValueError::new_err(msg)
+            } else {
+                PyTypeError::new_err(msg)
+            }
+        })?;
         self.inner.log(topic, t, value).map_err(core_err)
     }
 

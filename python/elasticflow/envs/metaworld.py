@@ -156,6 +156,52 @@ def resolve_tasks(spec: str) -> list[str]:
     return out
 
 
+#: Off-screen OpenGL backends of MuJoCo, in the order they are tried when ``MUJOCO_GL`` is unset.
+GL_BACKENDS = ("egl", "osmesa")
+
+_GL_PROBE = (
+    "import mujoco; m = mujoco.MjModel.from_xml_string('<mujoco/>'); "
+    "mujoco.Renderer(m, 8, 8).close()"
+)
+
+
+def choose_gl_backend() -> str:
+    """Picks MuJoCo's off-screen rendering backend and sets ``MUJOCO_GL`` to it.
+
+    A backend set in ``MUJOCO_GL`` is checked as given; otherwise :data:`GL_BACKENDS` are tried
+    in order. Each is tried in a fresh interpreter (MuJoCo reads ``MUJOCO_GL`` once, at import,
+    and a failed context can abort the process). Call it before anything imports ``mujoco``;
+    worker processes inherit the choice. Raises ``RuntimeError`` naming every backend tried
+    and why it failed.
+    """
+    import subprocess
+    import sys
+
+    given = os.environ.get("MUJOCO_GL")
+    tried = [given] if given else list(GL_BACKENDS)
+    errors = []
+    for backend in tried:
+        env = dict(os.environ, MUJOCO_GL=backend)
+        if backend == "egl":
+            env.setdefault("PYOPENGL_PLATFORM", "egl")
+        try:
+            r = subprocess.run([sys.executable, "-c", _GL_PROBE], env=env, capture_output=True,
+                               text=True, timeout=60)  # fmt: skip
+        except subprocess.TimeoutExpired:
+            errors.append(f"{backend}: no answer in 60 s")
+            continue
+        if r.returncode == 0:
+            os.environ["MUJOCO_GL"] = backend
+            return backend
+        last = (r.stderr.strip().splitlines() or [f"exit code {r.returncode}"])[-1]
+        errors.append(f"{backend}: {last}")
+    how = "MUJOCO_GL" if given else "no MUJOCO_GL set; tried"
+    raise RuntimeError(
+        f"images: MuJoCo cannot render off-screen ({how}: {'; '.join(errors)}). Install an "
+        "off-screen OpenGL (Debian: libegl1 libgl1-mesa-dri, or libosmesa6) or set MUJOCO_GL"
+    )
+
+
 def require_metaworld() -> Any:
     """Imports ``metaworld``, or raises ImportError naming the extra to install."""
     try:
