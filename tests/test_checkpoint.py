@@ -292,4 +292,4 @@ def test_exported_file_and_checkpoint_are_not_interchangeable(
     assert "Traceback" not in p.stderr
     p = _cli("train", "--config", "tiny", "--resume", str(DEFAULT_MODEL), "--no-progress",
              *DIMS, f"train.out_dir={tmp_path / 'r'}", f"train.data=[{demo_file}]")  # fmt: skip
-    assert p.returncode == 2 and "no training state" in p.stdout, p.stdout[-1000:]
+    assert p.returncode == 2 and "no training state" in p.stderr, p.stderr[-1000:]

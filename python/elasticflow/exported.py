@@ -225,8 +225,8 @@ def _check_metadata(path: Path, meta: dict[str, Any]) -> None:
         values[key] = arr
     if np.any(values["action_min"] > values["action_max"]):
         raise bad("norm_stats.action_min", "exceeds action_max")
-    if np.any(values["state_std"] <= 0):
-        raise bad("norm_stats.state_std", "must be > 0")
+    if np.any(values["state_std"] < 0):  # 0 for constant state entries (floored in the model)
+        raise bad("norm_stats.state_std", "must be >= 0")
 
 
 class ExportedPolicy:
