@@ -298,6 +298,11 @@ TRAIN = [
     (["train.lr=.nan"], "finite"),
     (["train.batch_size=0"], "train.batch_size"),
     (["train.ema_decay=1"], "train.ema_decay"),
+    (["train.horizon=bogus"], "train.horizon"),
+    (["train.horizon=-1"], "train.horizon"),
+    (["model.hidden=100000"], "model.hidden: must be <= 16384"),
+    (["model.num_knots=100000"], "model.num_knots"),
+    (["train.batch_size=100000000"], "train.batch_size"),
 ]
 
 
@@ -443,9 +448,7 @@ def _with_metadata(tmp_path: Path, change: dict) -> Path:
         ({"language_encoder": ""}, "language_encoder"),
     ],
 )
-def test_inconsistent_export_metadata_is_refused(
-    change: dict, needle: str, tmp_path: Path
-) -> None:
+def test_inconsistent_export_metadata_is_refused(change: dict, needle: str, tmp_path: Path) -> None:
     with pytest.raises(ModelFileError, match=f"inconsistent metadata: {needle}"):
         ExportedPolicy(_with_metadata(tmp_path, change))
 
@@ -479,3 +482,19 @@ def test_write_output_follows_links_and_refuses_devices(tmp_path: Path) -> None:
         write_output(tmp_path, "x")
     with pytest.raises(InputError, match="also this command's input"):
         check_output("--out", link, inputs=[target])
+
+
+def test_api_counts_are_bounded() -> None:
+    from elasticflow.inference import ChunkPolicy
+    from elasticflow.loop_demo import run_loop_demo
+
+    with pytest.raises(ModelFileError, match="threads"):
+        ExportedPolicy("default", threads=0)
+    with pytest.raises(ValueError, match="nfe: must be <= 1000"):
+        ChunkPolicy("default", nfe=10**9)
+    with pytest.raises(ValueError, match="cfg_scale"):
+        ChunkPolicy("default", cfg_scale=float("inf"))
+    with pytest.raises(ValueError, match="latency_calls"):
+        ChunkPolicy("default").measure_latency(np.zeros(39), "reach", calls=0)
+    with pytest.raises(ValueError, match="dim: must be <= 4096"):
+        run_loop_demo(seconds=0.1, dim=10**9)

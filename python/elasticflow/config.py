@@ -78,6 +78,17 @@ class ModelConfig:
             raise ValueError(f"model.dropout: must be in [0, 1), got {self.dropout}")
         if not self.mlp_ratio > 0:
             raise ValueError(f"model.mlp_ratio: must be > 0, got {self.mlp_ratio}")
+        # Sizes far above any model of this library (the paper's is hidden 1024, depth 24):
+        # a typo such as hidden=100000 is an error, not an attempt to allocate 100 GB.
+        limits = {
+            "action_dim": 4096, "state_dim": 1 << 20, "num_knots": 4096, "hidden": 16384,
+            "depth": 512, "heads": 512, "fourier_freqs": 4096, "image_dim": 16384,
+        }  # fmt: skip
+        for name, high in limits.items():
+            if getattr(self, name) > high:
+                raise ValueError(f"model.{name}: must be <= {high}, got {getattr(self, name)}")
+        if self.mlp_ratio > 64:
+            raise ValueError(f"model.mlp_ratio: must be <= 64, got {self.mlp_ratio}")
 
 
 @dataclass
@@ -186,6 +197,17 @@ class TrainConfig:
                 raise ValueError(f"train.{name}: must be >= 0, got {getattr(self, name)}")
         if self.steps > 100_000_000:
             raise ValueError(f"train.steps: must be <= 100,000,000, got {self.steps}")
+        if self.batch_size > 1 << 20:
+            raise ValueError(f"train.batch_size: must be <= {1 << 20}, got {self.batch_size}")
+        if self.horizon not in ("label", "uniform"):
+            try:
+                h = float(self.horizon)
+            except ValueError:
+                raise ValueError(
+                    f"train.horizon: expected 'label', 'uniform' or seconds, got {self.horizon!r}"
+                ) from None
+            if not (math.isfinite(h) and h > 0):
+                raise ValueError(f"train.horizon: must be > 0 seconds, got {self.horizon!r}")
         if not 0 < self.lr <= 10:
             raise ValueError(f"train.lr: must be in (0, 10], got {self.lr}")
         for name in ("weight_decay", "grad_clip", "horizon_loss_weight", "label_tol"):
@@ -212,6 +234,13 @@ class Config:
         self.model.validate()
         self.objective.validate()
         self.train.validate()
+        if self.train.horizon not in ("label", "uniform"):
+            h = float(self.train.horizon)
+            if not self.model.t_min <= h <= self.model.t_max:
+                raise ValueError(
+                    f"train.horizon: {h} s is outside [model.t_min, model.t_max] = "
+                    f"[{self.model.t_min}, {self.model.t_max}]"
+                )
         imf = self.objective.kind == "imf"
         if imf != self.model.guidance_input:
             raise ValueError(

@@ -305,6 +305,12 @@ class ExportedPolicy:
                     f" [{self.t_min_s}, {self.t_max_s}] s"
                 )
         self.horizon_s = horizon_s
+        if threads is not None and (
+            isinstance(threads, bool) or not isinstance(threads, int) or not 1 <= threads <= 1024
+        ):
+            raise ModelFileError(
+                f"threads: must be None or an integer in [1, 1024], got {threads!r}"
+            )
         self.threads = threads
         self._generator = torch.Generator().manual_seed(seed)
         self._language: Any = None

@@ -163,23 +163,13 @@ def lr_at(step: int, cfg: Config) -> float:
 
 
 def _horizon_arg(cfg: Config) -> float | tuple[float, float] | str:
+    """The sampler's horizon argument of ``train.horizon`` (checked by ``Config.validate``)."""
     h = cfg.train.horizon
     if h == "label":
         return "label"
     if h == "uniform":
         return (cfg.model.t_min, cfg.model.t_max)
-    try:
-        value = float(h)
-    except ValueError:
-        raise ValueError(
-            f"train.horizon: expected 'label', 'uniform' or seconds, got {h!r}"
-        ) from None
-    if not cfg.model.t_min <= value <= cfg.model.t_max:
-        raise ValueError(
-            f"train.horizon: {value} s is outside [model.t_min, model.t_max] = "
-            f"[{cfg.model.t_min}, {cfg.model.t_max}]"
-        )
-    return value
+    return float(h)
 
 
 def make_dataset(cfg: Config) -> tuple[DemoDataset, NormStats, ChunkSampler]:

@@ -176,8 +176,8 @@ def check_output(
     Refused: an existing directory (unless ``folder``), an existing path that is not a regular
     file (a device, a FIFO, a socket, or a link to one), a path equal to (or, for a folder
     output, holding) one of ``inputs`` or ``outputs``, a path inside an input folder, and a
-    path whose folder cannot be written. Missing parent folders are fine (the writer creates them) if the nearest existing
-    ancestor can be written.
+    path whose folder cannot be written. Missing parent folders are fine (the writer creates
+    them) if the nearest existing ancestor can be written.
     """
     p = Path(path)
     inputs, outputs = list(inputs), list(outputs)
