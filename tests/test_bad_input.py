@@ -317,6 +317,14 @@ def test_train_bad_settings(
     assert not out.exists()
 
 
+def test_numbers_yaml_reads_as_text_are_numbers() -> None:
+    """YAML 1.1 reads 1e-3 (no dot) as a string; the config takes it as the number it is."""
+    from elasticflow.config import load_config
+
+    assert load_config("tiny", ["train.lr=1e-3"]).train.lr == 1e-3
+    assert load_config("tiny", ["objective.cfg_scale=2e0"]).objective.cfg_scale == 2.0
+
+
 def test_train_refuses_duplicate_yaml_sections(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:

@@ -169,8 +169,10 @@ def test_export_cli(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     out = tmp_path / "a" / "m.pt"
     assert export.main([str(DEFAULT_MODEL), "--out", str(out)]) == 0
     assert "torchscript" in capsys.readouterr().out and out.is_file()
-    assert export.main([str(DEFAULT_MODEL), "--out", str(out), "--cfg-scale", "-1"]) == 2
-    assert "cfg_scale" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as bad:  # argparse refuses it, before any work
+        export.main([str(DEFAULT_MODEL), "--out", str(out), "--cfg-scale", "-1"])
+    assert bad.value.code == 2
+    assert "--cfg-scale: must be > 0" in capsys.readouterr().err
     bogus = tmp_path / "bogus.pt"
     bogus.write_bytes(b"nope")
     assert export.main([str(bogus), "--out", str(tmp_path / "x.pt")]) == 2

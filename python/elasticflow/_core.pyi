@@ -133,7 +133,14 @@ class ActionScheduler:
 
 @final
 class McapLogger:
-    """MCAP file written by a background thread; JSON messages with per-topic JSON schemas."""
+    """MCAP file written by a background thread; JSON messages with per-topic JSON schemas.
+
+    The file is valid MCAP after every flush (at least every ``flush_every_s``): a process
+    killed then leaves every message up to that flush readable by any MCAP reader. ``path``
+    must be a new or regular file (a device or FIFO is refused). ``log`` raises ``ValueError``
+    / ``TypeError`` naming the topic for a payload it cannot store (non-finite floats, keys
+    that are not str, nesting deeper than 64 levels or a payload that contains itself).
+    """
 
     def __new__(
         cls,

@@ -745,7 +745,9 @@ mod tests {
     #[test]
     #[cfg(unix)]
     fn devices_are_never_opened_as_logs() {
-        let err = McapLogger::create("/dev/null", LoggerOptions::default()).unwrap_err();
+        let Err(err) = McapLogger::create("/dev/null", LoggerOptions::default()) else {
+            panic!("a device was opened as a log");
+        };
         assert!(err.to_string().contains("not a regular file"), "{err}");
     }
 

@@ -399,6 +399,7 @@ impl ActionScheduler {
 
 /// MCAP log written by a background thread: `log` queues and returns at once. Topics are JSON
 /// channels with a JSON schema inferred from their first message. Use as a context manager.
+/// The file is valid MCAP after every flush, so a killed process loses nothing flushed.
 #[pyclass(module = "elasticflow._core", frozen)]
 struct McapLogger {
     inner: core::McapLogger,
