@@ -42,7 +42,7 @@ from elasticflow.envs.metaworld import (
     resolve_tasks,
     task_seed,
 )
-from elasticflow.user_input import arg_type, check_count, check_float, check_output
+from elasticflow.user_input import add_option, check_count, check_float, check_output
 
 __all__ = ["Episode", "collect_task", "main", "write_hdf5"]
 
@@ -155,47 +155,22 @@ def _parser() -> argparse.ArgumentParser:
         prog="elasticflow data metaworld",
         description="Scripted-expert Meta-World demonstrations -> robomimic HDF5.",
     )
+    count = {"check": check_count}
     p.add_argument("--tasks", default="mt50", help="mt10 | mt50 | NAME[,NAME...] (default mt50)")
-    p.add_argument(
-        "--episodes-per-task",
-        type=_count("--episodes-per-task", 1, 100_000),
-        default=10,
-        help="kept episodes per task",
-    )
+    add_option(p, "--episodes-per-task", 10, "kept episodes per task", **count, low=1,
+               high=100_000)  # fmt: skip
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", required=True, help="output .hdf5 file")
     p.add_argument("--overwrite", action="store_true", help="replace an existing --out file")
     p.add_argument("--images", action="store_true", help="also store rendered camera images")
-    p.add_argument(
-        "--image-size",
-        type=_count("--image-size", 8, 1024),
-        default=64,
-        help="image side in pixels",
-    )
+    add_option(p, "--image-size", 64, "image side in pixels", **count, low=8, high=1024)
     p.add_argument("--camera", default="corner2", help="Meta-World camera name")
-    p.add_argument(
-        "--expert-noise",
-        type=arg_type(check_float, "--expert-noise", low=0.0, high=MAX_EXPERT_NOISE),
-        default=0.0,
-        help="std of correlated action noise (actions span [-1, 1]; at most 1)",
-    )
-    p.add_argument(
-        "--workers",
-        type=_count("--workers", 0, 1024),
-        default=0,
-        help="processes (0: number of cores)",
-    )
-    p.add_argument(
-        "--max-tries",
-        type=_count("--max-tries", 1, 1000),
-        default=3,
-        help="attempts per kept episode, at most",
-    )
-    return p  # fmt: skip
-
-
-def _count(name: str, low: int, high: int) -> Any:
-    return arg_type(check_count, name, low=low, high=high)
+    add_option(p, "--expert-noise", 0.0, "std of correlated action noise (actions span [-1, 1];"
+               " at most 1)", check=check_float, low=0.0, high=MAX_EXPERT_NOISE)  # fmt: skip
+    add_option(p, "--workers", 0, "processes (0: number of cores)")
+    add_option(p, "--max-tries", 3, "attempts per kept episode, at most", **count, low=1,
+               high=1000)  # fmt: skip
+    return p
 
 
 def main(argv: list[str] | None = None) -> int:

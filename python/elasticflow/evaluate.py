@@ -69,12 +69,9 @@ from elasticflow.envs.metaworld import (
     task_seed,
 )
 from elasticflow.user_input import (
-    MAX_HORIZON_S,
     MAX_LATENCY_CALLS,
     MAX_LATENCY_MS,
-    MAX_NFE,
-    arg_type,
-    cfg_scale_check,
+    add_option,
     check_count,
     check_float,
     check_output,
@@ -462,33 +459,17 @@ def _parser() -> argparse.ArgumentParser:
         prog="elasticflow eval",
         description="Closed-loop evaluation of a policy on Meta-World (simulated time).",
     )
+    count = {"check": check_count}
     p.add_argument("--model", required=True, help="checkpoint path, 'default' or 'expert'")
     p.add_argument("--suite", default="metaworld", choices=["metaworld"])
     p.add_argument("--tasks", default="mt50", help="mt10 | mt50 | NAME[,NAME...]")
-    p.add_argument(
-        "--episodes", type=_count("--episodes", 1, 100_000), default=20, help="episodes per task"
-    )
+    add_option(p, "--episodes", 20, "episodes per task", **count, low=1, high=100_000)
     p.add_argument("--seed", type=int, default=1)
     p.add_argument("--instruction", default=None, help="one instruction for every episode")
     p.add_argument("--instructions", default="train", choices=["train", "paraphrase"])
-    p.add_argument(
-        "--nfe",
-        type=_count("--nfe", 1, MAX_NFE),
-        default=None,
-        help="network evaluations per chunk",
-    )
-    p.add_argument(
-        "--cfg-scale",
-        type=arg_type(cfg_scale_check, "--cfg-scale"),
-        default=None,
-        help="guidance scale (1 = none)",
-    )
-    p.add_argument(
-        "--horizon",
-        type=arg_type(check_float, "--horizon", low=0.0, low_open=True, high=MAX_HORIZON_S),
-        default=None,
-        help="force the control horizon T, s",
-    )
+    add_option(p, "--nfe", None, "network evaluations per chunk")
+    add_option(p, "--cfg-scale", None, "guidance scale (1 = none)")
+    add_option(p, "--horizon", None, "force the control horizon T, s")
     p.add_argument(
         "--horizon-mismatch",
         action="store_true",
@@ -496,50 +477,24 @@ def _parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--latency", default="none", help="none | measured | MILLISECONDS")
     p.add_argument("--perturb", action="store_true", help="displace the object once mid-episode")
-    p.add_argument(
-        "--replan-every",
-        type=_count("--replan-every", 1, 10_000),
-        default=8,
-        help="control steps between requests",
-    )
-    p.add_argument(
-        "--blend-steps",
-        type=_count("--blend-steps", 0, SCHEDULER_CAPACITY),
-        default=4,
-        help="scheduler cross-fade steps",
-    )
-    p.add_argument(
-        "--latency-calls",
-        type=_count("--latency-calls", 1, MAX_LATENCY_CALLS),
-        default=200,
-        help="calls timed for latency",
-    )
+    add_option(p, "--replan-every", 8, "control steps between requests")
+    add_option(p, "--blend-steps", 4, "scheduler cross-fade steps", **count, low=0,
+               high=SCHEDULER_CAPACITY)  # fmt: skip
+    add_option(p, "--latency-calls", 200, "calls timed for latency", **count, low=1,
+               high=MAX_LATENCY_CALLS)  # fmt: skip
     p.add_argument(
         "--noise",
         default="fresh",
         choices=["fresh", "episode", "zero"],
         help="sampler noise: a new draw per chunk, one draw per episode, or zero",
     )
-    p.add_argument(
-        "--lockstep",
-        type=_count("--lockstep", 1, 1000),
-        default=5,
-        help="episodes of a task run side by side",
-    )
-    p.add_argument(
-        "--workers",
-        type=_count("--workers", 0, 1024),
-        default=0,
-        help="processes (0: number of cores)",
-    )
+    add_option(p, "--lockstep", 5, "episodes of a task run side by side", **count, low=1,
+               high=1000)  # fmt: skip
+    add_option(p, "--workers", 0, "processes (0: number of cores)")
     p.add_argument("--json", required=True, help="output JSON")
     p.add_argument("--plot", default=None, help="output PNG (per-task bar chart)")
     p.add_argument("--name", default=None, help="label for plots and tables")
     return p
-
-
-def _count(name: str, low: int, high: int) -> Any:
-    return arg_type(check_count, name, low=low, high=high)
 
 
 def _validate(args: argparse.Namespace) -> None:

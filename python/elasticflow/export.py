@@ -56,8 +56,7 @@ from elasticflow.objectives import Objective
 from elasticflow.policy import Context
 from elasticflow.user_input import (
     MAX_NFE,
-    arg_type,
-    cfg_scale_check,
+    add_option,
     check_cfg_scale,
     check_count,
     check_output,
@@ -447,18 +446,8 @@ def main(argv: list[str] | None = None) -> int:
     )  # fmt: skip
     ap.add_argument("--format", default="torchscript", choices=list(FORMATS))
     ap.add_argument("--weights", default="ema", choices=["ema", "raw"])
-    ap.add_argument(
-        "--cfg-scale",
-        type=arg_type(cfg_scale_check, "--cfg-scale"),
-        default=None,
-        help="default guidance scale w",
-    )
-    ap.add_argument(
-        "--nfe",
-        type=arg_type(check_count, "--nfe", low=1, high=MAX_NFE),
-        default=None,
-        help="network evaluations per call (default: objective's)",
-    )
+    add_option(ap, "--cfg-scale", None, "default guidance scale w")
+    add_option(ap, "--nfe", None, "network evaluations per call (default: objective's)")
     args = ap.parse_args(argv)
     try:
         p = export_model(

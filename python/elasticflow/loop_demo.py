@@ -37,7 +37,7 @@ from elasticflow.user_input import (
     MAX_HORIZON_S,
     MAX_LATENCY_MS,
     InputError,
-    arg_type,
+    add_option,
     check_count,
     check_float,
     check_output,
@@ -232,31 +232,10 @@ def format_report(r: LoopDemoReport) -> str:
 def main(argv: list[str] | None = None) -> int:
     """``elasticflow loop-demo`` entry point; returns the exit code (2: bad arguments)."""
     p = argparse.ArgumentParser(prog="elasticflow loop-demo", description=__doc__.splitlines()[0])
-    pos = {"low": 0.0, "low_open": True}
-    p.add_argument(
-        "--seconds",
-        type=arg_type(check_float, "--seconds", **pos, high=MAX_DEMO_SECONDS),
-        default=5.0,
-        help="wall time to run (s, <= 3600)",
-    )
-    p.add_argument(
-        "--control-hz",
-        type=arg_type(check_float, "--control-hz", **pos, high=MAX_CONTROL_HZ),
-        default=80.0,
-        help="control rate (Hz)",
-    )
-    p.add_argument(
-        "--horizon",
-        type=arg_type(check_float, "--horizon", **pos, high=MAX_HORIZON_S),
-        default=0.5,
-        help="chunk horizon T (s)",
-    )
-    p.add_argument(
-        "--latency-ms",
-        type=arg_type(check_float, "--latency-ms", low=0.0, high=MAX_LATENCY_MS),
-        default=8.0,
-        help="simulated policy latency (ms)",
-    )
+    add_option(p, "--seconds", 5.0, "wall time to run (s, <= 3600)", high=MAX_DEMO_SECONDS)
+    add_option(p, "--control-hz", 80.0, "control rate (Hz)")
+    add_option(p, "--horizon", 0.5, "chunk horizon T (s)")
+    add_option(p, "--latency-ms", 8.0, "simulated policy latency (ms)")
     p.add_argument("--log", type=Path, default=None, help="write an MCAP log here")
     p.add_argument("--json", type=Path, default=None, help="write the report as JSON here")
     args = p.parse_args(argv)  # fmt: skip

@@ -785,13 +785,7 @@ def main(argv: list[str] | None = None) -> int:
     """``elasticflow run``: the shipped (or any exported) policy on a MuJoCo task, in real time."""
     import argparse
 
-    from elasticflow.user_input import (
-        MAX_HORIZON_S,
-        MAX_LATENCY_MS,
-        arg_type,
-        cfg_scale_check,
-        check_count,
-    )
+    from elasticflow.user_input import MAX_LATENCY_MS, add_option, check_count
 
     ap = argparse.ArgumentParser(
         prog="elasticflow run",
@@ -801,52 +795,19 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--model", default="default", help="exported model file, or 'default'")
     ap.add_argument("--task", required=True, help="Meta-World v3 task, e.g. reach-v3")
     ap.add_argument("--instruction", default=None, help="instruction (default: the task's own)")
-    ap.add_argument(
-        "--seconds", type=arg_type(check_float, "--seconds", low=0.0, low_open=True,
-        high=MAX_SECONDS), default=None, help="wall time (default: one 500-step episode)"
-    )  # fmt: skip
+    add_option(ap, "--seconds", None, "wall time (default: one 500-step episode)")
     ap.add_argument("--until-success", action="store_true", help="stop at the first success")
-    ap.add_argument(
-        "--control-hz",
-        type=arg_type(check_float, "--control-hz", low=0.0, low_open=True, high=MAX_CONTROL_HZ),
-        default=None,
-        help="control rate (Hz; 400/n)",
-    )
-    ap.add_argument(
-        "--horizon",
-        type=arg_type(check_float, "--horizon", low=0.0, low_open=True, high=MAX_HORIZON_S),
-        default=None,
-        help="fixed horizon T (s)",
-    )
-    ap.add_argument("--cfg-scale", type=arg_type(cfg_scale_check, "--cfg-scale"), default=None,
-                    help="guidance scale w")  # fmt: skip
+    add_option(ap, "--control-hz", None, "control rate (Hz; 400/n)")
+    add_option(ap, "--horizon", None, "fixed horizon T (s)")
+    add_option(ap, "--cfg-scale", None, "guidance scale w")
     ap.add_argument("--seed", type=int, default=0, help="initial-state and noise seed")
-    ap.add_argument(
-        "--replan-every",
-        type=arg_type(check_count, "--replan-every", low=1, high=10_000),
-        default=1,
-        help="control steps between calls (default 1)",
-    )
-    ap.add_argument(
-        "--max-failures",
-        type=arg_type(check_count, "--max-failures", low=1, high=1_000_000),
-        default=5,
-        help="consecutive model failures",
-    )
-    ap.add_argument(
-        "--inference-timeout-ms",
-        type=arg_type(
-            check_float, "--inference-timeout-ms", low=0.0, low_open=True, high=MAX_LATENCY_MS
-        ),
-        default=250.0,
-        help="slowest acceptable call (ms)",
-    )
-    ap.add_argument(
-        "--episode-steps",
-        type=arg_type(check_count, "--episode-steps", low=1, high=10_000_000),
-        default=500,
-        help="steps before the episode ends",
-    )
+    add_option(ap, "--replan-every", 1, "control steps between calls (default 1)")
+    add_option(ap, "--max-failures", 5, "consecutive model failures", check=check_count, low=1,
+               high=1_000_000)  # fmt: skip
+    add_option(ap, "--inference-timeout-ms", 250.0, "slowest acceptable call (ms)",
+               check=check_float, low=0.0, low_open=True, high=MAX_LATENCY_MS)  # fmt: skip
+    add_option(ap, "--episode-steps", 500, "steps before the episode ends", check=check_count,
+               low=1, high=10_000_000)  # fmt: skip
     ap.add_argument("--log", type=Path, default=None, help="write an MCAP log here")
     ap.add_argument("--json", type=Path, default=None, help="write the report as JSON here")
     args = ap.parse_args(argv)

@@ -39,7 +39,9 @@ __all__ = [
     "MAX_LATENCY_MS",
     "MAX_NFE",
     "MAX_SECONDS",
+    "SHARED_OPTIONS",
     "InputError",
+    "add_option",
     "arg_type",
     "cfg_scale_check",
     "check_cfg_scale",
@@ -137,6 +139,31 @@ def arg_type(check: Any, name: str, **limits: Any) -> Any:
 
     parse.__name__ = name.lstrip("-").replace("-", "_")  # argparse names the type on errors
     return parse
+
+
+#: The rule of every option that more than one command takes: ``(check, limits)``.
+SHARED_OPTIONS: dict[str, tuple[Any, dict[str, Any]]] = {
+    "--cfg-scale": (cfg_scale_check, {}),
+    "--nfe": (check_count, {"low": 1, "high": MAX_NFE}),
+    "--horizon": (check_float, {"low": 0.0, "low_open": True, "high": MAX_HORIZON_S}),
+    "--seconds": (check_float, {"low": 0.0, "low_open": True, "high": MAX_SECONDS}),
+    "--control-hz": (check_float, {"low": 0.0, "low_open": True, "high": MAX_CONTROL_HZ}),
+    "--latency-ms": (check_float, {"low": 0.0, "high": MAX_LATENCY_MS}),
+    "--replan-every": (check_count, {"low": 1, "high": 10_000}),
+    "--workers": (check_count, {"low": 0, "high": 1024}),
+}
+
+
+def add_option(parser: Any, flag: str, default: Any, help: str, **limits: Any) -> None:
+    """Adds ``flag`` to an argparse ``parser`` with its shared rule (:data:`SHARED_OPTIONS`;
+    ``limits`` narrows it for one command, e.g. a shorter ``--seconds``), or, for an option of
+    one command, the :func:`check_count` / :func:`check_float` given as ``limits["check"]``."""
+    check, rule = SHARED_OPTIONS.get(flag, (limits.pop("check", None), {}))
+    if check is None:
+        raise KeyError(f"{flag}: not a shared option; pass check=check_count or check_float")
+    parser.add_argument(
+        flag, type=arg_type(check, flag, **(rule | limits)), default=default, help=help
+    )
 
 
 def _same(a: Path, b: Path) -> bool:
