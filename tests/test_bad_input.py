@@ -506,3 +506,26 @@ def test_api_counts_are_bounded() -> None:
         ChunkPolicy("default").measure_latency(np.zeros(39), "reach", calls=0)
     with pytest.raises(ValueError, match="dim: must be <= 4096"):
         run_loop_demo(seconds=0.1, dim=10**9)
+
+
+def test_loop_demo_sigint_is_a_clean_stop(tmp_path: Path) -> None:
+    import signal
+    import time
+
+    from elasticflow.logger import read_log
+
+    log = tmp_path / "int.mcap"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "elasticflow.cli", "loop-demo", "--seconds", "60", "--log",
+         str(log)],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    deadline = time.monotonic() + 60
+    while not (log.exists() and log.stat().st_size > 2000) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130, err[-2000:]
+    assert "interrupted" in err and "Traceback" not in err
+    contents = read_log(log)
+    assert contents.complete and len(contents.topic("/action")) > 10  # closed properly
