@@ -276,6 +276,17 @@ def test_run_bad_arguments(
     assert code == 2 and needle in err, err
 
 
+def test_outputs_never_overwrite_the_shipped_model(capsys: pytest.CaptureFixture[str]) -> None:
+    exported = Path(DEFAULT_EXPORTED_MODEL)
+    before = exported.read_bytes()
+    code, err = run_cli(["run", "--task", "reach-v3", "--json", str(exported)], capsys)
+    assert code == 2 and "input" in err
+    code, err = run_cli(["eval", "--model", "default", "--json", str(SHIPPED / "config.json")],
+                        capsys)  # fmt: skip
+    assert code == 2 and "inside" in err
+    assert exported.read_bytes() == before
+
+
 def test_run_report_never_overwrites_its_log(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:

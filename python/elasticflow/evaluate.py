@@ -500,7 +500,9 @@ def _parser() -> argparse.ArgumentParser:
 def _validate(args: argparse.Namespace) -> None:
     """Checks what argparse cannot, and the output paths, before any work."""
     distinct_outputs([("--json", args.json), ("--plot", args.plot)])
-    model = None if args.model in ("default", "expert") else args.model
+    from elasticflow.inference import DEFAULT_MODEL
+
+    model = {"default": DEFAULT_MODEL, "expert": None}.get(args.model, args.model)
     check_output("--json", args.json, inputs=[model])
     if args.plot is not None:
         check_output("--plot", args.plot, inputs=[model])

@@ -827,7 +827,9 @@ def main(argv: list[str] | None = None) -> int:
         from elasticflow.user_input import check_output, distinct_outputs
 
         distinct_outputs([("--log", args.log), ("--json", args.json)])
-        model_file = None if args.model == "default" else args.model
+        from elasticflow.exported import DEFAULT_EXPORTED_MODEL
+
+        model_file = DEFAULT_EXPORTED_MODEL if args.model == "default" else args.model
         for name, p in (("--log", args.log), ("--json", args.json)):
             if p is not None:
                 check_output(name, p, inputs=[model_file])
