@@ -8,6 +8,7 @@ Built-in configs live in ``elasticflow/configs/*.yaml`` and can be named without
 
 from __future__ import annotations
 
+import math
 import types
 import typing
 from dataclasses import asdict, dataclass, field, fields
@@ -77,6 +78,17 @@ class ModelConfig:
             raise ValueError(f"model.dropout: must be in [0, 1), got {self.dropout}")
         if not self.mlp_ratio > 0:
             raise ValueError(f"model.mlp_ratio: must be > 0, got {self.mlp_ratio}")
+        # Sizes far above any model of this library (the paper's is hidden 1024, depth 24):
+        # a typo such as hidden=100000 is an error, not an attempt to allocate 100 GB.
+        limits = {
+            "action_dim": 4096, "state_dim": 1 << 20, "num_knots": 4096, "hidden": 16384,
+            "depth": 512, "heads": 512, "fourier_freqs": 4096, "image_dim": 16384,
+        }  # fmt: skip
+        for name, high in limits.items():
+            if getattr(self, name) > high:
+                raise ValueError(f"model.{name}: must be <= {high}, got {getattr(self, name)}")
+        if self.mlp_ratio > 64:
+            raise ValueError(f"model.mlp_ratio: must be <= 64, got {self.mlp_ratio}")
 
 
 @dataclass
@@ -175,6 +187,39 @@ class TrainConfig:
     # on 2 CPU cores (benches/bench_train_step.py), after about a minute of compiling
     compile: bool = False
 
+    def validate(self) -> None:
+        """Raises ValueError naming the first invalid field (every count, rate and interval)."""
+        for name in ("steps", "batch_size", "log_every", "ckpt_every"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"train.{name}: must be >= 1, got {getattr(self, name)}")
+        for name in ("warmup_steps", "num_workers", "threads"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"train.{name}: must be >= 0, got {getattr(self, name)}")
+        if self.steps > 100_000_000:
+            raise ValueError(f"train.steps: must be <= 100,000,000, got {self.steps}")
+        if self.batch_size > 1 << 20:
+            raise ValueError(f"train.batch_size: must be <= {1 << 20}, got {self.batch_size}")
+        if self.horizon not in ("label", "uniform"):
+            try:
+                h = float(self.horizon)
+            except ValueError:
+                raise ValueError(
+                    f"train.horizon: expected 'label', 'uniform' or seconds, got {self.horizon!r}"
+                ) from None
+            if not (math.isfinite(h) and h > 0):
+                raise ValueError(f"train.horizon: must be > 0 seconds, got {self.horizon!r}")
+        if not 0 < self.lr <= 10:
+            raise ValueError(f"train.lr: must be in (0, 10], got {self.lr}")
+        for name in ("weight_decay", "grad_clip", "horizon_loss_weight", "label_tol"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"train.{name}: must be >= 0, got {getattr(self, name)}")
+        if not 0.0 <= self.ema_decay < 1.0:
+            raise ValueError(f"train.ema_decay: must be in [0, 1), got {self.ema_decay}")
+        if self.device not in ("auto", "cpu", "cuda") and not self.device.startswith("cuda:"):
+            raise ValueError(f"train.device: must be auto, cpu or cuda[:N], got {self.device!r}")
+        if not self.out_dir.strip():
+            raise ValueError("train.out_dir: empty path")
+
 
 @dataclass
 class Config:
@@ -188,6 +233,14 @@ class Config:
         """Validates every section and how they fit together."""
         self.model.validate()
         self.objective.validate()
+        self.train.validate()
+        if self.train.horizon not in ("label", "uniform"):
+            h = float(self.train.horizon)
+            if not self.model.t_min <= h <= self.model.t_max:
+                raise ValueError(
+                    f"train.horizon: {h} s is outside [model.t_min, model.t_max] = "
+                    f"[{self.model.t_min}, {self.model.t_max}]"
+                )
         imf = self.objective.kind == "imf"
         if imf != self.model.guidance_input:
             raise ValueError(
@@ -234,8 +287,15 @@ def _coerce(value: Any, tp: Any, where: str) -> Any:
             raise ValueError(f"{where}: expected an integer, got {value!r}")
         return value
     if tp is float:
+        if isinstance(value, str):  # YAML reads 1e30 (no dot) as a string
+            try:
+                value = float(value)
+            except ValueError:
+                raise ValueError(f"{where}: expected a number, got {value!r}") from None
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise ValueError(f"{where}: expected a number, got {value!r}")
+        if not math.isfinite(value):
+            raise ValueError(f"{where}: expected a finite number, got {value!r}")
         return float(value)
     if tp is str:
         if not isinstance(value, (str, int, float)) or isinstance(value, bool):
@@ -278,6 +338,33 @@ def resolve_config_path(name: str | Path) -> Path:
     )
 
 
+def _unique_key_loader() -> Any:
+    """A ``yaml.SafeLoader`` that refuses a key given twice in one mapping (a second
+    ``model:`` section would otherwise silently replace the first)."""
+    import yaml
+
+    class UniqueKeyLoader(yaml.SafeLoader):
+        pass
+
+    def mapping(loader: yaml.SafeLoader, node: yaml.MappingNode, deep: bool = False) -> Any:
+        seen: dict[Any, Any] = {}
+        for key_node, _ in node.value:
+            key = loader.construct_object(key_node, deep=deep)
+            if key in seen:
+                raise yaml.constructor.ConstructorError(
+                    problem=f"duplicate key {key!r} on line {key_node.start_mark.line + 1}"
+                    f" (first on line {seen[key]})"
+                )
+            seen[key] = key_node.start_mark.line + 1
+        return loader.construct_mapping(node, deep=deep)
+
+    UniqueKeyLoader.add_constructor(
+        yaml.resolver.BaseResolver.DEFAULT_MAPPING_TAG,
+        mapping,
+    )
+    return UniqueKeyLoader
+
+
 def load_config(path: str | Path | None = None, overrides: list[str] | None = None) -> Config:
     """Reads a YAML config (or the defaults) and applies ``section.key=value`` overrides."""
     import yaml
@@ -286,7 +373,7 @@ def load_config(path: str | Path | None = None, overrides: list[str] | None = No
     if path is not None:
         p = resolve_config_path(path)
         try:
-            loaded = yaml.safe_load(p.read_text())
+            loaded = yaml.load(p.read_text(), Loader=_unique_key_loader())  # a SafeLoader
         except yaml.YAMLError as e:
             raise ValueError(f"config: {p} is not valid YAML: {e}") from e
         if loaded is not None and not isinstance(loaded, dict):
