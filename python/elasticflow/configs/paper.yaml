@@ -6,6 +6,9 @@ model:
   hidden: 768
   depth: 10
   heads: 12
+  # the state also enters the AdaLN conditioning vector: +8.8 points on MT50 for the DiT recipe
+  # (docs/results.md, row dit-state); metaworld-dit.yaml keeps it off as the ladder's base row
+  state_to_cond: true
   language_encoder: minilm
 objective:
   kind: meanflow
