@@ -11,9 +11,9 @@ Every (method, format) pair is measured in interleaved rounds (round-robin, ``--
   ``--cfm CHECKPOINT`` when given (e.g. ``runs/mt50-cfm/last`` from docs/results.md), else the
   shipped network's own weights driven by the flow-matching sampler: same architecture, same
   number of network calls, so the same latency (its actions are meaningless; only time counts).
-- formats: eager (:class:`elasticflow.inference.ChunkPolicy`), TorchScript, ``torch.export``
-  (pt2) and AOTInductor (aoti, compiled at the start: about a minute per method) files written
-  by :func:`elasticflow.export.export_model` (:class:`ExportedPolicy`).
+- formats: eager (:class:`elasticflow.modeling.inference.ChunkPolicy`), TorchScript,
+  ``torch.export`` (pt2) and AOTInductor (aoti, compiled at the start: about a minute per
+  method) files written by :func:`elasticflow.deploy.export.export_model` (:class:`ExportedPolicy`).
 
     .venv/bin/python benches/bench_exported_latency.py [--threads 1] [--json OUT]
 """
@@ -33,12 +33,12 @@ import numpy as np
 import torch
 
 from elasticflow._core import resample_chunk
-from elasticflow.checkpoint import load_checkpoint, save_checkpoint
-from elasticflow.envs.instructions import canonical
-from elasticflow.envs.metaworld import MetaWorldTask
-from elasticflow.export import export_model
-from elasticflow.exported import ExportedPolicy
-from elasticflow.inference import DEFAULT_MODEL, ChunkPolicy
+from elasticflow.benchmark.instructions import canonical
+from elasticflow.benchmark.metaworld import MetaWorldTask
+from elasticflow.deploy.export import export_model
+from elasticflow.deploy.exported import ExportedPolicy
+from elasticflow.modeling.checkpoint import load_checkpoint, save_checkpoint
+from elasticflow.modeling.inference import DEFAULT_MODEL, ChunkPolicy
 
 HZ = 80.0
 FORMATS = ("torchscript", "pt2", "aoti")

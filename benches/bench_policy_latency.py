@@ -1,7 +1,7 @@
 """Policy latency on the CPU, every Meta-World method side by side in one run.
 
 One call = one batch-1 observation in, chunk resampled to 80 Hz control steps out (DESIGN.md
-section 7), through :class:`elasticflow.inference.ChunkPolicy`. The methods are measured in
+section 7), through :class:`elasticflow.modeling.inference.ChunkPolicy`. The methods are measured in
 interleaved rounds (round-robin, ``--rounds`` x ``--calls`` calls each after warm-up), so machine
 noise hits them alike, and the ratios to ElasticFlow 1-NFE are printed.
 
@@ -21,9 +21,9 @@ import numpy as np
 import torch
 
 from elasticflow._core import resample_chunk
-from elasticflow.envs.instructions import canonical
-from elasticflow.envs.metaworld import MetaWorldTask
-from elasticflow.inference import ChunkPolicy
+from elasticflow.benchmark.instructions import canonical
+from elasticflow.benchmark.metaworld import MetaWorldTask
+from elasticflow.modeling.inference import ChunkPolicy
 
 ROOT = Path(__file__).resolve().parents[1]
 #: label -> (checkpoint, nfe, guidance scale)

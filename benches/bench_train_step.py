@@ -29,9 +29,9 @@ from typing import Any
 import torch
 
 from elasticflow.config import ModelConfig, ObjectiveConfig
-from elasticflow.mlp_policy import MLPPolicy
-from elasticflow.objectives import GuidanceContext, Objective
-from elasticflow.policy import ElasticFlowPolicy
+from elasticflow.modeling.dit import ElasticFlowPolicy
+from elasticflow.modeling.mlp import MLPPolicy
+from elasticflow.modeling.objectives import GuidanceContext, Objective
 
 BACKBONES: dict[str, dict[str, Any]] = {
     "dit": dict(backbone="dit", hidden=96, depth=3, heads=4, fourier_freqs=32),

@@ -22,10 +22,10 @@ from typing import Any
 
 import numpy as np
 
-from elasticflow.envs.instructions import canonical
-from elasticflow.envs.metaworld import MetaWorldRobot
-from elasticflow.logger import read_log
-from elasticflow.runner import RealtimeRunner, format_report
+from elasticflow.benchmark.instructions import canonical
+from elasticflow.benchmark.metaworld import MetaWorldRobot
+from elasticflow.deploy.logger import read_log
+from elasticflow.deploy.runner import RealtimeRunner, format_report
 
 
 def rss_mb() -> float:

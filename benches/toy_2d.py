@@ -4,9 +4,10 @@ Run from the repository root::
 
     .venv/bin/python benches/toy_2d.py [--quick] --json OUT [--plot OUT.png]
 
-The three objectives of :mod:`elasticflow.objectives` (``meanflow``, ``cfm``, ``diffusion``) train
-the same small network (:class:`ToyNet`: ``concat(z, Emb(r, t))`` -> SiLU MLP -> ``D``, with the
-library's :class:`~elasticflow.time_embedding.FlowTimeEmbedding`) with the same optimiser, steps,
+The three objectives of :mod:`elasticflow.modeling.objectives` (``meanflow``, ``cfm``,
+``diffusion``) train the same small network (:class:`ToyNet`: ``concat(z, Emb(r, t))`` ->
+SiLU MLP -> ``D``, with the library's
+:class:`~elasticflow.modeling.time_embedding.FlowTimeEmbedding`) with the same optimiser, steps,
 batch size, learning-rate schedule, EMA and seed on a multimodal 2-D distribution (default: 8
 Gaussians on a circle of radius 0.75, std 0.06, inside [-1, 1]). Points are chunks
 ``[B, K=1, D=2]`` so the library's ``Objective.loss`` / ``Objective.sample`` are used as is; the
@@ -52,9 +53,9 @@ import torch
 from torch import nn
 
 from elasticflow.config import ObjectiveConfig
-from elasticflow.objectives import Objective
-from elasticflow.policy import Context
-from elasticflow.time_embedding import FlowTimeEmbedding
+from elasticflow.modeling.base import Context
+from elasticflow.modeling.objectives import Objective
+from elasticflow.modeling.time_embedding import FlowTimeEmbedding
 
 OBJECTIVES = ("meanflow", "cfm", "diffusion")
 NFES = (1, 10)

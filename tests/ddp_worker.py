@@ -1,7 +1,7 @@
 """Run by tests/test_train.py under ``torchrun --nproc_per_node 2`` (gloo, CPU).
 
-Each rank trains the tiny MeanFlow policy with :func:`elasticflow.train.train` (JVP path, its own
-shard of the data) and writes its final parameter vector to ``OUT/rank<r>.pt``.
+Each rank trains the tiny MeanFlow policy with :func:`elasticflow.training.train.train` (JVP
+path, its own shard of the data) and writes its final parameter vector to ``OUT/rank<r>.pt``.
 Usage: ddp_worker.py DATA.hdf5 OUT SYNC(0|1)
 """
 
@@ -12,7 +12,7 @@ from pathlib import Path
 import torch
 
 from elasticflow.config import load_config
-from elasticflow.train import train
+from elasticflow.training.train import train
 
 
 def main() -> None:

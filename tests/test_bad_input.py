@@ -21,7 +21,7 @@ import pytest
 
 from elasticflow import _core
 from elasticflow.cli import main as cli_main
-from elasticflow.exported import DEFAULT_EXPORTED_MODEL, ExportedPolicy, ModelFileError
+from elasticflow.deploy.exported import DEFAULT_EXPORTED_MODEL, ExportedPolicy, ModelFileError
 from elasticflow.user_input import InputError, check_output, json_text, write_output
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -100,7 +100,7 @@ def test_core_raises_instead_of_crashing(case: str, tmp_path: Path) -> None:
 
 
 def test_deep_payload_error_names_the_topic_and_loses_nothing(tmp_path: Path) -> None:
-    from elasticflow.logger import read_log
+    from elasticflow.deploy.logger import read_log
 
     path = tmp_path / "deep.mcap"
     log = _core.McapLogger(path)
@@ -176,7 +176,7 @@ def test_loop_demo_latency_far_above_its_run_ends_on_time() -> None:
     """A simulated call longer than the demo ends with the demo (no wait for the sleep)."""
     import time
 
-    from elasticflow.loop_demo import run_loop_demo
+    from elasticflow.deploy.loop_demo import run_loop_demo
 
     t0 = time.monotonic()
     r = run_loop_demo(seconds=0.3, latency_ms=50_000)
@@ -249,7 +249,7 @@ def test_export_refuses_bad_values_and_its_own_input(
 
 
 def test_export_nfe_is_bounded_in_the_api(tmp_path: Path) -> None:
-    from elasticflow.export import export_model
+    from elasticflow.deploy.export import export_model
 
     with pytest.raises(ValueError, match="nfe: must be <= 1000"):
         export_model(SHIPPED, tmp_path / "a.pt", nfe=10**9)
@@ -504,8 +504,8 @@ def test_write_output_follows_links_and_refuses_devices(tmp_path: Path) -> None:
 
 
 def test_api_counts_are_bounded() -> None:
-    from elasticflow.inference import ChunkPolicy
-    from elasticflow.loop_demo import run_loop_demo
+    from elasticflow.deploy.loop_demo import run_loop_demo
+    from elasticflow.modeling.inference import ChunkPolicy
 
     with pytest.raises(ModelFileError, match="threads"):
         ExportedPolicy("default", threads=0)
@@ -523,7 +523,7 @@ def test_loop_demo_sigint_is_a_clean_stop(tmp_path: Path) -> None:
     import signal
     import time
 
-    from elasticflow.logger import read_log
+    from elasticflow.deploy.logger import read_log
 
     log = tmp_path / "int.mcap"
     proc = subprocess.Popen(

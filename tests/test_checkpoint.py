@@ -15,19 +15,21 @@ import numpy as np
 import pytest
 import torch
 
-from elasticflow import evaluate, export
-from elasticflow.checkpoint import (
+from elasticflow.benchmark import evaluate
+from elasticflow.config import load_config
+from elasticflow.deploy import export
+from elasticflow.deploy.exported import DEFAULT_EXPORTED_MODEL
+from elasticflow.modeling.base import PolicyBase
+from elasticflow.modeling.checkpoint import (
     CheckpointError,
     convert_legacy,
     load_checkpoint,
     save_checkpoint,
 )
-from elasticflow.checkpoint import main as convert_main
-from elasticflow.config import load_config
-from elasticflow.exported import DEFAULT_EXPORTED_MODEL
-from elasticflow.inference import DEFAULT_MODEL, ChunkPolicy
-from elasticflow.policy import ElasticFlowPolicy, PolicyBase
-from elasticflow.train import train
+from elasticflow.modeling.checkpoint import main as convert_main
+from elasticflow.modeling.dit import ElasticFlowPolicy
+from elasticflow.modeling.inference import DEFAULT_MODEL, ChunkPolicy
+from elasticflow.training.train import train
 
 ROOT = Path(__file__).resolve().parents[1]
 ELASTICFLOW = [sys.executable, "-m", "elasticflow.cli"]
@@ -103,8 +105,8 @@ def test_training_checkpoint_round_trips_optimizer_and_rng(run_dir: Path) -> Non
     ck = load_checkpoint(run_dir / "last")
     assert ck["step"] == 30 and "optimizer" in ck and "torch" in ck["rng"]
     cfg = load_config("tiny", DIMS)
-    from elasticflow.encoders import make_language_encoder
-    from elasticflow.train import build_policy
+    from elasticflow.modeling.encoders import make_language_encoder
+    from elasticflow.modeling.factory import build_policy
 
     model = build_policy(cfg, make_language_encoder(cfg.model.language_encoder))
     model.load_state_dict(ck["model"])

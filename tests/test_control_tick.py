@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from elasticflow import ActionScheduler, ControlTick, McapLogger, jerk
-from elasticflow.logger import read_log
+from elasticflow.deploy.logger import read_log
 
 
 def test_pops_clamps_and_measures_jerk(tmp_path: Path) -> None:

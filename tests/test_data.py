@@ -1,4 +1,5 @@
-"""HDF5 demonstrations, normalisation statistics and training chunks (``elasticflow.data``)."""
+"""HDF5 demonstrations, normalisation statistics and training chunks
+(``elasticflow.training.data``, ``elasticflow.modeling.normalization``)."""
 
 from __future__ import annotations
 
@@ -15,7 +16,7 @@ import torch
 from scipy.interpolate import CubicSpline
 
 from elasticflow import _core, data
-from elasticflow.data import (
+from elasticflow.training.data import (
     ChunkSampler,
     DemoDataset,
     NormStats,

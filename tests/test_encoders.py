@@ -21,7 +21,7 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-from elasticflow.encoders import (  # noqa: E402
+from elasticflow.modeling.encoders import (  # noqa: E402
     HashEncoder,
     LanguageEncoder,
     MiniLMEncoder,

@@ -12,11 +12,11 @@ import numpy as np
 import pytest
 import torch
 
-from elasticflow import export
-from elasticflow.checkpoint import load_checkpoint
-from elasticflow.exported import DEFAULT_EXPORTED_MODEL, ExportedPolicy, ModelFileError
-from elasticflow.inference import DEFAULT_MODEL, ChunkPolicy
-from elasticflow.policy import ElasticFlowPolicy
+from elasticflow.deploy import export
+from elasticflow.deploy.exported import DEFAULT_EXPORTED_MODEL, ExportedPolicy, ModelFileError
+from elasticflow.modeling.checkpoint import load_checkpoint
+from elasticflow.modeling.dit import ElasticFlowPolicy
+from elasticflow.modeling.inference import DEFAULT_MODEL, ChunkPolicy
 
 INSTRUCTIONS = [
     "press the button from the top",
@@ -118,10 +118,11 @@ def test_instruction_embedding_is_computed_once(exported: dict[str, Path]) -> No
 def test_loading_needs_no_training_code(exported: dict[str, Path]) -> None:
     code = f"""
 import sys
-for name in ("elasticflow.policy", "elasticflow.train", "elasticflow.objectives",
-             "elasticflow.export", "elasticflow.inference", "elasticflow.data"):
+for name in ("elasticflow.modeling.dit", "elasticflow.modeling.objectives",
+             "elasticflow.modeling.inference", "elasticflow.deploy.export",
+             "elasticflow.training.train", "elasticflow.training.data"):
     sys.modules[name] = None  # importing any of them now raises ImportError
-from elasticflow.exported import ExportedPolicy
+from elasticflow.deploy.exported import ExportedPolicy
 p = ExportedPolicy({str(exported["torchscript"])!r})
 plan = p.plan([0.0] * 39, "open the drawer")
 print(plan.knots.shape, round(plan.horizon_s, 3))

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from elasticflow.envs.instructions import PARAPHRASE, SPLITS, TRAIN, canonical, instructions
+from elasticflow.benchmark.instructions import PARAPHRASE, SPLITS, TRAIN, canonical, instructions
 
 STOPWORDS = frozenset(
     "a an the to of on in into from and with it its then so that by at up down out off".split()

@@ -14,7 +14,7 @@ from mcap.reader import NonSeekingReader, make_reader
 
 from elasticflow import McapLogger
 from elasticflow.cli import main as cli_main
-from elasticflow.logger import read_log
+from elasticflow.deploy.logger import read_log
 
 
 def official_messages(path: Path) -> list[tuple[str, int, dict]]:

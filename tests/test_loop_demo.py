@@ -7,8 +7,8 @@ from pathlib import Path
 
 import pytest
 
-from elasticflow.logger import read_log
-from elasticflow.loop_demo import format_report, run_loop_demo
+from elasticflow.deploy.logger import read_log
+from elasticflow.deploy.loop_demo import format_report, run_loop_demo
 
 
 def test_loop_demo_runs_at_rate_and_logs(tmp_path: Path) -> None:

@@ -9,11 +9,9 @@ import h5py
 import numpy as np
 import pytest
 
-from elasticflow import demos, evaluate
-from elasticflow.config import load_config
-from elasticflow.data import DemoDataset
-from elasticflow.envs.instructions import PARAPHRASE, TRAIN
-from elasticflow.envs.metaworld import (
+from elasticflow.benchmark import demos, evaluate
+from elasticflow.benchmark.instructions import PARAPHRASE, TRAIN
+from elasticflow.benchmark.metaworld import (
     EXPERT_MEAN_STEPS,
     MT10,
     MT50,
@@ -21,7 +19,9 @@ from elasticflow.envs.metaworld import (
     group_of,
     resolve_tasks,
 )
-from elasticflow.train import train
+from elasticflow.config import load_config
+from elasticflow.training.data import DemoDataset
+from elasticflow.training.train import train
 
 TASKS = "reach,button-press"
 
@@ -184,9 +184,9 @@ def test_eval_errors(demo_file: Path, tmp_path: Path, capsys: pytest.CaptureFixt
 def test_export_slim_checkpoint_acts_like_the_training_one(mw_model: Path, tmp_path: Path) -> None:
     import torch
 
-    from elasticflow.checkpoint import load_checkpoint
-    from elasticflow.export import main as export_main
-    from elasticflow.inference import ChunkPolicy
+    from elasticflow.deploy.export import main as export_main
+    from elasticflow.modeling.checkpoint import load_checkpoint
+    from elasticflow.modeling.inference import ChunkPolicy
 
     slim = tmp_path / "slim"
     assert export_main([str(mw_model), "--out", str(slim), "--format", "checkpoint"]) == 0
@@ -216,7 +216,7 @@ def test_export_slim_checkpoint_acts_like_the_training_one(mw_model: Path, tmp_p
 
 
 def test_shipped_default_policy_evaluates(tmp_path: Path) -> None:
-    from elasticflow.inference import DEFAULT_MODEL, ChunkPolicy
+    from elasticflow.modeling.inference import DEFAULT_MODEL, ChunkPolicy
 
     assert (DEFAULT_MODEL / "model.safetensors").is_file(), "models/ must ship the default policy"
     p = ChunkPolicy("default")

@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from elasticflow.config import ModelConfig, config_from_dict
-from elasticflow.mlp_policy import MLPPolicy
+from elasticflow.modeling.mlp import MLPPolicy
 
 B, K, D, S, L, LANG = 5, 8, 3, 6, 4, 16
 
@@ -124,10 +124,10 @@ def test_train_and_export_each_backbone(
     tmp_path: Path, demo_file: Path, backbone: str, kind: str, prediction: str
 ) -> None:
     """A few real training steps, then the TorchScript export gives the eager actions."""
-    from elasticflow.export import export_model
-    from elasticflow.exported import ExportedPolicy
-    from elasticflow.inference import ChunkPolicy
-    from elasticflow.train import train
+    from elasticflow.deploy.export import export_model
+    from elasticflow.deploy.exported import ExportedPolicy
+    from elasticflow.modeling.inference import ChunkPolicy
+    from elasticflow.training.train import train
 
     cfg = config_from_dict(
         {

@@ -8,15 +8,16 @@ import torch
 
 import elasticflow
 from elasticflow.config import ModelConfig, ObjectiveConfig
-from elasticflow.objectives import (
+from elasticflow.modeling.base import Context
+from elasticflow.modeling.dit import ElasticFlowPolicy
+from elasticflow.modeling.objectives import (
     GuidanceContext,
     Objective,
     guided,
     meanflow_target,
     sample_flow_times,
 )
-from elasticflow.policy import Context, ElasticFlowPolicy
-from elasticflow.time_embedding import GaussianFourierFeatures
+from elasticflow.modeling.time_embedding import GaussianFourierFeatures
 
 B, K, D, S, L, LANG = 6, 8, 3, 5, 4, 16
 
@@ -283,7 +284,7 @@ def test_imf_compound_velocity_of_the_true_field_is_the_marginal_velocity() -> N
     """Improved MeanFlow's ``V = u + (t - r) sg(du/dt)``, with the tangent taken from the field's
     own ``u(z, t, t)``, is exactly the marginal velocity when ``u`` is the true average
     velocity (Gaussian data, where both are known in closed form); a wrong ``u`` is not."""
-    from elasticflow.objectives import imf_compound_velocity
+    from elasticflow.modeling.objectives import imf_compound_velocity
 
     torch.set_default_dtype(torch.float64)
     try:

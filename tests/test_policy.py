@@ -4,8 +4,8 @@ import pytest
 import torch
 
 from elasticflow.config import ModelConfig
-from elasticflow.encoders import SmallCNN
-from elasticflow.policy import ElasticFlowPolicy
+from elasticflow.modeling.dit import ElasticFlowPolicy
+from elasticflow.modeling.encoders import SmallCNN
 
 B, K, D, S = 4, 8, 3, 5
 

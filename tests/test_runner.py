@@ -21,11 +21,12 @@ import pytest
 
 import elasticflow
 from elasticflow import _core
-from elasticflow.envs.metaworld import MetaWorldRobot
-from elasticflow.exported import ExportedPolicy, ModelFileError, Plan
-from elasticflow.logger import read_log
-from elasticflow.robot import Observation
-from elasticflow.runner import RealtimeRunner, RunReport, main
+from elasticflow.benchmark.metaworld import MetaWorldRobot
+from elasticflow.benchmark.run import main
+from elasticflow.deploy.exported import ExportedPolicy, ModelFileError, Plan
+from elasticflow.deploy.logger import read_log
+from elasticflow.deploy.robot import Observation
+from elasticflow.deploy.runner import RealtimeRunner, RunReport
 
 TASK = "button-press-topdown-v3"
 INSTRUCTION = "press the button down from above"
@@ -375,7 +376,7 @@ def test_sigkill_keeps_everything_up_to_the_last_flush(tmp_path: Path) -> None:
 
 
 def test_histogram_percentiles_are_close_and_memory_is_fixed() -> None:
-    from elasticflow.runner import Histogram
+    from elasticflow.deploy.runner import Histogram
 
     rng = np.random.default_rng(0)
     x = rng.lognormal(np.log(2e-3), 0.8, 20_000)  # inference-like durations (s)

@@ -12,8 +12,9 @@ import pytest
 import torch
 
 from elasticflow.config import ModelConfig, load_config
-from elasticflow.policy import ElasticFlowPolicy
-from elasticflow.train import load_checkpoint, train
+from elasticflow.modeling.checkpoint import load_checkpoint
+from elasticflow.modeling.dit import ElasticFlowPolicy
+from elasticflow.training.train import train
 
 ROOT = Path(__file__).resolve().parents[1]
 DIMS = ["model.action_dim=3", "model.state_dim=5"]

@@ -56,7 +56,7 @@ import sys
 sys.path.insert(0, {str(target)!r})
 import elasticflow
 from elasticflow import RealtimeRunner
-from elasticflow.exported import DEFAULT_EXPORTED_MODEL, ExportedPolicy
+from elasticflow.deploy.exported import DEFAULT_EXPORTED_MODEL, ExportedPolicy
 assert elasticflow.__file__.startswith({str(target)!r}), elasticflow.__file__
 assert str(DEFAULT_EXPORTED_MODEL).startswith({str(target)!r}), DEFAULT_EXPORTED_MODEL
 plan = ExportedPolicy("default").plan([0.0] * 39, "open the drawer")

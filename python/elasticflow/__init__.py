@@ -60,11 +60,11 @@ __all__ = [
 ]
 
 _LAZY = {
-    "RealtimeRunner": "elasticflow.runner",
-    "RunReport": "elasticflow.runner",
-    "ExportedPolicy": "elasticflow.exported",
-    "Robot": "elasticflow.robot",
-    "Observation": "elasticflow.robot",
+    "RealtimeRunner": "elasticflow.deploy.runner",
+    "RunReport": "elasticflow.deploy.runner",
+    "ExportedPolicy": "elasticflow.deploy.exported",
+    "Robot": "elasticflow.deploy.robot",
+    "Observation": "elasticflow.deploy.robot",
 }
 
 

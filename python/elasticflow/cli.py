@@ -7,14 +7,32 @@ import sys
 
 # command -> (module with a main(argv) -> int, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
-    "train": ("elasticflow.train", "train a policy (or a baseline) on HDF5 demonstrations"),
-    "data": ("elasticflow.demos", "record scripted-expert demonstrations (data metaworld ...)"),
-    "eval": ("elasticflow.evaluate", "closed-loop evaluation of a policy on a benchmark"),
-    "export": ("elasticflow.export", "export a trained policy for deployment (TorchScript, pt2)"),
-    "run": ("elasticflow.runner", "run an exported policy on a MuJoCo task in real time"),
-    "convert": ("elasticflow.checkpoint", "convert a legacy .pt checkpoint to safetensors + JSON"),
-    "loop-demo": ("elasticflow.loop_demo", "real-time loop of the Rust hot path, synthetic policy"),
-    "recover-log": ("elasticflow.logger", "add the summary to an MCAP log whose run was killed"),
+    "train": (
+        "elasticflow.training.train",
+        "train a policy (or a baseline) on HDF5 demonstrations",
+    ),
+    "data": (
+        "elasticflow.benchmark.demos",
+        "record scripted-expert demonstrations (data metaworld ...)",
+    ),
+    "eval": ("elasticflow.benchmark.evaluate", "closed-loop evaluation of a policy on a benchmark"),
+    "export": (
+        "elasticflow.deploy.export",
+        "export a trained policy for deployment (TorchScript, pt2)",
+    ),
+    "run": ("elasticflow.benchmark.run", "run an exported policy on a MuJoCo task in real time"),
+    "convert": (
+        "elasticflow.modeling.checkpoint",
+        "convert a legacy .pt checkpoint to safetensors + JSON",
+    ),
+    "loop-demo": (
+        "elasticflow.deploy.loop_demo",
+        "real-time loop of the Rust hot path, synthetic policy",
+    ),
+    "recover-log": (
+        "elasticflow.deploy.logger",
+        "add the summary to an MCAP log whose run was killed",
+    ),
 }
 
 

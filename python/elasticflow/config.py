@@ -28,7 +28,7 @@ class ModelConfig:
 
     ``backbone``: ``"dit"`` (a transformer over the K knot tokens with cross-attention to the
     context tokens; for images and large models) or ``"mlp"`` (a residual FiLM-MLP over the
-    flattened chunk, :mod:`elasticflow.mlp_policy`; the best-measured state policy). Both use
+    flattened chunk, :mod:`elasticflow.modeling.mlp`; the best-measured state policy). Both use
     ``hidden`` (width), ``depth`` (blocks), ``mlp_ratio`` and ``dropout``; ``heads`` and
     ``qk_norm`` are the DiT's only.
     """

@@ -1,0 +1,626 @@
+"""``elasticflow eval``: closed-loop evaluation on Meta-World, in simulated time.
+
+Every episode runs the way the real-time runner drives a robot, with simulated time instead of
+the wall clock (one control step = 12.5 ms):
+
+- a planning request takes the newest state, the policy returns K knots over its horizon ``T``,
+  and the Rust :func:`~elasticflow._core.resample_chunk` turns them into ``round(T * 80)``
+  control steps, submitted to the episode's Rust :class:`~elasticflow._core.ActionScheduler`
+  stamped with the observation's time;
+- every control step pops the action due now (holding the last one on underrun), clips it to
+  the action bounds and steps MuJoCo;
+- a new request is made ``--replan-every`` steps after the previous one, and never before the
+  previous chunk has arrived.
+
+Modes:
+
+- standard: the chunk is available at the step it was requested (no latency);
+- ``--latency measured|MS``: the chunk arrives ``ceil(latency / 12.5 ms)`` steps after its
+  observation; meanwhile the simulation keeps executing what was scheduled, and the rows that are
+  already in the past are dropped by the scheduler, exactly as on a robot. ``measured`` draws
+  each call's latency from the policy's own batch-1 latency, measured before the episodes
+  (DESIGN.md section 7);
+- ``--perturb``: once per episode, at 40 % of the expert's mean episode length, the main object
+  is displaced by 4 cm in a random horizontal direction (or, for articulated objects, the arm is
+  shoved by 4 cm); see :meth:`elasticflow.benchmark.metaworld.MetaWorldTask.perturb`.
+
+Episodes of one task run in lockstep in one worker process so that their planning requests are
+batched into one network call (the measured latency is still batch 1). Workers split the tasks.
+
+Output JSON::
+
+    {"tasks": {TASK: {"success_rate", "episodes", "jerk", "jerk_ee", "steps_mean", "group"}},
+     "groups": {"short"|"medium"|"long": {"success_rate", "tasks"}}, "mean_success",
+     "jerk_mean", "latency_ms": {"p50", "p99", "mean", "calls"}, "config": {...},
+     "seconds"}
+
+``jerk`` is DESIGN.md section 7's jerk of the executed 4-D actions at ``dt = 12.5 ms``
+(per-episode, averaged over episodes); ``jerk_ee`` the same on the end-effector position (m).
+``steps_mean`` is the mean number of steps to success over successful episodes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import multiprocessing as mp
+import os
+import sys
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+from elasticflow.benchmark.metaworld import (
+    ACTION_DIM,
+    CONTROL_HZ,
+    EXPERT_MEAN_STEPS,
+    GROUPS,
+    MAX_EPISODE_STEPS,
+    STATE_DIM,
+    MetaWorldTask,
+    group_of,
+    require_metaworld,
+    resolve_tasks,
+    task_seed,
+)
+from elasticflow.user_input import (
+    MAX_LATENCY_CALLS,
+    MAX_LATENCY_MS,
+    add_option,
+    check_count,
+    check_float,
+    check_output,
+    distinct_outputs,
+    json_text,
+    write_output,
+)
+
+__all__ = ["EvalSettings", "ExpertPolicy", "main", "run_task", "summarize"]
+
+#: Perturbation time as a fraction of the expert's mean episode length.
+PERTURB_AT = 0.4
+#: Displacement of the perturbation, metres.
+PERTURB_M = 0.04
+#: Scheduler capacity (steps): longer than any chunk (T_max * 80 Hz).
+SCHEDULER_CAPACITY = 1024
+#: Evaluation seeds are offset from demonstration seeds so that no initial state is shared.
+EVAL_SEED_OFFSET = 7919
+
+
+@dataclass
+class EvalSettings:
+    """What one evaluation run does (picklable; sent to every worker)."""
+
+    model: str
+    episodes: int = 20
+    seed: int = 1
+    nfe: int | None = None
+    cfg_scale: float | None = None
+    horizon_s: float | None = None
+    # Horizon-mismatch ablation: the shortest horizon on the long-group tasks, the longest on
+    # the short-group tasks, the model's own choice on the medium ones.
+    horizon_mismatch: bool = False
+    instruction: str | None = None
+    instructions: str = "train"  # "train" | "paraphrase"
+    latency: str = "none"  # "none" | "measured" | milliseconds
+    latency_samples_ms: list[float] = field(default_factory=list)
+    perturb: bool = False
+    replan_every: int = 8
+    blend_steps: int = 4
+    max_steps: int = MAX_EPISODE_STEPS
+    lockstep: int = 5  # episodes of one task run side by side (environments per task)
+    noise: str = "fresh"  # "fresh" (a new z per chunk) | "episode" (one z per episode) | "zero"
+
+
+class ExpertPolicy:
+    """The scripted Meta-World experts behind the policy interface (a one-step chunk per call),
+    as a reference for what the closed loop, the latency and the perturbation allow."""
+
+    def __init__(self) -> None:
+        self._experts: dict[str, Any] = {}
+        self.control_hz = CONTROL_HZ
+
+    def describe(self) -> dict[str, Any]:
+        return {"model": "expert", "objective": "scripted expert", "nfe": 0, "parameters": 0}
+
+    def plan(
+        self,
+        tasks: Sequence[str],
+        states: npt.NDArray[np.float64],
+        instructions: Sequence[str],
+        noise: Any = None,
+    ) -> list[npt.NDArray[np.float32]]:
+        from metaworld.policies import ENV_POLICY_MAP
+
+        out = []
+        for task, s in zip(tasks, states, strict=True):
+            if task not in self._experts:
+                self._experts[task] = ENV_POLICY_MAP[task]()
+            a = np.asarray(self._experts[task].get_action(s), dtype=np.float32)
+            out.append(np.clip(a, -1, 1)[None, :])
+        return out
+
+
+class _LearnedPolicy:
+    """A :class:`~elasticflow.modeling.inference.ChunkPolicy` planning resampled chunks."""
+
+    def __init__(self, settings: EvalSettings) -> None:
+        from elasticflow.modeling.inference import ChunkPolicy
+
+        self.policy = ChunkPolicy(
+            settings.model,
+            nfe=settings.nfe,
+            cfg_scale=settings.cfg_scale,
+            horizon_s=settings.horizon_s,
+            seed=settings.seed,
+        )
+        self.settings = settings
+        self.control_hz = CONTROL_HZ
+        self.horizons: list[float] = []
+
+    def describe(self) -> dict[str, Any]:
+        d = self.policy.describe()
+        if self.settings.horizon_mismatch:
+            d["horizon_s"] = "mismatch"
+        return d
+
+    def plan(
+        self,
+        tasks: Sequence[str],
+        states: npt.NDArray[np.float64],
+        instructions: Sequence[str],
+        noise: Any = None,
+    ) -> list[npt.NDArray[np.float32]]:
+        """One chunk per row, resampled to control steps; ``noise`` [B, K, D] is the sampler's
+        ``z_1`` (None: fresh draws)."""
+        from elasticflow._core import resample_chunk
+
+        if self.settings.horizon_mismatch:
+            m = self.policy.config.model
+            group = {group_of(t) for t in tasks}
+            if len(group) != 1:
+                raise ValueError("horizon mismatch: one planning batch spans several groups")
+            self.policy.horizon_s = {"long": m.t_min, "short": m.t_max}.get(group.pop())
+        c = self.policy(states, instructions, noise=noise)
+        self.horizons.extend(c.horizon_s.tolist())
+        pairs = zip(c.knots, c.horizon_s, strict=True)
+        return [resample_chunk(k, float(h), self.control_hz) for k, h in pairs]
+
+
+def check_model(policy: Any) -> None:
+    """Raises ValueError when the model's action / state sizes do not fit Meta-World."""
+    if isinstance(policy, ExpertPolicy):
+        return
+    p = policy.policy
+    if p.action_dim != ACTION_DIM or p.state_dim != STATE_DIM:
+        raise ValueError(
+            f"model: {p.path} has action size {p.action_dim} and state size {p.state_dim}; "
+            f"Meta-World needs action size {ACTION_DIM} and state size {STATE_DIM}"
+        )
+
+
+def make_policy(settings: EvalSettings) -> Any:
+    return ExpertPolicy() if settings.model == "expert" else _LearnedPolicy(settings)
+
+
+# ------------------------------------------------------------------------------------------
+# Worker side
+# ------------------------------------------------------------------------------------------
+_WORKER: dict[str, Any] = {}
+
+
+def _init_worker(settings: EvalSettings) -> None:
+    import torch
+
+    torch.set_num_threads(1)
+    _WORKER["settings"] = settings
+    _WORKER["policy"] = make_policy(settings)
+    _WORKER["envs"] = {}
+
+
+def _envs(task: str, n: int) -> list[MetaWorldTask]:
+    pool: dict[str, list[MetaWorldTask]] = _WORKER.setdefault("envs", {})
+    envs = pool.setdefault(task, [])
+    while len(envs) < n:
+        envs.append(MetaWorldTask(task))
+    return envs[:n]
+
+
+def _task_instruction(task: str, settings: EvalSettings, episode: int) -> str:
+    if settings.instruction is not None:
+        return settings.instruction
+    from elasticflow.benchmark.instructions import instructions
+
+    phrasings = instructions(task, settings.instructions)
+    return phrasings[episode % len(phrasings)]
+
+
+def _latency_steps(settings: EvalSettings, rng: np.random.Generator) -> int:
+    if settings.latency == "none":
+        return 0
+    if settings.latency == "measured":
+        ms = float(rng.choice(settings.latency_samples_ms))
+    else:
+        ms = float(settings.latency)
+    return max(0, math.ceil(ms * 1e-3 * CONTROL_HZ - 1e-9))
+
+
+def _episode_noise(policy: Any, mode: str, seeds: list[int]) -> Any:
+    """Per-episode sampler noise ``[E, K, D]`` for ``--noise episode|zero``; None for fresh."""
+    if mode == "fresh" or isinstance(policy, ExpertPolicy):
+        return None
+    import torch
+
+    p = policy.policy
+    shape = (len(seeds), p.num_knots, p.action_dim)
+    if mode == "zero":
+        return torch.zeros(shape, device=p.device)
+    gens = [torch.Generator().manual_seed(s) for s in seeds]
+    z = torch.stack([torch.randn(shape[1:], generator=g) for g in gens])
+    return z.to(p.device)
+
+
+def run_task(task: str, settings: EvalSettings, policy: Any | None = None) -> dict[str, Any]:
+    """Runs ``settings.episodes`` episodes of ``task``, ``settings.lockstep`` at a time in
+    lockstep (their planning requests batched), reusing that many environments; returns raw
+    per-episode results: ``success`` [E] bool, ``steps`` [E], ``jerk`` [E], ``jerk_ee`` [E],
+    ``horizon_s`` (every chunk's T), ``underruns``, ``dropped``."""
+    policy = policy if policy is not None else _WORKER["policy"]
+    width = max(1, min(settings.lockstep, settings.episodes))
+    own = policy is _WORKER.get("policy")
+    envs = _envs(task, width) if own else [MetaWorldTask(task) for _ in range(width)]
+    horizon_count = len(getattr(policy, "horizons", []))
+    out: dict[str, Any] = {"task": task, "success": [], "steps": [], "jerk": [], "jerk_ee": [],
+                           "underruns": 0, "dropped": 0}  # fmt: skip
+    for first in range(0, settings.episodes, width):
+        episodes = list(range(first, min(settings.episodes, first + width)))
+        wave = _run_wave(task, settings, policy, envs[: len(episodes)], episodes)
+        for key in ("success", "steps", "jerk", "jerk_ee"):
+            out[key] += wave[key]
+        out["underruns"] += wave["underruns"]
+        out["dropped"] += wave["dropped"]
+    if not own:
+        for env in envs:
+            env.close()
+    out["horizon_s"] = list(getattr(policy, "horizons", [])[horizon_count:])
+    return out
+
+
+def _run_wave(
+    task: str, settings: EvalSettings, policy: Any, envs: list[MetaWorldTask], episodes: list[int]
+) -> dict[str, Any]:
+    from elasticflow._core import ActionScheduler, JerkAccumulator
+
+    n = len(episodes)
+    seeds = [task_seed(settings.seed + EVAL_SEED_OFFSET, task, e) for e in episodes]
+    rngs = [np.random.default_rng(s) for s in seeds]
+    states = np.stack([env.reset(s) for env, s in zip(envs, seeds, strict=True)])
+    instr = [_task_instruction(task, settings, e) for e in episodes]
+    z = _episode_noise(policy, settings.noise, seeds)
+    blend = settings.blend_steps if not isinstance(policy, ExpertPolicy) else 0
+    scheds = [ActionScheduler(ACTION_DIM, SCHEDULER_CAPACITY, CONTROL_HZ, blend) for _ in range(n)]
+    for s in scheds:
+        s.set_hold_action(np.zeros(ACTION_DIM, dtype=np.float32))
+    jerk_a = [JerkAccumulator(ACTION_DIM, 1.0 / CONTROL_HZ) for _ in range(n)]
+    jerk_x = [JerkAccumulator(3, 1.0 / CONTROL_HZ) for _ in range(n)]
+    replan = 1 if isinstance(policy, ExpertPolicy) else settings.replan_every
+    perturb_step = max(1, round(PERTURB_AT * EXPERT_MEAN_STEPS[task]))
+    success = np.zeros(n, dtype=bool)
+    steps = np.full(n, settings.max_steps)
+    active = list(range(n))
+    next_request = np.zeros(n, dtype=np.int64)
+    busy = np.zeros(n, dtype=bool)
+    pending: list[tuple[int, int, npt.NDArray[np.float32], int]] = []  # arrive, env, rows, obs
+    action = np.zeros(ACTION_DIM, dtype=np.float32)
+    for k in range(settings.max_steps):
+        keep = []
+        for item in pending:
+            arrive, i, rows, obs_step = item
+            if arrive <= k:
+                scheds[i].submit(rows, obs_step / CONTROL_HZ)
+                busy[i] = False
+            else:
+                keep.append(item)
+        pending = keep
+        req = [i for i in active if not busy[i] and k >= next_request[i]]
+        if req:
+            noise = z[req] if z is not None else None
+            plans = policy.plan([task] * len(req), states[req], [instr[i] for i in req], noise)
+            for i, rows in zip(req, plans, strict=True):
+                lat = _latency_steps(settings, rngs[i])
+                next_request[i] = k + replan
+                if lat == 0:
+                    scheds[i].submit(rows, k / CONTROL_HZ)
+                else:
+                    busy[i] = True
+                    pending.append((k + lat, i, rows, k))
+        still = []
+        for i in active:
+            scheds[i].pop_into((k + 0.5) / CONTROL_HZ, action)
+            a = np.clip(action, -1.0, 1.0)
+            jerk_a[i].push(a)
+            if settings.perturb and k == perturb_step:
+                envs[i].perturb(rngs[i], PERTURB_M)
+            r = envs[i].step(a)
+            states[i] = r.state
+            jerk_x[i].push(r.state[:3])
+            if r.success:
+                success[i] = True
+                steps[i] = k + 1
+            else:
+                still.append(i)
+        active = still
+        if not active:
+            break
+
+    def value(acc: Any) -> float:
+        v = acc.value
+        return float(v) if v is not None else float("nan")
+
+    stats = [s.stats() for s in scheds]
+    return {
+        "success": success.tolist(),
+        "steps": steps.tolist(),
+        "jerk": [value(j) for j in jerk_a],
+        "jerk_ee": [value(j) for j in jerk_x],
+        "underruns": int(sum(s["underruns"] for s in stats)),
+        "dropped": int(sum(s["dropped"] for s in stats)),
+    }
+
+
+def _run_task_worker(task: str) -> dict[str, Any]:
+    return run_task(task, _WORKER["settings"])
+
+
+# ------------------------------------------------------------------------------------------
+# Aggregation, plot, CLI
+# ------------------------------------------------------------------------------------------
+def _nanmean(x: Sequence[float]) -> float | None:
+    a = np.asarray(x, dtype=np.float64)
+    a = a[np.isfinite(a)]
+    return float(a.mean()) if a.size else None
+
+
+def summarize(raw: list[dict[str, Any]]) -> dict[str, Any]:
+    """Per-task, per-group and mean figures from :func:`run_task` results."""
+    tasks: dict[str, dict[str, Any]] = {}
+    for r in sorted(raw, key=lambda r: str(r["task"])):
+        succ = np.asarray(r["success"], dtype=bool)
+        steps = np.asarray(r["steps"])
+        h = r["horizon_s"]
+        tasks[r["task"]] = {
+            "success_rate": float(succ.mean()),
+            "episodes": int(succ.size),
+            "jerk": _nanmean(r["jerk"]),
+            "jerk_ee": _nanmean(r["jerk_ee"]),
+            "steps_mean": float(steps[succ].mean()) if succ.any() else None,
+            "group": group_of(r["task"]),
+            "horizon_s_mean": float(np.mean(h)) if h else None,
+            "underruns": r["underruns"],
+            "dropped": r["dropped"],
+        }
+    groups = {}
+    for g in GROUPS:
+        members = [t for t, v in tasks.items() if v["group"] == g]
+        if members:
+            groups[g] = {
+                "success_rate": float(np.mean([tasks[t]["success_rate"] for t in members])),
+                "tasks": len(members),
+            }
+    return {
+        "tasks": tasks,
+        "groups": groups,
+        "mean_success": float(np.mean([v["success_rate"] for v in tasks.values()])),
+        "jerk_mean": _nanmean([v["jerk"] for v in tasks.values() if v["jerk"] is not None]),
+        "jerk_ee_mean": _nanmean(
+            [v["jerk_ee"] for v in tasks.values() if v["jerk_ee"] is not None]
+        ),
+    }
+
+
+def plot(result: dict[str, Any], path: Path, title: str) -> None:
+    """Per-task success bars, coloured by horizon group, with the group means."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    colors = {"short": "#4C72B0", "medium": "#DD8452", "long": "#55A868"}
+    tasks = result["tasks"]
+    order = sorted(tasks, key=lambda t: (GROUPS.index(tasks[t]["group"]), t))
+    fig, ax = plt.subplots(figsize=(max(6.0, 0.28 * len(order) + 2), 4.2))
+    x = np.arange(len(order))
+    ax.bar(x, [100 * tasks[t]["success_rate"] for t in order],
+           color=[colors[tasks[t]["group"]] for t in order])  # fmt: skip
+    for g, v in result["groups"].items():
+        ax.axhline(100 * v["success_rate"], color=colors[g], ls="--", lw=1,
+                   label=f"{g} mean {100 * v['success_rate']:.1f}%")  # fmt: skip
+    ax.set_xticks(x, [t.removesuffix("-v3") for t in order], rotation=90, fontsize=7)
+    ax.set_ylabel("success (%)")
+    ax.set_ylim(0, 105)
+    ax.set_title(f"{title}: mean {100 * result['mean_success']:.1f}%", fontsize=10)
+    ax.legend(fontsize=7, loc="lower left")
+    fig.tight_layout()
+    import io
+
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=120)
+    plt.close(fig)
+    write_output(path, buf.getvalue(), "--plot")
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="elasticflow eval",
+        description="Closed-loop evaluation of a policy on Meta-World (simulated time).",
+    )
+    count = {"check": check_count}
+    p.add_argument("--model", required=True, help="checkpoint path, 'default' or 'expert'")
+    p.add_argument("--suite", default="metaworld", choices=["metaworld"])
+    p.add_argument("--tasks", default="mt50", help="mt10 | mt50 | NAME[,NAME...]")
+    add_option(p, "--episodes", 20, "episodes per task", **count, low=1, high=100_000)
+    p.add_argument("--seed", type=int, default=1)
+    p.add_argument("--instruction", default=None, help="one instruction for every episode")
+    p.add_argument("--instructions", default="train", choices=["train", "paraphrase"])
+    add_option(p, "--nfe", None, "network evaluations per chunk")
+    add_option(p, "--cfg-scale", None, "guidance scale (1 = none)")
+    add_option(p, "--horizon", None, "force the control horizon T, s")
+    p.add_argument(
+        "--horizon-mismatch",
+        action="store_true",
+        help="ablation: shortest T on long-group tasks, longest on short-group tasks",
+    )
+    p.add_argument("--latency", default="none", help="none | measured | MILLISECONDS")
+    p.add_argument("--perturb", action="store_true", help="displace the object once mid-episode")
+    add_option(p, "--replan-every", 8, "control steps between requests")
+    add_option(p, "--blend-steps", 4, "scheduler cross-fade steps", **count, low=0,
+               high=SCHEDULER_CAPACITY)  # fmt: skip
+    add_option(p, "--latency-calls", 200, "calls timed for latency", **count, low=1,
+               high=MAX_LATENCY_CALLS)  # fmt: skip
+    p.add_argument(
+        "--noise",
+        default="fresh",
+        choices=["fresh", "episode", "zero"],
+        help="sampler noise: a new draw per chunk, one draw per episode, or zero",
+    )
+    add_option(p, "--lockstep", 5, "episodes of a task run side by side", **count, low=1,
+               high=1000)  # fmt: skip
+    add_option(p, "--workers", 0, "processes (0: number of cores)")
+    p.add_argument("--json", required=True, help="output JSON")
+    p.add_argument("--plot", default=None, help="output PNG (per-task bar chart)")
+    p.add_argument("--name", default=None, help="label for plots and tables")
+    return p
+
+
+def _validate(args: argparse.Namespace) -> None:
+    """Checks what argparse cannot, and the output paths, before any work."""
+    distinct_outputs([("--json", args.json), ("--plot", args.plot)])
+    from elasticflow.modeling.inference import DEFAULT_MODEL
+
+    model = {"default": DEFAULT_MODEL, "expert": None}.get(args.model, args.model)
+    check_output("--json", args.json, inputs=[model])
+    if args.plot is not None:
+        check_output("--plot", args.plot, inputs=[model])
+    if args.horizon_mismatch and args.horizon is not None:
+        raise ValueError("--horizon-mismatch: chooses T itself; drop --horizon")
+    if args.latency not in ("none", "measured"):
+        try:
+            ms = float(args.latency)
+        except ValueError:
+            raise ValueError(
+                f"--latency: must be 'none', 'measured' or milliseconds, got {args.latency!r}"
+            ) from None
+        check_float("--latency", ms, low=0.0, high=MAX_LATENCY_MS)
+    if args.instruction is not None and not args.instruction.strip():
+        raise ValueError("--instruction: empty instruction")
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``elasticflow eval ...``; returns the exit code."""
+    args = _parser().parse_args(argv)
+    try:
+        _validate(args)
+        require_metaworld()
+        tasks = resolve_tasks(args.tasks)
+        settings = EvalSettings(
+            model=args.model,
+            episodes=args.episodes,
+            seed=args.seed,
+            nfe=args.nfe,
+            cfg_scale=args.cfg_scale,
+            horizon_s=args.horizon,
+            horizon_mismatch=args.horizon_mismatch,
+            instruction=args.instruction,
+            instructions=args.instructions,
+            latency=args.latency,
+            perturb=args.perturb,
+            replan_every=args.replan_every,
+            blend_steps=args.blend_steps,
+            lockstep=args.lockstep,
+            noise=args.noise,
+        )
+        import torch
+
+        torch.set_num_threads(1)
+        policy = make_policy(settings)  # loads and checks the model before any episode
+        check_model(policy)
+    except (ValueError, ImportError, FileNotFoundError) as e:
+        print(f"elasticflow eval: {e}", file=sys.stderr)
+        return 2
+    from tqdm import tqdm
+
+    t0 = time.perf_counter()
+    latency: dict[str, Any] = {"p50": None, "p99": None, "mean": None, "calls": 0}
+    if not isinstance(policy, ExpertPolicy):
+        env = MetaWorldTask(tasks[0])
+        state = env.reset(task_seed(args.seed + EVAL_SEED_OFFSET, tasks[0], 0))
+        text = _task_instruction(tasks[0], settings, 0)
+        ms = policy.policy.measure_latency(state, text, calls=args.latency_calls)
+        env.close()
+        latency = {
+            "p50": float(np.percentile(ms, 50)),
+            "p99": float(np.percentile(ms, 99)),
+            "mean": float(ms.mean()),
+            "calls": int(ms.size),
+            "threads": 1,
+            "batch": 1,
+            "device": "cpu",
+        }
+        settings.latency_samples_ms = ms.tolist()
+    workers = min(args.workers or os.cpu_count() or 1, len(tasks))
+    raw: list[dict[str, Any]] = []
+    bar = tqdm(total=len(tasks), desc=f"eval {args.name or Path(args.model).stem}", unit="task")
+    if workers == 1:
+        _init_worker(settings)
+        for t in tasks:
+            raw.append(_run_task_worker(t))
+            bar.update(1)
+    else:
+        ctx = mp.get_context("spawn")
+        with ctx.Pool(workers, initializer=_init_worker, initargs=(settings,)) as pool:
+            for r in pool.imap_unordered(_run_task_worker, tasks):
+                raw.append(r)
+                bar.update(1)
+                done = [x["success"] for x in raw]
+                bar.set_postfix(success=f"{100 * np.mean(np.concatenate(done)):.1f}%")
+    bar.close()
+    result = summarize(raw)
+    result["latency_ms"] = latency
+    result["seconds"] = time.perf_counter() - t0
+    cfg = {k: v for k, v in vars(args).items() if k not in ("json", "plot")}
+    cfg.update(policy.describe())
+    cfg["latency_steps_p50"] = (
+        math.ceil(latency["p50"] * 1e-3 * CONTROL_HZ - 1e-9)
+        if args.latency == "measured" and latency["p50"] is not None
+        else None
+    )
+    cfg["command"] = "elasticflow eval " + " ".join(sys.argv[2:] if argv is None else argv)
+    result["config"] = cfg
+    out = Path(args.json)
+    name = args.name or Path(args.model).stem
+    try:
+        write_output(out, json_text(result), "--json")
+        if args.plot:
+            plot(result, Path(args.plot), name)
+    except (ValueError, OSError) as e:
+        print(f"elasticflow eval: {e}", file=sys.stderr)
+        return 2
+    g = "  ".join(f"{k} {100 * v['success_rate']:.1f}%" for k, v in result["groups"].items())
+    lat = ""
+    if latency["p50"] is not None:
+        lat = f"latency p50 {latency['p50']:.2f} ms p99 {latency['p99']:.2f} ms"
+    print(
+        f"{name}: mean success {100 * result['mean_success']:.1f}% over {len(tasks)} tasks x "
+        f"{args.episodes} episodes ({g}); jerk {result['jerk_mean']:.4g}; {lat}; "
+        f"{result['seconds']:.0f} s -> {out}"
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,446 @@
+"""Meta-World (v3, MuJoCo) tasks: environments, scripted experts, horizon groups, disturbances.
+
+DESIGN.md section 8. Every task is the goal-observable v3 environment, re-randomised at every
+reset from its own seeded generator (object and goal positions), stepped at 80 Hz (MuJoCo
+``timestep`` 2.5 ms x ``frame_skip`` 5 = 12.5 ms per control step), with 4-D actions
+(end-effector delta xyz, gripper; each in ``[-1, 1]``) and the 39-D state observation.
+
+Install with ``pip install 'elasticflow[sim]'``; images render off-screen with ``MUJOCO_GL=egl``.
+"""
+
+from __future__ import annotations
+
+import os
+import warnings
+from dataclasses import dataclass
+from typing import Any, Literal
+
+import numpy as np
+import numpy.typing as npt
+
+from elasticflow.deploy.robot import Observation
+
+__all__ = [
+    "ACTION_DIM",
+    "CONTROL_HZ",
+    "EXPERT_MEAN_STEPS",
+    "GROUPS",
+    "MAX_EPISODE_STEPS",
+    "MT10",
+    "MT50",
+    "STATE_DIM",
+    "MetaWorldRobot",
+    "MetaWorldTask",
+    "group_of",
+    "require_metaworld",
+    "resolve_tasks",
+    "task_seed",
+]
+
+#: Control rate of every Meta-World task (2.5 ms MuJoCo step x frame_skip 5).
+CONTROL_HZ = 80.0
+ACTION_DIM = 4
+STATE_DIM = 39
+#: Meta-World's own episode limit (``max_path_length``).
+MAX_EPISODE_STEPS = 500
+
+MT10: tuple[str, ...] = (
+    "reach-v3",
+    "push-v3",
+    "pick-place-v3",
+    "door-open-v3",
+    "drawer-open-v3",
+    "drawer-close-v3",
+    "button-press-topdown-v3",
+    "peg-insert-side-v3",
+    "window-open-v3",
+    "window-close-v3",
+)
+
+#: Mean steps to success of the scripted expert (successful episodes only), measured by
+#: ``elasticflow data metaworld --tasks mt50 --episodes-per-task 10 --seed 0`` (its summary
+#: prints them; see docs/results.md). They define the horizon groups below.
+EXPERT_MEAN_STEPS: dict[str, float] = {
+    "assembly-v3": 89.8,
+    "basketball-v3": 95.2,
+    "bin-picking-v3": 126.2,
+    "box-close-v3": 111.4,
+    "button-press-topdown-v3": 65.2,
+    "button-press-topdown-wall-v3": 57.4,
+    "button-press-v3": 58.4,
+    "button-press-wall-v3": 64.5,
+    "coffee-button-v3": 34.8,
+    "coffee-pull-v3": 83.0,
+    "coffee-push-v3": 54.0,
+    "dial-turn-v3": 70.4,
+    "disassemble-v3": 141.3,
+    "door-close-v3": 68.4,
+    "door-lock-v3": 84.3,
+    "door-open-v3": 83.2,
+    "door-unlock-v3": 47.1,
+    "drawer-close-v3": 78.2,
+    "drawer-open-v3": 89.2,
+    "faucet-close-v3": 65.0,
+    "faucet-open-v3": 59.2,
+    "hammer-v3": 64.7,
+    "hand-insert-v3": 59.3,
+    "handle-press-side-v3": 42.4,
+    "handle-press-v3": 30.8,
+    "handle-pull-side-v3": 80.4,
+    "handle-pull-v3": 106.5,
+    "lever-pull-v3": 75.2,
+    "peg-insert-side-v3": 94.7,
+    "peg-unplug-side-v3": 115.3,
+    "pick-out-of-hole-v3": 115.2,
+    "pick-place-v3": 54.5,
+    "pick-place-wall-v3": 85.6,
+    "plate-slide-back-side-v3": 44.3,
+    "plate-slide-back-v3": 61.6,
+    "plate-slide-side-v3": 47.0,
+    "plate-slide-v3": 51.4,
+    "push-back-v3": 213.4,
+    "push-v3": 63.2,
+    "push-wall-v3": 79.7,
+    "reach-v3": 45.4,
+    "reach-wall-v3": 47.2,
+    "shelf-place-v3": 95.5,
+    "soccer-v3": 63.9,
+    "stick-pull-v3": 107.9,
+    "stick-push-v3": 74.5,
+    "sweep-into-v3": 54.9,
+    "sweep-v3": 86.1,
+    "window-close-v3": 80.9,
+    "window-open-v3": 85.2,
+}
+
+MT50: tuple[str, ...] = tuple(sorted(EXPERT_MEAN_STEPS))
+
+Group = Literal["short", "medium", "long"]
+#: Horizon groups by the expert's mean steps to success, rounded to whole steps: short <= 60,
+#: medium 61-100, long > 100. Measured on v3, peg-insert-side (94.7) and shelf-place (95.5) are
+#: medium, not long as DESIGN.md's examples guessed; push-back (213.4) is long.
+GROUPS: tuple[Group, ...] = ("short", "medium", "long")
+
+
+def group_of(task: str) -> Group:
+    """The horizon group of ``task`` (DESIGN.md section 8)."""
+    steps = round(EXPERT_MEAN_STEPS[_check_task(task)])
+    if steps <= 60:
+        return "short"
+    return "medium" if steps <= 100 else "long"
+
+
+def _check_task(task: str) -> str:
+    if task not in EXPERT_MEAN_STEPS:
+        raise ValueError(
+            f"task: unknown Meta-World task {task!r}; valid names: mt10, mt50, or any of "
+            + ", ".join(MT50)
+        )
+    return task
+
+
+def resolve_tasks(spec: str) -> list[str]:
+    """``"mt10"``, ``"mt50"`` or comma-separated task names -> the task list (validated)."""
+    s = spec.strip().lower()
+    if s == "mt10":
+        return list(MT10)
+    if s == "mt50":
+        return list(MT50)
+    names = [n.strip() for n in spec.split(",") if n.strip()]
+    if not names:
+        raise ValueError("tasks: empty task list; use mt10, mt50 or NAME[,NAME...]")
+    out = []
+    for n in names:
+        full = n if n.endswith("-v3") else f"{n}-v3"
+        out.append(_check_task(full if full in EXPERT_MEAN_STEPS else n))
+    return out
+
+
+#: Off-screen OpenGL backends of MuJoCo, in the order they are tried when ``MUJOCO_GL`` is unset.
+GL_BACKENDS = ("egl", "osmesa")
+
+_GL_PROBE = (
+    "import mujoco; m = mujoco.MjModel.from_xml_string('<mujoco/>'); "
+    "mujoco.Renderer(m, 8, 8).close()"
+)
+
+
+def choose_gl_backend() -> str:
+    """Picks MuJoCo's off-screen rendering backend and sets ``MUJOCO_GL`` to it.
+
+    A backend set in ``MUJOCO_GL`` is checked as given; otherwise :data:`GL_BACKENDS` are tried
+    in order. Each is tried in a fresh interpreter (MuJoCo reads ``MUJOCO_GL`` once, at import,
+    and a failed context can abort the process). Call it before anything imports ``mujoco``;
+    worker processes inherit the choice. Raises ``RuntimeError`` naming every backend tried
+    and why it failed.
+    """
+    import subprocess
+    import sys
+
+    given = os.environ.get("MUJOCO_GL")
+    tried = [given] if given else list(GL_BACKENDS)
+    errors = []
+    for backend in tried:
+        env = dict(os.environ, MUJOCO_GL=backend)
+        if backend == "egl":
+            env.setdefault("PYOPENGL_PLATFORM", "egl")
+        try:
+            r = subprocess.run([sys.executable, "-c", _GL_PROBE], env=env, capture_output=True,
+                               text=True, timeout=60)  # fmt: skip
+        except subprocess.TimeoutExpired:
+            errors.append(f"{backend}: no answer in 60 s")
+            continue
+        if r.returncode == 0:
+            os.environ["MUJOCO_GL"] = backend
+            return backend
+        last = (r.stderr.strip().splitlines() or [f"exit code {r.returncode}"])[-1]
+        errors.append(f"{backend}: {last}")
+    how = "MUJOCO_GL" if given else "no MUJOCO_GL set; tried"
+    raise RuntimeError(
+        f"images: MuJoCo cannot render off-screen ({how}: {'; '.join(errors)}). Install an "
+        "off-screen OpenGL (Debian: libegl1 libgl1-mesa-dri, or libosmesa6) or set MUJOCO_GL"
+    )
+
+
+def require_metaworld() -> Any:
+    """Imports ``metaworld``, or raises ImportError naming the extra to install."""
+    try:
+        import metaworld
+        from metaworld.env_dict import ALL_V3_ENVIRONMENTS_GOAL_OBSERVABLE
+
+        del ALL_V3_ENVIRONMENTS_GOAL_OBSERVABLE
+    except ImportError as e:  # pragma: no cover - exercised only without the extra
+        raise ImportError(
+            "Meta-World is not installed: pip install 'elasticflow[sim]' "
+            f"(metaworld v3 + MuJoCo); import failed with: {e}"
+        ) from e
+    return metaworld
+
+
+def task_seed(seed: int, task: str, episode: int) -> int:
+    """Deterministic per-episode seed (independent of the order tasks are run in)."""
+    index = MT50.index(_check_task(task))
+    return (seed * 1_000_003 + index * 10_007 + episode) % (2**31 - 1)
+
+
+@dataclass
+class StepResult:
+    """One control step. ``state`` [39] float64; ``success`` is Meta-World's own flag."""
+
+    state: npt.NDArray[np.float64]
+    success: bool
+    reward: float
+
+
+class MetaWorldTask:
+    """One Meta-World task: reset with a seed, step 4-D actions, render, disturb.
+
+    Args:
+        task: a v3 task name (``"reach-v3"``).
+        render: create the renderer (``render_size`` pixels square, camera ``camera``).
+    """
+
+    def __init__(
+        self,
+        task: str,
+        *,
+        render: bool = False,
+        render_size: int = 64,
+        camera: str = "corner2",
+    ) -> None:
+        require_metaworld()
+        from metaworld.env_dict import ALL_V3_ENVIRONMENTS_GOAL_OBSERVABLE as envs
+
+        self.task = _check_task(task)
+        if render:
+            os.environ.setdefault("MUJOCO_GL", "egl")
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            self.env = envs[f"{self.task}-goal-observable"](seed=0)
+        self._renderer: Any = None
+        self.camera = camera
+        if render:
+            import mujoco
+
+            self._renderer = mujoco.Renderer(self.env.model, render_size, render_size)
+        self.env._freeze_rand_vec = False  # new object / goal positions at every reset
+        self.env.seeded_rand_vec = True  # ... drawn from the env's seeded generator
+        self.env.max_path_length = MAX_EPISODE_STEPS
+        self.max_steps = MAX_EPISODE_STEPS  #: steps per episode before step() refuses
+        self.steps = 0
+        self._free_joints = self._object_free_joints()
+
+    def _object_free_joints(self) -> list[int]:
+        import mujoco
+
+        m = self.env.model
+        return [
+            int(m.jnt_qposadr[j])
+            for j in range(m.njnt)
+            if m.jnt_type[j] == mujoco.mjtJoint.mjJNT_FREE
+        ]
+
+    def reset(self, seed: int) -> npt.NDArray[np.float64]:
+        """Resets to the initial state drawn from ``seed``; returns the state [39]."""
+        self.env.seed(seed)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            obs, _ = self.env.reset()
+        self.steps = 0
+        return np.asarray(obs, dtype=np.float64)
+
+    def step(self, action: npt.ArrayLike) -> StepResult:
+        """Applies one action (clipped to ``[-1, 1]``) for one control step (12.5 ms)."""
+        a = np.clip(np.asarray(action, dtype=np.float64).reshape(ACTION_DIM), -1.0, 1.0)
+        if self.steps >= self.max_steps:
+            raise RuntimeError(f"{self.task}: episode is over ({self.max_steps} steps)")
+        obs, reward, _, _, info = self.env.step(a)
+        self.steps += 1
+        return StepResult(np.asarray(obs, dtype=np.float64), bool(info["success"]), float(reward))
+
+    def render(self) -> npt.NDArray[np.uint8]:
+        """RGB image [H, W, 3] uint8 of the current state (needs ``render=True``)."""
+        if self._renderer is None:
+            raise RuntimeError("render: the task was created without render=True")
+        self._renderer.update_scene(self.env.data, camera=self.camera)
+        img: npt.NDArray[np.uint8] = np.array(self._renderer.render(), dtype=np.uint8)
+        return img
+
+    def expert(self) -> Any:
+        """The task's scripted expert (``get_action(state) -> action``)."""
+        from metaworld.policies import ENV_POLICY_MAP
+
+        return ENV_POLICY_MAP[self.task]()
+
+    def perturb(self, rng: np.random.Generator, distance_m: float = 0.04) -> str:
+        """Displaces the main object once by ``distance_m`` in a random horizontal direction.
+
+        Tasks whose object is free (a block, a puck, a peg) get the object moved on the table;
+        tasks whose object is articulated (doors, drawers, buttons, faucets, windows) cannot
+        have it moved, so the arm is shoved instead (the end-effector target jumps by the same
+        distance). Returns what was displaced (``"object"`` or ``"arm"``).
+        """
+        import mujoco
+
+        angle = rng.uniform(0.0, 2.0 * np.pi)
+        delta = distance_m * np.array([np.cos(angle), np.sin(angle)])
+        data = self.env.data
+        if self._free_joints:
+            adr = self._free_joints[0]
+            data.qpos[adr : adr + 2] += delta
+            dof = int(self.env.model.jnt_dofadr[self.env.model.jnt_qposadr.tolist().index(adr)])
+            data.qvel[dof : dof + 6] = 0.0
+            what = "object"
+        else:
+            data.mocap_pos[0, :2] += delta
+            what = "arm"
+        mujoco.mj_forward(self.env.model, data)
+        return what
+
+    def close(self) -> None:
+        """Releases the renderer, if any."""
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
+        self.env.close()
+
+
+#: MuJoCo step of every Meta-World task (s); a control step is ``frame_skip`` of them.
+PHYSICS_DT_S = 0.0025
+
+
+class MetaWorldRobot:
+    """A Meta-World task as a :class:`~elasticflow.deploy.robot.Robot` (the runner's MuJoCo
+    backend).
+
+    ``act`` applies one 4-D action (end-effector delta xyz, gripper; bounds ``[-1, 1]``) for one
+    control step; ``observe`` returns the 39-D state, Meta-World's success flag, and ``done``
+    when the episode has run ``episode_steps`` steps. ``reset`` draws the initial state from
+    ``seed`` (then ``seed + 1``, ... on later resets).
+
+    ``control_hz``: 80 (Meta-World's rate, 5 physics steps of 2.5 ms) or another rate whose
+    period is a whole number of physics steps (400 / n Hz). Meta-World actions are per-step
+    position deltas, so at another rate the arm moves faster or slower per second than in
+    training.
+
+    The simulation advances exactly one control step per ``act``: paced by the runner's clock it
+    runs in real time.
+    """
+
+    def __init__(
+        self,
+        task: str,
+        *,
+        seed: int = 0,
+        control_hz: float = CONTROL_HZ,
+        episode_steps: int = MAX_EPISODE_STEPS,
+        render: bool = False,
+    ) -> None:
+        frames = round(1.0 / (control_hz * PHYSICS_DT_S)) if control_hz > 0 else 0
+        if frames < 1 or abs(frames * PHYSICS_DT_S * control_hz - 1.0) > 1e-9:
+            raise ValueError(
+                f"control_hz: Meta-World steps whole 2.5 ms physics steps; {control_hz} Hz is not"
+                f" 400 / n Hz (80 = 400 / 5 is the trained rate)"
+            )
+        if episode_steps < 1:
+            raise ValueError(f"episode_steps: must be >= 1, got {episode_steps}")
+        self._task = MetaWorldTask(task, render=render)
+        self._task.env.frame_skip = frames
+        self._task.env.max_path_length = max(episode_steps, MAX_EPISODE_STEPS)
+        self._task.max_steps = max(episode_steps, MAX_EPISODE_STEPS)
+        self.task = self._task.task
+        self.episode_steps = int(episode_steps)
+        self._hz = float(control_hz)
+        self._seed = int(seed)
+        self._resets = 0
+        self._obs: Observation | None = None
+        self._low = -np.ones(ACTION_DIM, dtype=np.float32)
+        self._high = np.ones(ACTION_DIM, dtype=np.float32)
+
+    @property
+    def action_dim(self) -> int:
+        return ACTION_DIM
+
+    @property
+    def state_dim(self) -> int:
+        return STATE_DIM
+
+    @property
+    def control_hz(self) -> float:
+        return self._hz
+
+    @property
+    def steps(self) -> int:
+        """Control steps since the last reset."""
+        return self._task.steps
+
+    def action_bounds(self) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.float32]]:
+        return self._low, self._high
+
+    def reset(self) -> Observation:
+        state = self._task.reset(self._seed + self._resets)
+        self._resets += 1
+        self._obs = Observation(state.astype(np.float32), False, False)
+        return self._obs
+
+    def observe(self) -> Observation:
+        if self._obs is None:
+            raise RuntimeError(f"{self.task}: observe() before reset()")
+        return self._obs
+
+    def act(self, action: npt.NDArray[np.float32]) -> None:
+        if self._obs is None:
+            raise RuntimeError(f"{self.task}: act() before reset()")
+        r = self._task.step(action)
+        done = self._task.steps >= self.episode_steps
+        self._obs = Observation(r.state.astype(np.float32), r.success, done)
+
+    def perturb(self, rng: np.random.Generator, distance_m: float = 0.04) -> str:
+        """Disturbs the scene (see :meth:`MetaWorldTask.perturb`)."""
+        return self._task.perturb(rng, distance_m)
+
+    def close(self) -> None:
+        self._task.close()
+
+    def __repr__(self) -> str:
+        return f"MetaWorldRobot({self.task!r}, {self._hz:g} Hz)"

@@ -1,0 +1,138 @@
+"""``elasticflow run``: the :class:`~elasticflow.deploy.runner.RealtimeRunner` on a Meta-World task.
+
+The command-line glue between the deployment runtime and the MuJoCo benchmark: it builds a
+:class:`~elasticflow.benchmark.metaworld.MetaWorldRobot`, runs the exported policy on it in real
+time and prints (and optionally saves) the :class:`~elasticflow.deploy.runner.RunReport`. Exit
+codes: 0 done, 1 a fault stopped the run, 2 bad input (nothing ran), 128 + N a signal.
+"""
+
+from __future__ import annotations
+
+import signal
+import sys
+import warnings
+from pathlib import Path
+from typing import Any
+
+from elasticflow.deploy.robot import Robot
+from elasticflow.deploy.runner import RealtimeRunner, format_report
+from elasticflow.user_input import check_float
+
+__all__ = ["EXIT_BAD_INPUT", "EXIT_FAULT", "main"]
+
+# ---------------------------------------------------------------------------------------------
+# `elasticflow run`
+# ---------------------------------------------------------------------------------------------
+#: Exit codes of ``elasticflow run`` besides 0: bad input (nothing ran), a fault stopped the run,
+#: a signal stopped it (128 + signal number, as shells report).
+EXIT_BAD_INPUT = 2
+EXIT_FAULT = 1
+
+
+def _write_json(path: Path, data: dict[str, Any]) -> None:
+    """The report as strict JSON (NaN and inf as null), written through a link, atomically."""
+    from elasticflow.user_input import json_text, write_output
+
+    write_output(path, json_text(data, indent=2), "--json")
+
+
+def _make_runner(args: Any, robot: Robot) -> RealtimeRunner:
+    """The runner of ``elasticflow run``'s arguments."""
+    return RealtimeRunner(
+        args.model,
+        robot,
+        control_hz=args.control_hz,
+        horizon=args.horizon,
+        cfg_scale=args.cfg_scale,
+        log=args.log,
+        replan_every=args.replan_every,
+        max_failures=args.max_failures,
+        inference_timeout_s=args.inference_timeout_ms / 1e3,
+        seed=args.seed,
+    )
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``elasticflow run``: the shipped (or any exported) policy on a MuJoCo task, in real time."""
+    import argparse
+
+    from elasticflow.user_input import MAX_LATENCY_MS, add_option, check_count
+
+    ap = argparse.ArgumentParser(
+        prog="elasticflow run",
+        description="Run an exported policy on a Meta-World task (MuJoCo) in real time with the"
+        " RealtimeRunner, and print its report.",
+    )
+    ap.add_argument("--model", default="default", help="exported model file, or 'default'")
+    ap.add_argument("--task", required=True, help="Meta-World v3 task, e.g. reach-v3")
+    ap.add_argument("--instruction", default=None, help="instruction (default: the task's own)")
+    add_option(ap, "--seconds", None, "wall time (default: one 500-step episode)")
+    ap.add_argument("--until-success", action="store_true", help="stop at the first success")
+    add_option(ap, "--control-hz", None, "control rate (Hz; 400/n)")
+    add_option(ap, "--horizon", None, "fixed horizon T (s)")
+    add_option(ap, "--cfg-scale", None, "guidance scale w")
+    ap.add_argument("--seed", type=int, default=0, help="initial-state and noise seed")
+    add_option(ap, "--replan-every", 1, "control steps between calls (default 1)")
+    add_option(ap, "--max-failures", 5, "consecutive model failures", check=check_count, low=1,
+               high=1_000_000)  # fmt: skip
+    add_option(ap, "--inference-timeout-ms", 250.0, "slowest acceptable call (ms)",
+               check=check_float, low=0.0, low_open=True, high=MAX_LATENCY_MS)  # fmt: skip
+    add_option(ap, "--episode-steps", 500, "steps before the episode ends", check=check_count,
+               low=1, high=10_000_000)  # fmt: skip
+    ap.add_argument("--log", type=Path, default=None, help="write an MCAP log here")
+    ap.add_argument("--json", type=Path, default=None, help="write the report as JSON here")
+    args = ap.parse_args(argv)
+
+    def bad(msg: str) -> int:
+        print(f"elasticflow run: error: {msg}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+
+    try:
+        from elasticflow.benchmark.instructions import canonical
+        from elasticflow.benchmark.metaworld import CONTROL_HZ, MetaWorldRobot, _check_task
+
+        task = _check_task(args.task)
+        instruction = canonical(task) if args.instruction is None else args.instruction
+        if not instruction.strip():
+            return bad("instruction: empty instruction")
+        from elasticflow.user_input import check_output, distinct_outputs
+
+        distinct_outputs([("--log", args.log), ("--json", args.json)])
+        from elasticflow.deploy.exported import DEFAULT_EXPORTED_MODEL
+
+        model_file = DEFAULT_EXPORTED_MODEL if args.model == "default" else args.model
+        for name, p in (("--log", args.log), ("--json", args.json)):
+            if p is not None:
+                check_output(name, p, inputs=[model_file])
+        robot = MetaWorldRobot(
+            task,
+            seed=args.seed,
+            control_hz=CONTROL_HZ if args.control_hz is None else args.control_hz,
+            episode_steps=args.episode_steps,
+        )
+    except (ValueError, ImportError, ModuleNotFoundError) as e:
+        return bad(str(e))
+    try:
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always", UserWarning)
+            runner = _make_runner(args, robot)
+        for w in caught:
+            print(f"elasticflow run: warning: {w.message}", file=sys.stderr)
+        report = runner.run(instruction, seconds=args.seconds, until_success=args.until_success)
+    except (ValueError, TypeError, FileNotFoundError) as e:
+        robot.close()
+        return bad(str(e))
+    robot.close()
+    print(format_report(report))
+    if args.json is not None:
+        try:
+            _write_json(args.json, report.to_dict())
+        except (ValueError, OSError) as e:
+            print(f"elasticflow run: error: {e}; the report above was not saved", file=sys.stderr)
+            return EXIT_FAULT
+        print(f"  report            {args.json}")
+    if report.stop_reason in ("SIGINT", "SIGTERM"):
+        return 128 + int(signal.Signals[report.stop_reason])
+    if report.stop_reason in ("model_failures", "robot_error", "runner_error"):
+        return EXIT_FAULT
+    return 0

@@ -1,0 +1,470 @@
+"""``elasticflow export``: package a trained policy for deployment.
+
+Formats (``--format``):
+
+- ``torchscript`` (default): a TorchScript module whose ``forward`` is one complete, guided policy
+  call (state and instruction embedding in, chunk knots in robot units and the horizon ``T`` out;
+  see :class:`DeployPolicy`), with ``forward_unguided`` beside it for ``w = 1``, and the model's
+  metadata (:func:`export_metadata`) inside the file as ``elasticflow.json``. It loads with
+  ``torch.jit.load`` alone: no training code, no config classes
+  (:class:`elasticflow.deploy.exported.ExportedPolicy` adds the checks and the instruction cache).
+- ``pt2``: the same call through ``torch.export`` (an ``ExportedProgram`` saved with
+  ``torch.export.save``, dynamic batch and instruction length), the format that outlives
+  TorchScript; it holds one entry point, guided iff the export's guidance scale is not 1.
+- ``aoti``: the ``pt2`` program compiled ahead of time by AOTInductor into a package with a
+  native library (C++ compiler needed at export, about a minute on 2 cores): the fastest format
+  on the CPU, but tied to the platform and the torch version it was compiled with.
+- ``checkpoint``: a policy-only checkpoint folder (or one ``.safetensors`` file when ``--out``
+  ends so; :mod:`elasticflow.modeling.checkpoint`): EMA or raw weights, config, statistics, no
+  optimiser state, for :class:`elasticflow.modeling.inference.ChunkPolicy` and ``elasticflow eval``.
+
+The exported call (shapes: ``B`` batch, ``S`` state size, ``L`` instruction tokens, ``E`` the
+language encoder's width, ``K`` knots, ``D`` action size)::
+
+    knots [B, K, D], horizon_s [B] = model(state [B, S], lang_tokens [B, L, E],
+                                          lang_mask [B, L] bool, noise [B, K, D],
+                                          horizon_s [B] (<= 0: the model's own choice),
+                                          cfg_scale [] )
+
+``state`` is in robot units (normalised inside), ``knots`` are denormalised and clamped to the
+training range, ``noise`` is the sampler's ``z_1`` (standard normal), so the same inputs give the
+same actions as the eager :class:`~elasticflow.modeling.inference.ChunkPolicy` (tested).
+"""
+
+from __future__ import annotations
+
+import argparse
+import io
+import json
+import os
+import platform
+import sys
+import time
+import warnings
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+from elasticflow.config import Config, config_from_dict
+from elasticflow.modeling.base import Context
+from elasticflow.modeling.checkpoint import (
+    load_checkpoint,
+    load_weights,
+    save_checkpoint,
+    select_weights,
+)
+from elasticflow.modeling.mlp import PolicyNetwork
+from elasticflow.modeling.normalization import STD_FLOOR, NormStats
+from elasticflow.modeling.objectives import Objective
+from elasticflow.user_input import (
+    MAX_NFE,
+    add_option,
+    check_cfg_scale,
+    check_count,
+    check_output,
+)
+
+__all__ = [
+    "EXPORT_FORMAT",
+    "FORMATS",
+    "METADATA_FILE",
+    "DeployPolicy",
+    "export_metadata",
+    "export_model",
+    "main",
+    "slim_checkpoint",
+]
+
+#: ``format`` field of the metadata of every exported model.
+EXPORT_FORMAT = "elasticflow-export-v1"
+#: Name of the metadata record inside an exported file.
+METADATA_FILE = "elasticflow.json"
+FORMATS = ("torchscript", "pt2", "aoti", "checkpoint")
+
+_DROP = ("optimizer", "rng")
+
+
+def slim_checkpoint(
+    src: str | Path, dst: str | Path, weights: str = "ema", cfg_scale: float | None = None
+) -> Path:
+    """Writes the policy-only checkpoint of ``src`` to ``dst`` (a folder, or one
+    ``.safetensors`` file; :mod:`elasticflow.modeling.checkpoint`): one set of weights, the
+    config and statistics, no optimiser state. Returns ``dst``.
+
+    ``cfg_scale``: the guidance scale the exported model uses by default (None: keep the
+    training config's ``objective.cfg_scale``).
+    """
+    ck = load_checkpoint(src)
+    chosen = select_weights(ck, weights)
+    if cfg_scale is not None:
+        cfg_scale = check_cfg_scale(cfg_scale)
+        ck["config"]["objective"]["cfg_scale"] = float(cfg_scale)
+    out: dict[str, Any] = {k: v for k, v in ck.items() if k not in _DROP}
+    out["model"] = chosen
+    out["ema"] = chosen  # the one set of weights
+    out["weights"] = weights
+    out["source"] = ck.get("source") or str(src)
+    return save_checkpoint(Path(dst), out)
+
+
+class DeployPolicy(nn.Module):
+    """One complete policy call as a module: normalise, encode, choose ``T``, sample, denormalise.
+
+    ``forward`` is guided (conditional and null-instruction rows in one batched pass, scale
+    ``cfg_scale``); ``forward_unguided`` skips the null rows (``w = 1``, half the work). Both take
+    and return the shapes of the module docstring. The sampler is the objective's, with ``nfe``
+    network evaluations unrolled (1 for MeanFlow).
+    """
+
+    def __init__(
+        self,
+        policy: PolicyNetwork,
+        objective: Objective,
+        stats: NormStats,
+        nfe: int,
+        elastic: bool,
+    ) -> None:
+        super().__init__()
+        if policy.vision is not None:
+            raise ValueError(
+                "export: image-conditioned policies cannot be exported yet (state + language only)"
+            )
+        self.policy = policy
+        self.objective = objective
+        self.nfe = int(nfe)
+        self.elastic = bool(elastic)
+        cfg = policy.cfg
+        self.t_mid = 0.5 * (cfg.t_min + cfg.t_max)
+        self.state_mean: torch.Tensor
+        self.state_std: torch.Tensor
+        self.action_lo: torch.Tensor
+        self.action_range: torch.Tensor
+        std = torch.from_numpy(stats.state_std).clamp(min=STD_FLOOR)
+        self.register_buffer("state_mean", torch.from_numpy(stats.state_mean.copy()))
+        self.register_buffer("state_std", std)
+        # The same float32 arithmetic as NormStats.denormalize_actions (constant dims -> 0).
+        rng = (stats._scale * (~stats._constant)).astype(np.float32)
+        self.register_buffer("action_lo", torch.from_numpy(stats.action_min.copy()))
+        self.register_buffer("action_range", torch.from_numpy(rng))
+
+    def _plan(
+        self,
+        state: torch.Tensor,
+        lang_tokens: torch.Tensor,
+        lang_mask: torch.Tensor,
+        noise: torch.Tensor,
+        horizon_s: torch.Tensor,
+        cfg_scale: torch.Tensor,
+        guided: bool,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        s = (state - self.state_mean) / self.state_std
+        ctx = self.policy.encode_context(s, lang_tokens, lang_mask)
+        if self.elastic:
+            auto = self.policy.predict_horizon(ctx)
+        else:
+            auto = torch.zeros_like(horizon_s) + self.t_mid
+        h = torch.where(horizon_s > 0, horizon_s, auto)
+        policy = self.policy
+        if policy.cfg.guidance_input:  # the scale is a network input: one unguided pass
+            w = torch.zeros_like(h) + (cfg_scale if guided else 1.0)
+
+            def fn(z: torch.Tensor, r: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+                out: torch.Tensor = policy(z, r, t, h, ctx, cfg_scale=w)
+                return out
+
+        elif guided:
+            drop = torch.ones_like(horizon_s, dtype=torch.bool)
+            both = Context.cat(ctx, policy.encode_context(s, lang_tokens, lang_mask, None, drop))
+            h2 = h.repeat(2)
+
+            def fn(z: torch.Tensor, r: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+                out: torch.Tensor = policy(z.repeat(2, 1, 1), r.repeat(2), t.repeat(2), h2, both)
+                b = z.shape[0]
+                cond, null = out[:b], out[b:]
+                return null + cfg_scale * (cond - null)
+
+        else:
+
+            def fn(z: torch.Tensor, r: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+                out: torch.Tensor = policy(z, r, t, h, ctx)
+                return out
+
+        x = self.objective.integrate(fn, noise, self.nfe).clamp(-1.0, 1.0)
+        knots = (x + 1.0) * 0.5 * self.action_range + self.action_lo
+        return knots, h
+
+    def forward(
+        self,
+        state: torch.Tensor,
+        lang_tokens: torch.Tensor,
+        lang_mask: torch.Tensor,
+        noise: torch.Tensor,
+        horizon_s: torch.Tensor,
+        cfg_scale: torch.Tensor,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Guided call; shapes in the module docstring."""
+        return self._plan(state, lang_tokens, lang_mask, noise, horizon_s, cfg_scale, True)
+
+    def forward_unguided(
+        self,
+        state: torch.Tensor,
+        lang_tokens: torch.Tensor,
+        lang_mask: torch.Tensor,
+        noise: torch.Tensor,
+        horizon_s: torch.Tensor,
+        cfg_scale: torch.Tensor,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Unguided call (``cfg_scale`` is ignored); shapes in the module docstring."""
+        return self._plan(state, lang_tokens, lang_mask, noise, horizon_s, cfg_scale, False)
+
+
+class _Entry(nn.Module):
+    """One entry point of a :class:`DeployPolicy` as ``forward`` (for ``torch.export``)."""
+
+    def __init__(self, deploy: DeployPolicy, guided: bool) -> None:
+        super().__init__()
+        self.deploy = deploy
+        self.guided = guided
+
+    def forward(
+        self,
+        state: torch.Tensor,
+        lang_tokens: torch.Tensor,
+        lang_mask: torch.Tensor,
+        noise: torch.Tensor,
+        horizon_s: torch.Tensor,
+        cfg_scale: torch.Tensor,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        return self.deploy._plan(
+            state, lang_tokens, lang_mask, noise, horizon_s, cfg_scale, self.guided
+        )
+
+
+def export_metadata(ck: dict[str, Any], fmt: str, cfg_scale: float, nfe: int) -> dict[str, Any]:
+    """Everything a deployment needs to know about the model, as JSON-able values (units in the
+    key names): sizes, keys, normalisation statistics, knots, horizon range, control rate,
+    Fourier frequencies, guidance, language encoder, provenance."""
+    cfg: Config = config_from_dict(ck["config"])
+    m, obj = cfg.model, cfg.objective
+    sd = ck["model"]
+    state_keys = cfg.train.state_keys
+    return {
+        "format": EXPORT_FORMAT,
+        "export_format": fmt,
+        "objective": obj.kind,
+        "backbone": m.backbone,
+        "prediction": obj.prediction,
+        "guidance_input": m.guidance_input,
+        "nfe": int(nfe),
+        "cfg_scale": float(cfg_scale),
+        "guided_entry": fmt == "torchscript" or cfg_scale != 1.0,
+        "action_dim": m.action_dim,
+        "state_dim": m.state_dim,
+        "action_keys": ["actions"],
+        "state_keys": list(state_keys) if state_keys else ["obs/state"],
+        "num_knots": m.num_knots,
+        "t_min_s": m.t_min,
+        "t_max_s": m.t_max,
+        "elastic_horizon": cfg.train.horizon == "label",
+        "control_hz": float(ck["control_hz"]),
+        "norm_stats": ck["norm_stats"],
+        "fourier": {
+            "sigma": m.fourier_sigma,
+            "num_freqs": m.fourier_freqs,
+            "b_t": sd["time_emb.ff_t.freqs"].tolist(),
+            "b_t_minus_r": sd["time_emb.ff_h.freqs"].tolist(),
+            "b_horizon": sd["horizon_emb.ff.freqs"].tolist(),
+        },
+        "language_encoder": str(ck["language_encoder"]),
+        "instructions": list(ck.get("instructions") or []),
+        "parameters": int(ck.get("parameters") or 0),
+        "train_steps": ck.get("step"),
+        "train_seconds": ck.get("train_seconds"),
+        "train_commit": ck.get("commit"),
+        "weights": ck.get("weights", "ema"),
+        "source": ck.get("source"),
+        "exported_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+        "torch": torch.__version__,
+        "python": platform.python_version(),
+    }
+
+
+def _example_inputs(
+    policy: PolicyNetwork, lang_dim: int, batch: int, length: int
+) -> tuple[torch.Tensor, ...]:
+    m = policy.cfg
+    g = torch.Generator().manual_seed(0)
+    mask = torch.ones(batch, length, dtype=torch.bool)
+    mask[0, length - 1] = False  # a padded row, so masking is part of the traced graph
+    return (
+        torch.randn(batch, m.state_dim, generator=g),
+        torch.randn(batch, length, lang_dim, generator=g),
+        mask,
+        torch.randn(batch, m.num_knots, m.action_dim, generator=g),
+        torch.full((batch,), -1.0),
+        torch.tensor(2.0),
+    )
+
+
+def build_deploy_policy(
+    ck: dict[str, Any], weights: str = "ema", nfe: int | None = None
+) -> tuple[DeployPolicy, int]:
+    """The :class:`DeployPolicy` of a loaded checkpoint (eval mode, CPU) and the language
+    encoder's width."""
+    from elasticflow.modeling.encoders import make_language_encoder
+    from elasticflow.modeling.factory import build_policy
+
+    cfg = config_from_dict(ck["config"])
+    state = select_weights(ck, weights)
+    language = make_language_encoder(str(ck["language_encoder"]))
+    policy = build_policy(cfg, language)
+    load_weights(policy, state, str(ck.get("source") or "checkpoint"))
+    k = int(cfg.objective.nfe if nfe is None else nfe)
+    if k < 1:
+        raise ValueError(f"nfe: must be >= 1, got {k}")
+    deploy = DeployPolicy(
+        policy, Objective(cfg.objective), NormStats.from_dict(ck["norm_stats"]), k,
+        cfg.train.horizon == "label",
+    )  # fmt: skip
+    deploy.eval()
+    for p in deploy.parameters():
+        p.requires_grad_(False)
+    return deploy, language.dim
+
+
+def export_model(
+    src: str | Path,
+    dst: str | Path,
+    fmt: str = "torchscript",
+    weights: str = "ema",
+    cfg_scale: float | None = None,
+    nfe: int | None = None,
+) -> Path:
+    """Exports the training (or slim) checkpoint ``src`` to ``dst`` in format ``fmt``
+    (:data:`FORMATS`), atomically; returns ``dst``.
+
+    ``cfg_scale``: the default guidance scale stored in the metadata (None: the training
+    config's); ``nfe``: network evaluations unrolled in the exported sampler (None: the
+    objective's own, 1 for MeanFlow).
+    """
+    if fmt not in FORMATS:
+        raise ValueError(f"format: must be one of {', '.join(FORMATS)}, got {fmt!r}")
+    if cfg_scale is not None:
+        cfg_scale = check_cfg_scale(cfg_scale)
+    if nfe is not None:
+        nfe = check_count("nfe", nfe, low=1, high=MAX_NFE)
+    if not Path(src).exists():
+        raise FileNotFoundError(f"checkpoint: {src} does not exist")
+    # the output is checked before any work, and is never the checkpoint it is made from
+    folder_out = fmt == "checkpoint" and Path(dst).suffix != ".safetensors"
+    check_output("out", dst, inputs=[src], folder=folder_out)
+    if fmt == "checkpoint":
+        if nfe is not None:
+            raise ValueError("nfe: a checkpoint keeps the sampler open; --nfe is for exports")
+        return slim_checkpoint(src, dst, weights, cfg_scale)
+    if fmt == "aoti" and Path(dst).suffix != ".pt2":
+        raise ValueError(f"out: an AOTInductor package must be named *.pt2, got {dst}")
+    ck = load_checkpoint(src)
+    cfg = config_from_dict(ck["config"])
+    w = float(cfg.objective.cfg_scale if cfg_scale is None else cfg_scale)
+    if cfg.objective.guidance == "folded" and cfg_scale is None:
+        w = 1.0
+    check_cfg_scale(w)
+    deploy, lang_dim = build_deploy_policy(ck, weights, nfe)
+    ck = dict(ck, weights=weights, source=ck.get("source") or str(src))
+    ck["model"] = select_weights(ck, weights)
+    meta = export_metadata(ck, fmt, w, deploy.nfe)
+    meta["lang_dim"] = int(lang_dim)
+    extra = {METADATA_FILE: json.dumps(meta)}
+    example = _example_inputs(deploy.policy, lang_dim, batch=2, length=5)
+    p = Path(os.path.realpath(dst))  # through a link to its target, never replacing the link
+    p.parent.mkdir(parents=True, exist_ok=True)
+    # (AOTInductor insists on a .pt2 package name)
+    tmp = p.with_name(p.name + ".tmp") if fmt != "aoti" else p.with_name(p.stem + ".tmp.pt2")
+    with torch.no_grad(), warnings.catch_warnings():
+        # torch >= 2.9 marks torch.jit deprecated (FutureWarning); it still works on < 2.15.
+        warnings.filterwarnings("ignore", category=FutureWarning, module=r"torch\.jit")
+        if fmt == "torchscript":
+            traced = torch.jit.trace_module(  # type: ignore[no-untyped-call]
+                deploy,
+                {"forward": example, "forward_unguided": example},
+                check_trace=False,
+            )
+            torch.jit.save(traced, str(tmp), _extra_files=extra)
+        else:
+            entry = _Entry(deploy, guided=w != 1.0)
+            batch = torch.export.Dim("batch", min=1, max=4096)
+            length = torch.export.Dim("length", min=1, max=4096)
+            shapes = (
+                {0: batch},
+                {0: batch, 1: length},
+                {0: batch, 1: length},
+                {0: batch},
+                {0: batch},
+                None,
+            )
+            ep = torch.export.export(entry, example, dynamic_shapes=shapes, strict=False)
+            if fmt == "pt2":
+                buf = io.BytesIO()
+                torch.export.save(ep, buf, extra_files=extra)
+                tmp.write_bytes(buf.getvalue())
+            else:
+                _compile_aoti(ep, tmp, extra)
+    os.replace(tmp, p)
+    return Path(dst)
+
+
+def _compile_aoti(ep: Any, path: Path, extra: dict[str, str]) -> None:
+    """AOTInductor package of ``ep`` at ``path`` with ``extra`` files added under ``extra/``."""
+    import zipfile
+
+    try:
+        from torch._inductor import aoti_compile_and_package
+    except ImportError as e:  # pragma: no cover - torch without inductor
+        raise ValueError(f"format: aoti needs torch._inductor ({e})") from e
+    if path.exists():
+        path.unlink()
+    try:
+        aoti_compile_and_package(ep, package_path=str(path))
+    except Exception as e:  # the C++ toolchain is missing or failed
+        raise ValueError(f"format: AOTInductor compilation failed ({type(e).__name__}: {e})") from e
+    with zipfile.ZipFile(path, "a") as z:
+        root = z.namelist()[0].split("/")[0]
+        for name, text in extra.items():
+            z.writestr(f"{root}/extra/{name}", text)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``elasticflow export CHECKPOINT --out FILE [--format torchscript|pt2|checkpoint]``."""
+    ap = argparse.ArgumentParser(
+        prog="elasticflow export",
+        description="Export a trained policy for deployment (see elasticflow.deploy.export).",
+    )
+    ap.add_argument("checkpoint", help="checkpoint folder (runs/NAME/last)")
+    ap.add_argument(
+        "--out", required=True,
+        help="output file (e.g. models/NAME.pt; a folder or NAME.safetensors for --format "
+        "checkpoint)",
+    )  # fmt: skip
+    ap.add_argument("--format", default="torchscript", choices=list(FORMATS))
+    ap.add_argument("--weights", default="ema", choices=["ema", "raw"])
+    add_option(ap, "--cfg-scale", None, "default guidance scale w")
+    add_option(ap, "--nfe", None, "network evaluations per call (default: objective's)")
+    args = ap.parse_args(argv)
+    try:
+        p = export_model(
+            args.checkpoint, args.out, args.format, args.weights, args.cfg_scale, args.nfe
+        )
+    except (ValueError, OSError) as e:
+        print(f"elasticflow export: {e}", file=sys.stderr)
+        return 2
+    mb = p.stat().st_size / 1e6
+    print(f"wrote {p} ({args.format}, {mb:.1f} MB, {args.weights} weights)")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

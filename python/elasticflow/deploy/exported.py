@@ -1,0 +1,434 @@
+"""Loading and calling an exported policy (``elasticflow export``): the deployment side.
+
+:class:`ExportedPolicy` opens a TorchScript (``.pt``), ``torch.export`` (``.pt2``) or
+AOTInductor (``.pt2`` package) file written by :func:`elasticflow.deploy.export.export_model`,
+reads its metadata, checks it, and runs one policy call per :meth:`~ExportedPolicy.plan`:
+observation state in robot units and an instruction in, the
+chunk's ``K`` knots in robot units and its horizon ``T`` (seconds) out. Instruction embeddings
+come from the language encoder named in the metadata and are computed once per instruction.
+
+Nothing here imports the training code (policy network, objectives, trainer): the network is
+the exported graph.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import threading
+import warnings
+import zipfile
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+import torch
+
+from elasticflow.user_input import MAX_CFG_SCALE, MAX_CONTROL_HZ, MAX_HORIZON_S, check_cfg_scale
+
+__all__ = [
+    "DEFAULT_EXPORTED_MODEL",
+    "ExportedPolicy",
+    "ModelFileError",
+    "Plan",
+    "resolve_exported_path",
+]
+
+EXPORT_FORMAT = "elasticflow-export-v1"  # = elasticflow.deploy.export.EXPORT_FORMAT
+METADATA_FILE = "elasticflow.json"
+
+_PACKAGE = Path(__file__).resolve().parents[1]  # the elasticflow package folder
+#: The shipped, exported default policy: inside the installed package (wheel), or ``models/`` of
+#: a source checkout.
+_DEFAULT_NAME = "elasticflow-mt50.torchscript.pt"
+DEFAULT_EXPORTED_MODEL = (
+    _PACKAGE / "models" / _DEFAULT_NAME
+    if (_PACKAGE / "models" / _DEFAULT_NAME).is_file()
+    else _PACKAGE.parents[1] / "models" / _DEFAULT_NAME
+)
+
+
+class ModelFileError(ValueError):
+    """The model file is missing, corrupt, foreign, or does not fit what it is used for."""
+
+
+def resolve_model_file(
+    spec: str | Path, default: Path, error: type[Exception] = ModelFileError
+) -> Path:
+    """``"default"`` -> ``default`` (a shipped model); anything else must be an existing file.
+    Raises ``error`` naming the missing file."""
+    if str(spec) == "default":
+        if not default.is_file():
+            raise error(f"model: the shipped default policy {default} is missing from this install")
+        return default
+    p = Path(spec)
+    if p.is_dir():
+        raise error(
+            f"model: {p} is a folder (a checkpoint?), not an exported model file; export it "
+            f"with `elasticflow export {p} --out FILE.pt`"
+        )
+    if not p.is_file():
+        raise error(f"model: no file {p}")
+    return p
+
+
+def resolve_exported_path(spec: str | Path) -> Path:
+    """``"default"`` -> the shipped exported policy; anything else must be an existing file."""
+    return resolve_model_file(spec, DEFAULT_EXPORTED_MODEL)
+
+
+@dataclass(frozen=True)
+class Plan:
+    """One policy call's result: ``knots`` float32 ``[K, D]`` in robot units over
+    ``horizon_s`` seconds (knot ``k`` at ``k T / (K - 1)``)."""
+
+    knots: npt.NDArray[np.float32]
+    horizon_s: float
+
+
+def _refuse_pt2_pickles(path: Path, z: zipfile.ZipFile) -> None:
+    """Refuses a pt2 archive whose loading could unpickle code, before torch reads it.
+
+    ``torch.export.load`` fully unpickles (no ``weights_only``) weights and constants marked
+    ``use_pickle`` and "opaque" objects, and it reads the sample inputs and legacy weight files
+    with ``weights_only`` first but falls back to a full unpickle when that fails. So: payloads
+    marked as pickled and opaque / custom objects are refused (``elasticflow export`` writes
+    plain tensors, stored as raw bytes), and every ``.pt`` member must load with
+    ``torch.load(weights_only=True)`` here, which leaves torch no fallback to take.
+    """
+    import io
+
+    def refuse(why: str) -> ModelFileError:
+        return ModelFileError(
+            f"model: {path} {why}; ElasticFlow does not load pt2 files whose loading could "
+            "unpickle code. Re-export the model with `elasticflow export`"
+        )
+
+    for name in z.namelist():
+        parts = name.split("/")
+        rel = "/".join(parts[1:]) if len(parts) > 1 else name
+        base = parts[-1]
+        in_payload = rel.startswith(("data/weights/", "data/constants/"))
+        if in_payload and base.startswith(("custom_obj", "opaque_obj")):
+            raise refuse(f"holds a pickled object ({name})")
+        if name.endswith((".pt", ".pkl")):
+            try:
+                torch.load(io.BytesIO(z.read(name)), map_location="cpu", weights_only=True)
+            except Exception as e:
+                raise refuse(
+                    f"holds a pickled payload that is not plain tensors ({name}: "
+                    f"{type(e).__name__})"
+                ) from e
+        if in_payload and base.endswith(("_weights_config.json", "_constants_config.json")):
+            try:
+                config = json.loads(z.read(name))
+            except (json.JSONDecodeError, UnicodeDecodeError) as e:
+                raise ModelFileError(f"model: {path}: unreadable {name} ({e})") from e
+            entries = config.get("config", {}) if isinstance(config, dict) else {}
+            if not isinstance(entries, dict) or any(
+                not isinstance(m, dict) or m.get("use_pickle") is not False
+                for m in entries.values()
+            ):
+                raise refuse(f"marks payloads in {name} as pickled")
+
+
+def _read_metadata(path: Path) -> tuple[str, dict[str, Any]]:
+    """``(kind, metadata)`` of an exported file; ``kind``: ``torchscript``, ``pt2`` or ``aoti``."""
+    try:
+        with zipfile.ZipFile(path) as z:
+            names = z.namelist()
+            hit = [n for n in names if n.endswith("/extra/" + METADATA_FILE)]
+            if not hit:
+                raise ModelFileError(
+                    f"model: {path} is not an exported ElasticFlow model (no {METADATA_FILE};"
+                    " a training checkpoint? export it with `elasticflow export`)"
+                )
+            meta = json.loads(z.read(hit[0]))
+            if any("/data/aotinductor/" in n for n in names):
+                kind = "aoti"
+            elif any(n.endswith("/models/model.json") for n in names):
+                kind = "pt2"
+                _refuse_pt2_pickles(path, z)
+            else:
+                kind = "torchscript"
+    except zipfile.BadZipFile as e:
+        if path.suffix == ".safetensors":
+            raise ModelFileError(
+                f"model: {path} is a checkpoint (safetensors), not an exported model; export "
+                f"it with `elasticflow export {path} --out FILE.pt`"
+            ) from e
+        raise ModelFileError(f"model: {path} is not a readable model file ({e})") from e
+    except (OSError, json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise ModelFileError(f"model: {path}: unreadable metadata ({e})") from e
+    if not isinstance(meta, dict) or meta.get("format") != EXPORT_FORMAT:
+        got = meta.get("format") if isinstance(meta, dict) else type(meta).__name__
+        raise ModelFileError(
+            f"model: {path} has metadata format {got!r}, expected {EXPORT_FORMAT!r}"
+        )
+    for key in ("action_dim", "state_dim", "num_knots", "t_min_s", "t_max_s", "control_hz",
+                "language_encoder", "cfg_scale", "norm_stats"):  # fmt: skip
+        if key not in meta:
+            raise ModelFileError(f"model: {path}: metadata lacks {key!r}")
+    _check_metadata(path, meta)
+    return kind, meta
+
+
+def _check_metadata(path: Path, meta: dict[str, Any]) -> None:
+    """Refuses metadata the model could not run with, naming the key, before torch loads it."""
+
+    def bad(key: str, why: str) -> ModelFileError:
+        return ModelFileError(f"model: {path}: inconsistent metadata: {key} {why}")
+
+    def count(key: str, low: int, high: int) -> int:
+        v = meta[key]
+        if isinstance(v, bool) or not isinstance(v, int) or not low <= v <= high:
+            raise bad(key, f"must be an integer in [{low}, {high}], got {v!r}")
+        return v
+
+    def number(key: str, low: float, high: float) -> float:
+        v = meta[key]
+        ok = isinstance(v, int | float) and not isinstance(v, bool)
+        if not ok or not (math.isfinite(v) and low < v <= high):
+            raise bad(key, f"must be a finite number in ({low:g}, {high:g}], got {v!r}")
+        return float(v)
+
+    action_dim = count("action_dim", 1, 4096)
+    state_dim = count("state_dim", 1, 1 << 20)
+    count("num_knots", 2, 4096)
+    t_min, t_max = number("t_min_s", 0.0, MAX_HORIZON_S), number("t_max_s", 0.0, MAX_HORIZON_S)
+    if t_max < t_min:
+        raise bad("t_max_s", f"({t_max:g} s) is below t_min_s ({t_min:g} s)")
+    number("control_hz", 0.0, MAX_CONTROL_HZ)
+    number("cfg_scale", 0.0, MAX_CFG_SCALE)
+    enc = meta["language_encoder"]
+    if not isinstance(enc, str) or not enc:
+        raise bad("language_encoder", f"must be a non-empty string, got {enc!r}")
+    stats = meta["norm_stats"]
+    if not isinstance(stats, dict):
+        raise bad("norm_stats", f"must be an object, got {type(stats).__name__}")
+    sizes = {"action_min": action_dim, "action_max": action_dim, "state_mean": state_dim,
+             "state_std": state_dim}  # fmt: skip
+    values: dict[str, np.ndarray] = {}
+    for key, n in sizes.items():
+        v = stats.get(key)
+        if not isinstance(v, list) or len(v) != n:
+            got = len(v) if isinstance(v, list) else type(v).__name__
+            raise bad(f"norm_stats.{key}", f"must be a list of {n} numbers, got {got}")
+        try:
+            arr = np.asarray(v, dtype=np.float64)
+        except (TypeError, ValueError):
+            raise bad(f"norm_stats.{key}", "must hold numbers only") from None
+        if not np.all(np.isfinite(arr)):
+            raise bad(f"norm_stats.{key}", "holds NaN or inf")
+        values[key] = arr
+    if np.any(values["action_min"] > values["action_max"]):
+        raise bad("norm_stats.action_min", "exceeds action_max")
+    if np.any(values["state_std"] < 0):  # 0 for constant state entries (floored in the model)
+        raise bad("norm_stats.state_std", "must be >= 0")
+
+
+class ExportedPolicy:
+    """An exported policy, ready to call from a control loop's inference thread.
+
+    Args:
+        path: an exported file (``.pt`` TorchScript or ``.pt2``), or ``"default"``.
+        cfg_scale: guidance scale ``w`` (default: the export's); ``w = 1`` runs unguided.
+        horizon_s: fixed control horizon ``T`` (s) within the model's range; ``None``: the
+            model's own choice (elastic horizon head).
+        threads: torch intra-op threads for the calls (``None``: leave torch's setting).
+        seed: seed of the sampler noise.
+
+    Raises:
+        ModelFileError: missing, corrupt or foreign file, or a setting the model cannot take.
+    """
+
+    def __init__(
+        self,
+        path: str | Path,
+        *,
+        cfg_scale: float | None = None,
+        horizon_s: float | None = None,
+        threads: int | None = None,
+        seed: int = 0,
+    ) -> None:
+        self.path = resolve_exported_path(path)
+        self.kind, self.metadata = _read_metadata(self.path)
+        m = self.metadata
+        try:
+            with warnings.catch_warnings():
+                warnings.filterwarnings("ignore", category=FutureWarning)
+                if self.kind == "aoti":
+                    from torch._inductor import aoti_load_package
+
+                    self._module: Any = aoti_load_package(str(self.path))
+                    self._guided_fn = self._unguided_fn = self._module
+                elif self.kind == "pt2":
+                    ep = torch.export.load(str(self.path))
+                    self._module = ep.module()
+                    self._guided_fn = self._unguided_fn = self._module
+                else:
+                    self._module = torch.jit.load(  # type: ignore[no-untyped-call]
+                        str(self.path), map_location="cpu"
+                    )
+                    self._guided_fn = self._module.forward
+                    self._unguided_fn = self._module.forward_unguided
+        except ModelFileError:
+            raise
+        except Exception as e:  # torch raises RuntimeError / various on corrupt archives
+            raise ModelFileError(f"model: {self.path} could not be loaded ({e})") from e
+        self.action_dim = int(m["action_dim"])
+        self.state_dim = int(m["state_dim"])
+        self.num_knots = int(m["num_knots"])
+        self.t_min_s = float(m["t_min_s"])
+        self.t_max_s = float(m["t_max_s"])
+        self.control_hz = float(m["control_hz"])
+        stats = m["norm_stats"]
+        self.action_min = np.asarray(stats["action_min"], dtype=np.float32)
+        self.action_max = np.asarray(stats["action_max"], dtype=np.float32)
+        try:
+            w = check_cfg_scale(m["cfg_scale"] if cfg_scale is None else cfg_scale)
+        except ValueError as e:
+            raise ModelFileError(str(e)) from None
+        if self.kind in ("pt2", "aoti") and (w != 1.0) != bool(m.get("guided_entry")):
+            have = "guided" if m.get("guided_entry") else "unguided"
+            raise ModelFileError(
+                f"cfg_scale: this {self.kind} file has only its {have} entry point (exported at"
+                f" w = {m['cfg_scale']}); re-export with --cfg-scale {w} or use TorchScript"
+            )
+        self.cfg_scale = w
+        if horizon_s is not None:
+            if not (math.isfinite(horizon_s) and self.t_min_s <= horizon_s <= self.t_max_s):
+                raise ModelFileError(
+                    f"horizon: {horizon_s} s is outside the model's range"
+                    f" [{self.t_min_s}, {self.t_max_s}] s"
+                )
+        self.horizon_s = horizon_s
+        if threads is not None and (
+            isinstance(threads, bool) or not isinstance(threads, int) or not 1 <= threads <= 1024
+        ):
+            raise ModelFileError(
+                f"threads: must be None or an integer in [1, 1024], got {threads!r}"
+            )
+        self.threads = threads
+        self._generator = torch.Generator().manual_seed(seed)
+        self._language: Any = None
+        self._cache: dict[str, tuple[torch.Tensor, torch.Tensor]] = {}
+        self._lock = threading.Lock()
+        self._horizon_in = torch.full((1,), -1.0 if horizon_s is None else float(horizon_s))
+        self._w = torch.tensor(w)
+
+    # ------------------------------------------------------------------------------------------
+    def describe(self) -> dict[str, Any]:
+        """Model facts for reports and logs (JSON-able)."""
+        m = self.metadata
+        return {
+            "model": str(self.path),
+            "format": self.kind,
+            "objective": m.get("objective"),
+            "nfe": m.get("nfe"),
+            "cfg_scale": self.cfg_scale,
+            "horizon_s": self.horizon_s if self.horizon_s is not None else "auto",
+            "parameters": m.get("parameters"),
+            "num_knots": self.num_knots,
+            "t_range_s": [self.t_min_s, self.t_max_s],
+            "control_hz": self.control_hz,
+            "language_encoder": m.get("language_encoder"),
+            "train_steps": m.get("train_steps"),
+            "train_commit": m.get("train_commit"),
+        }
+
+    def embed(self, instruction: str) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(tokens [1, L, E], mask [1, L])`` of an instruction, computed once and cached.
+
+        Raises:
+            ValueError: empty instruction.
+        """
+        if not isinstance(instruction, str) or not instruction.strip():
+            raise ValueError("instruction: empty instruction")
+        with self._lock:
+            hit = self._cache.get(instruction)
+            if hit is not None:
+                return hit
+            if self._language is None:
+                from elasticflow.modeling.encoders import make_language_encoder
+
+                self._language = make_language_encoder(str(self.metadata["language_encoder"]))
+            tokens, mask = self._language.encode([instruction])
+            want = self.metadata.get("lang_dim")
+            if want is not None and tokens.shape[-1] != int(want):
+                raise ModelFileError(
+                    f"model: the language encoder gives {tokens.shape[-1]}-D tokens, the model"
+                    f" takes {want}"
+                )
+            out = (tokens.float().contiguous(), mask.bool().contiguous())
+            self._cache[instruction] = out
+            return out
+
+    def noise(self) -> torch.Tensor:
+        """Fresh sampler noise ``z_1`` ``[1, K, D]`` (standard normal, seeded)."""
+        return torch.randn(1, self.num_knots, self.action_dim, generator=self._generator)
+
+    def warmup(self, instruction: str, calls: int = 3) -> None:
+        """A few calls on a zero state: TorchScript optimises its graph on the first calls
+        (those take tens of ms to seconds), so a control loop warms up before its clock starts.
+        The sampler's generator is restored afterwards."""
+        g = self._generator.get_state()
+        for _ in range(calls):
+            self.plan(np.zeros(self.state_dim, np.float32), instruction)
+        self._generator.set_state(g)
+
+    @torch.no_grad()
+    def plan(
+        self,
+        state: npt.ArrayLike,
+        instruction: str,
+        noise: torch.Tensor | None = None,
+    ) -> Plan:
+        """One policy call: ``state`` ``[S]`` (robot units) and an instruction -> :class:`Plan`.
+
+        ``noise`` ``[1, K, D]``: the sampler's ``z_1`` (fresh from the seeded generator when
+        None).
+        """
+        s = np.asarray(state, dtype=np.float32).reshape(-1)
+        if s.shape[0] != self.state_dim:
+            raise ValueError(f"state: expected {self.state_dim} values, got {s.shape[0]}")
+        tokens, mask = self.embed(instruction)
+        z = self.noise() if noise is None else noise.reshape(1, self.num_knots, self.action_dim)
+        if self.threads is not None and torch.get_num_threads() != self.threads:
+            torch.set_num_threads(self.threads)
+        fn = self._unguided_fn if self.cfg_scale == 1.0 else self._guided_fn
+        knots, horizon = fn(torch.from_numpy(s)[None], tokens, mask, z, self._horizon_in, self._w)
+        return Plan(knots[0].numpy().astype(np.float32, copy=False), float(horizon[0]))
+
+    @torch.no_grad()
+    def plan_batch(
+        self,
+        states: npt.ArrayLike,
+        instructions: list[str],
+        noise: torch.Tensor,
+        horizon_s: float | None = None,
+    ) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.float64]]:
+        """Batched call (tests, benchmarks): ``states`` ``[B, S]``, ``noise`` ``[B, K, D]`` ->
+        ``(knots [B, K, D], horizon_s [B])``; instructions are padded to one length."""
+        s = torch.as_tensor(np.asarray(states, dtype=np.float32))
+        embs = [self.embed(t) for t in instructions]
+        length = max(t.shape[1] for t, _ in embs)
+        dim = embs[0][0].shape[2]
+        tokens = torch.zeros(len(embs), length, dim)
+        mask = torch.zeros(len(embs), length, dtype=torch.bool)
+        for i, (t, m) in enumerate(embs):
+            tokens[i, : t.shape[1]] = t[0]
+            mask[i, : m.shape[1]] = m[0]
+        h = self.horizon_s if horizon_s is None else horizon_s
+        hin = torch.full((s.shape[0],), -1.0 if h is None else float(h))
+        fn = self._unguided_fn if self.cfg_scale == 1.0 else self._guided_fn
+        knots, horizon = fn(s, tokens, mask, noise, hin, self._w)
+        return knots.numpy().astype(np.float32), horizon.double().numpy()
+
+    def __repr__(self) -> str:
+        return (
+            f"ExportedPolicy({str(self.path)!r}, {self.kind}, w={self.cfg_scale},"
+            f" horizon={self.horizon_s if self.horizon_s is not None else 'auto'})"
+        )

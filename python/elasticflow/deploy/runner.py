@@ -1,0 +1,750 @@
+"""``RealtimeRunner``: drive a robot with an exported one-step policy at a fixed control rate.
+
+Two threads (DESIGN.md section 6):
+
+- the **control tick** (the thread that calls :meth:`RealtimeRunner.run`, or a background thread
+  after :meth:`~RealtimeRunner.start`) waits for its deadline on the Rust :class:`Ticker` (the
+  GIL is released while it waits), pops the action due now from the Rust
+  :class:`ActionScheduler`, clamps it to the robot's bounds, sends it (``robot.act``), reads the
+  observation, feeds the streaming Rust :class:`JerkAccumulator` and logs through the Rust
+  :class:`McapLogger` (a background writer thread: no file I/O on the tick). It never calls the
+  model and never waits for it.
+- the **inference thread** takes the newest observation every ``replan_every`` control steps,
+  runs the exported model once (1-NFE, guided), discretises the knots over ``T`` to control steps
+  (Rust :func:`resample_chunk`) and submits them stamped with that observation's step. The
+  scheduler drops the steps that passed while the model ran and cross-fades the overlap with the
+  plan it replaces.
+
+Clocks: tick ``k`` is due at ``k / control_hz`` seconds after the start; the observation read on
+tick ``k`` (after its action) is the state at step ``k + 1``, so a chunk planned from it starts
+at step ``k + 1``.
+
+Faults: a model call that raises, returns NaN/inf, or takes longer than
+``inference_timeout_s`` is discarded, logged (``/events``) and counted; the tick keeps executing
+the plan it has, then holds the last action (an underrun). After ``max_failures`` consecutive
+failures the runner stops (``stop_reason="model_failures"``). A robot that raises stops the run;
+the log is flushed and closed either way, and SIGINT/SIGTERM (when :meth:`run` is on the main
+thread) stop the run cleanly with a complete log.
+"""
+
+from __future__ import annotations
+
+import gc
+import math
+import signal
+import sys
+import threading
+import time
+import traceback
+import warnings
+from collections.abc import Iterator
+from contextlib import contextmanager
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from types import FrameType, TracebackType
+from typing import Any, Protocol
+
+import numpy as np
+import numpy.typing as npt
+
+from elasticflow._core import (
+    ActionScheduler,
+    ControlTick,
+    McapLogger,
+    Ticker,
+    resample_chunk,
+)
+from elasticflow.deploy.exported import ExportedPolicy, ModelFileError, Plan
+from elasticflow.deploy.robot import Observation, Robot, check_robot
+from elasticflow.user_input import MAX_CONTROL_HZ, MAX_SECONDS, check_float
+
+__all__ = ["ChunkModel", "RealtimeRunner", "RunReport", "format_report"]
+
+
+class ChunkModel(Protocol):
+    """What the runner needs of a model
+    (:class:`~elasticflow.deploy.exported.ExportedPolicy` is one)."""
+
+    action_dim: int
+    state_dim: int
+    num_knots: int
+    t_min_s: float
+    t_max_s: float
+    control_hz: float
+    action_min: npt.NDArray[np.float32]
+    action_max: npt.NDArray[np.float32]
+
+    def plan(self, state: npt.ArrayLike, instruction: str) -> Plan: ...
+
+    def embed(self, instruction: str) -> Any: ...
+
+    def describe(self) -> dict[str, Any]: ...
+
+
+@dataclass
+class RunReport:
+    """The outcome and timing of one run. Milliseconds unless a name says otherwise.
+
+    - ``control_hz_achieved``: ticks per second of wall time between the first and last tick.
+    - ``tick_jitter_ms``: how late each tick started against its deadline (p50/p99/max).
+    - ``tick_overhead_us``: the runner's own work per tick (scheduler pop, clamp, jerk, logging),
+      the robot's ``act``/``observe`` excluded (``robot_ms``); ``tick_overhead_pct_of_period`` is
+      its p50 as a share of the control period.
+    - ``inference_ms``: wall time of the model calls (observation in, chunk out), p50/p99/max.
+    - ``deadline_misses``: ticks that finished after the next tick's deadline, plus ticks skipped
+      after falling a whole period behind; ``underruns``: ticks with no planned action (the last
+      action was held); ``dropped``: planned steps that arrived too late to execute.
+    - ``failures``: discarded model calls by kind (``error``, ``nonfinite``, ``timeout``).
+    - ``jerk``: mean squared jerk of the executed (clamped) actions, (action units)^2/s^6.
+    - ``success``: whether the robot reported success during the run (``None``: it cannot tell).
+    - ``stop_reason``: ``seconds``, ``success``, ``episode_end``, ``stopped``, ``SIGINT``,
+      ``SIGTERM``, ``model_failures`` or ``robot_error`` (then ``error`` says what happened).
+    """
+
+    instruction: str
+    robot: str
+    model: dict[str, Any]
+    steps: int
+    seconds: float
+    control_hz_target: float
+    control_hz_achieved: float
+    tick_jitter_ms: dict[str, float]
+    tick_overhead_us: dict[str, float]
+    tick_overhead_pct_of_period: float
+    robot_ms: dict[str, float]
+    inference_ms: dict[str, float]
+    chunks: int
+    deadline_misses: int
+    underruns: int
+    dropped: int
+    overwritten: int
+    failures: dict[str, int]
+    jerk: float | None
+    success: bool | None
+    first_success_step: int | None
+    stop_reason: str
+    error: str | None = None
+    log_path: str | None = None
+    log_messages: int = 0
+    settings: dict[str, Any] = field(default_factory=dict)
+
+    def to_dict(self) -> dict[str, Any]:
+        """The report as JSON-able values."""
+        return asdict(self)
+
+
+class Histogram:
+    """Fixed-size log-spaced histogram of durations (seconds): percentiles in constant memory.
+
+    Bins cover 10 ns to 100 s at 64 per decade (each bin spans 3.7 %; a percentile is reported
+    at its bin's geometric middle, so within 1.8 % of the exact sample), values under 10 ns
+    count as 0; the maximum and the count are exact. A run of any length keeps the same
+    ~5 KB per metric, so a long run's memory stays flat.
+    """
+
+    LO_S = 1e-8
+    PER_DECADE = 64
+    DECADES = 10
+
+    def __init__(self) -> None:
+        self.counts = np.zeros(self.PER_DECADE * self.DECADES + 2, dtype=np.int64)
+        self.n = 0
+        self.max = 0.0
+        self._top = len(self.counts) - 1
+
+    def add(self, v: float) -> None:
+        """Counts one duration ``v`` (s)."""
+        self.n += 1
+        if v > self.max:
+            self.max = v
+        if v <= self.LO_S:
+            self.counts[0] += 1
+        else:
+            i = 1 + int(math.log10(v / self.LO_S) * self.PER_DECADE)
+            self.counts[min(i, self._top)] += 1
+
+    def percentile(self, q: float) -> float:
+        """The ``q``-th percentile (0-100) in seconds (NaN when empty)."""
+        if self.n == 0:
+            return float("nan")
+        k = max(1, math.ceil(q / 100.0 * self.n))
+        i = int(np.searchsorted(np.cumsum(self.counts), k))
+        if i == 0:
+            return 0.0
+        mid = self.LO_S * 10.0 ** ((i - 0.5) / self.PER_DECADE)
+        return float(min(mid, self.max))
+
+    def summary(self, scale: float = 1.0) -> dict[str, float]:
+        """``{"p50", "p99", "max"}`` times ``scale`` (e.g. 1e3 for milliseconds)."""
+        if self.n == 0:
+            return {"p50": float("nan"), "p99": float("nan"), "max": float("nan")}
+        return {
+            "p50": self.percentile(50) * scale,
+            "p99": self.percentile(99) * scale,
+            "max": self.max * scale,
+        }
+
+
+@dataclass
+class _Failures:
+    error: int = 0
+    nonfinite: int = 0
+    timeout: int = 0
+    consecutive: int = 0
+
+
+class RealtimeRunner:
+    """Runs an exported policy on a robot in real time; see the module docstring.
+
+    Args:
+        model: an exported model file (``elasticflow export``), ``"default"`` (the shipped
+            policy), or a loaded :class:`~elasticflow.deploy.exported.ExportedPolicy` (or any
+            :class:`ChunkModel`).
+        robot: a :class:`~elasticflow.deploy.robot.Robot`.
+        control_hz: tick rate (Hz); default: the robot's rate, else the model's training rate.
+        horizon: fixed control horizon ``T`` (s) within the model's range; ``None``: the model's
+            own choice per call (elastic horizon).
+        cfg_scale: guidance scale ``w`` (default: the export's).
+        log: write an MCAP log of the run here (observations, actions, chunks, timing,
+            instruction, events); ``None``: no log.
+        replan_every: control steps between model calls (default 1: a new plan at every
+            control step, which a 1-NFE call of a few ms affords at 80 Hz; the shipped policy
+            measured 91.1 % on MT50 so, against 84.8 % every 4 steps and 82.0 % every 8, with
+            less jerk: docs/results.md).
+        blend_steps: steps over which a new chunk cross-fades into the current plan.
+        max_failures: consecutive failed model calls after which the run stops.
+        inference_timeout_s: a model call slower than this is discarded as a failure.
+        threads: torch threads of the model (default 1: the other core stays with the tick).
+        seed: seed of the sampler noise (a loaded model keeps its own).
+        flush_every_s: the log's flush interval (what a killed process can lose at most).
+
+    Raises:
+        ModelFileError: the model file is missing/corrupt/foreign, or does not fit the robot
+            (state or action size, action range outside the robot's bounds), or the horizon is
+            outside the model's range.
+        ValueError: bad settings (rates, counts).
+    """
+
+    def __init__(
+        self,
+        model: str | Path | ChunkModel,
+        robot: Robot,
+        control_hz: float | None = None,
+        horizon: float | None = None,
+        cfg_scale: float | None = None,
+        log: str | Path | None = None,
+        *,
+        replan_every: int = 1,
+        blend_steps: int = 4,
+        max_failures: int = 5,
+        inference_timeout_s: float = 0.25,
+        threads: int | None = 1,
+        seed: int = 0,
+        flush_every_s: float = 0.1,
+    ) -> None:
+        self.low, self.high = check_robot(robot)
+        self.robot = robot
+        if isinstance(model, (str, Path)):
+            self.model: ChunkModel = ExportedPolicy(
+                model, cfg_scale=cfg_scale, horizon_s=horizon, threads=threads, seed=seed
+            )
+        else:
+            if cfg_scale is not None or horizon is not None:
+                raise ValueError(
+                    "cfg_scale/horizon: set them on the loaded model (ExportedPolicy(...)),"
+                    " not on the runner"
+                )
+            self.model = model
+        m = self.model
+        if m.action_dim != robot.action_dim:
+            raise ModelFileError(
+                f"model: it outputs {m.action_dim}-D actions, the robot takes {robot.action_dim}-D"
+            )
+        if m.state_dim != robot.state_dim:
+            raise ModelFileError(
+                f"model: it takes a {m.state_dim}-D state, the robot observes {robot.state_dim}-D"
+            )
+        tol = 1e-5
+        if np.any(m.action_min < self.low - tol) or np.any(m.action_max > self.high + tol):
+            raise ModelFileError(
+                f"model: its actions span [{_fmt(m.action_min)}, {_fmt(m.action_max)}], outside"
+                f" the robot's bounds [{_fmt(self.low)}, {_fmt(self.high)}]"
+            )
+        hz = control_hz if control_hz is not None else (robot.control_hz or m.control_hz)
+        hz = check_float("control_hz", hz, low=0.0, low_open=True, high=MAX_CONTROL_HZ)
+        if robot.control_hz is not None and abs(robot.control_hz - hz) > 1e-9:
+            raise ValueError(
+                f"control_hz: the robot runs at {robot.control_hz:g} Hz, not {hz:g} Hz"
+                " (configure the robot's rate)"
+            )
+        if replan_every < 1 or blend_steps < 0 or max_failures < 1:
+            raise ValueError(
+                "replan_every and max_failures must be >= 1, blend_steps >= 0; got"
+                f" {replan_every}, {max_failures}, {blend_steps}"
+            )
+        if not (inference_timeout_s > 0 and flush_every_s > 0):
+            raise ValueError("inference_timeout_s and flush_every_s must be > 0")
+        if abs(hz - m.control_hz) > 1e-9:
+            warnings.warn(
+                f"control_hz: running at {hz:g} Hz, the model was trained at {m.control_hz:g} Hz"
+                " (its horizon is in seconds, so chunks are resampled to the new rate; actions"
+                " that are per-step deltas change speed)",
+                stacklevel=2,
+            )
+        self.control_hz = float(hz)
+        self.replan_every = int(replan_every)
+        self.blend_steps = int(blend_steps)
+        self.max_failures = int(max_failures)
+        self.inference_timeout_s = float(inference_timeout_s)
+        self.log_path = None if log is None else Path(log)
+        self.flush_every_s = float(flush_every_s)
+        self._stop = threading.Event()
+        self._busy = threading.Lock()  # held while a loop runs: one loop per runner
+        self._thread: threading.Thread | None = None
+        self._report: RunReport | None = None
+        self._run_error: BaseException | None = None
+        self._stop_reason: str | None = None
+
+    # ---------------------------------------------------------------------------------------
+    # Public API
+    # ---------------------------------------------------------------------------------------
+    def run(
+        self, instruction: str, seconds: float | None = None, until_success: bool = False
+    ) -> RunReport:
+        """Runs until ``seconds`` of wall time have passed, the robot reports success (with
+        ``until_success``), its episode ends, :meth:`stop` is called, a signal arrives, or a
+        fault stops it; returns the :class:`RunReport`.
+
+        On the main thread, SIGINT and SIGTERM stop the run cleanly (the previous handlers are
+        restored afterwards).
+
+        Raises:
+            ValueError: empty instruction, or ``seconds`` not in ``(0, 1 week]`` (before
+                anything runs).
+            RuntimeError: this runner is already running (from another thread, or
+                :meth:`start`): one runner drives one robot with one loop at a time.
+        """
+        self._check_run_args(instruction, seconds)
+        self._claim("run")
+        try:
+            self._stop.clear()
+            self._stop_reason = None
+            with self._signals():
+                return self._run(instruction, seconds, until_success)
+        finally:
+            self._busy.release()
+
+    def start(
+        self, instruction: str, seconds: float | None = None, until_success: bool = False
+    ) -> None:
+        """Starts :meth:`run` in a background thread; :meth:`stop` or :meth:`wait` ends it.
+        ``RuntimeError`` if this runner is already running."""
+        self._check_run_args(instruction, seconds)
+        self._claim("start")
+        self._stop.clear()
+        self._stop_reason = None
+        self._report = None
+        self._run_error = None
+
+        def target() -> None:
+            try:
+                self._report = self._run(instruction, seconds, until_success)
+            except BaseException as e:  # surfaced by wait()
+                self._run_error = e
+            finally:
+                self._busy.release()
+
+        self._thread = threading.Thread(target=target, name="elasticflow-tick", daemon=True)
+        self._thread.start()
+
+    def stop(self) -> RunReport | None:
+        """Asks the run to stop and waits for its report (``None`` if nothing was started)."""
+        self._request_stop("stopped")
+        return self.wait() if self._thread is not None else self._report
+
+    def wait(self, timeout: float | None = None) -> RunReport | None:
+        """Waits for a background run to end; returns its report (``None`` on timeout)."""
+        if self._thread is None:
+            return self._report
+        self._thread.join(timeout)
+        if self._thread.is_alive():
+            return None
+        if self._run_error is not None:
+            raise self._run_error
+        return self._report
+
+    @property
+    def running(self) -> bool:
+        """Whether a background run is in progress."""
+        return self._thread is not None and self._thread.is_alive()
+
+    def __enter__(self) -> RealtimeRunner:
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        if self.running:
+            self.stop()
+
+    # ---------------------------------------------------------------------------------------
+    # Internals
+    # ---------------------------------------------------------------------------------------
+    def _check_run_args(self, instruction: str, seconds: float | None) -> None:
+        if not isinstance(instruction, str) or not instruction.strip():
+            raise ValueError("instruction: empty instruction")
+        if seconds is not None:
+            check_float("seconds", seconds, low=0.0, low_open=True, high=MAX_SECONDS)
+
+    def _claim(self, what: str) -> None:
+        """Takes the one-loop-at-a-time lock, or raises ``RuntimeError``."""
+        if not self._busy.acquire(blocking=False):
+            raise RuntimeError(
+                f"{what}: this runner is already running a loop; one runner drives one robot"
+                " (and writes one log) at a time: wait for it, stop() it, or build a second"
+                " runner for a second robot"
+            )
+
+    def _request_stop(self, reason: str) -> None:
+        if self._stop_reason is None:
+            self._stop_reason = reason
+        self._stop.set()
+
+    @contextmanager
+    def _signals(self) -> Iterator[None]:
+        if threading.current_thread() is not threading.main_thread():
+            yield
+            return
+
+        def handler(signum: int, frame: FrameType | None) -> None:
+            self._request_stop(signal.Signals(signum).name)
+
+        old = {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}
+        try:
+            yield
+        finally:
+            for s, h in old.items():
+                signal.signal(s, h)
+
+    def _run(self, instruction: str, seconds: float | None, until_success: bool) -> RunReport:
+        model, robot, hz = self.model, self.robot, self.control_hz
+        period = 1.0 / hz
+        dim = robot.action_dim
+        model.embed(instruction)  # instruction embedding: computed once, before the loop
+        warm = getattr(model, "warmup", None)
+        if callable(warm):
+            warm(instruction)
+        max_steps = round(model.t_max_s * hz) + 1
+        sched = ActionScheduler(dim, 4 * max_steps + 4 * self.replan_every, hz, self.blend_steps)
+        logger = (
+            McapLogger(str(self.log_path), flush_every_s=self.flush_every_s)
+            if self.log_path is not None
+            else None
+        )
+        t0_ns = time.time_ns()
+        failures = _Failures()
+        fail_lock = threading.Lock()
+        inference_s = Histogram()
+        chunks = 0
+        error: str | None = None
+        old_switch = sys.getswitchinterval()
+
+        def log(topic: str, t_ns: int, payload: dict[str, Any]) -> None:
+            if logger is not None:
+                logger.log(topic, t_ns, payload)
+
+        def event(kind: str, **info: Any) -> None:
+            log("/events", time.time_ns(), {"event": kind, **info})
+
+        def fail(kind: str, step: int, detail: str) -> None:
+            with fail_lock:
+                setattr(failures, kind, getattr(failures, kind) + 1)
+                failures.consecutive += 1
+                n = failures.consecutive
+            event("model_" + kind, step=step, detail=detail, consecutive=n)
+            if n >= self.max_failures:
+                self._request_stop("model_failures")
+
+        def plan_chunk(state: npt.NDArray[np.float32], step: int) -> bool:
+            """One model call from the state at ``step``; submits its chunk. False if failed."""
+            nonlocal chunks
+            t_call = time.perf_counter()
+            inflight[0] = t_call
+            try:
+                p = model.plan(state, instruction)
+                ok = bool(np.all(np.isfinite(p.knots))) and math.isfinite(p.horizon_s)
+                why = "" if ok else "NaN/inf in the model's output"
+            except Exception as e:
+                inflight[0] = None
+                fail("error", step, f"{type(e).__name__}: {e}")
+                return False
+            dt = time.perf_counter() - t_call
+            inflight[0] = None
+            if timed_out[0] == t_call:  # the tick already counted this call as a timeout
+                return False
+            if dt > self.inference_timeout_s:
+                fail("timeout", step, f"call took {dt * 1e3:.1f} ms")
+                return False
+            if not ok:
+                fail("nonfinite", step, why)
+                return False
+            horizon = min(max(p.horizon_s, model.t_min_s), model.t_max_s)
+            rows = resample_chunk(p.knots, horizon, hz)
+            accepted = sched.submit(rows, step / hz)
+            inference_s.add(dt)
+            chunks += 1
+            with fail_lock:
+                failures.consecutive = 0
+            log(
+                "/chunk",
+                time.time_ns(),
+                {
+                    "obs_step": step,
+                    "horizon_s": horizon,
+                    "knots": p.knots,
+                    "steps": int(rows.shape[0]),
+                    "accepted": accepted,
+                    "inference_ms": dt * 1e3,
+                },
+            )
+            return True
+
+        inflight: list[float | None] = [None]
+        timed_out: list[float | None] = [None]
+        timed_out_n = [0]
+        latest: list[tuple[npt.NDArray[np.float32], int]] = []
+        new_obs = threading.Event()
+
+        next_plan = [self.replan_every]  # the step of the next model call
+
+        def infer() -> None:
+            while not self._stop.is_set():
+                new_obs.wait(0.05)
+                new_obs.clear()
+                if self._stop.is_set():
+                    break
+                state, step = latest[-1]
+                if step < next_plan[0]:
+                    continue
+                next_plan[0] = step + self.replan_every
+                plan_chunk(state, step)
+
+        late = Histogram()
+        overhead = Histogram()
+        robot_s = Histogram()
+        misses = 0
+        success_step: int | None = None
+        any_success: bool | None = None
+        step = 0
+        first_tick_s: float | None = None
+        last_tick_s = 0.0
+        n_ticks = 0
+        worker: threading.Thread | None = None
+        ticker = Ticker(hz)
+        tick = ControlTick(sched, self.low, self.high, logger)
+        action = np.zeros(dim, dtype=np.float32)
+        try:
+            if logger is not None:
+                logger.add_metadata("model", {k: str(v) for k, v in model.describe().items()})
+                logger.add_metadata("run", self._settings(instruction, seconds, until_success))
+            obs = robot.reset()
+            state = self._state(obs)
+            event("reset")
+            log("/instruction", time.time_ns(), {"instruction": instruction, "step": 0})
+            # The first plan before the clock starts: the run opens on a planned action, and
+            # nothing is sent to the robot unless the model works (up to max_failures tries).
+            while not plan_chunk(state, 0):
+                if self._stop.is_set():
+                    raise _Abort
+            latest.append((state, 0))
+            worker = threading.Thread(target=infer, name="elasticflow-inference", daemon=True)
+            sys.setswitchinterval(min(old_switch, 0.0005))
+            gc.freeze()  # everything allocated so far: out of the collector's way on the tick
+            worker.start()
+            limit = None if seconds is None else max(1, round(seconds * hz))
+            ticker.start()
+            event("start", control_hz=hz)
+            prev_overhead = 0.0
+            while not self._stop.is_set():
+                k, lateness, skipped = ticker.wait()
+                t_tick = time.perf_counter()
+                if skipped:
+                    misses += skipped
+                    event("ticks_skipped", step=k, skipped=skipped)
+                late.add(lateness)
+                last_tick_s = k * period + lateness  # when this tick started (s)
+                if first_tick_s is None:
+                    first_tick_s = last_tick_s
+                n_ticks += 1
+                tick.begin(k, action)  # pop step k, clamp to the bounds, jerk (Rust)
+                t_robot = time.perf_counter()
+                try:
+                    robot.act(action)
+                    obs = robot.observe()
+                    state = self._state(obs)
+                except Exception as e:
+                    error = f"{type(e).__name__}: {e}"
+                    event("robot_error", step=k, detail=error, trace=traceback.format_exc())
+                    self._request_stop("robot_error")
+                    break
+                t_back = time.perf_counter()
+                robot_s.add(t_back - t_robot)
+                step = k + 1
+                latest.append((state, step))
+                if len(latest) > 2:
+                    del latest[0]
+                t_ns = t0_ns + int((k * period + lateness) * 1e9)
+                success = None if obs.success is None else bool(obs.success)
+                tick.log_step(k, t_ns, state, success, lateness, t_back - t_robot, prev_overhead)
+                if obs.success is not None:
+                    any_success = bool(any_success) or bool(obs.success)
+                    if obs.success and success_step is None:
+                        success_step = step
+                        event("success", step=step)
+                        if until_success:
+                            self._request_stop("success")
+                if obs.done:
+                    self._request_stop("episode_end")
+                if limit is not None and step >= limit:
+                    self._request_stop("seconds")
+                t_call = inflight[0]
+                if t_call is not None:
+                    # A call past its timeout counts once per timeout interval while it hangs.
+                    over = int((time.perf_counter() - t_call) / self.inference_timeout_s)
+                    if over > 0:
+                        if timed_out[0] != t_call:
+                            timed_out[0], timed_out_n[0] = t_call, 0
+                        while timed_out_n[0] < over:
+                            timed_out_n[0] += 1
+                            fail("timeout", k, "model call still running past the timeout")
+                if step >= next_plan[0]:
+                    new_obs.set()  # wake the inference thread only when a plan is due
+                work = time.perf_counter() - t_tick
+                prev_overhead = work - (t_back - t_robot)
+                overhead.add(prev_overhead)
+                if lateness + work > period:
+                    misses += 1
+        except _Abort:
+            pass
+        except BaseException as e:
+            error = f"{type(e).__name__}: {e}"
+            event("runner_error", detail=error, trace=traceback.format_exc())
+            self._request_stop("runner_error")
+            raise
+        finally:
+            self._stop.set()
+            new_obs.set()
+            if worker is not None:
+                worker.join(timeout=max(1.0, 2 * self.inference_timeout_s))
+                if worker.is_alive():
+                    event("inference_thread_hung")
+            sys.setswitchinterval(old_switch)
+            reason = self._stop_reason or "stopped"
+            event("stop", reason=reason, steps=step)
+            messages = 0
+            if logger is not None:
+                messages = logger.stats()["logged"]
+                logger.close()
+        stats = sched.stats()
+        span = 0.0 if first_tick_s is None else last_tick_s - first_tick_s
+        achieved = (n_ticks - 1) / span if n_ticks > 1 and span > 0 else float("nan")
+        oh_p50 = overhead.percentile(50) if overhead.n else 0.0
+        return RunReport(
+            instruction=instruction,
+            robot=repr(robot),
+            model=model.describe(),
+            steps=step,
+            seconds=span + period if n_ticks else 0.0,
+            control_hz_target=hz,
+            control_hz_achieved=float(achieved),
+            tick_jitter_ms=late.summary(1e3),
+            tick_overhead_us=overhead.summary(1e6),
+            tick_overhead_pct_of_period=oh_p50 / period * 100,
+            robot_ms=robot_s.summary(1e3),
+            inference_ms=inference_s.summary(1e3),
+            chunks=chunks,
+            deadline_misses=misses,
+            underruns=stats["underruns"],
+            dropped=stats["dropped"],
+            overwritten=stats["overwritten"],
+            failures={
+                "error": failures.error,
+                "nonfinite": failures.nonfinite,
+                "timeout": failures.timeout,
+            },
+            jerk=tick.jerk,
+            success=any_success,
+            first_success_step=success_step,
+            stop_reason=reason,
+            error=error,
+            log_path=None if self.log_path is None else str(self.log_path),
+            log_messages=messages,
+            settings=self._settings(instruction, seconds, until_success),
+        )
+
+    def _state(self, obs: Observation) -> npt.NDArray[np.float32]:
+        s = np.asarray(obs.state, dtype=np.float32).reshape(-1)
+        if s.shape[0] != self.model.state_dim:
+            raise ValueError(
+                f"robot: observed a {s.shape[0]}-D state, the model takes {self.model.state_dim}"
+            )
+        if not np.isfinite(s).all():
+            raise ValueError("robot: observed a state with NaN/inf")
+        return s
+
+    def _settings(self, instruction: str, seconds: float | None, until: bool) -> dict[str, str]:
+        return {
+            "instruction": instruction,
+            "seconds": str(seconds),
+            "until_success": str(until),
+            "control_hz": str(self.control_hz),
+            "replan_every": str(self.replan_every),
+            "blend_steps": str(self.blend_steps),
+            "max_failures": str(self.max_failures),
+            "inference_timeout_s": str(self.inference_timeout_s),
+            "robot": repr(self.robot),
+        }
+
+
+class _Abort(Exception):
+    """The run stopped before its loop started (e.g. the first model calls all failed)."""
+
+
+def _fmt(a: npt.NDArray[np.floating]) -> str:
+    return ", ".join(f"{float(v):.3g}" for v in np.asarray(a).reshape(-1))
+
+
+def format_report(r: RunReport) -> str:
+    """Human-readable summary of a :class:`RunReport`."""
+    jit, oh, inf, rb = r.tick_jitter_ms, r.tick_overhead_us, r.inference_ms, r.robot_ms
+    jerk = "n/a" if r.jerk is None else f"{r.jerk:.3g} (action units^2/s^6, executed actions)"
+    succ = {None: "n/a", True: f"yes (step {r.first_success_step})", False: "no"}[r.success]
+    f = r.failures
+    lines = [
+        f"ElasticFlow run: {r.robot}, {r.model.get('model')} ({r.model.get('format')},"
+        f" w={r.model.get('cfg_scale')}, horizon {r.model.get('horizon_s')})",
+        f"  instruction       {r.instruction!r}",
+        f"  control rate      {r.control_hz_achieved:8.2f} Hz achieved / {r.control_hz_target:g}"
+        f" Hz target  ({r.steps} steps in {r.seconds:.2f} s)",
+        f"  tick jitter       p50 {jit['p50']:.3f} ms  p99 {jit['p99']:.3f} ms"
+        f"  max {jit['max']:.3f} ms",
+        f"  tick overhead     p50 {oh['p50']:.1f} us  p99 {oh['p99']:.1f} us"
+        f"  ({r.tick_overhead_pct_of_period:.2f} % of the period; robot step"
+        f" p50 {rb['p50']:.2f} ms)",
+        f"  inference         p50 {inf['p50']:.2f} ms  p99 {inf['p99']:.2f} ms"
+        f"  ({r.chunks} chunks)",
+        f"  deadline misses   {r.deadline_misses}",
+        f"  scheduler         {r.underruns} underruns, {r.dropped} dropped (late),"
+        f" {r.overwritten} overwritten",
+        f"  model failures    {f['error']} errors, {f['nonfinite']} NaN/inf,"
+        f" {f['timeout']} timeouts",
+        f"  jerk              {jerk}",
+        f"  success           {succ}",
+        f"  stopped           {r.stop_reason}" + (f": {r.error}" if r.error else ""),
+    ]
+    if r.log_path:
+        lines.append(f"  log               {r.log_path} ({r.log_messages} messages)")
+    return "\n".join(lines)

@@ -1,0 +1,234 @@
+"""Eager inference: a trained policy as "observation + instruction in, action chunk out".
+
+:class:`ChunkPolicy` loads a training checkpoint (or the policy shipped in ``models/``), keeps the
+normalisation statistics, the language encoder (instruction embeddings are computed once per
+instruction and cached) and the sampler of the objective it was trained with, and returns chunks
+in robot units:
+
+- ``knots`` ``[B, K, D]``: the chunk's K knots at ``s_k = k T / (K - 1)``, denormalised;
+- ``horizon_s`` ``[B]``: the control horizon ``T`` in seconds they span (the caller's, or the
+  model's own choice from its horizon head when the model was trained on elastic labels).
+
+The Rust :func:`elasticflow._core.resample_chunk` turns them into ``round(T * control_hz)``
+control steps (DESIGN.md section 4).
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+import torch
+
+from elasticflow.config import Config, config_from_dict
+from elasticflow.modeling.base import Context
+from elasticflow.modeling.encoders import LanguageEncoder, make_language_encoder
+from elasticflow.modeling.mlp import PolicyNetwork
+from elasticflow.modeling.normalization import NormStats
+from elasticflow.modeling.objectives import Objective
+from elasticflow.user_input import (
+    MAX_LATENCY_CALLS,
+    MAX_NFE,
+    check_cfg_scale,
+    check_count,
+    check_float,
+)
+
+__all__ = ["DEFAULT_MODEL", "ChunkPolicy", "Chunks", "resolve_model_path"]
+
+#: The policy shipped with the package (``--model default``): a checkpoint folder.
+DEFAULT_MODEL = Path(__file__).resolve().parents[3] / "models" / "elasticflow-mt50"
+
+
+def resolve_model_path(spec: str | Path) -> Path:
+    """``"default"`` -> the shipped policy folder; anything else is a checkpoint folder or file
+    that must exist."""
+    if str(spec) == "default":
+        if not DEFAULT_MODEL.is_dir():
+            raise FileNotFoundError(
+                f"model: the shipped default policy {DEFAULT_MODEL} is missing from this install"
+            )
+        return DEFAULT_MODEL
+    p = Path(spec)
+    if not p.exists():
+        raise FileNotFoundError(f"model: no checkpoint file or folder {p}")
+    return p
+
+
+@dataclass
+class Chunks:
+    """A batch of chunks in robot units: ``knots`` [B, K, D] float32, ``horizon_s`` [B]."""
+
+    knots: npt.NDArray[np.float32]
+    horizon_s: npt.NDArray[np.float64]
+
+
+class ChunkPolicy:
+    """A trained policy for inference on the CPU (or ``device``), batch of any size.
+
+    Args:
+        path: a checkpoint folder or ``.safetensors`` file (``elasticflow train`` writes
+            ``runs/NAME/last``), or ``"default"`` (the shipped policy).
+        nfe: network evaluations per chunk (default: the objective's; MeanFlow: 1).
+        cfg_scale: guidance scale ``w`` (1 = no guidance; default: the objective's).
+        horizon_s: fixed control horizon ``T`` in seconds; ``None``: the model's own (its
+            horizon head when trained on elastic labels, else the middle of its range).
+        weights: ``"ema"`` (default) or ``"raw"`` parameters of a training checkpoint.
+    """
+
+    def __init__(
+        self,
+        path: str | Path,
+        *,
+        nfe: int | None = None,
+        cfg_scale: float | None = None,
+        horizon_s: float | None = None,
+        weights: str = "ema",
+        device: str = "cpu",
+        seed: int = 0,
+    ) -> None:
+        from elasticflow.modeling.checkpoint import load_checkpoint, load_weights, select_weights
+
+        self.path = resolve_model_path(path)
+        ck = load_checkpoint(self.path)
+        self.config: Config = config_from_dict(ck["config"])
+        self.meta: dict[str, Any] = {
+            k: v for k, v in ck.items() if k not in ("model", "ema", "optimizer", "rng")
+        }
+        m = self.config.model
+        self.language: LanguageEncoder = make_language_encoder(str(ck["language_encoder"]))
+        self.stats = NormStats.from_dict(ck["norm_stats"])
+        self.control_hz = float(ck["control_hz"])
+        self.device = torch.device(device)
+        from elasticflow.modeling.factory import build_policy
+
+        self.model: PolicyNetwork = build_policy(self.config, self.language)
+        load_weights(self.model, select_weights(ck, weights), str(self.path))
+        self.model.to(self.device).eval()
+        self.objective = Objective(self.config.objective)
+        self.nfe = check_count("nfe", nfe if nfe is not None else self.config.objective.nfe,
+                               high=MAX_NFE)  # fmt: skip
+        obj = self.config.objective
+        default_w = 1.0 if obj.guidance == "folded" else obj.cfg_scale
+        self.cfg_scale = check_cfg_scale(default_w if cfg_scale is None else cfg_scale)
+        if horizon_s is not None:
+            horizon_s = check_float("horizon", horizon_s, low=0.0, low_open=True)
+        self.elastic = self.config.train.horizon == "label"
+        if horizon_s is not None and not m.t_min <= horizon_s <= m.t_max:
+            raise ValueError(
+                f"horizon: {horizon_s} s is outside the model's range [{m.t_min}, {m.t_max}] s"
+            )
+        self.horizon_s = horizon_s
+        self.generator = torch.Generator(device=self.device).manual_seed(seed)
+
+    # ---------------------------------------------------------------------------------------
+    @property
+    def action_dim(self) -> int:
+        return self.config.model.action_dim
+
+    @property
+    def state_dim(self) -> int:
+        return self.config.model.state_dim
+
+    @property
+    def num_knots(self) -> int:
+        return self.config.model.num_knots
+
+    @property
+    def num_parameters(self) -> int:
+        return self.model.num_parameters()
+
+    def describe(self) -> dict[str, Any]:
+        """Size, objective and sampling settings (for reports)."""
+        return {
+            "model": str(self.path),
+            "objective": self.config.objective.kind,
+            "nfe": self.nfe,
+            "cfg_scale": self.cfg_scale,
+            "horizon_s": self.horizon_s if self.horizon_s is not None else "auto",
+            "parameters": self.num_parameters,
+            "num_knots": self.num_knots,
+            "train_steps": self.meta.get("step"),
+            "train_seconds": self.meta.get("train_seconds"),
+            "language_encoder": self.meta.get("language_encoder"),
+        }
+
+    def _context(
+        self, state: torch.Tensor, instructions: Sequence[str]
+    ) -> tuple[Context, Context | None]:
+        tokens, mask = self.language.encode(list(instructions))
+        tokens, mask = tokens.to(self.device), mask.to(self.device)
+        ctx = self.model.encode_context(state, tokens, mask)
+        null = None
+        if self.cfg_scale != 1.0 and not self.config.model.guidance_input:
+            drop = torch.ones(state.shape[0], dtype=torch.bool, device=self.device)
+            null = self.model.encode_context(state, tokens, mask, drop_language=drop)
+        return ctx, null
+
+    @torch.no_grad()
+    def __call__(
+        self, states: npt.ArrayLike, instructions: Sequence[str], noise: torch.Tensor | None = None
+    ) -> Chunks:
+        """``states`` [B, S] in robot units, one instruction per row -> :class:`Chunks`."""
+        s = np.asarray(states, dtype=np.float32)
+        if s.ndim == 1:
+            s = s[None]
+        if s.ndim != 2 or s.shape[1] != self.state_dim:
+            raise ValueError(f"states: expected [B, {self.state_dim}], got {s.shape}")
+        if len(instructions) != s.shape[0]:
+            raise ValueError(
+                f"instructions: {len(instructions)} given for a batch of {s.shape[0]} states"
+            )
+        for text in instructions:
+            if not isinstance(text, str) or not text.strip():
+                raise ValueError("instruction: empty instruction")
+        b = s.shape[0]
+        state = self.stats.normalize_state(torch.from_numpy(s).to(self.device))
+        ctx, null = self._context(state, instructions)
+        if self.horizon_s is not None:
+            horizon = torch.full((b,), float(self.horizon_s), device=self.device)
+        elif self.elastic:
+            horizon = self.model.predict_horizon(ctx)
+        else:
+            m = self.config.model
+            horizon = torch.full((b,), 0.5 * (m.t_min + m.t_max), device=self.device)
+        shape = (b, self.num_knots, self.action_dim)
+        x = self.objective.sample(
+            self.model,
+            horizon,
+            ctx,
+            null,
+            nfe=self.nfe,
+            cfg_scale=self.cfg_scale,
+            noise=noise,
+            shape=shape,
+            generator=self.generator,
+        )
+        knots = self.stats.denormalize_actions(x.clamp(-1.0, 1.0)).cpu().numpy()
+        return Chunks(knots.astype(np.float32), horizon.double().cpu().numpy())
+
+    def measure_latency(
+        self, state: npt.ArrayLike, instruction: str, calls: int = 200, warmup: int = 20
+    ) -> npt.NDArray[np.float64]:
+        """Wall time (ms) of ``calls`` batch-1 policy calls after ``warmup``, each one
+        observation in, chunk resampled to control steps out (DESIGN.md section 7).
+        ``1 <= calls <= 100,000``, ``0 <= warmup <= 100,000``."""
+        from elasticflow._core import resample_chunk
+
+        calls = check_count("latency_calls", calls, low=1, high=MAX_LATENCY_CALLS)
+        warmup = check_count("warmup", warmup, low=0, high=MAX_LATENCY_CALLS)
+
+        s = np.asarray(state, dtype=np.float32).reshape(1, -1)
+        out = []
+        for i in range(warmup + calls):
+            t0 = time.perf_counter()
+            c = self(s, [instruction])
+            resample_chunk(c.knots[0], float(c.horizon_s[0]), self.control_hz)
+            if i >= warmup:
+                out.append((time.perf_counter() - t0) * 1e3)
+        return np.asarray(out)

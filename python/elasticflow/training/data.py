@@ -1,0 +1,849 @@
+"""Demonstrations on disk (robomimic / LIBERO HDF5), normalisation, and training chunks.
+
+Layout read (robomimic, also used by LIBERO; DESIGN.md section 5)::
+
+    data/                      attrs: env_args (JSON), total, [problem_info (JSON)],
+                                      [instruction], [control_hz]
+    data/demo_<i>/actions      [L, D] float
+    data/demo_<i>/obs/<key>    [L, ...]  low-dim [L, S_key] or images uint8 [L, H, W, C]
+    data/demo_<i>/...          attrs: num_samples, [instruction], [language_instruction]
+    mask/<split>               optional robomimic filter key: list of demo names
+
+Three pieces:
+
+- :class:`DemoDataset` loads every demo of one or more files into memory and checks it (a missing
+  key, a truncated file, NaN/inf, inconsistent shapes raise a :class:`ValueError` naming the file,
+  the demo and, where it applies, the key and the first bad step).
+- :class:`NormStats` holds the per-dimension statistics that travel with the model: actions are
+  mapped to ``[-1, 1]`` by their min/max, states are z-scored.
+- :class:`ChunkSampler` (a ``torch.utils.data.Dataset``) yields, for every demo step, the
+  normalised state, the instruction, the camera images, and the next ``T`` seconds of normalised
+  actions resampled to ``K`` knots at ``s_k = k T / (K - 1)`` with the same natural cubic spline
+  as the Rust runtime (DESIGN.md section 4). :func:`collate` batches its samples.
+
+Units: times in seconds, rates in Hz; a demo step lasts ``1 / control_hz`` seconds.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import re
+import warnings
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Literal, cast
+
+import h5py  # type: ignore[import-untyped]
+import numpy as np
+import numpy.typing as npt
+import torch
+from torch.utils.data import Dataset, get_worker_info
+
+from elasticflow import _core
+from elasticflow.modeling.normalization import NormStats
+
+__all__ = [
+    "ChunkSampler",
+    "Demo",
+    "DemoDataset",
+    "NormStats",
+    "chunk_knots",
+    "collate",
+    "interpolate_numpy",
+    "interpolation_weights",
+    "window_steps",
+]
+
+F32 = npt.NDArray[np.float32]
+F64 = npt.NDArray[np.float64]
+
+#: Slack (in steps) under which ``T * control_hz`` counts as a whole number of steps.
+STEP_SLACK = 1e-4
+#: Interpolation methods (the names the Rust core accepts).
+METHODS = ("cubic", "linear")
+
+# The Rust evaluation at arbitrary times (``elasticflow._core.interpolate``); older builds of the
+# extension lack it, and the NumPy mirror below (tested equal) is used instead.
+_rust_interpolate = getattr(_core, "interpolate", None)
+
+
+# --------------------------------------------------------------------------------------------
+# Interpolation (mirror of crates/elasticflow-core/src/interpolation.rs)
+# --------------------------------------------------------------------------------------------
+
+
+def interpolation_weights(
+    num_points: int, span_s: float, times_s: npt.ArrayLike, method: str = "cubic"
+) -> F64:
+    """Weights ``W`` (float64 ``[N, M]``) with ``W @ values`` = the trajectory at ``times_s``.
+
+    ``values`` are ``M = num_points`` samples uniformly spaced over ``[0, span_s]`` seconds
+    (point ``m`` at ``m * span_s / (M - 1)``); ``times_s`` (``[N]``, seconds) are clamped to the
+    span. ``method`` "cubic" is the natural cubic spline (zero second derivative at both ends),
+    "linear" is piecewise linear: the same formulas as the Rust ``Resampler``, in NumPy.
+    """
+    if method not in METHODS:
+        raise ValueError(f"method: unknown interpolation method {method!r}; expected {METHODS}")
+    if num_points < 2:
+        raise ValueError(f"num_points: need at least 2 points, got {num_points}")
+    if not (math.isfinite(span_s) and span_s > 0):
+        raise ValueError(f"span_s: must be finite and > 0, got {span_s}")
+    t = np.asarray(times_s, dtype=np.float64).reshape(-1)
+    if not np.all(np.isfinite(t)):
+        raise ValueError("times_s: contains NaN/inf")
+    m = num_points
+    h = span_s / (m - 1)
+    x = np.clip(np.clip(t, 0.0, span_s) / h, 0.0, m - 1)
+    seg = np.minimum(np.floor(x).astype(np.int64), m - 2)
+    u = x - seg
+    rows = np.arange(t.size)
+    w = np.zeros((t.size, m), dtype=np.float64)
+    w[rows, seg] += 1.0 - u
+    w[rows, seg + 1] += u
+    if method == "cubic" and m > 2:
+        # C = A^-1 D2 (rows 0 and M-1 zero): row i applied to the values is h^2/6 * M_i, with
+        # A = tridiag(1, 4, 1) and D2 the second-difference rows, as in the Rust core.
+        k = m - 2
+        a = 4.0 * np.eye(k) + np.eye(k, k=1) + np.eye(k, k=-1)
+        d2 = np.zeros((k, m))
+        i = np.arange(k)
+        d2[i, i] = 1.0
+        d2[i, i + 1] = -2.0
+        d2[i, i + 2] = 1.0
+        c = np.zeros((m, m))
+        c[1:-1] = np.linalg.solve(a, d2)
+        ca = (1.0 - u) ** 3 - (1.0 - u)
+        cb = u**3 - u
+        w += ca[:, None] * c[seg] + cb[:, None] * c[seg + 1]
+    return w
+
+
+def interpolate_numpy(
+    values: npt.ArrayLike, span_s: float, times_s: npt.ArrayLike, method: str = "cubic"
+) -> F32:
+    """NumPy twin of ``elasticflow._core.interpolate``.
+
+    ``values`` ``[M, D]`` uniformly spaced over ``[0, span_s]`` seconds, evaluated at
+    ``times_s`` (``[N]`` seconds, clamped to the span) -> float32 ``[N, D]``.
+    """
+    v = np.asarray(values, dtype=np.float64)
+    if v.ndim != 2:
+        raise ValueError(f"values: expected [M, D], got shape {v.shape}")
+    w = interpolation_weights(v.shape[0], span_s, times_s, method)
+    return (w @ v).astype(np.float32)
+
+
+def _interpolate(values: F32, span_s: float, times_s: F64, method: str) -> F32:
+    """The Rust interpolation when the extension has it, else :func:`interpolate_numpy`."""
+    if _rust_interpolate is not None:
+        return np.asarray(_rust_interpolate(values, span_s, times_s, method), dtype=np.float32)
+    return interpolate_numpy(values, span_s, times_s, method)
+
+
+def _round_half_away(x: float) -> int:
+    """Rust's ``f64::round`` (halves away from zero) for ``x >= 0``."""
+    return math.floor(x + 0.5)
+
+
+def window_steps(horizon_s: float, control_hz: float) -> int:
+    """Demo steps ``n`` a chunk of ``horizon_s`` seconds reads (it reads ``n + 1`` samples).
+
+    ``n = ceil(T * control_hz)`` (so the window's span ``n / control_hz`` covers ``T``), where a
+    product within :data:`STEP_SLACK` of a whole number counts as that number: on the control
+    grid, ``n = round(T * control_hz)``, the window ``horizon_labels`` uses for the same ``T``.
+    Errors unless ``T`` is at least one control step (``round(T * control_hz) >= 1``).
+    """
+    if not (math.isfinite(horizon_s) and horizon_s > 0):
+        raise ValueError(f"horizon_s: must be finite and > 0, got {horizon_s}")
+    if not (math.isfinite(control_hz) and control_hz > 0):
+        raise ValueError(f"control_hz: must be finite and > 0, got {control_hz}")
+    x = horizon_s * control_hz
+    if _round_half_away(x) < 1:
+        raise ValueError(
+            f"horizon_s: {horizon_s} s at {control_hz} Hz is shorter than one control step"
+        )
+    return max(1, math.ceil(x - STEP_SLACK))
+
+
+def chunk_knots(
+    actions: npt.ArrayLike,
+    step: int,
+    horizon_s: float,
+    control_hz: float,
+    num_knots: int,
+    method: str = "cubic",
+    backend: Literal["rust", "numpy"] = "rust",
+) -> F32:
+    """The ``K`` knots of the chunk that starts at demo step ``step`` and lasts ``horizon_s``.
+
+    ``actions`` ``[L, D]`` are one row every ``1 / control_hz`` seconds. The window is the
+    ``n + 1`` samples ``actions[step + j]``, ``j = 0..n`` (``n`` from :func:`window_steps`; past
+    the demo's end the last action is held, as in ``horizon_labels``), taken as uniformly spaced
+    points over ``n / control_hz`` seconds; the natural cubic spline (or linear interpolation)
+    through them is evaluated at ``s_k = k T / (K - 1)``, ``k = 0..K-1``. Returns float32
+    ``[K, D]``. On the control grid this is exactly the down-sampling ``horizon_labels`` checks.
+    ``backend`` "rust" uses ``elasticflow._core.interpolate`` (the NumPy mirror if the extension
+    lacks it), "numpy" always the NumPy mirror.
+    """
+    a = np.asarray(actions, dtype=np.float32)
+    if a.ndim != 2 or a.shape[0] < 1:
+        raise ValueError(f"actions: expected [L, D] with L >= 1, got shape {a.shape}")
+    length = a.shape[0]
+    if not 0 <= step < length:
+        raise IndexError(f"step {step} out of range for a demo of {length} steps")
+    if num_knots < 2:
+        raise ValueError(f"num_knots: need at least 2 knots, got {num_knots}")
+    n = window_steps(horizon_s, control_hz)
+    span = n * (1.0 / control_hz)  # n * dt, as horizon_labels computes it
+    # On the control grid the knots sit at k * span / (K - 1), bit for bit what horizon_labels
+    # uses; off the grid at k * T / (K - 1) inside the (longer) window.
+    t_end = span if abs(horizon_s * control_hz - n) <= STEP_SLACK else horizon_s
+    times = np.arange(num_knots, dtype=np.float64) * (t_end / (num_knots - 1))
+    window = a[np.minimum(np.arange(step, step + n + 1), length - 1)]
+    if backend == "numpy":
+        return interpolate_numpy(window, span, times, method)
+    if backend != "rust":
+        raise ValueError(f"backend: expected 'rust' or 'numpy', got {backend!r}")
+    return _interpolate(window, span, times, method)
+
+
+# --------------------------------------------------------------------------------------------
+# HDF5 reading
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass(eq=False)
+class Demo:
+    """One demonstration, fully in memory.
+
+    ``actions``: float32 ``[L, D]``, one row per control step. ``obs``: per key ``[L, ...]``;
+    low-dim keys float32 ``[L, S_key]`` (1-D keys become ``[L, 1]``), image keys uint8
+    ``[L, H, W, C]`` as stored (absent when the dataset was built with ``load_images=False``).
+    """
+
+    file: Path
+    name: str
+    actions: F32
+    obs: dict[str, np.ndarray]
+    instruction: str
+
+    def __len__(self) -> int:
+        """Number of steps ``L``."""
+        return int(self.actions.shape[0])
+
+
+def _natural_key(name: str) -> tuple[str, int, str]:
+    """Sort key putting ``demo_2`` before ``demo_10``."""
+    m = re.fullmatch(r"(.*?)(\d+)", name)
+    return (m.group(1), int(m.group(2)), name) if m else (name, -1, name)
+
+
+def _attr_str(value: Any) -> str | None:
+    """An HDF5 attribute as a stripped ``str`` (bytes decoded, 1-element arrays unwrapped);
+    ``None`` when absent or empty."""
+    if value is None:
+        return None
+    if isinstance(value, np.ndarray):
+        if value.size != 1:
+            return None
+        value = value.reshape(-1)[0]
+    if isinstance(value, (bytes, np.bytes_)):
+        value = value.decode("utf-8", errors="replace")
+    if not isinstance(value, str):
+        value = str(value)
+    value = value.strip()
+    return value or None
+
+
+def _attr_json(value: Any, where: str) -> dict[str, Any] | None:
+    """An attribute holding a JSON object (``env_args``, ``problem_info``)."""
+    text = _attr_str(value)
+    if text is None:
+        return None
+    try:
+        out = json.loads(text)
+    except json.JSONDecodeError as e:
+        raise ValueError(f"{where} is not valid JSON: {e}") from e
+    return out if isinstance(out, dict) else None
+
+
+def _first_bad_row(x: np.ndarray) -> tuple[int, int] | None:
+    """``(step, count)`` of the first row of ``x`` (``[L, ...]``) with NaN/inf, and how many."""
+    bad = ~np.isfinite(x.reshape(x.shape[0], -1)).all(axis=1)
+    rows = np.flatnonzero(bad)
+    return (int(rows[0]), int(rows.size)) if rows.size else None
+
+
+def _file_control_hz(data: h5py.Group, path: Path) -> tuple[float | None, str]:
+    """The control rate a file declares: ``data.attrs["control_hz"]``, else robomimic's
+    ``env_args["env_kwargs"]["control_freq"]``; ``(None, "")`` if neither."""
+    if "control_hz" in data.attrs:
+        return float(data.attrs["control_hz"]), "data.attrs['control_hz']"
+    env = _attr_json(data.attrs.get("env_args"), f"{path}: data.attrs['env_args']")
+    if env is not None:
+        kwargs = env.get("env_kwargs")
+        if isinstance(kwargs, dict) and isinstance(kwargs.get("control_freq"), (int, float)):
+            return float(kwargs["control_freq"]), "env_args['env_kwargs']['control_freq']"
+    return None, ""
+
+
+class DemoDataset:
+    """All demonstrations of one or more robomimic / LIBERO HDF5 files, loaded and checked.
+
+    Args:
+        paths: HDF5 file(s); a directory stands for its ``*.hdf5`` / ``*.h5`` files (sorted).
+        state_keys: low-dim obs keys concatenated (in this order) into the state vector; ``None``
+            takes every low-dim key (2-D, not uint8, not an image key) of the first demo, sorted.
+        image_keys: image obs keys (uint8 ``[L, H, W, C]``, the same ``H, W, C`` for all).
+        control_hz: the demos' control rate (Hz) for files that do not declare one; a file
+            declares it in ``data.attrs["control_hz"]`` (or robomimic's
+            ``env_args["env_kwargs"]["control_freq"]``). Every file must end up with the same
+            rate, and a declared rate must equal this argument when both are given.
+        filter_key: robomimic filter key (``mask/<filter_key>``, e.g. "train"): only those demos.
+        default_instruction: instruction for demos without one (else that is an error).
+        load_images: read the image arrays (``False``: check their keys/shapes only, no pixels).
+
+    Instruction precedence per demo: ``demo.attrs["instruction"]``,
+    ``demo.attrs["language_instruction"]``, ``data.attrs["problem_info"]["language_instruction"]``
+    (LIBERO), ``data.attrs["instruction"]``, ``default_instruction``.
+
+    Every problem raises a ``ValueError`` naming the file (and the demo, key, first bad step):
+    a missing ``data`` group, ``actions`` or obs key (listing the available keys), a truncated
+    or unreadable file, NaN/inf in actions or state, lengths or dimensions that disagree.
+    """
+
+    def __init__(
+        self,
+        paths: str | Path | Sequence[str | Path],
+        state_keys: Sequence[str] | None = None,
+        image_keys: Sequence[str] = (),
+        control_hz: float | None = None,
+        filter_key: str | None = None,
+        default_instruction: str | None = None,
+        load_images: bool = True,
+    ) -> None:
+        self.files: list[Path] = self._expand(paths)
+        self.state_keys: tuple[str, ...] | None = None if state_keys is None else tuple(state_keys)
+        self.image_keys: tuple[str, ...] = tuple(image_keys)
+        if isinstance(image_keys, str) or isinstance(state_keys, str):
+            raise TypeError("state_keys / image_keys must be sequences of key names, not a str")
+        if self.state_keys is not None and set(self.state_keys) & set(self.image_keys):
+            raise ValueError(
+                f"keys in both state_keys and image_keys: "
+                f"{sorted(set(self.state_keys) & set(self.image_keys))}"
+            )
+        self.filter_key = filter_key
+        self.default_instruction = default_instruction
+        self.load_images = load_images
+        self.demos: list[Demo] = []
+        self.action_dim: int = -1
+        self._key_dims: dict[str, int] = {}
+        self._image_shape: tuple[int, int, int] | None = None  # (H, W, C)
+        self._first: tuple[Path, str] | None = None
+        rates: list[tuple[Path, float, str]] = []
+        for path in self.files:
+            rates.append(self._read_file(path, control_hz))
+        if not self.demos:
+            sel = f" with filter key {filter_key!r}" if filter_key else ""
+            raise ValueError(f"no demos found{sel} in {[str(p) for p in self.files]}")
+        self.control_hz: float = self._resolve_rate(rates, control_hz)
+        assert self.state_keys is not None
+        self.state_dim: int = sum(self._key_dims[k] for k in self.state_keys)
+        self.instructions: list[str] = sorted({d.instruction for d in self.demos})
+
+    # -- public -------------------------------------------------------------------------------
+
+    def __len__(self) -> int:
+        """Number of demos."""
+        return len(self.demos)
+
+    @property
+    def num_steps(self) -> int:
+        """Total number of demo steps (sum of ``L``)."""
+        return sum(len(d) for d in self.demos)
+
+    @property
+    def image_shape(self) -> tuple[int, int, int] | None:
+        """``(H, W, C)`` shared by all image keys, ``None`` without image keys."""
+        return self._image_shape
+
+    def state(self, demo_index: int) -> F32:
+        """float32 ``[L, S]``: the demo's ``state_keys`` concatenated in order (``S`` may be 0)."""
+        demo = self.demos[demo_index]
+        assert self.state_keys is not None
+        if not self.state_keys:
+            return np.zeros((len(demo), 0), dtype=np.float32)
+        return np.concatenate([demo.obs[k] for k in self.state_keys], axis=1).astype(
+            np.float32, copy=False
+        )
+
+    def __repr__(self) -> str:
+        return (
+            f"DemoDataset({len(self.files)} files, {len(self.demos)} demos, "
+            f"{self.num_steps} steps, D={self.action_dim}, S={self.state_dim}, "
+            f"{self.control_hz} Hz, {len(self.instructions)} instructions)"
+        )
+
+    # -- loading ------------------------------------------------------------------------------
+
+    @staticmethod
+    def _expand(paths: str | Path | Sequence[str | Path]) -> list[Path]:
+        items = [paths] if isinstance(paths, (str, Path)) else list(paths)
+        if not items:
+            raise ValueError("paths: no HDF5 files given")
+        files: list[Path] = []
+        for item in items:
+            p = Path(item)
+            if p.is_dir():
+                found = sorted([*p.glob("*.hdf5"), *p.glob("*.h5")])
+                if not found:
+                    raise ValueError(f"{p}: directory holds no *.hdf5 / *.h5 files")
+                files.extend(found)
+            elif p.exists():
+                files.append(p)
+            else:
+                raise FileNotFoundError(f"{p}: no such demonstration file")
+        return files
+
+    def _read_file(self, path: Path, control_hz: float | None) -> tuple[Path, float, str]:
+        where = str(path)
+        try:
+            f = h5py.File(path, "r")
+        except OSError as e:
+            raise ValueError(
+                f"{path}: cannot open as HDF5 (truncated, corrupt or not an HDF5 file): {e}"
+            ) from e
+        demo = ""
+        try:
+            with f:
+                if "data" not in f or not isinstance(f["data"], h5py.Group):
+                    raise ValueError(
+                        f"{path}: no 'data' group (robomimic/LIBERO layout expected); "
+                        f"top-level keys: {sorted(f.keys())}"
+                    )
+                data = f["data"]
+                rate, source = _file_control_hz(data, path)
+                file_instr = self._file_instruction(data, path)
+                for demo in self._demo_names(f, data, path):
+                    self.demos.append(self._read_demo(path, demo, data[demo], file_instr))
+        except (OSError, RuntimeError, KeyError) as e:  # h5py's errors for damaged files
+            part = f"demo {demo}" if demo else "the file's groups and attributes"
+            raise ValueError(
+                f"{path}: read error in {part} (truncated or corrupt file?): {e}"
+            ) from e
+        if rate is None:
+            if control_hz is None:
+                raise ValueError(
+                    f"{where}: control rate unknown: no data.attrs['control_hz'] (or env_args "
+                    "control_freq) in the file and no control_hz argument"
+                )
+            return path, float(control_hz), "the control_hz argument"
+        return path, rate, source
+
+    def _demo_names(self, f: h5py.File, data: h5py.Group, path: Path) -> list[str]:
+        names = [k for k in data.keys() if isinstance(data[k], h5py.Group)]
+        if self.filter_key is None:
+            return sorted(names, key=_natural_key)
+        mask = f.get("mask")
+        available = sorted(mask.keys()) if isinstance(mask, h5py.Group) else []
+        if self.filter_key not in available:
+            raise ValueError(
+                f"{path}: no filter key mask/{self.filter_key}; available filter keys: {available}"
+            )
+        selected = [_attr_str(v) or "" for v in np.asarray(mask[self.filter_key][()]).reshape(-1)]
+        missing = [s for s in selected if s not in names]
+        if missing:
+            raise ValueError(
+                f"{path}: mask/{self.filter_key} names demos that are not in data/: {missing[:5]}"
+            )
+        return sorted(set(selected), key=_natural_key)
+
+    @staticmethod
+    def _file_instruction(data: h5py.Group, path: Path) -> str | None:
+        info = _attr_json(data.attrs.get("problem_info"), f"{path}: data.attrs['problem_info']")
+        if info is not None:
+            text = _attr_str(info.get("language_instruction"))
+            if text is not None:
+                return text
+        return _attr_str(data.attrs.get("instruction"))
+
+    def _read_demo(self, path: Path, name: str, g: h5py.Group, file_instr: str | None) -> Demo:
+        at = f"{path}: demo {name}"
+        if "actions" not in g:
+            raise ValueError(f"{at}: no 'actions' dataset; keys in the demo: {sorted(g.keys())}")
+        actions = np.asarray(g["actions"][()])
+        if actions.ndim != 2 or not np.issubdtype(actions.dtype, np.number):
+            raise ValueError(
+                f"{at}: actions must be a numeric [L, D] array, got {actions.dtype} {actions.shape}"
+            )
+        actions = actions.astype(np.float32, copy=False)
+        length = actions.shape[0]
+        if length == 0:
+            raise ValueError(f"{at}: actions has no steps")
+        if "num_samples" in g.attrs and int(g.attrs["num_samples"]) != length:
+            raise ValueError(
+                f"{at}: attrs['num_samples'] = {int(g.attrs['num_samples'])} but actions has "
+                f"{length} rows (truncated demo?)"
+            )
+        bad = _first_bad_row(actions)
+        if bad is not None:
+            raise ValueError(
+                f"{at}: actions contain NaN/inf, first at step {bad[0]} ({bad[1]} bad steps)"
+            )
+        if self._first is None:
+            self._first = (path, name)
+            self.action_dim = actions.shape[1]
+        elif actions.shape[1] != self.action_dim:
+            raise ValueError(
+                f"{at}: action dimension {actions.shape[1]} differs from {self.action_dim} "
+                f"(demo {self._first[1]} of {self._first[0]})"
+            )
+        obs_group = g.get("obs")
+        obs_keys = sorted(obs_group.keys()) if isinstance(obs_group, h5py.Group) else []
+        if self.state_keys is None:  # resolved on the first demo
+            self.state_keys = tuple(
+                k
+                for k in obs_keys
+                if k not in self.image_keys
+                and isinstance(obs_group[k], h5py.Dataset)
+                and obs_group[k].ndim == 2
+                and obs_group[k].dtype != np.uint8
+                and np.issubdtype(obs_group[k].dtype, np.number)
+            )
+
+        def dataset(key: str) -> h5py.Dataset:
+            if key not in obs_keys or not isinstance(obs_group[key], h5py.Dataset):
+                raise ValueError(f"{at}: obs key {key!r} missing; available obs keys: {obs_keys}")
+            ds = obs_group[key]
+            if ds.shape[0] != length:
+                raise ValueError(
+                    f"{at}: obs/{key} has {ds.shape[0]} steps but actions has {length}"
+                )
+            return ds
+
+        obs: dict[str, np.ndarray] = {}
+        for key in self.state_keys:
+            raw = np.asarray(dataset(key)[()])
+            if raw.ndim == 1:
+                raw = raw[:, None]
+            if raw.ndim != 2 or not np.issubdtype(raw.dtype, np.number):
+                raise ValueError(
+                    f"{at}: obs/{key} is not low-dim ({raw.dtype} {raw.shape}); "
+                    "images belong in image_keys"
+                )
+            value = raw.astype(np.float32, copy=False)
+            bad = _first_bad_row(value)
+            if bad is not None:
+                raise ValueError(
+                    f"{at}: state obs/{key} contains NaN/inf, first at step {bad[0]} "
+                    f"({bad[1]} bad steps)"
+                )
+            dim = self._key_dims.setdefault(key, value.shape[1])
+            if value.shape[1] != dim:
+                raise ValueError(f"{at}: obs/{key} has dimension {value.shape[1]}, expected {dim}")
+            obs[key] = value
+        for key in self.image_keys:
+            ds = dataset(key)
+            if ds.ndim != 4 or ds.dtype != np.uint8:
+                raise ValueError(
+                    f"{at}: image obs/{key} must be uint8 [L, H, W, C], got {ds.dtype} {ds.shape}"
+                )
+            hwc = (int(ds.shape[1]), int(ds.shape[2]), int(ds.shape[3]))
+            if self._image_shape is None:
+                self._image_shape = hwc
+            elif hwc != self._image_shape:
+                raise ValueError(
+                    f"{at}: image obs/{key} is {hwc} (H, W, C); other images are "
+                    f"{self._image_shape}"
+                )
+            if self.load_images:
+                obs[key] = np.asarray(ds[()])
+        instruction = (
+            _attr_str(g.attrs.get("instruction"))
+            or _attr_str(g.attrs.get("language_instruction"))
+            or file_instr
+            or self.default_instruction
+        )
+        if instruction is None:
+            raise ValueError(
+                f"{at}: no language instruction (demo attrs 'instruction' / "
+                "'language_instruction', data.attrs['problem_info'] / 'instruction'); "
+                "pass default_instruction= to use one for such demos"
+            )
+        return Demo(file=path, name=name, actions=actions, obs=obs, instruction=instruction)
+
+    @staticmethod
+    def _resolve_rate(rates: list[tuple[Path, float, str]], argument: float | None) -> float:
+        path0, hz, source0 = rates[0]
+        for path, rate, source in rates:
+            if not (math.isfinite(rate) and rate > 0):
+                raise ValueError(f"{path}: control rate {rate} Hz ({source}) is not > 0")
+            if argument is not None and not math.isclose(rate, argument, rel_tol=1e-9):
+                raise ValueError(
+                    f"{path}: control rate {rate} Hz ({source}) differs from the control_hz "
+                    f"argument {argument} Hz"
+                )
+            if not math.isclose(rate, hz, rel_tol=1e-9):
+                raise ValueError(
+                    f"control rates disagree: {path0} is {hz} Hz ({source0}), "
+                    f"{path} is {rate} Hz ({source})"
+                )
+        return hz
+
+
+# --------------------------------------------------------------------------------------------
+# Normalisation
+# --------------------------------------------------------------------------------------------
+
+
+class ChunkSampler(Dataset[dict[str, Any]]):
+    """Training samples: one per demo step (every step of every kept demo is a start).
+
+    Sample ``i`` -> dict with ``"state"`` float32 ``[S]`` (normalised), ``"actions"`` float32
+    ``[K, D]`` (normalised actions at ``s_k = k T / (K - 1)``, :func:`chunk_knots`: the Rust
+    natural cubic spline through the next ``T`` seconds of the demo, the last action held past
+    its end), ``"horizon"`` float32 scalar ``T`` (seconds), ``"instruction"`` str, ``"images"``
+    uint8 ``[V, C, H, W]`` (when the dataset has image keys and loaded them; ``V`` in
+    ``image_keys`` order, transposed from the stored HWC), ``"demo"`` int (index into
+    ``ds.demos``) and ``"step"`` int.
+
+    Horizons ``T``: ``horizon`` a float: fixed; a tuple ``(lo, hi)``: uniform in ``[lo, hi]``
+    per sample, from a NumPy generator seeded with ``seed`` and the distributed rank (in a
+    DataLoader worker with the worker's seed too, so ranks, workers and epochs draw different
+    horizons; off the control grid the knots still sit at ``k T / (K - 1)``, see
+    :func:`chunk_knots`); ``"label"``: the step's
+    elastic-horizon label, ``horizon_labels`` of the demo's normalised actions (computed once at
+    init) on ``label_grid`` with tolerance ``label_tol`` (normalised units). The default grid is
+    ``np.linspace(t_min, t_max, 6)`` snapped to whole control steps (inside ``[t_min, t_max]``),
+    so a label's chunk is exactly the window ``horizon_labels`` checked. ``t_min`` / ``t_max``
+    (seconds) are the model's horizon range (:attr:`t_max` is what the policy divides ``T`` by):
+    they default to the horizons this sampler draws and must contain them.
+
+    Short demos: a demo with fewer than ``window_steps(T_min) + 1`` steps (shorter than one
+    chunk of the shortest horizon) is skipped with a ``UserWarning`` giving the count
+    (``short_demos="skip"``, the default; see :attr:`skipped`), or is an error
+    (``short_demos="error"``). Skipping every demo is an error.
+    """
+
+    def __init__(
+        self,
+        ds: DemoDataset,
+        stats: NormStats,
+        num_knots: int,
+        horizon: float | tuple[float, float] | Sequence[float] | Literal["label"],
+        t_min: float | None = None,
+        t_max: float | None = None,
+        label_grid: Sequence[float] | None = None,
+        label_tol: float = 0.02,
+        method: str = "cubic",
+        seed: int = 0,
+        short_demos: Literal["skip", "error"] = "skip",
+    ) -> None:
+        if num_knots < 2:
+            raise ValueError(f"num_knots: need at least 2 knots, got {num_knots}")
+        if method not in METHODS:
+            raise ValueError(f"method: unknown interpolation method {method!r}; expected {METHODS}")
+        if stats.action_dim != ds.action_dim or stats.state_dim != ds.state_dim:
+            raise ValueError(
+                f"statistics are for D={stats.action_dim}, S={stats.state_dim}; the dataset has "
+                f"D={ds.action_dim}, S={ds.state_dim}"
+            )
+        if short_demos not in ("skip", "error"):
+            raise ValueError(f"short_demos: expected 'skip' or 'error', got {short_demos!r}")
+        self.ds = ds
+        self.stats = stats
+        self.num_knots = num_knots
+        self.method = method
+        self.seed = seed
+        self.control_hz = ds.control_hz
+        self.mode: Literal["fixed", "uniform", "label"]
+        self.grid: F32 | None = None
+        hz = ds.control_hz
+        if isinstance(horizon, str):
+            if horizon != "label":
+                raise ValueError(f"horizon: expected a float, (lo, hi) or 'label', got {horizon!r}")
+            self.mode = "label"
+            if label_grid is None:
+                if t_min is None or t_max is None:
+                    raise ValueError("horizon='label' needs label_grid or both t_min and t_max")
+                self.grid = self._default_grid(t_min, t_max, hz)
+            else:
+                self.grid = np.unique(np.asarray(label_grid, dtype=np.float32).reshape(-1))
+                if self.grid.size == 0 or not np.all(np.isfinite(self.grid)):
+                    raise ValueError(f"label_grid: need finite horizons, got {label_grid}")
+            lo, hi = float(self.grid[0]), float(self.grid[-1])
+        elif isinstance(horizon, (tuple, list)):  # a list from a YAML config is fine too
+            if len(horizon) != 2:
+                raise ValueError(f"horizon: a range is (lo, hi) in seconds, got {horizon!r}")
+            lo, hi = float(horizon[0]), float(horizon[1])
+            self.mode = "uniform" if hi > lo else "fixed"
+        else:
+            lo = hi = float(cast(float, horizon))
+            self.mode = "fixed"
+        if not (math.isfinite(lo) and math.isfinite(hi) and 0 < lo <= hi):
+            raise ValueError(f"horizon: need 0 < T_min <= T_max (seconds), got {lo}, {hi}")
+        self.t_min = lo if t_min is None else float(t_min)
+        self.t_max = hi if t_max is None else float(t_max)
+        if lo < self.t_min * (1 - 1e-6) or hi > self.t_max * (1 + 1e-6):
+            raise ValueError(
+                f"horizons [{lo}, {hi}] s fall outside t_min..t_max = [{self.t_min}, {self.t_max}]"
+            )
+        self._lo, self._hi = lo, hi
+        self.min_steps = window_steps(lo, hz) + 1  # also checks lo is >= one control step
+        window_steps(hi, hz)
+
+        # Demos kept, their normalised arrays, and (label mode) their labels.
+        self.skipped: list[tuple[Path, str]] = []
+        self._kept: list[int] = []
+        self._actions: list[F32] = []
+        self._states: list[F32] = []
+        self.labels: dict[int, F32] = {}
+        for i, demo in enumerate(ds.demos):
+            if len(demo) < self.min_steps:
+                if short_demos == "error":
+                    raise ValueError(
+                        f"{demo.file}: demo {demo.name}: {len(demo)} steps, shorter than one "
+                        f"chunk of the shortest horizon {lo} s ({self.min_steps} steps at {hz} Hz)"
+                    )
+                self.skipped.append((demo.file, demo.name))
+                continue
+            a = stats.normalize_actions(demo.actions).astype(np.float32)
+            self._kept.append(i)
+            self._actions.append(a)
+            self._states.append(stats.normalize_state(ds.state(i)).astype(np.float32))
+            if self.mode == "label":
+                assert self.grid is not None
+                self.labels[i] = np.asarray(
+                    _core.horizon_labels(a, 1.0 / hz, num_knots, self.grid, label_tol, method),
+                    dtype=np.float32,
+                )
+        if self.skipped:
+            names = ", ".join(f"{p.name}:{n}" for p, n in self.skipped[:5])
+            more = " ..." if len(self.skipped) > 5 else ""
+            warnings.warn(
+                f"ChunkSampler: skipped {len(self.skipped)} of {len(ds.demos)} demos shorter "
+                f"than {self.min_steps} steps ({lo} s at {hz} Hz): {names}{more}",
+                UserWarning,
+                stacklevel=2,
+            )
+        if not self._kept:
+            raise ValueError(
+                f"every demo is shorter than one chunk of the shortest horizon {lo} s "
+                f"({self.min_steps} steps at {hz} Hz)"
+            )
+        lengths = np.array([a.shape[0] for a in self._actions], dtype=np.int64)
+        self._offsets = np.concatenate([[0], np.cumsum(lengths)])
+        self._images = bool(ds.image_keys) and ds.load_images
+        self._rng: np.random.Generator | None = None
+        self._rng_key: int | None = None
+
+    @staticmethod
+    def _default_grid(t_min: float, t_max: float, hz: float) -> F32:
+        if not (0 < t_min <= t_max):
+            raise ValueError(f"need 0 < t_min <= t_max, got {t_min}, {t_max}")
+        lo_steps, hi_steps = math.ceil(t_min * hz - STEP_SLACK), math.floor(t_max * hz + STEP_SLACK)
+        if hi_steps < max(lo_steps, 1):
+            raise ValueError(f"no whole control step at {hz} Hz lies in [{t_min}, {t_max}] s")
+        steps = np.clip(np.round(np.linspace(t_min, t_max, 6) * hz), max(lo_steps, 1), hi_steps)
+        return np.unique(steps / hz).astype(np.float32)
+
+    @property
+    def num_skipped(self) -> int:
+        """Number of demos skipped as shorter than one chunk."""
+        return len(self.skipped)
+
+    def __len__(self) -> int:
+        """Number of samples: the steps of every kept demo."""
+        return int(self._offsets[-1])
+
+    def _locate(self, index: int) -> tuple[int, int]:
+        """``(position among the kept demos, step)`` of sample ``index``."""
+        n = len(self)
+        if index < 0:
+            index += n
+        if not 0 <= index < n:
+            raise IndexError(f"sample {index} out of range for {n} samples")
+        j = int(np.searchsorted(self._offsets, index, side="right")) - 1
+        return j, index - int(self._offsets[j])
+
+    def locate(self, index: int) -> tuple[int, int]:
+        """``(demo index into ds.demos, step)`` of sample ``index``."""
+        j, step = self._locate(index)
+        return self._kept[j], step
+
+    def _generator(self) -> np.random.Generator:
+        info = get_worker_info()
+        key = None if info is None else int(info.seed)
+        if self._rng is None or key != self._rng_key:
+            # Distributed ranks (and DataLoader workers, whose seed changes every epoch) draw
+            # different streams; the main process of one rank keeps one stream across epochs.
+            rank = 0
+            if torch.distributed.is_available() and torch.distributed.is_initialized():
+                rank = torch.distributed.get_rank()
+            entropy = [self.seed, rank] if key is None else [self.seed, rank, key]
+            self._rng, self._rng_key = np.random.default_rng(entropy), key
+        return self._rng
+
+    def horizon_of(self, demo_index: int, step: int) -> float:
+        """The horizon ``T`` (seconds, a float32 value) for a sample (draws in uniform mode)."""
+        if self.mode == "label":
+            return float(self.labels[demo_index][step])
+        if self.mode == "uniform":
+            return float(np.float32(self._generator().uniform(self._lo, self._hi)))
+        return float(np.float32(self._lo))
+
+    def __getitem__(self, index: int) -> dict[str, Any]:
+        """Sample ``index`` (see the class docstring for the keys, shapes and units)."""
+        j, step = self._locate(int(index))
+        d = self._kept[j]
+        horizon = self.horizon_of(d, step)
+        knots = chunk_knots(
+            self._actions[j], step, horizon, self.control_hz, self.num_knots, self.method
+        )
+        demo = self.ds.demos[d]
+        sample: dict[str, Any] = {
+            "state": self._states[j][step],
+            "actions": knots,
+            "horizon": np.float32(horizon),
+            "instruction": demo.instruction,
+            "demo": d,
+            "step": step,
+        }
+        if self._images:
+            sample["images"] = np.stack(
+                [demo.obs[k][step].transpose(2, 0, 1) for k in self.ds.image_keys]
+            )
+        return sample
+
+    def __getstate__(self) -> dict[str, Any]:
+        state = self.__dict__.copy()
+        state["_rng"], state["_rng_key"] = None, None  # each process seeds its own generator
+        return state
+
+
+def collate(samples: list[dict[str, Any]]) -> dict[str, Any]:
+    """Batches :class:`ChunkSampler` samples: arrays and numbers are stacked into torch tensors
+    (``[B, ...]``; ints -> int64), strings (``"instruction"``) are kept as ``list[str]``."""
+    if not samples:
+        raise ValueError("collate: empty batch")
+    keys = list(samples[0])
+    out: dict[str, Any] = {}
+    for key in keys:
+        try:
+            values = [s[key] for s in samples]
+        except KeyError as e:
+            raise ValueError(f"collate: sample lacks key {key!r}") from e
+        first = values[0]
+        if isinstance(first, str):
+            out[key] = list(values)
+        elif isinstance(first, torch.Tensor):
+            out[key] = torch.stack(values)
+        elif isinstance(first, (np.ndarray, np.generic)):
+            out[key] = torch.from_numpy(np.stack(values))
+        elif isinstance(first, (bool, int, float)):
+            out[key] = torch.tensor(values)
+        else:
+            out[key] = list(values)
+    return out
