@@ -19,6 +19,16 @@ Deployment (imported on first use; they need PyTorch, ``pip install 'elasticflow
 - :class:`ExportedPolicy` -- an exported model file (``elasticflow export``), loaded.
 - :class:`Robot`, :class:`Observation` -- the robot protocol.
 
+The package, one subpackage per role (imports run one way, bottom to top):
+
+- :mod:`elasticflow.modeling` -- what a policy is: networks, objectives, encoders, time and
+  horizon embeddings, normalisation, checkpoints, in-process inference;
+- :mod:`elasticflow.training` -- demonstrations to a trained checkpoint (``elasticflow train``);
+- :mod:`elasticflow.deploy` -- an exported policy driving a robot: export format, loading, robot
+  protocol, planner, tick loop, runner, logs (imports no training or benchmark code);
+- :mod:`elasticflow.benchmark` -- Meta-World on MuJoCo: demonstrations, evaluation,
+  ``elasticflow run``.
+
 Conventions (time, units, shapes) are those of the project's DESIGN.md.
 """
 
