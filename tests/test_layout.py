@@ -99,7 +99,9 @@ def test_base_modules_import_no_role() -> None:
 def test_the_checker_sees_a_bad_import(tmp_path: Path) -> None:
     """The static check is not vacuous: it finds lazy imports inside functions."""
     f = tmp_path / "x.py"
-    f.write_text("def f():\n    from elasticflow.training import data\n    import elasticflow.deploy\n")
+    f.write_text(
+        "def f():\n    from elasticflow.training import data\n    import elasticflow.deploy\n"
+    )
     assert _imports(f) == [
         (2, "elasticflow.training"),
         (2, "elasticflow.training.data"),
