@@ -527,14 +527,21 @@ def test_loop_demo_sigint_is_a_clean_stop(tmp_path: Path) -> None:
 
     log = tmp_path / "int.mcap"
     proc = subprocess.Popen(
-        [sys.executable, "-m", "elasticflow.cli", "loop-demo", "--seconds", "60", "--log",
+        [sys.executable, "-m", "elasticflow.cli", "loop-demo", "--seconds", "600", "--log",
          str(log)],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )  # fmt: skip
-    deadline = time.monotonic() + 60
+    # The demo runs far longer than this wait, so the signal always lands in a running loop
+    # (with a demo as long as the wait, a loaded machine let the demo end first: exit 0).
+    deadline = time.monotonic() + 120
     while not (log.exists() and log.stat().st_size > 2000) and time.monotonic() < deadline:
+        if proc.poll() is not None:
+            break
         time.sleep(0.1)
+    running = proc.poll() is None
+    size = log.stat().st_size if log.exists() else None
     proc.send_signal(signal.SIGINT)
+    assert running and size is not None and size > 2000, (running, size)
     _, err = proc.communicate(timeout=60)
     assert proc.returncode == 130, err[-2000:]
     assert "interrupted" in err and "Traceback" not in err
