@@ -520,61 +520,61 @@ def _validate(args: argparse.Namespace) -> None:
         raise ValueError("--instruction: empty instruction")
 
 
-def main(argv: list[str] | None = None) -> int:
-    """``elasticflow eval ...``; returns the exit code."""
-    args = _parser().parse_args(argv)
-    try:
-        _validate(args)
-        require_metaworld()
-        tasks = resolve_tasks(args.tasks)
-        settings = EvalSettings(
-            model=args.model,
-            episodes=args.episodes,
-            seed=args.seed,
-            nfe=args.nfe,
-            cfg_scale=args.cfg_scale,
-            horizon_s=args.horizon,
-            horizon_mismatch=args.horizon_mismatch,
-            instruction=args.instruction,
-            instructions=args.instructions,
-            latency=args.latency,
-            perturb=args.perturb,
-            replan_every=args.replan_every,
-            blend_steps=args.blend_steps,
-            lockstep=args.lockstep,
-            noise=args.noise,
-        )
-        import torch
+def _settings(args: argparse.Namespace) -> EvalSettings:
+    """The :class:`EvalSettings` of the parsed command line (latency samples come later)."""
+    return EvalSettings(
+        model=args.model,
+        episodes=args.episodes,
+        seed=args.seed,
+        nfe=args.nfe,
+        cfg_scale=args.cfg_scale,
+        horizon_s=args.horizon,
+        horizon_mismatch=args.horizon_mismatch,
+        instruction=args.instruction,
+        instructions=args.instructions,
+        latency=args.latency,
+        perturb=args.perturb,
+        replan_every=args.replan_every,
+        blend_steps=args.blend_steps,
+        lockstep=args.lockstep,
+        noise=args.noise,
+    )
 
-        torch.set_num_threads(1)
-        policy = make_policy(settings)  # loads and checks the model before any episode
-        check_model(policy)
-    except (ValueError, ImportError, FileNotFoundError) as e:
-        print(f"elasticflow eval: {e}", file=sys.stderr)
-        return 2
+
+def _measure_latency(
+    policy: Any, tasks: list[str], settings: EvalSettings, calls: int
+) -> dict[str, Any]:
+    """The learned policy's batch-1 latency (ms: p50, p99, mean over ``calls`` calls) on the
+    first task's first state; stores the samples in ``settings.latency_samples_ms``. The
+    expert has none (every figure ``None``)."""
+    if isinstance(policy, ExpertPolicy):
+        return {"p50": None, "p99": None, "mean": None, "calls": 0}
+    env = MetaWorldTask(tasks[0])
+    state = env.reset(task_seed(settings.seed + EVAL_SEED_OFFSET, tasks[0], 0))
+    text = _task_instruction(tasks[0], settings, 0)
+    ms = policy.policy.measure_latency(state, text, calls=calls)
+    env.close()
+    settings.latency_samples_ms = ms.tolist()
+    return {
+        "p50": float(np.percentile(ms, 50)),
+        "p99": float(np.percentile(ms, 99)),
+        "mean": float(ms.mean()),
+        "calls": int(ms.size),
+        "threads": 1,
+        "batch": 1,
+        "device": "cpu",
+    }
+
+
+def _run_tasks(
+    tasks: list[str], settings: EvalSettings, workers: int, name: str
+) -> list[dict[str, Any]]:
+    """:func:`run_task` results of every task: in this process with one worker, else in a pool
+    of ``workers`` spawned processes (in completion order), with a progress bar."""
     from tqdm import tqdm
 
-    t0 = time.perf_counter()
-    latency: dict[str, Any] = {"p50": None, "p99": None, "mean": None, "calls": 0}
-    if not isinstance(policy, ExpertPolicy):
-        env = MetaWorldTask(tasks[0])
-        state = env.reset(task_seed(args.seed + EVAL_SEED_OFFSET, tasks[0], 0))
-        text = _task_instruction(tasks[0], settings, 0)
-        ms = policy.policy.measure_latency(state, text, calls=args.latency_calls)
-        env.close()
-        latency = {
-            "p50": float(np.percentile(ms, 50)),
-            "p99": float(np.percentile(ms, 99)),
-            "mean": float(ms.mean()),
-            "calls": int(ms.size),
-            "threads": 1,
-            "batch": 1,
-            "device": "cpu",
-        }
-        settings.latency_samples_ms = ms.tolist()
-    workers = min(args.workers or os.cpu_count() or 1, len(tasks))
     raw: list[dict[str, Any]] = []
-    bar = tqdm(total=len(tasks), desc=f"eval {args.name or Path(args.model).stem}", unit="task")
+    bar = tqdm(total=len(tasks), desc=f"eval {name}", unit="task")
     if workers == 1:
         _init_worker(settings)
         for t in tasks:
@@ -589,9 +589,14 @@ def main(argv: list[str] | None = None) -> int:
                 done = [x["success"] for x in raw]
                 bar.set_postfix(success=f"{100 * np.mean(np.concatenate(done)):.1f}%")
     bar.close()
-    result = summarize(raw)
-    result["latency_ms"] = latency
-    result["seconds"] = time.perf_counter() - t0
+    return raw
+
+
+def _run_config(
+    args: argparse.Namespace, argv: list[str] | None, policy: Any, latency: dict[str, Any]
+) -> dict[str, Any]:
+    """The output's ``config``: the options (less the output paths), the policy's description,
+    the measured p50 latency in control steps, and the command line."""
     cfg = {k: v for k, v in vars(args).items() if k not in ("json", "plot")}
     cfg.update(policy.describe())
     cfg["latency_steps_p50"] = (
@@ -600,25 +605,60 @@ def main(argv: list[str] | None = None) -> int:
         else None
     )
     cfg["command"] = "elasticflow eval " + " ".join(sys.argv[2:] if argv is None else argv)
-    result["config"] = cfg
-    out = Path(args.json)
-    name = args.name or Path(args.model).stem
-    try:
-        write_output(out, json_text(result), "--json")
-        if args.plot:
-            plot(result, Path(args.plot), name)
-    except (ValueError, OSError) as e:
-        print(f"elasticflow eval: {e}", file=sys.stderr)
-        return 2
+    return cfg
+
+
+def _write_outputs(result: dict[str, Any], args: argparse.Namespace, name: str) -> None:
+    """Writes the ``--json`` file and, when asked for, the ``--plot`` PNG."""
+    write_output(Path(args.json), json_text(result), "--json")
+    if args.plot:
+        plot(result, Path(args.plot), name)
+
+
+def _print_summary(result: dict[str, Any], args: argparse.Namespace, name: str, tasks: int) -> None:
+    """Prints the one-line summary: mean and group success, jerk, latency, time, output."""
     g = "  ".join(f"{k} {100 * v['success_rate']:.1f}%" for k, v in result["groups"].items())
+    latency = result["latency_ms"]
     lat = ""
     if latency["p50"] is not None:
         lat = f"latency p50 {latency['p50']:.2f} ms p99 {latency['p99']:.2f} ms"
     print(
-        f"{name}: mean success {100 * result['mean_success']:.1f}% over {len(tasks)} tasks x "
+        f"{name}: mean success {100 * result['mean_success']:.1f}% over {tasks} tasks x "
         f"{args.episodes} episodes ({g}); jerk {result['jerk_mean']:.4g}; {lat}; "
-        f"{result['seconds']:.0f} s -> {out}"
+        f"{result['seconds']:.0f} s -> {Path(args.json)}"
     )
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``elasticflow eval ...``; returns the exit code."""
+    args = _parser().parse_args(argv)
+    try:
+        _validate(args)
+        require_metaworld()
+        tasks = resolve_tasks(args.tasks)
+        settings = _settings(args)
+        import torch
+
+        torch.set_num_threads(1)
+        policy = make_policy(settings)  # loads and checks the model before any episode
+        check_model(policy)
+    except (ValueError, ImportError, FileNotFoundError) as e:
+        print(f"elasticflow eval: {e}", file=sys.stderr)
+        return 2
+    name = args.name or Path(args.model).stem
+    t0 = time.perf_counter()
+    latency = _measure_latency(policy, tasks, settings, args.latency_calls)
+    workers = min(args.workers or os.cpu_count() or 1, len(tasks))
+    result = summarize(_run_tasks(tasks, settings, workers, name))
+    result["latency_ms"] = latency
+    result["seconds"] = time.perf_counter() - t0
+    result["config"] = _run_config(args, argv, policy, latency)
+    try:
+        _write_outputs(result, args, name)
+    except (ValueError, OSError) as e:
+        print(f"elasticflow eval: {e}", file=sys.stderr)
+        return 2
+    _print_summary(result, args, name, len(tasks))
     return 0
 
 

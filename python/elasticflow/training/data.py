@@ -289,6 +289,61 @@ def _file_control_hz(data: h5py.Group, path: Path) -> tuple[float | None, str]:
     return None, ""
 
 
+def _read_actions(at: str, g: h5py.Group) -> F32:
+    """A demo's ``actions`` as float32 ``[L, D]``, checked: numeric, 2-D, ``L >= 1``, ``L``
+    equal to ``attrs['num_samples']`` when given, finite (``at``: "<file>: demo <name>")."""
+    if "actions" not in g:
+        raise ValueError(f"{at}: no 'actions' dataset; keys in the demo: {sorted(g.keys())}")
+    actions = np.asarray(g["actions"][()])
+    if actions.ndim != 2 or not np.issubdtype(actions.dtype, np.number):
+        raise ValueError(
+            f"{at}: actions must be a numeric [L, D] array, got {actions.dtype} {actions.shape}"
+        )
+    actions = actions.astype(np.float32, copy=False)
+    length = actions.shape[0]
+    if length == 0:
+        raise ValueError(f"{at}: actions has no steps")
+    if "num_samples" in g.attrs and int(g.attrs["num_samples"]) != length:
+        raise ValueError(
+            f"{at}: attrs['num_samples'] = {int(g.attrs['num_samples'])} but actions has "
+            f"{length} rows (truncated demo?)"
+        )
+    bad = _first_bad_row(actions)
+    if bad is not None:
+        raise ValueError(
+            f"{at}: actions contain NaN/inf, first at step {bad[0]} ({bad[1]} bad steps)"
+        )
+    return actions
+
+
+def _low_dim_keys(
+    obs_group: Any, obs_keys: list[str], image_keys: tuple[str, ...]
+) -> tuple[str, ...]:
+    """The state keys chosen when none are given: the (sorted) ``obs_keys`` that are numeric
+    2-D datasets, not uint8 and not image keys."""
+    return tuple(
+        k
+        for k in obs_keys
+        if k not in image_keys
+        and isinstance(obs_group[k], h5py.Dataset)
+        and obs_group[k].ndim == 2
+        and obs_group[k].dtype != np.uint8
+        and np.issubdtype(obs_group[k].dtype, np.number)
+    )
+
+
+def _obs_dataset(
+    at: str, obs_group: Any, obs_keys: list[str], key: str, length: int
+) -> h5py.Dataset:
+    """A demo's ``obs/<key>`` dataset, checked to exist and to have ``length`` steps."""
+    if key not in obs_keys or not isinstance(obs_group[key], h5py.Dataset):
+        raise ValueError(f"{at}: obs key {key!r} missing; available obs keys: {obs_keys}")
+    ds = obs_group[key]
+    if ds.shape[0] != length:
+        raise ValueError(f"{at}: obs/{key} has {ds.shape[0]} steps but actions has {length}")
+    return ds
+
+
 class DemoDataset:
     """All demonstrations of one or more robomimic / LIBERO HDF5 files, loaded and checked.
 
@@ -325,15 +380,9 @@ class DemoDataset:
         load_images: bool = True,
     ) -> None:
         self.files: list[Path] = self._expand(paths)
-        self.state_keys: tuple[str, ...] | None = None if state_keys is None else tuple(state_keys)
-        self.image_keys: tuple[str, ...] = tuple(image_keys)
-        if isinstance(image_keys, str) or isinstance(state_keys, str):
-            raise TypeError("state_keys / image_keys must be sequences of key names, not a str")
-        if self.state_keys is not None and set(self.state_keys) & set(self.image_keys):
-            raise ValueError(
-                f"keys in both state_keys and image_keys: "
-                f"{sorted(set(self.state_keys) & set(self.image_keys))}"
-            )
+        self.state_keys: tuple[str, ...] | None
+        self.image_keys: tuple[str, ...]
+        self.state_keys, self.image_keys = self._key_tuples(state_keys, image_keys)
         self.filter_key = filter_key
         self.default_instruction = default_instruction
         self.load_images = load_images
@@ -342,9 +391,7 @@ class DemoDataset:
         self._key_dims: dict[str, int] = {}
         self._image_shape: tuple[int, int, int] | None = None  # (H, W, C)
         self._first: tuple[Path, str] | None = None
-        rates: list[tuple[Path, float, str]] = []
-        for path in self.files:
-            rates.append(self._read_file(path, control_hz))
+        rates = [self._read_file(path, control_hz) for path in self.files]
         if not self.demos:
             sel = f" with filter key {filter_key!r}" if filter_key else ""
             raise ValueError(f"no demos found{sel} in {[str(p) for p in self.files]}")
@@ -389,7 +436,23 @@ class DemoDataset:
     # -- loading ------------------------------------------------------------------------------
 
     @staticmethod
+    def _key_tuples(
+        state_keys: Sequence[str] | None, image_keys: Sequence[str]
+    ) -> tuple[tuple[str, ...] | None, tuple[str, ...]]:
+        """``(state_keys, image_keys)`` as tuples, checked: sequences of names, no key in both."""
+        state = None if state_keys is None else tuple(state_keys)
+        images = tuple(image_keys)
+        if isinstance(image_keys, str) or isinstance(state_keys, str):
+            raise TypeError("state_keys / image_keys must be sequences of key names, not a str")
+        if state is not None and set(state) & set(images):
+            raise ValueError(
+                f"keys in both state_keys and image_keys: {sorted(set(state) & set(images))}"
+            )
+        return state, images
+
+    @staticmethod
     def _expand(paths: str | Path | Sequence[str | Path]) -> list[Path]:
+        """The HDF5 files of ``paths`` (a directory stands for its sorted ``*.hdf5`` / ``*.h5``)."""
         items = [paths] if isinstance(paths, (str, Path)) else list(paths)
         if not items:
             raise ValueError("paths: no HDF5 files given")
@@ -470,96 +533,80 @@ class DemoDataset:
         return _attr_str(data.attrs.get("instruction"))
 
     def _read_demo(self, path: Path, name: str, g: h5py.Group, file_instr: str | None) -> Demo:
+        """Demo ``name`` of ``path`` (group ``g``): its actions, state and image obs and
+        instruction, checked against each other and against the demos read before."""
         at = f"{path}: demo {name}"
-        if "actions" not in g:
-            raise ValueError(f"{at}: no 'actions' dataset; keys in the demo: {sorted(g.keys())}")
-        actions = np.asarray(g["actions"][()])
-        if actions.ndim != 2 or not np.issubdtype(actions.dtype, np.number):
-            raise ValueError(
-                f"{at}: actions must be a numeric [L, D] array, got {actions.dtype} {actions.shape}"
-            )
-        actions = actions.astype(np.float32, copy=False)
+        actions = _read_actions(at, g)
+        self._check_action_dim(at, path, name, actions.shape[1])
         length = actions.shape[0]
-        if length == 0:
-            raise ValueError(f"{at}: actions has no steps")
-        if "num_samples" in g.attrs and int(g.attrs["num_samples"]) != length:
-            raise ValueError(
-                f"{at}: attrs['num_samples'] = {int(g.attrs['num_samples'])} but actions has "
-                f"{length} rows (truncated demo?)"
-            )
-        bad = _first_bad_row(actions)
-        if bad is not None:
-            raise ValueError(
-                f"{at}: actions contain NaN/inf, first at step {bad[0]} ({bad[1]} bad steps)"
-            )
-        if self._first is None:
-            self._first = (path, name)
-            self.action_dim = actions.shape[1]
-        elif actions.shape[1] != self.action_dim:
-            raise ValueError(
-                f"{at}: action dimension {actions.shape[1]} differs from {self.action_dim} "
-                f"(demo {self._first[1]} of {self._first[0]})"
-            )
         obs_group = g.get("obs")
         obs_keys = sorted(obs_group.keys()) if isinstance(obs_group, h5py.Group) else []
         if self.state_keys is None:  # resolved on the first demo
-            self.state_keys = tuple(
-                k
-                for k in obs_keys
-                if k not in self.image_keys
-                and isinstance(obs_group[k], h5py.Dataset)
-                and obs_group[k].ndim == 2
-                and obs_group[k].dtype != np.uint8
-                and np.issubdtype(obs_group[k].dtype, np.number)
-            )
-
-        def dataset(key: str) -> h5py.Dataset:
-            if key not in obs_keys or not isinstance(obs_group[key], h5py.Dataset):
-                raise ValueError(f"{at}: obs key {key!r} missing; available obs keys: {obs_keys}")
-            ds = obs_group[key]
-            if ds.shape[0] != length:
-                raise ValueError(
-                    f"{at}: obs/{key} has {ds.shape[0]} steps but actions has {length}"
-                )
-            return ds
-
+            self.state_keys = _low_dim_keys(obs_group, obs_keys, self.image_keys)
         obs: dict[str, np.ndarray] = {}
         for key in self.state_keys:
-            raw = np.asarray(dataset(key)[()])
-            if raw.ndim == 1:
-                raw = raw[:, None]
-            if raw.ndim != 2 or not np.issubdtype(raw.dtype, np.number):
-                raise ValueError(
-                    f"{at}: obs/{key} is not low-dim ({raw.dtype} {raw.shape}); "
-                    "images belong in image_keys"
-                )
-            value = raw.astype(np.float32, copy=False)
-            bad = _first_bad_row(value)
-            if bad is not None:
-                raise ValueError(
-                    f"{at}: state obs/{key} contains NaN/inf, first at step {bad[0]} "
-                    f"({bad[1]} bad steps)"
-                )
-            dim = self._key_dims.setdefault(key, value.shape[1])
-            if value.shape[1] != dim:
-                raise ValueError(f"{at}: obs/{key} has dimension {value.shape[1]}, expected {dim}")
-            obs[key] = value
+            ds = _obs_dataset(at, obs_group, obs_keys, key, length)
+            obs[key] = self._read_state_key(at, key, ds)
         for key in self.image_keys:
-            ds = dataset(key)
-            if ds.ndim != 4 or ds.dtype != np.uint8:
-                raise ValueError(
-                    f"{at}: image obs/{key} must be uint8 [L, H, W, C], got {ds.dtype} {ds.shape}"
-                )
-            hwc = (int(ds.shape[1]), int(ds.shape[2]), int(ds.shape[3]))
-            if self._image_shape is None:
-                self._image_shape = hwc
-            elif hwc != self._image_shape:
-                raise ValueError(
-                    f"{at}: image obs/{key} is {hwc} (H, W, C); other images are "
-                    f"{self._image_shape}"
-                )
-            if self.load_images:
-                obs[key] = np.asarray(ds[()])
+            ds = _obs_dataset(at, obs_group, obs_keys, key, length)
+            pixels = self._read_image_key(at, key, ds)
+            if pixels is not None:
+                obs[key] = pixels
+        instruction = self._demo_instruction(at, g, file_instr)
+        return Demo(file=path, name=name, actions=actions, obs=obs, instruction=instruction)
+
+    def _check_action_dim(self, at: str, path: Path, name: str, dim: int) -> None:
+        """The first demo sets :attr:`action_dim`; every later one must have the same ``D``."""
+        if self._first is None:
+            self._first = (path, name)
+            self.action_dim = dim
+        elif dim != self.action_dim:
+            raise ValueError(
+                f"{at}: action dimension {dim} differs from {self.action_dim} "
+                f"(demo {self._first[1]} of {self._first[0]})"
+            )
+
+    def _read_state_key(self, at: str, key: str, ds: h5py.Dataset) -> F32:
+        """Low-dim ``obs/<key>`` as float32 ``[L, S_key]`` (1-D becomes ``[L, 1]``), checked:
+        numeric, finite, and ``S_key`` the same as in the demos read before."""
+        raw = np.asarray(ds[()])
+        if raw.ndim == 1:
+            raw = raw[:, None]
+        if raw.ndim != 2 or not np.issubdtype(raw.dtype, np.number):
+            raise ValueError(
+                f"{at}: obs/{key} is not low-dim ({raw.dtype} {raw.shape}); "
+                "images belong in image_keys"
+            )
+        value = raw.astype(np.float32, copy=False)
+        bad = _first_bad_row(value)
+        if bad is not None:
+            raise ValueError(
+                f"{at}: state obs/{key} contains NaN/inf, first at step {bad[0]} "
+                f"({bad[1]} bad steps)"
+            )
+        dim = self._key_dims.setdefault(key, value.shape[1])
+        if value.shape[1] != dim:
+            raise ValueError(f"{at}: obs/{key} has dimension {value.shape[1]}, expected {dim}")
+        return value
+
+    def _read_image_key(self, at: str, key: str, ds: h5py.Dataset) -> np.ndarray | None:
+        """Checks image ``obs/<key>`` (uint8 ``[L, H, W, C]``, the ``(H, W, C)`` of every other
+        image); returns its pixels, or ``None`` without ``load_images``."""
+        if ds.ndim != 4 or ds.dtype != np.uint8:
+            raise ValueError(
+                f"{at}: image obs/{key} must be uint8 [L, H, W, C], got {ds.dtype} {ds.shape}"
+            )
+        hwc = (int(ds.shape[1]), int(ds.shape[2]), int(ds.shape[3]))
+        if self._image_shape is None:
+            self._image_shape = hwc
+        elif hwc != self._image_shape:
+            raise ValueError(
+                f"{at}: image obs/{key} is {hwc} (H, W, C); other images are {self._image_shape}"
+            )
+        return np.asarray(ds[()]) if self.load_images else None
+
+    def _demo_instruction(self, at: str, g: h5py.Group, file_instr: str | None) -> str:
+        """The demo's instruction, by the precedence of the class docstring."""
         instruction = (
             _attr_str(g.attrs.get("instruction"))
             or _attr_str(g.attrs.get("language_instruction"))
@@ -572,7 +619,7 @@ class DemoDataset:
                 "'language_instruction', data.attrs['problem_info'] / 'instruction'); "
                 "pass default_instruction= to use one for such demos"
             )
-        return Demo(file=path, name=name, actions=actions, obs=obs, instruction=instruction)
+        return instruction
 
     @staticmethod
     def _resolve_rate(rates: list[tuple[Path, float, str]], argument: float | None) -> float:
@@ -641,6 +688,34 @@ class ChunkSampler(Dataset[dict[str, Any]]):
         seed: int = 0,
         short_demos: Literal["skip", "error"] = "skip",
     ) -> None:
+        self._check_arguments(ds, stats, num_knots, method, short_demos)
+        self.ds = ds
+        self.stats = stats
+        self.num_knots = num_knots
+        self.method = method
+        self.seed = seed
+        self.control_hz = ds.control_hz
+        self.mode: Literal["fixed", "uniform", "label"]
+        self.grid: F32 | None = None
+        self._resolve_horizons(horizon, t_min, t_max, label_grid)
+        # Demos kept, their normalised arrays, and (label mode) their labels.
+        self.skipped: list[tuple[Path, str]] = []
+        self._kept: list[int] = []
+        self._actions: list[F32] = []
+        self._states: list[F32] = []
+        self.labels: dict[int, F32] = {}
+        self._prepare_demos(short_demos, label_tol)
+        lengths = np.array([a.shape[0] for a in self._actions], dtype=np.int64)
+        self._offsets = np.concatenate([[0], np.cumsum(lengths)])
+        self._images = bool(ds.image_keys) and ds.load_images
+        self._rng: np.random.Generator | None = None
+        self._rng_key: int | None = None
+
+    @staticmethod
+    def _check_arguments(
+        ds: DemoDataset, stats: NormStats, num_knots: int, method: str, short_demos: str
+    ) -> None:
+        """Checks the knot count, the method, the statistics' sizes and ``short_demos``."""
         if num_knots < 2:
             raise ValueError(f"num_knots: need at least 2 knots, got {num_knots}")
         if method not in METHODS:
@@ -652,15 +727,16 @@ class ChunkSampler(Dataset[dict[str, Any]]):
             )
         if short_demos not in ("skip", "error"):
             raise ValueError(f"short_demos: expected 'skip' or 'error', got {short_demos!r}")
-        self.ds = ds
-        self.stats = stats
-        self.num_knots = num_knots
-        self.method = method
-        self.seed = seed
-        self.control_hz = ds.control_hz
-        self.mode: Literal["fixed", "uniform", "label"]
-        self.grid: F32 | None = None
-        hz = ds.control_hz
+
+    def _horizon_bounds(
+        self,
+        horizon: float | tuple[float, float] | Sequence[float] | Literal["label"],
+        t_min: float | None,
+        t_max: float | None,
+        label_grid: Sequence[float] | None,
+    ) -> tuple[float, float]:
+        """Sets :attr:`mode` (and, for labels, :attr:`grid`) from ``horizon``; returns the
+        shortest and longest horizon drawn (seconds, unchecked)."""
         if isinstance(horizon, str):
             if horizon != "label":
                 raise ValueError(f"horizon: expected a float, (lo, hi) or 'label', got {horizon!r}")
@@ -668,20 +744,34 @@ class ChunkSampler(Dataset[dict[str, Any]]):
             if label_grid is None:
                 if t_min is None or t_max is None:
                     raise ValueError("horizon='label' needs label_grid or both t_min and t_max")
-                self.grid = self._default_grid(t_min, t_max, hz)
+                self.grid = self._default_grid(t_min, t_max, self.ds.control_hz)
             else:
                 self.grid = np.unique(np.asarray(label_grid, dtype=np.float32).reshape(-1))
                 if self.grid.size == 0 or not np.all(np.isfinite(self.grid)):
                     raise ValueError(f"label_grid: need finite horizons, got {label_grid}")
-            lo, hi = float(self.grid[0]), float(self.grid[-1])
-        elif isinstance(horizon, (tuple, list)):  # a list from a YAML config is fine too
+            return float(self.grid[0]), float(self.grid[-1])
+        if isinstance(horizon, (tuple, list)):  # a list from a YAML config is fine too
             if len(horizon) != 2:
                 raise ValueError(f"horizon: a range is (lo, hi) in seconds, got {horizon!r}")
             lo, hi = float(horizon[0]), float(horizon[1])
             self.mode = "uniform" if hi > lo else "fixed"
-        else:
-            lo = hi = float(cast(float, horizon))
-            self.mode = "fixed"
+            return lo, hi
+        self.mode = "fixed"
+        lo = float(cast(float, horizon))
+        return lo, lo
+
+    def _resolve_horizons(
+        self,
+        horizon: float | tuple[float, float] | Sequence[float] | Literal["label"],
+        t_min: float | None,
+        t_max: float | None,
+        label_grid: Sequence[float] | None,
+    ) -> None:
+        """Sets the mode, the drawn range ``_lo.._hi``, :attr:`t_min` / :attr:`t_max` (s) and
+        :attr:`min_steps`, checking that the range is positive, inside ``t_min..t_max`` and at
+        least one control step."""
+        hz = self.ds.control_hz
+        lo, hi = self._horizon_bounds(horizon, t_min, t_max, label_grid)
         if not (math.isfinite(lo) and math.isfinite(hi) and 0 < lo <= hi):
             raise ValueError(f"horizon: need 0 < T_min <= T_max (seconds), got {lo}, {hi}")
         self.t_min = lo if t_min is None else float(t_min)
@@ -694,12 +784,10 @@ class ChunkSampler(Dataset[dict[str, Any]]):
         self.min_steps = window_steps(lo, hz) + 1  # also checks lo is >= one control step
         window_steps(hi, hz)
 
-        # Demos kept, their normalised arrays, and (label mode) their labels.
-        self.skipped: list[tuple[Path, str]] = []
-        self._kept: list[int] = []
-        self._actions: list[F32] = []
-        self._states: list[F32] = []
-        self.labels: dict[int, F32] = {}
+    def _prepare_demos(self, short_demos: str, label_tol: float) -> None:
+        """Normalises every demo long enough for one chunk of the shortest horizon (and, in
+        label mode, computes its labels); skips (with a warning) or rejects the shorter ones."""
+        ds, stats, hz, lo = self.ds, self.stats, self.ds.control_hz, self._lo
         for i, demo in enumerate(ds.demos):
             if len(demo) < self.min_steps:
                 if short_demos == "error":
@@ -715,10 +803,10 @@ class ChunkSampler(Dataset[dict[str, Any]]):
             self._states.append(stats.normalize_state(ds.state(i)).astype(np.float32))
             if self.mode == "label":
                 assert self.grid is not None
-                self.labels[i] = np.asarray(
-                    _core.horizon_labels(a, 1.0 / hz, num_knots, self.grid, label_tol, method),
-                    dtype=np.float32,
+                labels = _core.horizon_labels(
+                    a, 1.0 / hz, self.num_knots, self.grid, label_tol, self.method
                 )
+                self.labels[i] = np.asarray(labels, dtype=np.float32)
         if self.skipped:
             names = ", ".join(f"{p.name}:{n}" for p, n in self.skipped[:5])
             more = " ..." if len(self.skipped) > 5 else ""
@@ -726,18 +814,13 @@ class ChunkSampler(Dataset[dict[str, Any]]):
                 f"ChunkSampler: skipped {len(self.skipped)} of {len(ds.demos)} demos shorter "
                 f"than {self.min_steps} steps ({lo} s at {hz} Hz): {names}{more}",
                 UserWarning,
-                stacklevel=2,
+                stacklevel=3,  # the caller of ChunkSampler()
             )
         if not self._kept:
             raise ValueError(
                 f"every demo is shorter than one chunk of the shortest horizon {lo} s "
                 f"({self.min_steps} steps at {hz} Hz)"
             )
-        lengths = np.array([a.shape[0] for a in self._actions], dtype=np.int64)
-        self._offsets = np.concatenate([[0], np.cumsum(lengths)])
-        self._images = bool(ds.image_keys) and ds.load_images
-        self._rng: np.random.Generator | None = None
-        self._rng_key: int | None = None
 
     @staticmethod
     def _default_grid(t_min: float, t_max: float, hz: float) -> F32:

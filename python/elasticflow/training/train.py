@@ -27,7 +27,7 @@ import sys
 import time
 import typing
 from collections.abc import Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -37,6 +37,7 @@ import torch.distributed as dist
 from torch import nn
 
 from elasticflow.config import Config
+from elasticflow.modeling.base import Context
 from elasticflow.modeling.checkpoint import load_checkpoint, save_checkpoint
 from elasticflow.modeling.encoders import LanguageEncoder, make_language_encoder
 from elasticflow.modeling.factory import build_policy
@@ -348,6 +349,280 @@ def check_out_dir(out: Path, resume: str | Path | None, overwrite: bool) -> None
         )
 
 
+@dataclass
+class _Run:
+    """What the steps of one training run share: the process, the data, the networks, the
+    optimiser, and the counters (``step``; seconds trained before a resume and the loop's start
+    ``t0``, both from ``time.monotonic``)."""
+
+    cfg: Config
+    env: DistEnv
+    device: torch.device
+    ds: DemoDataset
+    stats: NormStats
+    sampler: ChunkSampler
+    language: LanguageEncoder
+    model: PolicyNetwork
+    net: nn.Module  # the (optionally compiled) network the loss calls
+    objective: Objective
+    params: list[nn.Parameter]
+    opt: torch.optim.AdamW
+    ema: EMA
+    out: Path
+    fold: bool  # folded guidance: the loss also needs the conditioned and null contexts
+    step: int = 0
+    trained_before: float = 0.0
+    t0: float = 0.0
+    gen: torch.Generator = field(init=False)  # the per-step draws, seeded after a resume
+
+
+@dataclass
+class _RunLog:
+    """The open ``log.csv`` of the main process and its CSV writer."""
+
+    file: typing.TextIO
+    writer: Any
+
+
+def _prepare_out_dir(out: Path, resume: str | Path | None, overwrite: bool) -> None:
+    """Checks ``out`` (:func:`check_out_dir`) and, with ``overwrite``, removes the earlier run."""
+    check_out_dir(out, resume, overwrite)
+    if overwrite:
+        import shutil
+
+        for old in _run_contents(out):
+            shutil.rmtree(old) if old.is_dir() else old.unlink()
+
+
+def _seed_process(cfg: Config, env: DistEnv) -> None:
+    """Sets the thread count and seeds Python, NumPy (per rank) and torch (the same on every
+    rank, so every rank initialises the same weights)."""
+    t = cfg.train
+    torch.set_num_threads(t.threads if t.threads > 0 else max(1, os.cpu_count() or 1))
+    random.seed(t.seed + env.rank)
+    np.random.seed(t.seed + env.rank)
+    torch.manual_seed(t.seed)  # identical init on every rank
+
+
+def _build_run(cfg: Config, env: DistEnv, device: torch.device) -> _Run:
+    """The dataset, language encoder, network (on ``device``), objective, AdamW and EMA."""
+    t = cfg.train
+    ds, stats, sampler = make_dataset(cfg)
+    language = make_language_encoder(cfg.model.language_encoder)
+    model = build_policy(cfg, language).to(device)
+    objective = Objective(cfg.objective)
+    # The loss calls the (optionally compiled) network; checkpoints and the EMA use the module.
+    net: nn.Module = torch.compile(model) if t.compile else model  # type: ignore[assignment]
+    params = [p for p in model.parameters() if p.requires_grad]
+    opt = torch.optim.AdamW(params, lr=t.lr, weight_decay=t.weight_decay, betas=(0.9, 0.99))
+    ema = EMA(model, t.ema_decay)
+    fold = cfg.objective.kind == "imf" or (
+        cfg.objective.guidance == "folded" and cfg.objective.kind == "meanflow"
+    )
+    return _Run(cfg, env, device, ds, stats, sampler, language, model, net, objective, params,
+                opt, ema, Path(t.out_dir), fold)  # fmt: skip
+
+
+def _resume_from(run: _Run, resume: str | Path) -> None:
+    """Loads the weights, EMA, optimiser, step and training time of a training checkpoint
+    (``"auto"``: the run directory's newest), and its torch RNG state in one process."""
+    ck_path = _auto_resume_path(run.out) if str(resume) == "auto" else Path(resume)
+    ck = load_checkpoint(ck_path)
+    if "optimizer" not in ck:
+        raise ValueError(
+            f"resume: {ck_path} holds a policy but no training state "
+            "(training_state.safetensors); resume from a training checkpoint"
+        )
+    run.model.load_state_dict(ck["model"])
+    run.ema.model.load_state_dict(ck["ema"])
+    run.opt.load_state_dict(ck["optimizer"])
+    run.step = int(ck["step"])
+    run.trained_before = float(ck.get("train_seconds", 0.0))
+    if run.env.world == 1 and "torch" in ck.get("rng", {}):
+        torch.set_rng_state(ck["rng"]["torch"])
+
+
+def _open_log(run: _Run, resume: str | Path | None) -> _RunLog:
+    """Writes ``config.yaml`` and opens ``log.csv`` (appended to on a resume that has one; a new
+    file starts with the header row)."""
+    out = run.out
+    out.mkdir(parents=True, exist_ok=True)
+    import yaml
+
+    (out / "config.yaml").write_text(yaml.safe_dump(run.cfg.to_dict(), sort_keys=False))
+    new = not (out / "log.csv").exists() or resume is None
+    log_file = open(out / "log.csv", "w" if new else "a", newline="")
+    writer = csv.writer(log_file)
+    if new:
+        writer.writerow(["step", "loss", "mse", "horizon_loss", "lr", "steps_per_s", "time_s"])
+    return _RunLog(log_file, writer)
+
+
+def _checkpoint_info(run: _Run, at: int) -> dict[str, Any]:
+    """The checkpoint record at step ``at`` (config.json's fields)."""
+    return {
+        "config": run.cfg.to_dict(),
+        "step": at,
+        "norm_stats": run.stats.to_dict(),
+        "control_hz": float(run.ds.control_hz),
+        "instructions": list(run.ds.instructions),
+        "language_encoder": run.language.name,
+        "weights": "ema",
+        "parameters": run.model.num_parameters(),
+        "train_seconds": run.trained_before + time.monotonic() - run.t0,
+        "commit": git_commit(),
+    }
+
+
+def _save_training_checkpoint(run: _Run, at: int) -> Path:
+    """Writes ``ckpt_<at>/`` and ``last/`` (record, weights, EMA, optimiser, RNG); returns the
+    former."""
+    state = dict(
+        _checkpoint_info(run, at),
+        model=run.model.state_dict(),
+        ema=run.ema.model.state_dict(),
+        optimizer=run.opt.state_dict(),
+        rng={"torch": torch.get_rng_state()},
+    )
+    path = run.out / f"ckpt_{at:07d}"
+    save_checkpoint(path, state)
+    save_checkpoint(run.out / "last", state)
+    return path
+
+
+def _step_inputs(
+    run: _Run, batch: dict[str, Any]
+) -> tuple[torch.Tensor, torch.Tensor, Context, GuidanceContext | None]:
+    """A batch on the device as the loss takes it: target knots ``x`` ``[B, K, D]``, horizons
+    ``[B]`` (s), the training context (language dropped with ``objective.p_drop``), and the
+    folded-guidance contexts when the objective needs them."""
+    device, model = run.device, run.model
+    state = batch["state"].to(device)
+    x = batch["actions"].to(device)
+    horizon = batch["horizon"].to(device)
+    images = batch.get("images")
+    images = images.to(device) if images is not None else None
+    if "tokens" in batch:
+        tokens, mask = batch["tokens"].to(device), batch["mask"].to(device)
+    else:
+        tokens, mask = run.language.encode(batch["instruction"])
+        tokens, mask = tokens.to(device), mask.to(device)
+    b = x.shape[0]
+    drop = torch.rand(b, generator=run.gen, device=device) < run.cfg.objective.p_drop
+    ctx = model.encode_context(state, tokens, mask, images, drop_language=drop)
+    guidance = None
+    if run.fold:
+        guidance = GuidanceContext(
+            cond=model.encode_context(state, tokens, mask, images),
+            null=model.encode_context(
+                state, tokens, mask, images, drop_language=torch.ones_like(drop)
+            ),
+            dropped=drop,
+        )
+    return x, horizon, ctx, guidance
+
+
+def _train_step(
+    run: _Run, batch: dict[str, Any], sync: bool
+) -> tuple[torch.Tensor, torch.Tensor, dict[str, float]]:
+    """One optimisation step at ``run.step`` (learning rate, loss, backward, gradient
+    all-reduce, clipping, AdamW, EMA); returns the loss, the horizon loss and the metrics."""
+    cfg, t = run.cfg, run.cfg.train
+    x, horizon, ctx, guidance = _step_inputs(run, batch)
+    for g in run.opt.param_groups:
+        g["lr"] = lr_at(run.step, cfg)
+    loss, metrics = run.objective.loss(run.net, x, horizon, ctx, guidance, generator=run.gen)
+    h_loss = torch.zeros((), device=run.device)
+    if t.horizon == "label" and t.horizon_loss_weight > 0:
+        pred = run.model.predict_horizon(ctx)
+        h_loss = (((pred - horizon) / cfg.model.t_max) ** 2).mean()
+    total = loss + t.horizon_loss_weight * h_loss
+    if not torch.isfinite(total):
+        raise FloatingPointError(
+            f"loss became {float(total)} at step {run.step}; lower train.lr or raise "
+            "train.grad_clip (the last checkpoint is intact)"
+        )
+    run.opt.zero_grad(set_to_none=True)
+    total.backward()  # type: ignore[no-untyped-call]
+    if sync:
+        sync_gradients(run.model, run.env)
+    if t.grad_clip > 0:
+        torch.nn.utils.clip_grad_norm_(run.params, t.grad_clip)
+    run.opt.step()
+    run.ema.update(run.model)
+    return loss, h_loss, metrics
+
+
+def _log_row(
+    run: _Run,
+    log: _RunLog,
+    loss_value: float,
+    metrics: dict[str, float],
+    h_loss: torch.Tensor,
+    rate: float,
+    now: float,
+) -> None:
+    """Appends ``log.csv``'s row for the step just taken (``rate`` in steps/s, ``now`` from
+    ``time.monotonic``) and flushes it."""
+    step = run.step
+    h_value = float(h_loss.detach())
+    log.writer.writerow(
+        [step, f"{loss_value:.6g}", f"{metrics['mse']:.6g}", f"{h_value:.6g}",
+         f"{lr_at(step - 1, run.cfg):.3g}", f"{rate:.3f}", f"{now - run.t0:.1f}"]
+    )  # fmt: skip
+    log.file.flush()
+
+
+def _progress_bar(run: _Run) -> Any:
+    """A tqdm bar over ``train.steps`` starting at ``run.step``."""
+    from tqdm import tqdm
+
+    t = run.cfg.train
+    return tqdm(total=t.steps, initial=run.step, desc="train", unit="step", dynamic_ncols=True)
+
+
+def _train_loop(
+    run: _Run, batches: Iterator[dict[str, Any]], log: _RunLog | None, bar: Any, sync: bool
+) -> tuple[Path | None, float]:
+    """Steps from ``run.step`` to ``train.steps``, logging every ``log_every`` and writing a
+    checkpoint every ``ckpt_every`` steps (and at the end); returns the last checkpoint written
+    and the last loss."""
+    t = run.cfg.train
+    window_t, window_steps = run.t0, 0
+    last_ckpt: Path | None = None
+    loss_value = float("nan")
+    run.model.train()
+    while run.step < t.steps:
+        loss, h_loss, metrics = _train_step(run, next(batches), sync)
+        run.step += 1
+        step = run.step
+        window_steps += 1
+        loss_value = float(loss.detach())
+        if bar is not None:
+            bar.update(1)
+        if run.env.main and (step % t.log_every == 0 or step == t.steps):
+            now = time.monotonic()
+            rate = window_steps / max(now - window_t, 1e-9)
+            window_t, window_steps = now, 0
+            assert log is not None
+            _log_row(run, log, loss_value, metrics, h_loss, rate, now)
+            if bar is not None:
+                bar.set_postfix(loss=f"{loss_value:.4g}", steps_s=f"{rate:.2f}")
+        if run.env.main and (step % t.ckpt_every == 0 or step == t.steps):
+            last_ckpt = _save_training_checkpoint(run, step)
+    return last_ckpt, loss_value
+
+
+def _result(run: _Run, last_ckpt: Path | None, loss_value: float) -> TrainResult:
+    """The :class:`TrainResult`, the networks carrying the final checkpoint record."""
+    ema_model = typing.cast(PolicyNetwork, run.ema.model)
+    record = _checkpoint_info(run, run.step)
+    run.model.checkpoint_info = dict(record, weights="raw")
+    ema_model.checkpoint_info = record
+    seconds = time.monotonic() - run.t0
+    return TrainResult(run.model, ema_model, last_ckpt, run.step, loss_value, seconds)
+
+
 def train(
     cfg: Config,
     resume: str | Path | None = None,
@@ -367,180 +642,26 @@ def train(
     t = cfg.train
     env = init_distributed("cuda" if pick_device(t.device, DistEnv()).type == "cuda" else "cpu")
     if env.main:
-        check_out_dir(Path(t.out_dir), resume, overwrite)
-        if overwrite:
-            import shutil
-
-            for old in _run_contents(Path(t.out_dir)):
-                shutil.rmtree(old) if old.is_dir() else old.unlink()
+        _prepare_out_dir(Path(t.out_dir), resume, overwrite)
     device = pick_device(t.device, env)
-    torch.set_num_threads(t.threads if t.threads > 0 else max(1, os.cpu_count() or 1))
-    random.seed(t.seed + env.rank)
-    np.random.seed(t.seed + env.rank)
-    torch.manual_seed(t.seed)  # identical init on every rank
-
-    ds, stats, sampler = make_dataset(cfg)
-    language = make_language_encoder(cfg.model.language_encoder)
-    model = build_policy(cfg, language).to(device)
-    objective = Objective(cfg.objective)
-    # The loss calls the (optionally compiled) network; checkpoints and the EMA use the module.
-    net: nn.Module = torch.compile(model) if t.compile else model  # type: ignore[assignment]
-    params = [p for p in model.parameters() if p.requires_grad]
-    opt = torch.optim.AdamW(params, lr=t.lr, weight_decay=t.weight_decay, betas=(0.9, 0.99))
-    ema = EMA(model, t.ema_decay)
-    out = Path(t.out_dir)
-    step = 0
-    trained_before = 0.0
+    _seed_process(cfg, env)
+    run = _build_run(cfg, env, device)
     if resume is not None:
-        ck_path = _auto_resume_path(out) if str(resume) == "auto" else Path(resume)
-        ck = load_checkpoint(ck_path)
-        if "optimizer" not in ck:
-            raise ValueError(
-                f"resume: {ck_path} holds a policy but no training state "
-                "(training_state.safetensors); resume from a training checkpoint"
-            )
-        model.load_state_dict(ck["model"])
-        ema.model.load_state_dict(ck["ema"])
-        opt.load_state_dict(ck["optimizer"])
-        step = int(ck["step"])
-        trained_before = float(ck.get("train_seconds", 0.0))
-        if env.world == 1 and "torch" in ck.get("rng", {}):
-            torch.set_rng_state(ck["rng"]["torch"])
-    broadcast_parameters(model, env)
-    gen = torch.Generator(device=device).manual_seed(t.seed * 1000 + env.rank + step)
-
-    if env.main:
-        out.mkdir(parents=True, exist_ok=True)
-        import yaml
-
-        (out / "config.yaml").write_text(yaml.safe_dump(cfg.to_dict(), sort_keys=False))
-    log_file = None
-    writer = None
-    if env.main:
-        new = not (out / "log.csv").exists() or resume is None
-        log_file = open(out / "log.csv", "w" if new else "a", newline="")
-        writer = csv.writer(log_file)
-        if new:
-            writer.writerow(["step", "loss", "mse", "horizon_loss", "lr", "steps_per_s", "time_s"])
-
-    def info(at: int) -> dict[str, Any]:
-        """The checkpoint record at step ``at`` (config.json's fields)."""
-        return {
-            "config": cfg.to_dict(),
-            "step": at,
-            "norm_stats": stats.to_dict(),
-            "control_hz": float(ds.control_hz),
-            "instructions": list(ds.instructions),
-            "language_encoder": language.name,
-            "weights": "ema",
-            "parameters": model.num_parameters(),
-            "train_seconds": trained_before + time.monotonic() - t0,
-            "commit": git_commit(),
-        }
-
-    def checkpoint(at: int) -> Path:
-        state = dict(
-            info(at),
-            model=model.state_dict(),
-            ema=ema.model.state_dict(),
-            optimizer=opt.state_dict(),
-            rng={"torch": torch.get_rng_state()},
-        )
-        path = out / f"ckpt_{at:07d}"
-        save_checkpoint(path, state)
-        save_checkpoint(out / "last", state)
-        return path
-
-    batches = _batches(sampler, cfg, env, start_epoch=step, language=language)
-    bar = None
-    if progress and env.main:
-        from tqdm import tqdm
-
-        bar = tqdm(total=t.steps, initial=step, desc="train", unit="step", dynamic_ncols=True)
-    t0 = time.monotonic()
-    window_t, window_steps = t0, 0
-    last_ckpt: Path | None = None
-    loss_value = float("nan")
-    model.train()
-    fold = cfg.objective.kind == "imf" or (
-        cfg.objective.guidance == "folded" and cfg.objective.kind == "meanflow"
-    )
-    while step < t.steps:
-        batch = next(batches)
-        state = batch["state"].to(device)
-        x = batch["actions"].to(device)
-        horizon = batch["horizon"].to(device)
-        images = batch.get("images")
-        images = images.to(device) if images is not None else None
-        if "tokens" in batch:
-            tokens, mask = batch["tokens"].to(device), batch["mask"].to(device)
-        else:
-            tokens, mask = language.encode(batch["instruction"])
-            tokens, mask = tokens.to(device), mask.to(device)
-        b = x.shape[0]
-        drop = torch.rand(b, generator=gen, device=device) < cfg.objective.p_drop
-        ctx = model.encode_context(state, tokens, mask, images, drop_language=drop)
-        guidance = None
-        if fold:
-            guidance = GuidanceContext(
-                cond=model.encode_context(state, tokens, mask, images),
-                null=model.encode_context(
-                    state, tokens, mask, images, drop_language=torch.ones_like(drop)
-                ),
-                dropped=drop,
-            )
-        for g in opt.param_groups:
-            g["lr"] = lr_at(step, cfg)
-        loss, metrics = objective.loss(net, x, horizon, ctx, guidance, generator=gen)
-        h_loss = torch.zeros((), device=device)
-        if t.horizon == "label" and t.horizon_loss_weight > 0:
-            pred = model.predict_horizon(ctx)
-            h_loss = (((pred - horizon) / cfg.model.t_max) ** 2).mean()
-        total = loss + t.horizon_loss_weight * h_loss
-        if not torch.isfinite(total):
-            raise FloatingPointError(
-                f"loss became {float(total)} at step {step}; lower train.lr or raise "
-                "train.grad_clip (the last checkpoint is intact)"
-            )
-        opt.zero_grad(set_to_none=True)
-        total.backward()  # type: ignore[no-untyped-call]
-        if sync:
-            sync_gradients(model, env)
-        if t.grad_clip > 0:
-            torch.nn.utils.clip_grad_norm_(params, t.grad_clip)
-        opt.step()
-        ema.update(model)
-        step += 1
-        window_steps += 1
-        loss_value = float(loss.detach())
-        if bar is not None:
-            bar.update(1)
-        if env.main and (step % t.log_every == 0 or step == t.steps):
-            now = time.monotonic()
-            rate = window_steps / max(now - window_t, 1e-9)
-            window_t, window_steps = now, 0
-            assert writer is not None and log_file is not None
-            h_value = float(h_loss.detach())
-            writer.writerow(
-                [step, f"{loss_value:.6g}", f"{metrics['mse']:.6g}", f"{h_value:.6g}",
-                 f"{lr_at(step - 1, cfg):.3g}", f"{rate:.3f}", f"{now - t0:.1f}"]
-            )  # fmt: skip
-            log_file.flush()
-            if bar is not None:
-                bar.set_postfix(loss=f"{loss_value:.4g}", steps_s=f"{rate:.2f}")
-        if env.main and (step % t.ckpt_every == 0 or step == t.steps):
-            last_ckpt = checkpoint(step)
+        _resume_from(run, resume)
+    broadcast_parameters(run.model, env)
+    run.gen = torch.Generator(device=device).manual_seed(t.seed * 1000 + env.rank + run.step)
+    log = _open_log(run, resume) if env.main else None
+    batches = _batches(run.sampler, cfg, env, start_epoch=run.step, language=run.language)
+    bar = _progress_bar(run) if progress and env.main else None
+    run.t0 = time.monotonic()
+    last_ckpt, loss_value = _train_loop(run, batches, log, bar, sync)
     if bar is not None:
         bar.close()
-    if log_file is not None:
-        log_file.close()
+    if log is not None:
+        log.file.close()
     if env.world > 1:
         dist.barrier()
-    ema_model = typing.cast(PolicyNetwork, ema.model)
-    record = info(step)
-    model.checkpoint_info = dict(record, weights="raw")
-    ema_model.checkpoint_info = record
-    return TrainResult(model, ema_model, last_ckpt, step, loss_value, time.monotonic() - t0)
+    return _result(run, last_ckpt, loss_value)
 
 
 def main(argv: list[str] | None = None) -> int:
