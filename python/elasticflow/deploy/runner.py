@@ -2,18 +2,22 @@
 
 Two threads (DESIGN.md section 6):
 
-- the **control tick** (the thread that calls :meth:`RealtimeRunner.run`, or a background thread
-  after :meth:`~RealtimeRunner.start`) waits for its deadline on the Rust :class:`Ticker` (the
-  GIL is released while it waits), pops the action due now from the Rust
-  :class:`ActionScheduler`, clamps it to the robot's bounds, sends it (``robot.act``), reads the
-  observation, feeds the streaming Rust :class:`JerkAccumulator` and logs through the Rust
-  :class:`McapLogger` (a background writer thread: no file I/O on the tick). It never calls the
-  model and never waits for it.
-- the **inference thread** takes the newest observation every ``replan_every`` control steps,
-  runs the exported model once (1-NFE, guided), discretises the knots over ``T`` to control steps
-  (Rust :func:`resample_chunk`) and submits them stamped with that observation's step. The
-  scheduler drops the steps that passed while the model ran and cross-fades the overlap with the
-  plan it replaces.
+- the **control tick** (:class:`~elasticflow.deploy.tick_loop.TickLoop`, on the thread that
+  calls :meth:`RealtimeRunner.run`, or a background thread after :meth:`~RealtimeRunner.start`)
+  waits for its deadline on the Rust :class:`Ticker` (the GIL is released while it waits), pops
+  the action due now from the Rust :class:`ActionScheduler`, clamps it to the robot's bounds,
+  sends it (``robot.act``), reads the observation, feeds the streaming Rust
+  :class:`JerkAccumulator` and logs through the Rust :class:`McapLogger` (a background writer
+  thread: no file I/O on the tick). It never calls the model and never waits for it.
+- the **inference thread** (:class:`~elasticflow.deploy.planner.Planner`) takes the newest
+  observation every ``replan_every`` control steps, runs the exported model once (1-NFE,
+  guided), discretises the knots over ``T`` to control steps (Rust :func:`resample_chunk`) and
+  submits them stamped with that observation's step. The scheduler drops the steps that passed
+  while the model ran and cross-fades the overlap with the plan it replaces.
+
+They share the run's log and stop flag (:mod:`~elasticflow.deploy.run_log`: ``RunLog``,
+``StopFlag``). :class:`RealtimeRunner` composes them: it checks the setup, plans once before the
+clock starts, runs the tick, tears both down and builds the :class:`RunReport`.
 
 Clocks: tick ``k`` is due at ``k / control_hz`` seconds after the start; the observation read on
 tick ``k`` (after its action) is the state at step ``k + 1``, so a chunk planned from it starts
@@ -30,7 +34,6 @@ thread) stop the run cleanly with a complete log.
 from __future__ import annotations
 
 import gc
-import math
 import signal
 import sys
 import threading
@@ -42,43 +45,21 @@ from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from types import FrameType, TracebackType
-from typing import Any, Protocol
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
 
-from elasticflow._core import (
-    ActionScheduler,
-    ControlTick,
-    McapLogger,
-    Ticker,
-    resample_chunk,
-)
-from elasticflow.deploy.exported import ExportedPolicy, ModelFileError, Plan
-from elasticflow.deploy.robot import Observation, Robot, check_robot
+from elasticflow._core import ActionScheduler
+from elasticflow.deploy.exported import ExportedPolicy, ModelFileError
+from elasticflow.deploy.planner import ChunkModel, Planner
+from elasticflow.deploy.robot import Robot, check_robot
+from elasticflow.deploy.run_log import Histogram as Histogram
+from elasticflow.deploy.run_log import RunLog, StopFlag
+from elasticflow.deploy.tick_loop import TickLoop
 from elasticflow.user_input import MAX_CONTROL_HZ, MAX_SECONDS, check_float
 
 __all__ = ["ChunkModel", "RealtimeRunner", "RunReport", "format_report"]
-
-
-class ChunkModel(Protocol):
-    """What the runner needs of a model
-    (:class:`~elasticflow.deploy.exported.ExportedPolicy` is one)."""
-
-    action_dim: int
-    state_dim: int
-    num_knots: int
-    t_min_s: float
-    t_max_s: float
-    control_hz: float
-    action_min: npt.NDArray[np.float32]
-    action_max: npt.NDArray[np.float32]
-
-    def plan(self, state: npt.ArrayLike, instruction: str) -> Plan: ...
-
-    def embed(self, instruction: str) -> Any: ...
-
-    def describe(self) -> dict[str, Any]: ...
 
 
 @dataclass
@@ -131,66 +112,6 @@ class RunReport:
     def to_dict(self) -> dict[str, Any]:
         """The report as JSON-able values."""
         return asdict(self)
-
-
-class Histogram:
-    """Fixed-size log-spaced histogram of durations (seconds): percentiles in constant memory.
-
-    Bins cover 10 ns to 100 s at 64 per decade (each bin spans 3.7 %; a percentile is reported
-    at its bin's geometric middle, so within 1.8 % of the exact sample), values under 10 ns
-    count as 0; the maximum and the count are exact. A run of any length keeps the same
-    ~5 KB per metric, so a long run's memory stays flat.
-    """
-
-    LO_S = 1e-8
-    PER_DECADE = 64
-    DECADES = 10
-
-    def __init__(self) -> None:
-        self.counts = np.zeros(self.PER_DECADE * self.DECADES + 2, dtype=np.int64)
-        self.n = 0
-        self.max = 0.0
-        self._top = len(self.counts) - 1
-
-    def add(self, v: float) -> None:
-        """Counts one duration ``v`` (s)."""
-        self.n += 1
-        if v > self.max:
-            self.max = v
-        if v <= self.LO_S:
-            self.counts[0] += 1
-        else:
-            i = 1 + int(math.log10(v / self.LO_S) * self.PER_DECADE)
-            self.counts[min(i, self._top)] += 1
-
-    def percentile(self, q: float) -> float:
-        """The ``q``-th percentile (0-100) in seconds (NaN when empty)."""
-        if self.n == 0:
-            return float("nan")
-        k = max(1, math.ceil(q / 100.0 * self.n))
-        i = int(np.searchsorted(np.cumsum(self.counts), k))
-        if i == 0:
-            return 0.0
-        mid = self.LO_S * 10.0 ** ((i - 0.5) / self.PER_DECADE)
-        return float(min(mid, self.max))
-
-    def summary(self, scale: float = 1.0) -> dict[str, float]:
-        """``{"p50", "p99", "max"}`` times ``scale`` (e.g. 1e3 for milliseconds)."""
-        if self.n == 0:
-            return {"p50": float("nan"), "p99": float("nan"), "max": float("nan")}
-        return {
-            "p50": self.percentile(50) * scale,
-            "p99": self.percentile(99) * scale,
-            "max": self.max * scale,
-        }
-
-
-@dataclass
-class _Failures:
-    error: int = 0
-    nonfinite: int = 0
-    timeout: int = 0
-    consecutive: int = 0
 
 
 class RealtimeRunner:
@@ -298,12 +219,11 @@ class RealtimeRunner:
         self.inference_timeout_s = float(inference_timeout_s)
         self.log_path = None if log is None else Path(log)
         self.flush_every_s = float(flush_every_s)
-        self._stop = threading.Event()
+        self._stop = StopFlag()  # the run's stop request and its reason
         self._busy = threading.Lock()  # held while a loop runs: one loop per runner
         self._thread: threading.Thread | None = None
         self._report: RunReport | None = None
         self._run_error: BaseException | None = None
-        self._stop_reason: str | None = None
 
     # ---------------------------------------------------------------------------------------
     # Public API
@@ -328,7 +248,6 @@ class RealtimeRunner:
         self._claim("run")
         try:
             self._stop.clear()
-            self._stop_reason = None
             with self._signals():
                 return self._run(instruction, seconds, until_success)
         finally:
@@ -342,7 +261,6 @@ class RealtimeRunner:
         self._check_run_args(instruction, seconds)
         self._claim("start")
         self._stop.clear()
-        self._stop_reason = None
         self._report = None
         self._run_error = None
 
@@ -359,7 +277,7 @@ class RealtimeRunner:
 
     def stop(self) -> RunReport | None:
         """Asks the run to stop and waits for its report (``None`` if nothing was started)."""
-        self._request_stop("stopped")
+        self._stop.request("stopped")
         return self.wait() if self._thread is not None else self._report
 
     def wait(self, timeout: float | None = None) -> RunReport | None:
@@ -408,11 +326,6 @@ class RealtimeRunner:
                 " runner for a second robot"
             )
 
-    def _request_stop(self, reason: str) -> None:
-        if self._stop_reason is None:
-            self._stop_reason = reason
-        self._stop.set()
-
     @contextmanager
     def _signals(self) -> Iterator[None]:
         if threading.current_thread() is not threading.main_thread():
@@ -420,7 +333,7 @@ class RealtimeRunner:
             return
 
         def handler(signum: int, frame: FrameType | None) -> None:
-            self._request_stop(signal.Signals(signum).name)
+            self._stop.request(signal.Signals(signum).name)
 
         old = {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}
         try:
@@ -430,270 +343,98 @@ class RealtimeRunner:
                 signal.signal(s, h)
 
     def _run(self, instruction: str, seconds: float | None, until_success: bool) -> RunReport:
-        model, robot, hz = self.model, self.robot, self.control_hz
-        period = 1.0 / hz
-        dim = robot.action_dim
+        model, robot, hz, stop = self.model, self.robot, self.control_hz, self._stop
         model.embed(instruction)  # instruction embedding: computed once, before the loop
         warm = getattr(model, "warmup", None)
         if callable(warm):
             warm(instruction)
-        max_steps = round(model.t_max_s * hz) + 1
-        sched = ActionScheduler(dim, 4 * max_steps + 4 * self.replan_every, hz, self.blend_steps)
-        logger = (
-            McapLogger(str(self.log_path), flush_every_s=self.flush_every_s)
-            if self.log_path is not None
-            else None
-        )
-        t0_ns = time.time_ns()
-        failures = _Failures()
-        fail_lock = threading.Lock()
-        inference_s = Histogram()
-        chunks = 0
-        error: str | None = None
+        cap = 4 * (round(model.t_max_s * hz) + 1) + 4 * self.replan_every  # steps
+        sched = ActionScheduler(robot.action_dim, cap, hz, self.blend_steps)
+        log = RunLog(self.log_path, self.flush_every_s)
+        loop = TickLoop(robot, sched, self.low, self.high, hz, state_dim=model.state_dim,
+                        log=log, stop_flag=stop)  # fmt: skip
+        planner = Planner(model, instruction, sched, hz, replan_every=self.replan_every,
+                          inference_timeout_s=self.inference_timeout_s,
+                          max_failures=self.max_failures, log=log, stop_flag=stop)  # fmt: skip
         old_switch = sys.getswitchinterval()
-
-        def log(topic: str, t_ns: int, payload: dict[str, Any]) -> None:
-            if logger is not None:
-                logger.log(topic, t_ns, payload)
-
-        def event(kind: str, **info: Any) -> None:
-            log("/events", time.time_ns(), {"event": kind, **info})
-
-        def fail(kind: str, step: int, detail: str) -> None:
-            with fail_lock:
-                setattr(failures, kind, getattr(failures, kind) + 1)
-                failures.consecutive += 1
-                n = failures.consecutive
-            event("model_" + kind, step=step, detail=detail, consecutive=n)
-            if n >= self.max_failures:
-                self._request_stop("model_failures")
-
-        def plan_chunk(state: npt.NDArray[np.float32], step: int) -> bool:
-            """One model call from the state at ``step``; submits its chunk. False if failed."""
-            nonlocal chunks
-            t_call = time.perf_counter()
-            inflight[0] = t_call
-            try:
-                p = model.plan(state, instruction)
-                ok = bool(np.all(np.isfinite(p.knots))) and math.isfinite(p.horizon_s)
-                why = "" if ok else "NaN/inf in the model's output"
-            except Exception as e:
-                inflight[0] = None
-                fail("error", step, f"{type(e).__name__}: {e}")
-                return False
-            dt = time.perf_counter() - t_call
-            inflight[0] = None
-            if timed_out[0] == t_call:  # the tick already counted this call as a timeout
-                return False
-            if dt > self.inference_timeout_s:
-                fail("timeout", step, f"call took {dt * 1e3:.1f} ms")
-                return False
-            if not ok:
-                fail("nonfinite", step, why)
-                return False
-            horizon = min(max(p.horizon_s, model.t_min_s), model.t_max_s)
-            rows = resample_chunk(p.knots, horizon, hz)
-            accepted = sched.submit(rows, step / hz)
-            inference_s.add(dt)
-            chunks += 1
-            with fail_lock:
-                failures.consecutive = 0
-            log(
-                "/chunk",
-                time.time_ns(),
-                {
-                    "obs_step": step,
-                    "horizon_s": horizon,
-                    "knots": p.knots,
-                    "steps": int(rows.shape[0]),
-                    "accepted": accepted,
-                    "inference_ms": dt * 1e3,
-                },
-            )
-            return True
-
-        inflight: list[float | None] = [None]
-        timed_out: list[float | None] = [None]
-        timed_out_n = [0]
-        latest: list[tuple[npt.NDArray[np.float32], int]] = []
-        new_obs = threading.Event()
-
-        next_plan = [self.replan_every]  # the step of the next model call
-
-        def infer() -> None:
-            while not self._stop.is_set():
-                new_obs.wait(0.05)
-                new_obs.clear()
-                if self._stop.is_set():
-                    break
-                state, step = latest[-1]
-                if step < next_plan[0]:
-                    continue
-                next_plan[0] = step + self.replan_every
-                plan_chunk(state, step)
-
-        late = Histogram()
-        overhead = Histogram()
-        robot_s = Histogram()
-        misses = 0
-        success_step: int | None = None
-        any_success: bool | None = None
-        step = 0
-        first_tick_s: float | None = None
-        last_tick_s = 0.0
-        n_ticks = 0
-        worker: threading.Thread | None = None
-        ticker = Ticker(hz)
-        tick = ControlTick(sched, self.low, self.high, logger)
-        action = np.zeros(dim, dtype=np.float32)
         try:
-            if logger is not None:
-                logger.add_metadata("model", {k: str(v) for k, v in model.describe().items()})
-                logger.add_metadata("run", self._settings(instruction, seconds, until_success))
-            obs = robot.reset()
-            state = self._state(obs)
-            event("reset")
-            log("/instruction", time.time_ns(), {"instruction": instruction, "step": 0})
+            if log.logger is not None:
+                log.logger.add_metadata("model", {k: str(v) for k, v in model.describe().items()})
+                log.logger.add_metadata("run", self._settings(instruction, seconds, until_success))
+            state = loop.state(robot.reset())
+            log.event("reset")
+            log.log("/instruction", time.time_ns(), {"instruction": instruction, "step": 0})
             # The first plan before the clock starts: the run opens on a planned action, and
             # nothing is sent to the robot unless the model works (up to max_failures tries).
-            while not plan_chunk(state, 0):
-                if self._stop.is_set():
+            while not planner.plan(state, 0):
+                if stop.is_set():
                     raise _Abort
-            latest.append((state, 0))
-            worker = threading.Thread(target=infer, name="elasticflow-inference", daemon=True)
+            planner.offer(state, 0)
             sys.setswitchinterval(min(old_switch, 0.0005))
             gc.freeze()  # everything allocated so far: out of the collector's way on the tick
-            worker.start()
-            limit = None if seconds is None else max(1, round(seconds * hz))
-            ticker.start()
-            event("start", control_hz=hz)
-            prev_overhead = 0.0
-            while not self._stop.is_set():
-                k, lateness, skipped = ticker.wait()
-                t_tick = time.perf_counter()
-                if skipped:
-                    misses += skipped
-                    event("ticks_skipped", step=k, skipped=skipped)
-                late.add(lateness)
-                last_tick_s = k * period + lateness  # when this tick started (s)
-                if first_tick_s is None:
-                    first_tick_s = last_tick_s
-                n_ticks += 1
-                tick.begin(k, action)  # pop step k, clamp to the bounds, jerk (Rust)
-                t_robot = time.perf_counter()
-                try:
-                    robot.act(action)
-                    obs = robot.observe()
-                    state = self._state(obs)
-                except Exception as e:
-                    error = f"{type(e).__name__}: {e}"
-                    event("robot_error", step=k, detail=error, trace=traceback.format_exc())
-                    self._request_stop("robot_error")
-                    break
-                t_back = time.perf_counter()
-                robot_s.add(t_back - t_robot)
-                step = k + 1
-                latest.append((state, step))
-                if len(latest) > 2:
-                    del latest[0]
-                t_ns = t0_ns + int((k * period + lateness) * 1e9)
-                success = None if obs.success is None else bool(obs.success)
-                tick.log_step(k, t_ns, state, success, lateness, t_back - t_robot, prev_overhead)
-                if obs.success is not None:
-                    any_success = bool(any_success) or bool(obs.success)
-                    if obs.success and success_step is None:
-                        success_step = step
-                        event("success", step=step)
-                        if until_success:
-                            self._request_stop("success")
-                if obs.done:
-                    self._request_stop("episode_end")
-                if limit is not None and step >= limit:
-                    self._request_stop("seconds")
-                t_call = inflight[0]
-                if t_call is not None:
-                    # A call past its timeout counts once per timeout interval while it hangs.
-                    over = int((time.perf_counter() - t_call) / self.inference_timeout_s)
-                    if over > 0:
-                        if timed_out[0] != t_call:
-                            timed_out[0], timed_out_n[0] = t_call, 0
-                        while timed_out_n[0] < over:
-                            timed_out_n[0] += 1
-                            fail("timeout", k, "model call still running past the timeout")
-                if step >= next_plan[0]:
-                    new_obs.set()  # wake the inference thread only when a plan is due
-                work = time.perf_counter() - t_tick
-                prev_overhead = work - (t_back - t_robot)
-                overhead.add(prev_overhead)
-                if lateness + work > period:
-                    misses += 1
+            planner.start()
+            loop.run(planner, seconds, until_success)
         except _Abort:
             pass
         except BaseException as e:
             error = f"{type(e).__name__}: {e}"
-            event("runner_error", detail=error, trace=traceback.format_exc())
-            self._request_stop("runner_error")
+            log.event("runner_error", detail=error, trace=traceback.format_exc())
+            stop.request("runner_error")
             raise
         finally:
-            self._stop.set()
-            new_obs.set()
-            if worker is not None:
-                worker.join(timeout=max(1.0, 2 * self.inference_timeout_s))
-                if worker.is_alive():
-                    event("inference_thread_hung")
+            planner.stop(join_timeout_s=max(1.0, 2 * self.inference_timeout_s))
             sys.setswitchinterval(old_switch)
-            reason = self._stop_reason or "stopped"
-            event("stop", reason=reason, steps=step)
-            messages = 0
-            if logger is not None:
-                messages = logger.stats()["logged"]
-                logger.close()
-        stats = sched.stats()
-        span = 0.0 if first_tick_s is None else last_tick_s - first_tick_s
+            reason = stop.reason or "stopped"
+            log.event("stop", reason=reason, steps=loop.step)
+            messages = log.close()
+        return self._build_report(
+            instruction, seconds, until_success, sched, planner, loop, reason, messages
+        )
+
+    def _build_report(
+        self,
+        instruction: str,
+        seconds: float | None,
+        until_success: bool,
+        sched: ActionScheduler,
+        planner: Planner,
+        loop: TickLoop,
+        reason: str,
+        messages: int,
+    ) -> RunReport:
+        """The :class:`RunReport` of a finished run (``messages``: those logged)."""
+        hz, period, stats = self.control_hz, 1.0 / self.control_hz, sched.stats()
+        span, n_ticks = loop.span_s, loop.n_ticks
         achieved = (n_ticks - 1) / span if n_ticks > 1 and span > 0 else float("nan")
-        oh_p50 = overhead.percentile(50) if overhead.n else 0.0
+        oh_p50 = loop.overhead.percentile(50) if loop.overhead.n else 0.0
         return RunReport(
             instruction=instruction,
-            robot=repr(robot),
-            model=model.describe(),
-            steps=step,
+            robot=repr(self.robot),
+            model=self.model.describe(),
+            steps=loop.step,
             seconds=span + period if n_ticks else 0.0,
             control_hz_target=hz,
             control_hz_achieved=float(achieved),
-            tick_jitter_ms=late.summary(1e3),
-            tick_overhead_us=overhead.summary(1e6),
+            tick_jitter_ms=loop.late.summary(1e3),
+            tick_overhead_us=loop.overhead.summary(1e6),
             tick_overhead_pct_of_period=oh_p50 / period * 100,
-            robot_ms=robot_s.summary(1e3),
-            inference_ms=inference_s.summary(1e3),
-            chunks=chunks,
-            deadline_misses=misses,
+            robot_ms=loop.robot_s.summary(1e3),
+            inference_ms=planner.inference_s.summary(1e3),
+            chunks=planner.chunks,
+            deadline_misses=loop.misses,
             underruns=stats["underruns"],
             dropped=stats["dropped"],
             overwritten=stats["overwritten"],
-            failures={
-                "error": failures.error,
-                "nonfinite": failures.nonfinite,
-                "timeout": failures.timeout,
-            },
-            jerk=tick.jerk,
-            success=any_success,
-            first_success_step=success_step,
+            failures=planner.failures.counts(),
+            jerk=loop.tick.jerk,
+            success=loop.any_success,
+            first_success_step=loop.success_step,
             stop_reason=reason,
-            error=error,
+            error=loop.error,
             log_path=None if self.log_path is None else str(self.log_path),
             log_messages=messages,
             settings=self._settings(instruction, seconds, until_success),
         )
-
-    def _state(self, obs: Observation) -> npt.NDArray[np.float32]:
-        s = np.asarray(obs.state, dtype=np.float32).reshape(-1)
-        if s.shape[0] != self.model.state_dim:
-            raise ValueError(
-                f"robot: observed a {s.shape[0]}-D state, the model takes {self.model.state_dim}"
-            )
-        if not np.isfinite(s).all():
-            raise ValueError("robot: observed a state with NaN/inf")
-        return s
 
     def _settings(self, instruction: str, seconds: float | None, until: bool) -> dict[str, str]:
         return {
