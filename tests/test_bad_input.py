@@ -530,6 +530,9 @@ def test_loop_demo_sigint_is_a_clean_stop(tmp_path: Path) -> None:
         [sys.executable, "-m", "elasticflow.cli", "loop-demo", "--seconds", "600", "--log",
          str(log)],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        # Ctrl-C as in a terminal: a shell starts background jobs (`cmd &`) with SIGINT
+        # ignored, which Python then keeps, so a suite run in the background would not test it
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
     )  # fmt: skip
     # The demo runs far longer than this wait, so the signal always lands in a running loop
     # (with a demo as long as the wait, a loaded machine let the demo end first: exit 0).

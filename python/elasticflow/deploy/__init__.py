@@ -4,8 +4,9 @@ It owns the export format (:mod:`~elasticflow.deploy.export` writes it from a ch
 TorchScript, ``torch.export`` or AOTInductor, with ``elasticflow.json`` metadata;
 :mod:`~elasticflow.deploy.exported` loads it), the robot protocol
 (:mod:`~elasticflow.deploy.robot`), the real-time runner -- the inference thread's
-:mod:`~elasticflow.deploy.planner`, the control :mod:`~elasticflow.deploy.tick_loop` and the
-:mod:`~elasticflow.deploy.runner` that composes them -- reading and recovering MCAP logs
+:mod:`~elasticflow.deploy.planner`, the control :mod:`~elasticflow.deploy.tick_loop`, what they
+share (:mod:`~elasticflow.deploy.run_log`) and the :mod:`~elasticflow.deploy.runner` that
+composes them -- reading and recovering MCAP logs
 (:mod:`~elasticflow.deploy.logger`), and the synthetic-policy loop demo
 (:mod:`~elasticflow.deploy.loop_demo`). The hot path under it is Rust (:mod:`elasticflow._core`).
 It may import :mod:`elasticflow._core`, :mod:`elasticflow.user_input`, :mod:`elasticflow.config`
