@@ -534,18 +534,22 @@ def test_loop_demo_sigint_is_a_clean_stop(tmp_path: Path) -> None:
         # ignored, which Python then keeps, so a suite run in the background would not test it
         preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
     )  # fmt: skip
-    # The demo runs far longer than this wait, so the signal always lands in a running loop
-    # (with a demo as long as the wait, a loaded machine let the demo end first: exit 0).
-    deadline = time.monotonic() + 120
-    while not (log.exists() and log.stat().st_size > 2000) and time.monotonic() < deadline:
-        if proc.poll() is not None:
-            break
-        time.sleep(0.1)
-    running = proc.poll() is None
-    size = log.stat().st_size if log.exists() else None
-    proc.send_signal(signal.SIGINT)
-    assert running and size is not None and size > 2000, (running, size)
-    _, err = proc.communicate(timeout=60)
+    try:
+        # The demo runs far longer than this wait: the signal lands in a running loop.
+        deadline = time.monotonic() + 120
+        while not (log.exists() and log.stat().st_size > 2000) and time.monotonic() < deadline:
+            if proc.poll() is not None:
+                break
+            time.sleep(0.1)
+        running = proc.poll() is None
+        size = log.stat().st_size if log.exists() else None
+        proc.send_signal(signal.SIGINT)
+        assert running and size is not None and size > 2000, (running, size)
+        _, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:  # a failed check leaves no demo running on
+            proc.kill()
+            proc.communicate()
     assert proc.returncode == 130, err[-2000:]
     assert "interrupted" in err and "Traceback" not in err
     contents = read_log(log)
