@@ -41,8 +41,19 @@ def test_wheel_carries_the_shipped_policy(wheel: Path) -> None:
     info = zipfile.ZipFile(wheel).getinfo("elasticflow/models/elasticflow-mt50.torchscript.pt")
     assert info.file_size == (ROOT / "models" / "elasticflow-mt50.torchscript.pt").stat().st_size
     assert any(n.startswith("elasticflow/_core") and n.endswith(".so") for n in names)
-    for module in ("runner", "exported", "robot", "envs/metaworld"):
-        assert f"elasticflow/{module}.py" in names
+    for package in ("modeling", "training", "deploy", "benchmark"):
+        assert f"elasticflow/{package}/__init__.py" in names
+    for module in (
+        "deploy/runner",
+        "deploy/planner",
+        "deploy/tick_loop",
+        "deploy/exported",
+        "deploy/robot",
+        "benchmark/metaworld",
+        "runner",
+        "envs/metaworld",
+    ):
+        assert f"elasticflow/{module}.py" in names  # new homes, and the old names' aliases
 
 
 def test_installed_wheel_runs_the_default_policy(wheel: Path, tmp_path: Path) -> None:
