@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import ast
 import importlib
+import json
 import subprocess
 import sys
 from pathlib import Path
@@ -162,6 +163,18 @@ def test_old_module_names_are_the_new_modules(old: str) -> None:
         assert old_mod.main is run.main
         return
     assert old_mod is new_mod
+
+
+def test_old_module_names_keep_their_public_names() -> None:
+    """Every public top-level name each old module defined before the split (commit 378fa67,
+    ``tests/data/old_public_names.json``: its functions, classes and constants) is still there."""
+    table = json.loads((Path(__file__).parent / "data" / "old_public_names.json").read_text())
+    assert set(table) == set(MOVED)
+    missing = {
+        old: [n for n in names if not hasattr(importlib.import_module(old), n)]
+        for old, names in table.items()
+    }
+    assert not any(missing.values()), {k: v for k, v in missing.items() if v}
 
 
 def test_every_old_module_has_an_alias() -> None:

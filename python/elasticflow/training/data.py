@@ -42,6 +42,10 @@ import torch
 from torch.utils.data import Dataset, get_worker_info
 
 from elasticflow import _core
+
+# CONSTANT_RANGE, STD_FLOOR: re-exported for the old name elasticflow.data (defined here before)
+from elasticflow.modeling.normalization import CONSTANT_RANGE as CONSTANT_RANGE
+from elasticflow.modeling.normalization import STD_FLOOR as STD_FLOOR
 from elasticflow.modeling.normalization import NormStats
 
 __all__ = [
