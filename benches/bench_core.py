@@ -688,7 +688,7 @@ def bench_logger(s: Settings, n: int, tmp: Path) -> tuple[list[Row], dict[str, A
 
 
 # ---------------------------------------------------------------------------------------------
-# One control-loop iteration (the runner's tick, DESIGN.md section 6)
+# One control-loop iteration (the runner's tick, docs/design.md section 6)
 # ---------------------------------------------------------------------------------------------
 
 LOOP_HZ = 80.0  # Meta-World control rate

@@ -2,7 +2,7 @@
 10 NFE on the same network, side by side in one run.
 
 One call = one batch-1 Meta-World observation and instruction in, the chunk resampled to 80 Hz
-control steps out (DESIGN.md section 7; the instruction embedding is cached, as in the runner).
+control steps out (docs/design.md section 7; the instruction embedding is cached, as in the runner).
 Every (method, format) pair is measured in interleaved rounds (round-robin, ``--rounds`` x
 ``--calls`` calls each after warm-up), so machine noise hits them alike.
 
@@ -38,7 +38,8 @@ from elasticflow.benchmark.metaworld import MetaWorldTask
 from elasticflow.deploy.export import export_model
 from elasticflow.deploy.exported import ExportedPolicy
 from elasticflow.modeling.checkpoint import load_checkpoint, save_checkpoint
-from elasticflow.modeling.inference import DEFAULT_MODEL, ChunkPolicy
+from elasticflow.modeling.inference import ChunkPolicy
+from elasticflow.modeling.loading import DEFAULT_MODEL
 
 HZ = 80.0
 FORMATS = ("torchscript", "pt2", "aoti")
@@ -80,7 +81,7 @@ def main() -> int:
     calls: dict[tuple[str, str], Callable[[], object]] = {}
     sizes: dict[str, int] = {}
     for label, (ck, nfe, w) in methods.items():
-        eager = ChunkPolicy(ck, nfe=nfe, cfg_scale=w)
+        eager = ChunkPolicy(ck, nfe=nfe, guidance_scale=w)
         sizes[label] = eager.num_parameters
 
         def eager_call(e: ChunkPolicy = eager) -> object:
@@ -90,9 +91,9 @@ def main() -> int:
         calls[(label, "eager")] = eager_call
         for fmt in FORMATS:
             name = f"{label[:6]}-{nfe}-{w}.{fmt}" + (".pt2" if fmt == "aoti" else "")
-            path = export_model(ck, tmp / name, fmt=fmt, cfg_scale=w,
+            path = export_model(ck, tmp / name, fmt=fmt, guidance_scale=w,
                                 nfe=nfe)  # fmt: skip
-            model = ExportedPolicy(path, cfg_scale=w)
+            model = ExportedPolicy(path, guidance_scale=w)
 
             def exported_call(m: ExportedPolicy = model) -> object:
                 plan = m.plan(state, text)

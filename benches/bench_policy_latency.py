@@ -1,6 +1,6 @@
 """Policy latency on the CPU, every Meta-World method side by side in one run.
 
-One call = one batch-1 observation in, chunk resampled to 80 Hz control steps out (DESIGN.md
+One call = one batch-1 observation in, chunk resampled to 80 Hz control steps out (docs/design.md
 section 7), through :class:`elasticflow.modeling.inference.ChunkPolicy`. The methods are measured in
 interleaved rounds (round-robin, ``--rounds`` x ``--calls`` calls each after warm-up), so machine
 noise hits them alike, and the ratios to ElasticFlow 1-NFE are printed.
@@ -49,7 +49,7 @@ def main() -> int:
     state = env.reset(0)[None]
     text = canonical("pick-place-v3")
     policies = {
-        label: ChunkPolicy(ROOT / ck, nfe=nfe, cfg_scale=w)
+        label: ChunkPolicy(ROOT / ck, nfe=nfe, guidance_scale=w)
         for label, (ck, nfe, w) in METHODS.items()
     }
     times: dict[str, list[float]] = {label: [] for label in policies}

@@ -1,10 +1,10 @@
 """Training throughput: steps/s of each backbone x objective, eager and ``torch.compile``.
 
 One full optimiser step (context encoding, loss with its JVP where the objective has one,
-backward, AdamW) on the Meta-World sizes (DESIGN.md section 8: 16 knots x 4-D actions, 39-D
+backward, AdamW) on the Meta-World sizes (docs/design.md section 8: 16 knots x 4-D actions, 39-D
 state, 384-D MiniLM tokens), measured side by side in one run, so the ratios (the JVP overhead
 of MeanFlow over flow matching, compiled over eager) are the figures to trust on a noisy
-machine. The backbones are those of ``benches/recipe_bench.py``: the DiT of the old recipe
+machine. The backbones are those of ``experiments/recipe_ablations.py``: the DiT of the old recipe
 (hidden 96, depth 3) and the recipe's MLP (hidden 256, depth 3, mlp_ratio 2).
 
     .venv/bin/python benches/bench_train_step.py [--quick] [--batch 256] [--threads N]
@@ -29,7 +29,7 @@ from typing import Any
 import torch
 
 from elasticflow.config import ModelConfig, ObjectiveConfig
-from elasticflow.modeling.dit import ElasticFlowPolicy
+from elasticflow.modeling.dit import DiTPolicy
 from elasticflow.modeling.mlp import MLPPolicy
 from elasticflow.modeling.objectives import GuidanceContext, Objective
 
@@ -49,7 +49,7 @@ def step_time(
         action_dim=4, state_dim=39, num_knots=16, guidance_input=kind == "imf",
         **BACKBONES[backbone],
     )  # fmt: skip
-    cls = MLPPolicy if backbone == "mlp" else ElasticFlowPolicy
+    cls = MLPPolicy if backbone == "mlp" else DiTPolicy
     model = cls(cfg, lang_dim=384).to(device)
     pred = "x" if kind in ("meanflow", "imf", "cfm") else "u"
     obj = Objective(ObjectiveConfig(kind=kind, prediction=pred, adaptive_p=0.0))  # type: ignore[arg-type]

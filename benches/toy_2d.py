@@ -209,7 +209,7 @@ def make_objective(kind: str, cfg: BenchConfig) -> Objective:
     return Objective(
         ObjectiveConfig(
             kind=kind,  # type: ignore[arg-type]
-            cfg_scale=1.0,
+            guidance_scale=1.0,
             p_drop=0.0,
             r_neq_t_fraction=cfg.r_neq_t_fraction,
             adaptive_p=cfg.adaptive_p,
@@ -263,7 +263,13 @@ def generate(
     obj = make_objective(kind, cfg)
     n = noise.shape[0]
     out = obj.sample(
-        model, torch.ones(n), dummy_context(n), null_ctx=None, nfe=nfe, cfg_scale=1.0, noise=noise
+        model,
+        torch.ones(n),
+        dummy_context(n),
+        null_ctx=None,
+        nfe=nfe,
+        guidance_scale=1.0,
+        noise=noise,
     )
     return out[:, 0, :]
 

@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # Every test: sets everything up (idempotent), then lints and runs `cargo test` and `pytest`.
 # Extra arguments go to pytest.
+# Quick pytest part (<1 min after lint + cargo test): bash scripts/test.sh -m "not slow and not mujoco and not realtime"
 set -euo pipefail
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 cd "$ROOT"
@@ -10,8 +11,8 @@ export PATH="$ROOT/.venv/bin:$PATH"
 echo "== lint: cargo fmt, cargo clippy, ruff, mypy"
 cargo fmt --all -- --check
 cargo clippy --workspace --all-targets --quiet -- -D warnings
-ruff check python tests benches
-ruff format --check python tests benches
+ruff check python tests benches experiments
+ruff format --check python tests benches experiments
 mypy python/elasticflow
 
 echo "== cargo test"

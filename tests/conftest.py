@@ -1,7 +1,9 @@
-"""Shared fixtures: small demonstration files in the robomimic / LIBERO HDF5 layout."""
+"""Shared fixtures: small demonstration files in the robomimic / LIBERO HDF5 layout, and the
+in-process CLI runner and file snapshots of the bad-input tests (``tests/*/test_bad_input.py``)."""
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -57,3 +59,38 @@ def write_demo_file(
 def demo_file(tmp_path: Path) -> Path:
     """Three tasks x three demos, 3-D actions, 5-D state (obs/goal + obs/state), 20 Hz."""
     return write_demo_file(tmp_path / "demos.hdf5")
+
+
+def _run_cli(args: list[str], capsys: pytest.CaptureFixture[str]) -> tuple[int, str]:
+    """``elasticflow ARGS`` in this process: (exit code, stderr). argparse exits via SystemExit;
+    any other exception fails the test (it would be a traceback for the user)."""
+    from elasticflow.cli import main as cli_main
+
+    try:
+        code = cli_main(args)
+    except SystemExit as e:
+        code = int(e.code or 0)
+    err = capsys.readouterr().err
+    assert "Traceback" not in err, err
+    return code, err
+
+
+def _tree_bytes(path: Path) -> dict[str, bytes]:
+    """Every file under ``path`` (or the file itself) -> its bytes: to show nothing changed."""
+    if path.is_file():
+        return {"": path.read_bytes()}
+    return {str(p.relative_to(path)): p.read_bytes() for p in sorted(path.rglob("*"))
+            if p.is_file()}  # fmt: skip
+
+
+@pytest.fixture
+def run_cli() -> Callable[[list[str], pytest.CaptureFixture[str]], tuple[int, str]]:
+    """``run_cli(args, capsys) -> (exit code, stderr)``: ``elasticflow ARGS`` in this process,
+    failing the test on a traceback."""
+    return _run_cli
+
+
+@pytest.fixture
+def tree_bytes() -> Callable[[Path], dict[str, bytes]]:
+    """``tree_bytes(path) -> {relative path: bytes}`` of a file or a directory tree."""
+    return _tree_bytes

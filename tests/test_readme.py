@@ -4,6 +4,10 @@ import os
 import re
 from pathlib import Path
 
+import pytest
+
+pytestmark = [pytest.mark.mujoco, pytest.mark.realtime]
+
 README = Path(__file__).resolve().parents[1] / "README.md"
 
 

@@ -1,5 +1,6 @@
-"""The wheel a deploy script installs: the Rust extension, the runner and the shipped exported
-policy inside the package, usable from outside the source checkout."""
+"""The wheel a deploy script installs: the Rust extension, the runner and the shipped policy
+(exported, and as the checkpoint `--model default` loads) inside the package, usable from
+outside the source checkout."""
 
 from __future__ import annotations
 
@@ -10,6 +11,8 @@ import zipfile
 from pathlib import Path
 
 import pytest
+
+pytestmark = [pytest.mark.slow]
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -43,6 +46,11 @@ def test_wheel_carries_the_shipped_policy(wheel: Path) -> None:
     assert any(n.startswith("elasticflow/_core") and n.endswith(".so") for n in names)
     for package in ("modeling", "training", "deploy", "benchmark"):
         assert f"elasticflow/{package}/__init__.py" in names
+    for name in ("config.json", "model.safetensors"):  # what `--model default` loads
+        member = f"elasticflow/models/elasticflow-mt50/{name}"
+        assert member in names, member
+        size = (ROOT / "models" / "elasticflow-mt50" / name).stat().st_size
+        assert zipfile.ZipFile(wheel).getinfo(member).file_size == size
     for module in (
         "deploy/runner",
         "deploy/planner",
@@ -50,10 +58,11 @@ def test_wheel_carries_the_shipped_policy(wheel: Path) -> None:
         "deploy/exported",
         "deploy/robot",
         "benchmark/metaworld",
-        "runner",
-        "envs/metaworld",
+        "modeling/loading",
+        "shipped",
     ):
-        assert f"elasticflow/{module}.py" in names  # new homes, and the old names' aliases
+        assert f"elasticflow/{module}.py" in names
+    assert "elasticflow/benchmark/instructions.json" in names
 
 
 def test_installed_wheel_runs_the_default_policy(wheel: Path, tmp_path: Path) -> None:
@@ -71,9 +80,13 @@ from elasticflow.deploy.exported import DEFAULT_EXPORTED_MODEL, ExportedPolicy
 assert elasticflow.__file__.startswith({str(target)!r}), elasticflow.__file__
 assert str(DEFAULT_EXPORTED_MODEL).startswith({str(target)!r}), DEFAULT_EXPORTED_MODEL
 plan = ExportedPolicy("default").plan([0.0] * 39, "open the drawer")
-print("ok", plan.knots.shape, RealtimeRunner.__name__)
+from elasticflow.modeling.loading import DEFAULT_MODEL, load_policy
+assert str(DEFAULT_MODEL).startswith({str(target)!r}), DEFAULT_MODEL
+loaded = load_policy("default")  # what `elasticflow eval --model default` loads
+assert str(loaded.path).startswith({str(target)!r}), loaded.path
+print("ok", plan.knots.shape, RealtimeRunner.__name__, type(loaded.network).__name__)
 """
     run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          cwd=tmp_path, timeout=600)  # fmt: skip
     assert run.returncode == 0, run.stderr[-3000:]
-    assert "ok (16, 4) RealtimeRunner" in run.stdout
+    assert "ok (16, 4) RealtimeRunner MLPPolicy" in run.stdout

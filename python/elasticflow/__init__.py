@@ -29,7 +29,7 @@ The package, one subpackage per role (imports run one way, bottom to top):
 - :mod:`elasticflow.benchmark` -- Meta-World on MuJoCo: demonstrations, evaluation,
   ``elasticflow run``.
 
-Conventions (time, units, shapes) are those of the project's DESIGN.md.
+Conventions (time, units, shapes) are those of docs/design.md.
 """
 
 from typing import Any

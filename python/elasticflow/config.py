@@ -15,6 +15,8 @@ from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Any, Literal
 
+from elasticflow.checks import check_guidance_scale
+
 CONFIG_DIR = Path(__file__).parent / "configs"
 
 ObjectiveKind = Literal["meanflow", "imf", "cfm", "diffusion", "regression"]
@@ -26,6 +28,10 @@ Prediction = Literal["u", "x"]
 class ModelConfig:
     """The policy network. Sizes from tiny (< 1M parameters, CPU) to the paper's ~150M.
 
+    The defaults are the shipped policy's recipe (``configs/metaworld.yaml``: the FiLM-MLP,
+    2M parameters); the DiT configs (``metaworld-dit``, ``paper``, ``tiny``) name every field
+    they change, ``backbone: dit`` included.
+
     ``backbone``: ``"dit"`` (a transformer over the K knot tokens with cross-attention to the
     context tokens; for images and large models) or ``"mlp"`` (a residual FiLM-MLP over the
     flattened chunk, :mod:`elasticflow.modeling.mlp`; the best-measured state policy). Both use
@@ -33,18 +39,18 @@ class ModelConfig:
     ``qk_norm`` are the DiT's only.
     """
 
-    backbone: Backbone = "dit"
+    backbone: Backbone = "mlp"
     action_dim: int = 4
     state_dim: int = 39
     num_knots: int = 16  # K knots per chunk
-    hidden: int = 128
-    depth: int = 4
+    hidden: int = 256
+    depth: int = 3
     heads: int = 4
-    mlp_ratio: float = 4.0
+    mlp_ratio: float = 2.0
     dropout: float = 0.0
     qk_norm: bool = True
-    fourier_freqs: int = 64  # M frequencies per Fourier table (features 2M)
-    fourier_sigma: float = 4.0  # B ~ N(0, sigma^2)
+    fourier_freqs: int = 32  # M frequencies per Fourier table (features 2M)
+    fourier_sigma: float = 1.0  # B ~ N(0, sigma^2)
     t_min: float = 0.2  # control horizon range, seconds
     t_max: float = 1.0
     horizon_input: bool = True  # ablation: False drops the FF(T / T_max) input
@@ -96,27 +102,27 @@ class ObjectiveConfig:
     """Training objective and sampler (the same network serves every kind)."""
 
     kind: ObjectiveKind = "meanflow"
-    # Output parameterisation (meanflow, imf, cfm; DESIGN.md section 2): "u" the network is the
+    # Output parameterisation (meanflow, imf, cfm; docs/design.md section 2): "u" the network is the
     # (average) velocity; "x" it is a clean-chunk estimate x_hat and u = (z - x_hat) / t, with t
     # clamped to >= x_t_floor, and the loss is measured in data units (the u-error times t^2).
-    prediction: Prediction = "u"
+    prediction: Prediction = "x"
     x_t_floor: float = 0.05
-    # Flow times (DESIGN.md section 2): t from time_dist ("logit_normal" with the mean / std
+    # Flow times (docs/design.md section 2): t from time_dist ("logit_normal" with the mean / std
     # below, or "uniform" on [0, 1]); r from gap_dist ("pair": the smaller of two draws of
     # time_dist; "uniform": t - r uniform on [0, t]); a fraction r_neq_t_fraction keeps r != t,
     # the rest r = t; endpoint_fraction of the rows are then set to the one-step endpoint
     # (r, t) = (0, 1).
     time_dist: Literal["logit_normal", "uniform"] = "logit_normal"
     gap_dist: Literal["pair", "uniform"] = "pair"
-    r_neq_t_fraction: float = 0.5  # fraction of samples with r != t
+    r_neq_t_fraction: float = 0.25  # fraction of samples with r != t
     endpoint_fraction: float = 0.0
     logit_normal_mean: float = -0.4
     logit_normal_std: float = 1.0
-    adaptive_p: float = 1.0  # loss weight 1 / (err + eps)^p; 0 = plain MSE
+    adaptive_p: float = 0.0  # loss weight 1 / (err + eps)^p; 0 = plain MSE
     adaptive_eps: float = 1e-3
-    # Classifier-free guidance (DESIGN.md section 3)
+    # Classifier-free guidance (docs/design.md section 3)
     p_drop: float = 0.1  # instruction dropout in training
-    cfg_scale: float = 2.0  # inference guidance w (1 = no guidance)
+    guidance_scale: float = 1.0  # inference guidance w (1 = no guidance)
     guidance: Literal["inference", "folded"] = "inference"
     folded_w: float = 2.0  # training-time guidance omega (MeanFlow paper)
     folded_kappa: float = 0.0  # and kappa
@@ -138,6 +144,7 @@ class ObjectiveConfig:
             raise ValueError(f"objective.p_drop: must be in [0, 1), got {self.p_drop}")
         if self.nfe < 1:
             raise ValueError(f"objective.nfe: must be >= 1, got {self.nfe}")
+        check_guidance_scale("objective.guidance_scale", self.guidance_scale)
         if self.diffusion_steps < 2:
             raise ValueError(f"objective.diffusion_steps: must be >= 2, got {self.diffusion_steps}")
         if self.logit_normal_std <= 0:
@@ -169,17 +176,17 @@ class TrainConfig:
     horizon: str = "label"  # "label" (elastic labels) | "uniform" | a number of seconds
     label_tol: float = 0.02
     out_dir: str = "runs/default"
-    steps: int = 1000
-    batch_size: int = 64
-    lr: float = 3e-4
+    steps: int = 24000
+    batch_size: int = 256
+    lr: float = 1e-3
     weight_decay: float = 1e-4
-    warmup_steps: int = 100
+    warmup_steps: int = 200
     grad_clip: float = 1.0
     ema_decay: float = 0.999
     horizon_loss_weight: float = 0.1
     seed: int = 0
-    log_every: int = 50
-    ckpt_every: int = 500
+    log_every: int = 100
+    ckpt_every: int = 2000
     num_workers: int = 0
     device: str = "auto"  # "auto" | "cpu" | "cuda"
     threads: int = 0  # torch CPU threads (0: every core, os.cpu_count())
@@ -254,6 +261,50 @@ class Config:
         return asdict(self)
 
 
+@dataclass
+class OperatingPoint:
+    """How a trained policy is deployed, and was measured: what ``elasticflow eval``,
+    ``elasticflow run`` and :class:`elasticflow.RealtimeRunner` use unless a flag overrides it.
+
+    Stored in the checkpoint's ``config.json`` (``operating_point``) and in an export's
+    metadata. ``replan_every``: control steps between policy calls (1: a new plan at every
+    step); ``blend_steps``: control steps over which a new chunk cross-fades into the current
+    one; ``guidance_scale``: the guidance scale ``w`` (1 = no guidance).
+    """
+
+    replan_every: int = 1
+    blend_steps: int = 4
+    guidance_scale: float = 1.0
+
+    def validate(self) -> None:
+        """Raises ValueError naming the first invalid field."""
+        if not 1 <= self.replan_every <= 10_000:
+            raise ValueError(
+                f"operating_point.replan_every: must be in [1, 10000], got {self.replan_every}"
+            )
+        if not 0 <= self.blend_steps <= 10_000:
+            raise ValueError(
+                f"operating_point.blend_steps: must be in [0, 10000], got {self.blend_steps}"
+            )
+        check_guidance_scale("operating_point.guidance_scale", self.guidance_scale)
+
+    @staticmethod
+    def from_dict(d: Any) -> OperatingPoint:
+        """Builds and validates one from a JSON object (every key required, none unknown)."""
+        if not isinstance(d, dict):
+            raise ValueError(f"operating_point: must be an object, got {type(d).__name__}")
+        missing = sorted({f.name for f in fields(OperatingPoint)} - set(d))
+        if missing:
+            raise ValueError(f"operating_point: lacks {missing}")
+        op: OperatingPoint = _section(OperatingPoint, d, "operating_point")
+        op.validate()
+        return op
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain dict (JSON-able)."""
+        return asdict(self)
+
+
 def _coerce(value: Any, tp: Any, where: str) -> Any:
     """Checks (and lightly converts) ``value`` against the annotation ``tp``."""
     origin = typing.get_origin(tp)
@@ -304,7 +355,18 @@ def _coerce(value: Any, tp: Any, where: str) -> Any:
     return value
 
 
+#: Keys renamed since the first checkpoints were written: (section, old name) -> new name. A
+#: file with the old name still loads; one with both names is an error.
+RENAMED_KEYS: dict[tuple[str, str], str] = {("objective", "cfg_scale"): "guidance_scale"}
+
+
 def _section(cls: type, values: dict[str, Any], where: str) -> Any:
+    values = dict(values)
+    for (section, old), new in RENAMED_KEYS.items():
+        if section == where and old in values:
+            if new in values:
+                raise ValueError(f"{where}: {old!r} is the old name of {new!r}; give only one")
+            values[new] = values.pop(old)
     hints = typing.get_type_hints(cls)
     known = {f.name for f in fields(cls)}
     unknown = sorted(set(values) - known)
@@ -403,6 +465,7 @@ __all__ = [
     "Config",
     "ModelConfig",
     "ObjectiveConfig",
+    "OperatingPoint",
     "TrainConfig",
     "config_from_dict",
     "load_config",

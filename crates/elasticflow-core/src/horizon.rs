@@ -1,4 +1,4 @@
-//! Elastic control horizons (DESIGN.md section 4): turning a chunk of `K` knots over a horizon
+//! Elastic control horizons (docs/design.md section 4): turning a chunk of `K` knots over a horizon
 //! `T` into control steps, and labelling demonstrations with the longest horizon they allow.
 //!
 //! A chunk is a trajectory `a(s)`, `s in [0, T]`, given by `K` knots at `s_k = k T / (K - 1)`.
@@ -78,7 +78,7 @@ pub fn resample_chunk(
     chunk_resampler(knots.len() / dim, horizon_s, control_hz, start_s, method)?.apply(knots, dim)
 }
 
-/// Elastic-horizon labels of a demonstration ("spectral zoom lens", DESIGN.md section 4).
+/// Elastic-horizon labels of a demonstration ("spectral zoom lens", docs/design.md section 4).
 ///
 /// `actions` is row-major `[L, dim]`, recorded every `dt` seconds. For each step `l` and each
 /// horizon `T` in `grid_s`, the next `n = round(T / dt)` steps (`n + 1` samples, the last action

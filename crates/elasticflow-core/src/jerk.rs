@@ -1,4 +1,4 @@
-//! The jerk metric (DESIGN.md section 7, paper sec. 5), shared by the runner, the benchmarks and
+//! The jerk metric (docs/design.md section 7, paper sec. 5), shared by the runner, the benchmarks and
 //! the evaluation:
 //!
 //! `J = 1/(T-3) * sum_{i=0}^{T-4} ||x_{i+3} - 3 x_{i+2} + 3 x_{i+1} - x_i||^2 / dt^6`

@@ -2,7 +2,7 @@
 //!
 //! The pure-Rust hot path of ElasticFlow, shared by the real-time runner and the training
 //! pipeline (through the `elasticflow._core` Python module). Conventions follow the project's
-//! DESIGN.md:
+//! docs/design.md:
 //!
 //! | module | concept |
 //! | --- | --- |

@@ -1,4 +1,4 @@
-//! MCAP logging off the control thread (DESIGN.md section 6).
+//! MCAP logging off the control thread (docs/design.md section 6).
 //!
 //! [`McapLogger::log`] queues a JSON message and returns at once; a background writer thread
 //! serialises, compresses (zstd or lz4 chunks) and writes it. Each topic is one MCAP channel with

@@ -1,4 +1,4 @@
-//! The action scheduler (DESIGN.md section 6): a ring buffer of future control steps between the
+//! The action scheduler (docs/design.md section 6): a ring buffer of future control steps between the
 //! inference thread, which submits resampled chunks, and the control tick, which pops the action
 //! due now.
 //!

@@ -1,4 +1,4 @@
-//! A precise periodic timer for the control tick (DESIGN.md section 6).
+//! A precise periodic timer for the control tick (docs/design.md section 6).
 //!
 //! Tick `k` is due at `start + k / control_hz` on the monotonic clock ([`Instant`]), so the
 //! deadlines never drift however late a single tick is. [`Ticker::wait`] sleeps

@@ -1,4 +1,4 @@
-//! Gaussian Fourier features of scalar times (DESIGN.md section 2).
+//! Gaussian Fourier features of scalar times (docs/design.md section 2).
 //!
 //! `FF(s) = [sin(2 pi s B), cos(2 pi s B)]`, with a fixed frequency vector `B ~ N(0, sigma^2)`
 //! drawn once at model init and saved with the model. The policy embeds the flow time `t`, the

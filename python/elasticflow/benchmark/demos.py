@@ -8,7 +8,7 @@ correlation 0.9 per step and stationary standard deviation ``--expert-noise``) i
 do. Every episode carries one instruction from the task's ``train`` phrasings (round-robin);
 the ``paraphrase`` phrasings never appear in the file.
 
-Layout written (read back by :class:`elasticflow.training.data.DemoDataset`)::
+Layout written (read back by :class:`elasticflow.training.demo_file.DemoDataset`)::
 
     data/                    attrs: env_args (JSON), control_hz = 80, total, expert_stats (JSON)
     data/demo_<i>/actions    [L, 4] float32, executed actions in [-1, 1]
@@ -42,7 +42,8 @@ from elasticflow.benchmark.metaworld import (
     resolve_tasks,
     task_seed,
 )
-from elasticflow.user_input import add_option, check_count, check_float, check_output
+from elasticflow.checks import add_option, check_count, check_float
+from elasticflow.outputs import check_output
 
 __all__ = ["Episode", "collect_task", "main", "write_hdf5"]
 

@@ -19,7 +19,7 @@ Modes:
   observation; meanwhile the simulation keeps executing what was scheduled, and the rows that are
   already in the past are dropped by the scheduler, exactly as on a robot. ``measured`` draws
   each call's latency from the policy's own batch-1 latency, measured before the episodes
-  (DESIGN.md section 7);
+  (docs/design.md section 7);
 - ``--perturb``: once per episode, at 40 % of the expert's mean episode length, the main object
   is displaced by 4 cm in a random horizontal direction (or, for articulated objects, the arm is
   shoved by 4 cm); see :meth:`elasticflow.benchmark.metaworld.MetaWorldTask.perturb`.
@@ -34,7 +34,7 @@ Output JSON::
      "jerk_mean", "latency_ms": {"p50", "p99", "mean", "calls"}, "config": {...},
      "seconds"}
 
-``jerk`` is DESIGN.md section 7's jerk of the executed 4-D actions at ``dt = 12.5 ms``
+``jerk`` is docs/design.md section 7's jerk of the executed 4-D actions at ``dt = 12.5 ms``
 (per-episode, averaged over episodes); ``jerk_ee`` the same on the end-effector position (m).
 ``steps_mean`` is the mean number of steps to success over successful episodes.
 """
@@ -68,17 +68,14 @@ from elasticflow.benchmark.metaworld import (
     resolve_tasks,
     task_seed,
 )
-from elasticflow.user_input import (
+from elasticflow.checks import (
     MAX_LATENCY_CALLS,
     MAX_LATENCY_MS,
     add_option,
     check_count,
     check_float,
-    check_output,
-    distinct_outputs,
-    json_text,
-    write_output,
 )
+from elasticflow.outputs import check_output, distinct_outputs, json_text, write_output
 
 __all__ = ["EvalSettings", "ExpertPolicy", "main", "run_task", "summarize"]
 
@@ -100,7 +97,7 @@ class EvalSettings:
     episodes: int = 20
     seed: int = 1
     nfe: int | None = None
-    cfg_scale: float | None = None
+    guidance_scale: float | None = None
     horizon_s: float | None = None
     # Horizon-mismatch ablation: the shortest horizon on the long-group tasks, the longest on
     # the short-group tasks, the model's own choice on the medium ones.
@@ -110,8 +107,9 @@ class EvalSettings:
     latency: str = "none"  # "none" | "measured" | milliseconds
     latency_samples_ms: list[float] = field(default_factory=list)
     perturb: bool = False
-    replan_every: int = 8
-    blend_steps: int = 4
+    # None: the policy's own operating point (operating_point(); `elasticflow eval` fills them in)
+    replan_every: int | None = None
+    blend_steps: int | None = None
     max_steps: int = MAX_EPISODE_STEPS
     lockstep: int = 5  # episodes of one task run side by side (environments per task)
     noise: str = "fresh"  # "fresh" (a new z per chunk) | "episode" (one z per episode) | "zero"
@@ -155,7 +153,7 @@ class _LearnedPolicy:
         self.policy = ChunkPolicy(
             settings.model,
             nfe=settings.nfe,
-            cfg_scale=settings.cfg_scale,
+            guidance_scale=settings.guidance_scale,
             horizon_s=settings.horizon_s,
             seed=settings.seed,
         )
@@ -206,6 +204,30 @@ def check_model(policy: Any) -> None:
 
 def make_policy(settings: EvalSettings) -> Any:
     return ExpertPolicy() if settings.model == "expert" else _LearnedPolicy(settings)
+
+
+def operating_point(policy: Any) -> tuple[int, int, float | None]:
+    """``(replan_every, blend_steps, guidance_scale)`` a policy runs at unless told otherwise:
+    a learned policy's recorded operating point (and the guidance scale it was loaded with);
+    the expert replans every step without blending (and has no guidance)."""
+    if isinstance(policy, ExpertPolicy):
+        return 1, 0, None
+    op = policy.policy.operating_point
+    return op.replan_every, op.blend_steps, policy.policy.guidance_scale
+
+
+def resolve_operating_point(args: argparse.Namespace, settings: EvalSettings, policy: Any) -> None:
+    """Fills the options left unset (``--replan-every``, ``--blend-steps``,
+    ``--guidance-scale``) from the policy's :func:`operating_point`, in ``args`` and
+    ``settings`` alike, so the run, its record and its command line all state the setting
+    used."""
+    replan, blend, w = operating_point(policy)
+    if args.replan_every is None:
+        args.replan_every = settings.replan_every = replan
+    if args.blend_steps is None:
+        args.blend_steps = settings.blend_steps = blend
+    if args.guidance_scale is None and w is not None:
+        args.guidance_scale = settings.guidance_scale = w
 
 
 # ------------------------------------------------------------------------------------------
@@ -302,13 +324,16 @@ def _run_wave(
     states = np.stack([env.reset(s) for env, s in zip(envs, seeds, strict=True)])
     instr = [_task_instruction(task, settings, e) for e in episodes]
     z = _episode_noise(policy, settings.noise, seeds)
-    blend = settings.blend_steps if not isinstance(policy, ExpertPolicy) else 0
+    op_replan, op_blend, _ = operating_point(policy)
+    replan = op_replan if settings.replan_every is None else settings.replan_every
+    blend = op_blend if settings.blend_steps is None else settings.blend_steps
+    if isinstance(policy, ExpertPolicy):
+        replan, blend = 1, 0
     scheds = [ActionScheduler(ACTION_DIM, SCHEDULER_CAPACITY, CONTROL_HZ, blend) for _ in range(n)]
     for s in scheds:
         s.set_hold_action(np.zeros(ACTION_DIM, dtype=np.float32))
     jerk_a = [JerkAccumulator(ACTION_DIM, 1.0 / CONTROL_HZ) for _ in range(n)]
     jerk_x = [JerkAccumulator(3, 1.0 / CONTROL_HZ) for _ in range(n)]
-    replan = 1 if isinstance(policy, ExpertPolicy) else settings.replan_every
     perturb_step = max(1, round(PERTURB_AT * EXPERT_MEAN_STEPS[task]))
     success = np.zeros(n, dtype=bool)
     steps = np.full(n, settings.max_steps)
@@ -468,7 +493,12 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--instruction", default=None, help="one instruction for every episode")
     p.add_argument("--instructions", default="train", choices=["train", "paraphrase"])
     add_option(p, "--nfe", None, "network evaluations per chunk")
-    add_option(p, "--cfg-scale", None, "guidance scale (1 = none)")
+    add_option(
+        p,
+        "--guidance-scale",
+        None,
+        "guidance scale (1 = none; default: the model's operating point)",
+    )
     add_option(p, "--horizon", None, "force the control horizon T, s")
     p.add_argument(
         "--horizon-mismatch",
@@ -477,9 +507,14 @@ def _parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--latency", default="none", help="none | measured | MILLISECONDS")
     p.add_argument("--perturb", action="store_true", help="displace the object once mid-episode")
-    add_option(p, "--replan-every", 8, "control steps between requests")
-    add_option(p, "--blend-steps", 4, "scheduler cross-fade steps", **count, low=0,
-               high=SCHEDULER_CAPACITY)  # fmt: skip
+    add_option(
+        p,
+        "--replan-every",
+        None,
+        "control steps between requests (default: the model's operating point)",
+    )
+    add_option(p, "--blend-steps", None, "scheduler cross-fade steps (default: the model's"
+               " operating point)", **count, low=0, high=SCHEDULER_CAPACITY)  # fmt: skip
     add_option(p, "--latency-calls", 200, "calls timed for latency", **count, low=1,
                high=MAX_LATENCY_CALLS)  # fmt: skip
     p.add_argument(
@@ -500,7 +535,7 @@ def _parser() -> argparse.ArgumentParser:
 def _validate(args: argparse.Namespace) -> None:
     """Checks what argparse cannot, and the output paths, before any work."""
     distinct_outputs([("--json", args.json), ("--plot", args.plot)])
-    from elasticflow.modeling.inference import DEFAULT_MODEL
+    from elasticflow.shipped import DEFAULT_CHECKPOINT as DEFAULT_MODEL
 
     model = {"default": DEFAULT_MODEL, "expert": None}.get(args.model, args.model)
     check_output("--json", args.json, inputs=[model])
@@ -527,7 +562,7 @@ def _settings(args: argparse.Namespace) -> EvalSettings:
         episodes=args.episodes,
         seed=args.seed,
         nfe=args.nfe,
-        cfg_scale=args.cfg_scale,
+        guidance_scale=args.guidance_scale,
         horizon_s=args.horizon,
         horizon_mismatch=args.horizon_mismatch,
         instruction=args.instruction,
@@ -604,7 +639,12 @@ def _run_config(
         if args.latency == "measured" and latency["p50"] is not None
         else None
     )
-    cfg["command"] = "elasticflow eval " + " ".join(sys.argv[2:] if argv is None else argv)
+    given = list(sys.argv[2:] if argv is None else argv)
+    for flag, value in (("--replan-every", args.replan_every), ("--blend-steps", args.blend_steps),
+                        ("--guidance-scale", args.guidance_scale)):  # fmt: skip
+        if value is not None and not any(a == flag or a.startswith(flag + "=") for a in given):
+            given += [flag, f"{value:g}" if isinstance(value, float) else str(value)]
+    cfg["command"] = "elasticflow eval " + " ".join(given)
     return cfg
 
 
@@ -642,10 +682,14 @@ def main(argv: list[str] | None = None) -> int:
         torch.set_num_threads(1)
         policy = make_policy(settings)  # loads and checks the model before any episode
         check_model(policy)
+        resolve_operating_point(args, settings, policy)
     except (ValueError, ImportError, FileNotFoundError) as e:
         print(f"elasticflow eval: {e}", file=sys.stderr)
         return 2
     name = args.name or Path(args.model).stem
+    w = "" if args.guidance_scale is None else f", w = {args.guidance_scale:g}"
+    print(f"eval {name}: replan every {settings.replan_every} steps, blend "
+          f"{settings.blend_steps} steps{w}", file=sys.stderr)  # fmt: skip
     t0 = time.perf_counter()
     latency = _measure_latency(policy, tasks, settings, args.latency_calls)
     workers = min(args.workers or os.cpu_count() or 1, len(tasks))

@@ -1,6 +1,6 @@
 """Meta-World (v3, MuJoCo) tasks: environments, scripted experts, horizon groups, disturbances.
 
-DESIGN.md section 8. Every task is the goal-observable v3 environment, re-randomised at every
+docs/design.md section 8. Every task is the goal-observable v3 environment, re-randomised at every
 reset from its own seeded generator (object and goal positions), stepped at 80 Hz (MuJoCo
 ``timestep`` 2.5 ms x ``frame_skip`` 5 = 12.5 ms per control step), with 4-D actions
 (end-effector delta xyz, gripper; each in ``[-1, 1]``) and the 39-D state observation.
@@ -118,12 +118,12 @@ MT50: tuple[str, ...] = tuple(sorted(EXPERT_MEAN_STEPS))
 Group = Literal["short", "medium", "long"]
 #: Horizon groups by the expert's mean steps to success, rounded to whole steps: short <= 60,
 #: medium 61-100, long > 100. Measured on v3, peg-insert-side (94.7) and shelf-place (95.5) are
-#: medium, not long as DESIGN.md's examples guessed; push-back (213.4) is long.
+#: medium, not long as docs/design.md's examples guessed; push-back (213.4) is long.
 GROUPS: tuple[Group, ...] = ("short", "medium", "long")
 
 
 def group_of(task: str) -> Group:
-    """The horizon group of ``task`` (DESIGN.md section 8)."""
+    """The horizon group of ``task`` (docs/design.md section 8)."""
     steps = round(EXPERT_MEAN_STEPS[_check_task(task)])
     if steps <= 60:
         return "short"

@@ -14,9 +14,9 @@ import warnings
 from pathlib import Path
 from typing import Any
 
+from elasticflow.checks import check_float
 from elasticflow.deploy.robot import Robot
 from elasticflow.deploy.runner import RealtimeRunner, format_report
-from elasticflow.user_input import check_float
 
 __all__ = ["EXIT_BAD_INPUT", "EXIT_FAULT", "main"]
 
@@ -31,7 +31,7 @@ EXIT_FAULT = 1
 
 def _write_json(path: Path, data: dict[str, Any]) -> None:
     """The report as strict JSON (NaN and inf as null), written through a link, atomically."""
-    from elasticflow.user_input import json_text, write_output
+    from elasticflow.outputs import json_text, write_output
 
     write_output(path, json_text(data, indent=2), "--json")
 
@@ -43,9 +43,10 @@ def _make_runner(args: Any, robot: Robot) -> RealtimeRunner:
         robot,
         control_hz=args.control_hz,
         horizon=args.horizon,
-        cfg_scale=args.cfg_scale,
+        guidance_scale=args.guidance_scale,
         log=args.log,
         replan_every=args.replan_every,
+        blend_steps=args.blend_steps,
         max_failures=args.max_failures,
         inference_timeout_s=args.inference_timeout_ms / 1e3,
         seed=args.seed,
@@ -56,7 +57,7 @@ def main(argv: list[str] | None = None) -> int:
     """``elasticflow run``: the shipped (or any exported) policy on a MuJoCo task, in real time."""
     import argparse
 
-    from elasticflow.user_input import MAX_LATENCY_MS, add_option, check_count
+    from elasticflow.checks import MAX_LATENCY_MS, add_option, check_count
 
     ap = argparse.ArgumentParser(
         prog="elasticflow run",
@@ -70,9 +71,23 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--until-success", action="store_true", help="stop at the first success")
     add_option(ap, "--control-hz", None, "control rate (Hz; 400/n)")
     add_option(ap, "--horizon", None, "fixed horizon T (s)")
-    add_option(ap, "--cfg-scale", None, "guidance scale w")
+    add_option(ap, "--guidance-scale", None, "guidance scale w")
     ap.add_argument("--seed", type=int, default=0, help="initial-state and noise seed")
-    add_option(ap, "--replan-every", 1, "control steps between calls (default 1)")
+    add_option(
+        ap,
+        "--replan-every",
+        None,
+        "control steps between calls (default: the model's operating point)",
+    )
+    add_option(
+        ap,
+        "--blend-steps",
+        None,
+        "cross-fade steps (default: the model's operating point)",
+        check=check_count,
+        low=0,
+        high=10_000,
+    )
     add_option(ap, "--max-failures", 5, "consecutive model failures", check=check_count, low=1,
                high=1_000_000)  # fmt: skip
     add_option(ap, "--inference-timeout-ms", 250.0, "slowest acceptable call (ms)",
@@ -95,7 +110,7 @@ def main(argv: list[str] | None = None) -> int:
         instruction = canonical(task) if args.instruction is None else args.instruction
         if not instruction.strip():
             return bad("instruction: empty instruction")
-        from elasticflow.user_input import check_output, distinct_outputs
+        from elasticflow.outputs import check_output, distinct_outputs
 
         distinct_outputs([("--log", args.log), ("--json", args.json)])
         from elasticflow.deploy.exported import DEFAULT_EXPORTED_MODEL

@@ -1,8 +1,11 @@
 # The Meta-World MT50 recipe before issue 10 (the DiT; docs/results.md, "ablation ladder"): the
-# base that benches/recipe_bench.py changes one setting at a time. State + instruction, 80 Hz.
+# base that experiments/recipe_ablations.py changes one setting at a time. State + instruction, 80 Hz.
 # Until issue 10 the shipped default policy was this config trained with the meanflow objective
 # (6,000 steps); its baselines used objective.kind=regression|cfm|diffusion.
 model:
+  backbone: dit
+  mlp_ratio: 4.0
+  fourier_sigma: 4.0
   action_dim: 4
   state_dim: 39
   num_knots: 16
@@ -15,6 +18,10 @@ model:
   language_encoder: minilm
 objective:
   kind: meanflow
+  prediction: u        # the network is the average velocity itself
+  adaptive_p: 1.0      # adaptive loss weight 1 / (err + eps)
+  r_neq_t_fraction: 0.5
+  guidance_scale: 2.0
 train:
   data: [data/metaworld_mt50.hdf5]
   horizon: label

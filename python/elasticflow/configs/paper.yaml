@@ -2,6 +2,10 @@
 # The paper conditions on SigLIP image tokens and T5 language tokens; point the encoders at
 # local checkpoints, e.g. vision_encoder: siglip:/models/siglip-base, language_encoder: t5:/models/t5-base.
 model:
+  backbone: dit
+  mlp_ratio: 4.0
+  fourier_freqs: 64
+  fourier_sigma: 4.0
   num_knots: 16
   hidden: 768
   depth: 10
@@ -12,6 +16,10 @@ model:
   language_encoder: minilm
 objective:
   kind: meanflow
+  prediction: u        # the network is the average velocity itself
+  adaptive_p: 1.0      # adaptive loss weight 1 / (err + eps)
+  r_neq_t_fraction: 0.5
+  guidance_scale: 2.0
 train:
   steps: 200000
   batch_size: 256

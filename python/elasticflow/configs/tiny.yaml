@@ -1,5 +1,8 @@
 # A tiny CPU model for tests and smoke runs (< 100k parameters, dependency-free text encoder).
 model:
+  backbone: dit
+  mlp_ratio: 4.0
+  fourier_sigma: 4.0
   num_knots: 8
   hidden: 32
   depth: 2
@@ -8,6 +11,10 @@ model:
   language_encoder: hash:32
 objective:
   kind: meanflow
+  prediction: u        # the network is the average velocity itself
+  adaptive_p: 1.0      # adaptive loss weight 1 / (err + eps)
+  r_neq_t_fraction: 0.5
+  guidance_scale: 2.0
 train:
   steps: 30
   batch_size: 16

@@ -9,9 +9,10 @@ share (:mod:`~elasticflow.deploy.run_log`) and the :mod:`~elasticflow.deploy.run
 composes them -- reading and recovering MCAP logs
 (:mod:`~elasticflow.deploy.logger`), and the synthetic-policy loop demo
 (:mod:`~elasticflow.deploy.loop_demo`). The hot path under it is Rust (:mod:`elasticflow._core`).
-It may import :mod:`elasticflow._core`, :mod:`elasticflow.user_input`, :mod:`elasticflow.config`
-and :mod:`elasticflow.modeling` (the network an export is built from, the language encoder a
-loaded export embeds instructions with), never :mod:`elasticflow.training` or
-:mod:`elasticflow.benchmark`: a deploy script loads no h5py, no dataset code and no MuJoCo
-(``tests/test_layout.py`` imports this package in a fresh interpreter and checks).
+It may import :mod:`elasticflow._core`, the base modules (:mod:`elasticflow.config`,
+``checks``, ``outputs``, ``shipped``) and :mod:`elasticflow.modeling` (the network an export is
+built from, the language encoder a loaded export embeds instructions with), never
+:mod:`elasticflow.training` or :mod:`elasticflow.benchmark`: a deploy script loads no h5py,
+no dataset code and no MuJoCo (``tests/test_layout.py`` imports this package in a fresh
+interpreter and checks).
 """

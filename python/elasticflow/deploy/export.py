@@ -24,7 +24,7 @@ language encoder's width, ``K`` knots, ``D`` action size)::
     knots [B, K, D], horizon_s [B] = model(state [B, S], lang_tokens [B, L, E],
                                           lang_mask [B, L] bool, noise [B, K, D],
                                           horizon_s [B] (<= 0: the model's own choice),
-                                          cfg_scale [] )
+                                          guidance_scale [] )
 
 ``state`` is in robot units (normalised inside), ``knots`` are denormalised and clamped to the
 training range, ``noise`` is the sampler's ``z_1`` (standard normal), so the same inputs give the
@@ -34,6 +34,7 @@ same actions as the eager :class:`~elasticflow.modeling.inference.ChunkPolicy` (
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import io
 import json
 import os
@@ -48,24 +49,19 @@ import numpy as np
 import torch
 from torch import nn
 
-from elasticflow.config import Config, config_from_dict
-from elasticflow.modeling.base import Context
-from elasticflow.modeling.checkpoint import (
-    load_checkpoint,
-    load_weights,
-    save_checkpoint,
-    select_weights,
+from elasticflow.checks import MAX_NFE, add_option, check_count, check_guidance_scale
+from elasticflow.config import Config, OperatingPoint, config_from_dict
+from elasticflow.modeling.base import Context, PolicyBase
+from elasticflow.modeling.checkpoint import load_checkpoint, save_checkpoint, select_weights
+from elasticflow.modeling.loading import (
+    LoadedPolicy,
+    default_operating_point,
+    load_policy,
+    resolve_model_path,
 )
-from elasticflow.modeling.mlp import PolicyNetwork
 from elasticflow.modeling.normalization import STD_FLOOR, NormStats
 from elasticflow.modeling.objectives import Objective
-from elasticflow.user_input import (
-    MAX_NFE,
-    add_option,
-    check_cfg_scale,
-    check_count,
-    check_output,
-)
+from elasticflow.outputs import check_output
 
 __all__ = [
     "EXPORT_FORMAT",
@@ -88,20 +84,26 @@ _DROP = ("optimizer", "rng")
 
 
 def slim_checkpoint(
-    src: str | Path, dst: str | Path, weights: str = "ema", cfg_scale: float | None = None
+    src: str | Path, dst: str | Path, weights: str = "ema", guidance_scale: float | None = None
 ) -> Path:
     """Writes the policy-only checkpoint of ``src`` to ``dst`` (a folder, or one
     ``.safetensors`` file; :mod:`elasticflow.modeling.checkpoint`): one set of weights, the
     config and statistics, no optimiser state. Returns ``dst``.
 
-    ``cfg_scale``: the guidance scale the exported model uses by default (None: keep the
-    training config's ``objective.cfg_scale``).
+    ``guidance_scale``: the guidance scale the exported model uses by default (None: keep the
+    training config's ``objective.guidance_scale``).
     """
     ck = load_checkpoint(src)
     chosen = select_weights(ck, weights)
-    if cfg_scale is not None:
-        cfg_scale = check_cfg_scale(cfg_scale)
-        ck["config"]["objective"]["cfg_scale"] = float(cfg_scale)
+    if guidance_scale is not None:
+        guidance_scale = check_guidance_scale("guidance_scale", guidance_scale)
+        ck["config"]["objective"]["guidance_scale"] = float(guidance_scale)
+        if "operating_point" in ck:
+            op = OperatingPoint.from_dict(ck["operating_point"])
+        else:
+            op = default_operating_point(config_from_dict(ck["config"]))
+        op.guidance_scale = float(guidance_scale)
+        ck["operating_point"] = op.to_dict()
     out: dict[str, Any] = {k: v for k, v in ck.items() if k not in _DROP}
     out["model"] = chosen
     out["ema"] = chosen  # the one set of weights
@@ -114,14 +116,14 @@ class DeployPolicy(nn.Module):
     """One complete policy call as a module: normalise, encode, choose ``T``, sample, denormalise.
 
     ``forward`` is guided (conditional and null-instruction rows in one batched pass, scale
-    ``cfg_scale``); ``forward_unguided`` skips the null rows (``w = 1``, half the work). Both take
-    and return the shapes of the module docstring. The sampler is the objective's, with ``nfe``
-    network evaluations unrolled (1 for MeanFlow).
+    ``guidance_scale``); ``forward_unguided`` skips the null rows (``w = 1``, half the work).
+    Both take and return the shapes of the module docstring. The sampler is the objective's,
+    with ``nfe`` network evaluations unrolled (1 for MeanFlow).
     """
 
     def __init__(
         self,
-        policy: PolicyNetwork,
+        policy: PolicyBase,
         objective: Objective,
         stats: NormStats,
         nfe: int,
@@ -157,7 +159,7 @@ class DeployPolicy(nn.Module):
         lang_mask: torch.Tensor,
         noise: torch.Tensor,
         horizon_s: torch.Tensor,
-        cfg_scale: torch.Tensor,
+        guidance_scale: torch.Tensor,
         guided: bool,
     ) -> tuple[torch.Tensor, torch.Tensor]:
         s = (state - self.state_mean) / self.state_std
@@ -169,10 +171,10 @@ class DeployPolicy(nn.Module):
         h = torch.where(horizon_s > 0, horizon_s, auto)
         policy = self.policy
         if policy.cfg.guidance_input:  # the scale is a network input: one unguided pass
-            w = torch.zeros_like(h) + (cfg_scale if guided else 1.0)
+            w = torch.zeros_like(h) + (guidance_scale if guided else 1.0)
 
             def fn(z: torch.Tensor, r: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
-                out: torch.Tensor = policy(z, r, t, h, ctx, cfg_scale=w)
+                out: torch.Tensor = policy(z, r, t, h, ctx, guidance_scale=w)
                 return out
 
         elif guided:
@@ -184,7 +186,7 @@ class DeployPolicy(nn.Module):
                 out: torch.Tensor = policy(z.repeat(2, 1, 1), r.repeat(2), t.repeat(2), h2, both)
                 b = z.shape[0]
                 cond, null = out[:b], out[b:]
-                return null + cfg_scale * (cond - null)
+                return null + guidance_scale * (cond - null)
 
         else:
 
@@ -203,10 +205,10 @@ class DeployPolicy(nn.Module):
         lang_mask: torch.Tensor,
         noise: torch.Tensor,
         horizon_s: torch.Tensor,
-        cfg_scale: torch.Tensor,
+        guidance_scale: torch.Tensor,
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """Guided call; shapes in the module docstring."""
-        return self._plan(state, lang_tokens, lang_mask, noise, horizon_s, cfg_scale, True)
+        return self._plan(state, lang_tokens, lang_mask, noise, horizon_s, guidance_scale, True)
 
     def forward_unguided(
         self,
@@ -215,10 +217,10 @@ class DeployPolicy(nn.Module):
         lang_mask: torch.Tensor,
         noise: torch.Tensor,
         horizon_s: torch.Tensor,
-        cfg_scale: torch.Tensor,
+        guidance_scale: torch.Tensor,
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        """Unguided call (``cfg_scale`` is ignored); shapes in the module docstring."""
-        return self._plan(state, lang_tokens, lang_mask, noise, horizon_s, cfg_scale, False)
+        """Unguided call (``guidance_scale`` is ignored); shapes in the module docstring."""
+        return self._plan(state, lang_tokens, lang_mask, noise, horizon_s, guidance_scale, False)
 
 
 class _Entry(nn.Module):
@@ -236,21 +238,25 @@ class _Entry(nn.Module):
         lang_mask: torch.Tensor,
         noise: torch.Tensor,
         horizon_s: torch.Tensor,
-        cfg_scale: torch.Tensor,
+        guidance_scale: torch.Tensor,
     ) -> tuple[torch.Tensor, torch.Tensor]:
         return self.deploy._plan(
-            state, lang_tokens, lang_mask, noise, horizon_s, cfg_scale, self.guided
+            state, lang_tokens, lang_mask, noise, horizon_s, guidance_scale, self.guided
         )
 
 
-def export_metadata(ck: dict[str, Any], fmt: str, cfg_scale: float, nfe: int) -> dict[str, Any]:
+def export_metadata(
+    loaded: LoadedPolicy, fmt: str, guidance_scale: float, nfe: int
+) -> dict[str, Any]:
     """Everything a deployment needs to know about the model, as JSON-able values (units in the
     key names): sizes, keys, normalisation statistics, knots, horizon range, control rate,
-    Fourier frequencies, guidance, language encoder, provenance."""
-    cfg: Config = config_from_dict(ck["config"])
+    Fourier frequencies, guidance, operating point, language encoder, provenance."""
+    cfg: Config = loaded.config
+    ck = loaded.info
     m, obj = cfg.model, cfg.objective
-    sd = ck["model"]
+    sd = loaded.network.state_dict()
     state_keys = cfg.train.state_keys
+    op = dataclasses.replace(loaded.operating_point, guidance_scale=float(guidance_scale))
     return {
         "format": EXPORT_FORMAT,
         "export_format": fmt,
@@ -259,8 +265,9 @@ def export_metadata(ck: dict[str, Any], fmt: str, cfg_scale: float, nfe: int) ->
         "prediction": obj.prediction,
         "guidance_input": m.guidance_input,
         "nfe": int(nfe),
-        "cfg_scale": float(cfg_scale),
-        "guided_entry": fmt == "torchscript" or cfg_scale != 1.0,
+        "guidance_scale": float(guidance_scale),
+        "operating_point": op.to_dict(),
+        "guided_entry": fmt == "torchscript" or guidance_scale != 1.0,
         "action_dim": m.action_dim,
         "state_dim": m.state_dim,
         "action_keys": ["actions"],
@@ -285,7 +292,7 @@ def export_metadata(ck: dict[str, Any], fmt: str, cfg_scale: float, nfe: int) ->
         "train_seconds": ck.get("train_seconds"),
         "train_commit": ck.get("commit"),
         "weights": ck.get("weights", "ema"),
-        "source": ck.get("source"),
+        "source": ck.get("source") or str(loaded.path),
         "exported_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
         "torch": torch.__version__,
         "python": platform.python_version(),
@@ -293,7 +300,7 @@ def export_metadata(ck: dict[str, Any], fmt: str, cfg_scale: float, nfe: int) ->
 
 
 def _example_inputs(
-    policy: PolicyNetwork, lang_dim: int, batch: int, length: int
+    policy: PolicyBase, lang_dim: int, batch: int, length: int
 ) -> tuple[torch.Tensor, ...]:
     m = policy.cfg
     g = torch.Generator().manual_seed(0)
@@ -309,30 +316,20 @@ def _example_inputs(
     )
 
 
-def build_deploy_policy(
-    ck: dict[str, Any], weights: str = "ema", nfe: int | None = None
-) -> tuple[DeployPolicy, int]:
-    """The :class:`DeployPolicy` of a loaded checkpoint (eval mode, CPU) and the language
-    encoder's width."""
-    from elasticflow.modeling.encoders import make_language_encoder
-    from elasticflow.modeling.factory import build_policy
-
-    cfg = config_from_dict(ck["config"])
-    state = select_weights(ck, weights)
-    language = make_language_encoder(str(ck["language_encoder"]))
-    policy = build_policy(cfg, language)
-    load_weights(policy, state, str(ck.get("source") or "checkpoint"))
+def build_deploy_policy(loaded: LoadedPolicy, nfe: int | None = None) -> DeployPolicy:
+    """The :class:`DeployPolicy` of a loaded checkpoint (eval mode, CPU, frozen)."""
+    cfg = loaded.config
     k = int(cfg.objective.nfe if nfe is None else nfe)
     if k < 1:
         raise ValueError(f"nfe: must be >= 1, got {k}")
     deploy = DeployPolicy(
-        policy, Objective(cfg.objective), NormStats.from_dict(ck["norm_stats"]), k,
-        cfg.train.horizon == "label",
+        loaded.network, Objective(cfg.objective), NormStats.from_dict(loaded.info["norm_stats"]),
+        k, cfg.train.horizon == "label",
     )  # fmt: skip
     deploy.eval()
     for p in deploy.parameters():
         p.requires_grad_(False)
-    return deploy, language.dim
+    return deploy
 
 
 def export_model(
@@ -340,43 +337,38 @@ def export_model(
     dst: str | Path,
     fmt: str = "torchscript",
     weights: str = "ema",
-    cfg_scale: float | None = None,
+    guidance_scale: float | None = None,
     nfe: int | None = None,
 ) -> Path:
     """Exports the training (or slim) checkpoint ``src`` to ``dst`` in format ``fmt``
     (:data:`FORMATS`), atomically; returns ``dst``.
 
-    ``cfg_scale``: the default guidance scale stored in the metadata (None: the training
+    ``guidance_scale``: the default guidance scale stored in the metadata (None: the training
     config's); ``nfe``: network evaluations unrolled in the exported sampler (None: the
     objective's own, 1 for MeanFlow).
     """
     if fmt not in FORMATS:
         raise ValueError(f"format: must be one of {', '.join(FORMATS)}, got {fmt!r}")
-    if cfg_scale is not None:
-        cfg_scale = check_cfg_scale(cfg_scale)
+    if guidance_scale is not None:
+        guidance_scale = check_guidance_scale("guidance_scale", guidance_scale)
     if nfe is not None:
         nfe = check_count("nfe", nfe, low=1, high=MAX_NFE)
-    if not Path(src).exists():
-        raise FileNotFoundError(f"checkpoint: {src} does not exist")
+    src = resolve_model_path(src)  # "default": the shipped checkpoint
     # the output is checked before any work, and is never the checkpoint it is made from
     folder_out = fmt == "checkpoint" and Path(dst).suffix != ".safetensors"
     check_output("out", dst, inputs=[src], folder=folder_out)
     if fmt == "checkpoint":
         if nfe is not None:
             raise ValueError("nfe: a checkpoint keeps the sampler open; --nfe is for exports")
-        return slim_checkpoint(src, dst, weights, cfg_scale)
+        return slim_checkpoint(src, dst, weights, guidance_scale)
     if fmt == "aoti" and Path(dst).suffix != ".pt2":
         raise ValueError(f"out: an AOTInductor package must be named *.pt2, got {dst}")
-    ck = load_checkpoint(src)
-    cfg = config_from_dict(ck["config"])
-    w = float(cfg.objective.cfg_scale if cfg_scale is None else cfg_scale)
-    if cfg.objective.guidance == "folded" and cfg_scale is None:
-        w = 1.0
-    check_cfg_scale(w)
-    deploy, lang_dim = build_deploy_policy(ck, weights, nfe)
-    ck = dict(ck, weights=weights, source=ck.get("source") or str(src))
-    ck["model"] = select_weights(ck, weights)
-    meta = export_metadata(ck, fmt, w, deploy.nfe)
+    loaded = load_policy(src, weights)
+    w = loaded.operating_point.guidance_scale if guidance_scale is None else guidance_scale
+    w = check_guidance_scale("guidance_scale", w)
+    deploy = build_deploy_policy(loaded, nfe)
+    lang_dim = loaded.language.dim
+    meta = export_metadata(loaded, fmt, w, deploy.nfe)
     meta["lang_dim"] = int(lang_dim)
     extra = {METADATA_FILE: json.dumps(meta)}
     example = _example_inputs(deploy.policy, lang_dim, batch=2, length=5)
@@ -451,12 +443,12 @@ def main(argv: list[str] | None = None) -> int:
     )  # fmt: skip
     ap.add_argument("--format", default="torchscript", choices=list(FORMATS))
     ap.add_argument("--weights", default="ema", choices=["ema", "raw"])
-    add_option(ap, "--cfg-scale", None, "default guidance scale w")
+    add_option(ap, "--guidance-scale", None, "default guidance scale w")
     add_option(ap, "--nfe", None, "network evaluations per call (default: objective's)")
     args = ap.parse_args(argv)
     try:
         p = export_model(
-            args.checkpoint, args.out, args.format, args.weights, args.cfg_scale, args.nfe
+            args.checkpoint, args.out, args.format, args.weights, args.guidance_scale, args.nfe
         )
     except (ValueError, OSError) as e:
         print(f"elasticflow export: {e}", file=sys.stderr)

@@ -26,7 +26,14 @@ import numpy as np
 import numpy.typing as npt
 import torch
 
-from elasticflow.user_input import MAX_CFG_SCALE, MAX_CONTROL_HZ, MAX_HORIZON_S, check_cfg_scale
+from elasticflow.checks import (
+    MAX_CONTROL_HZ,
+    MAX_GUIDANCE_SCALE,
+    MAX_HORIZON_S,
+    check_guidance_scale,
+)
+from elasticflow.config import OperatingPoint
+from elasticflow.shipped import DEFAULT_EXPORTED
 
 __all__ = [
     "DEFAULT_EXPORTED_MODEL",
@@ -39,15 +46,8 @@ __all__ = [
 EXPORT_FORMAT = "elasticflow-export-v1"  # = elasticflow.deploy.export.EXPORT_FORMAT
 METADATA_FILE = "elasticflow.json"
 
-_PACKAGE = Path(__file__).resolve().parents[1]  # the elasticflow package folder
-#: The shipped, exported default policy: inside the installed package (wheel), or ``models/`` of
-#: a source checkout.
-_DEFAULT_NAME = "elasticflow-mt50.torchscript.pt"
-DEFAULT_EXPORTED_MODEL = (
-    _PACKAGE / "models" / _DEFAULT_NAME
-    if (_PACKAGE / "models" / _DEFAULT_NAME).is_file()
-    else _PACKAGE.parents[1] / "models" / _DEFAULT_NAME
-)
+#: The shipped, exported default policy (inside the installed package; :mod:`elasticflow.shipped`).
+DEFAULT_EXPORTED_MODEL = DEFAULT_EXPORTED
 
 
 class ModelFileError(ValueError):
@@ -167,8 +167,10 @@ def _read_metadata(path: Path) -> tuple[str, dict[str, Any]]:
         raise ModelFileError(
             f"model: {path} has metadata format {got!r}, expected {EXPORT_FORMAT!r}"
         )
+    if "cfg_scale" in meta and "guidance_scale" not in meta:  # the key's name before 0.1
+        meta["guidance_scale"] = meta.pop("cfg_scale")
     for key in ("action_dim", "state_dim", "num_knots", "t_min_s", "t_max_s", "control_hz",
-                "language_encoder", "cfg_scale", "norm_stats"):  # fmt: skip
+                "language_encoder", "guidance_scale", "norm_stats"):  # fmt: skip
         if key not in meta:
             raise ModelFileError(f"model: {path}: metadata lacks {key!r}")
     _check_metadata(path, meta)
@@ -201,7 +203,12 @@ def _check_metadata(path: Path, meta: dict[str, Any]) -> None:
     if t_max < t_min:
         raise bad("t_max_s", f"({t_max:g} s) is below t_min_s ({t_min:g} s)")
     number("control_hz", 0.0, MAX_CONTROL_HZ)
-    number("cfg_scale", 0.0, MAX_CFG_SCALE)
+    number("guidance_scale", 0.0, MAX_GUIDANCE_SCALE)
+    if "operating_point" in meta:
+        try:
+            OperatingPoint.from_dict(meta["operating_point"])
+        except ValueError as e:
+            raise bad("operating_point", f"is invalid ({e})") from None
     enc = meta["language_encoder"]
     if not isinstance(enc, str) or not enc:
         raise bad("language_encoder", f"must be a non-empty string, got {enc!r}")
@@ -234,7 +241,7 @@ class ExportedPolicy:
 
     Args:
         path: an exported file (``.pt`` TorchScript or ``.pt2``), or ``"default"``.
-        cfg_scale: guidance scale ``w`` (default: the export's); ``w = 1`` runs unguided.
+        guidance_scale: guidance scale ``w`` (default: the export's); ``w = 1`` runs unguided.
         horizon_s: fixed control horizon ``T`` (s) within the model's range; ``None``: the
             model's own choice (elastic horizon head).
         threads: torch intra-op threads for the calls (``None``: leave torch's setting).
@@ -248,7 +255,7 @@ class ExportedPolicy:
         self,
         path: str | Path,
         *,
-        cfg_scale: float | None = None,
+        guidance_scale: float | None = None,
         horizon_s: float | None = None,
         threads: int | None = None,
         seed: int = 0,
@@ -288,16 +295,27 @@ class ExportedPolicy:
         self.action_min = np.asarray(stats["action_min"], dtype=np.float32)
         self.action_max = np.asarray(stats["action_max"], dtype=np.float32)
         try:
-            w = check_cfg_scale(m["cfg_scale"] if cfg_scale is None else cfg_scale)
+            w = check_guidance_scale(
+                "guidance_scale", m["guidance_scale"] if guidance_scale is None else guidance_scale
+            )
         except ValueError as e:
             raise ModelFileError(str(e)) from None
         if self.kind in ("pt2", "aoti") and (w != 1.0) != bool(m.get("guided_entry")):
             have = "guided" if m.get("guided_entry") else "unguided"
             raise ModelFileError(
-                f"cfg_scale: this {self.kind} file has only its {have} entry point (exported at"
-                f" w = {m['cfg_scale']}); re-export with --cfg-scale {w} or use TorchScript"
+                f"guidance_scale: this {self.kind} file has only its {have} entry point"
+                f" (exported at w = {m['guidance_scale']}); re-export with --guidance-scale {w}"
+                " or use TorchScript"
             )
-        self.cfg_scale = w
+        self.guidance_scale = w
+        #: How the model is deployed and was measured (replanning interval, blend steps,
+        #: guidance scale); a file exported before operating points were recorded gets a plan
+        #: at every step, 4 blend steps and its export's guidance scale.
+        self.operating_point = (
+            OperatingPoint.from_dict(m["operating_point"])
+            if "operating_point" in m
+            else OperatingPoint(1, 4, float(m["guidance_scale"]))
+        )
         if horizon_s is not None:
             if not (math.isfinite(horizon_s) and self.t_min_s <= horizon_s <= self.t_max_s):
                 raise ModelFileError(
@@ -328,7 +346,7 @@ class ExportedPolicy:
             "format": self.kind,
             "objective": m.get("objective"),
             "nfe": m.get("nfe"),
-            "cfg_scale": self.cfg_scale,
+            "guidance_scale": self.guidance_scale,
             "horizon_s": self.horizon_s if self.horizon_s is not None else "auto",
             "parameters": m.get("parameters"),
             "num_knots": self.num_knots,
@@ -352,7 +370,7 @@ class ExportedPolicy:
             if hit is not None:
                 return hit
             if self._language is None:
-                from elasticflow.modeling.encoders import make_language_encoder
+                from elasticflow.modeling.language import make_language_encoder
 
                 self._language = make_language_encoder(str(self.metadata["language_encoder"]))
             tokens, mask = self._language.encode([instruction])
@@ -398,7 +416,7 @@ class ExportedPolicy:
         z = self.noise() if noise is None else noise.reshape(1, self.num_knots, self.action_dim)
         if self.threads is not None and torch.get_num_threads() != self.threads:
             torch.set_num_threads(self.threads)
-        fn = self._unguided_fn if self.cfg_scale == 1.0 else self._guided_fn
+        fn = self._unguided_fn if self.guidance_scale == 1.0 else self._guided_fn
         knots, horizon = fn(torch.from_numpy(s)[None], tokens, mask, z, self._horizon_in, self._w)
         return Plan(knots[0].numpy().astype(np.float32, copy=False), float(horizon[0]))
 
@@ -423,12 +441,12 @@ class ExportedPolicy:
             mask[i, : m.shape[1]] = m[0]
         h = self.horizon_s if horizon_s is None else horizon_s
         hin = torch.full((s.shape[0],), -1.0 if h is None else float(h))
-        fn = self._unguided_fn if self.cfg_scale == 1.0 else self._guided_fn
+        fn = self._unguided_fn if self.guidance_scale == 1.0 else self._guided_fn
         knots, horizon = fn(s, tokens, mask, noise, hin, self._w)
         return knots.numpy().astype(np.float32), horizon.double().numpy()
 
     def __repr__(self) -> str:
         return (
-            f"ExportedPolicy({str(self.path)!r}, {self.kind}, w={self.cfg_scale},"
+            f"ExportedPolicy({str(self.path)!r}, {self.kind}, w={self.guidance_scale},"
             f" horizon={self.horizon_s if self.horizon_s is not None else 'auto'})"
         )

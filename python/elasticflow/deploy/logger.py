@@ -95,7 +95,8 @@ def recover_log(src: str | Path, dst: str | Path, compression: str | None = "zst
     """Rewrites the log ``src`` (typically one whose writer was killed) as a complete MCAP file
     ``dst`` with its summary and index: the same messages, log times, topics, schemas and
     metadata. Returns the number of messages. ``dst`` must be a new path (never ``src``)."""
-    from elasticflow.user_input import InputError, check_output
+    from elasticflow.checks import InputError
+    from elasticflow.outputs import check_output
 
     src, dst = Path(src), Path(dst)
     if not src.is_file():

@@ -33,7 +33,7 @@ from elasticflow._core import (
     McapLogger,
     resample_chunk,
 )
-from elasticflow.user_input import (
+from elasticflow.checks import (
     MAX_CONTROL_HZ,
     MAX_HORIZON_S,
     MAX_LATENCY_MS,
@@ -41,11 +41,8 @@ from elasticflow.user_input import (
     add_option,
     check_count,
     check_float,
-    check_output,
-    distinct_outputs,
-    json_text,
-    write_output,
 )
+from elasticflow.outputs import check_output, distinct_outputs, json_text, write_output
 
 #: Longest demo, seconds, and most ticks of one demo (its timing arrays take 24 bytes a tick).
 MAX_DEMO_SECONDS = 3600.0
@@ -97,7 +94,7 @@ def run_loop_demo(
 ) -> LoopDemoReport:
     """Runs the loop for ``seconds`` of wall time and returns its report.
 
-    Every argument is checked first (:class:`~elasticflow.user_input.InputError`, a
+    Every argument is checked first (:class:`~elasticflow.checks.InputError`, a
     ``ValueError`` naming it): ``0 < seconds <= 3600``, ``0 < control_hz <= 10 kHz``, at most
     10 million ticks, ``0 < horizon_s <= 60``, ``0 < replan_s <= 3600``,
     ``0 <= latency_ms <= 60,000``. A ``KeyboardInterrupt`` stops the loop; the log is closed
@@ -122,59 +119,16 @@ def run_loop_demo(
     jerk = JerkAccumulator(dim, period)
     scheduler.set_hold_action(_reference(np.zeros(1), dim)[0])  # start where the plan starts
     logger = McapLogger(str(log)) if log is not None else None
-    knot_times = np.linspace(0.0, horizon_s, knots)
     stop = threading.Event()
     t0 = time.monotonic()
-
-    def infer() -> None:
-        while not stop.is_set():
-            t_obs = time.monotonic() - t0  # "observation" time of this call
-            if stop.wait(latency_ms / 1000.0):  # stands in for one policy forward pass
-                break
-            # Sample the chunk on the control grid: the first step at or after t_obs.
-            step0 = math.ceil(t_obs * control_hz - 1e-9)
-            offset = step0 / control_hz - t_obs
-            knots_now = _reference(t_obs + knot_times, dim)
-            chunk = resample_chunk(knots_now, horizon_s, control_hz, start_s=offset)
-            scheduler.submit(chunk, step0 / control_hz)
-            if logger is not None:
-                logger.log(
-                    "/chunk", int((t0 + t_obs) * 1e9), {"t_obs_s": t_obs, "steps": len(chunk)}
-                )
-            stop.wait(max(0.0, replan_s - latency_ms / 1000.0))
-
-    worker = threading.Thread(target=infer, name="inference", daemon=True)
+    plan = _SyntheticPlan(dim, knots, horizon_s, control_hz, latency_ms / 1000.0, replan_s)
+    worker = threading.Thread(
+        target=plan.run, args=(stop, t0, scheduler, logger), name="inference", daemon=True
+    )
     worker.start()
     n_ticks = max(1, int(seconds * control_hz))
-    lateness = np.zeros(n_ticks)
-    tick_times = np.zeros(n_ticks)
-    work = np.zeros(n_ticks)
-    action = np.zeros(dim, dtype=np.float32)
-    misses = 0
-    next_tick = time.monotonic()
     try:
-        for i in range(n_ticks):
-            # Sleep most of the way, then spin the last half millisecond for a precise tick.
-            remaining = next_tick - time.monotonic()
-            if remaining > 0.0015:
-                time.sleep(remaining - 0.001)
-            while time.monotonic() < next_tick:
-                pass
-            now = time.monotonic()
-            lateness[i] = now - next_tick
-            tick_times[i] = now
-            scheduler.pop_into(now - t0, action)
-            jerk.push(action)
-            if logger is not None:
-                logger.log(
-                    "/action", int(now * 1e9), {"action": action, "late_ms": lateness[i] * 1e3}
-                )
-            work[i] = time.monotonic() - now
-            if lateness[i] + work[i] > period:
-                misses += 1
-            next_tick += period
-            if next_tick < time.monotonic():  # fell behind a whole period: resynchronise
-                next_tick = time.monotonic() + period
+        ticks = _run_ticks(n_ticks, period, t0, scheduler, jerk, logger)
     finally:
         stop.set()
         worker.join()
@@ -184,11 +138,12 @@ def run_loop_demo(
             messages = logger.stats()["logged"]
             logger.close()
     stats = scheduler.stats()
-    jit = np.abs(lateness) * 1e3
+    jit = np.abs(ticks.lateness) * 1e3
+    work = ticks.work
     return LoopDemoReport(
         seconds=elapsed,
         control_hz_target=control_hz,
-        control_hz_achieved=(n_ticks - 1) / max(tick_times[-1] - tick_times[0], 1e-9),
+        control_hz_achieved=(n_ticks - 1) / max(ticks.times[-1] - ticks.times[0], 1e-9),
         ticks=n_ticks,
         tick_jitter_ms={k: float(np.percentile(jit, q)) for k, q in (("p50", 50), ("p99", 99))}
         | {"max": float(jit.max())},
@@ -197,7 +152,7 @@ def run_loop_demo(
             "p99": float(np.percentile(work, 99) * 1e6),
         },
         tick_overhead_pct_of_period=float(np.median(work) / period * 100.0),
-        deadline_misses=misses,
+        deadline_misses=ticks.misses,
         chunks=stats["chunks"],
         underruns=stats["underruns"],
         dropped=stats["dropped"],
@@ -206,6 +161,95 @@ def run_loop_demo(
         log_path=str(log) if log is not None else None,
         log_messages=messages,
     )
+
+
+@dataclass
+class _SyntheticPlan:
+    """The inference thread's stand-in for a policy: every ``replan_s`` seconds it waits
+    ``latency_s`` (one "forward pass"), then submits the reference trajectory's chunk of
+    ``knots`` knots over ``horizon_s`` from the observation time, resampled to the control
+    grid."""
+
+    dim: int
+    knots: int
+    horizon_s: float
+    control_hz: float
+    latency_s: float
+    replan_s: float
+
+    def run(
+        self,
+        stop: threading.Event,
+        t0: float,
+        scheduler: ActionScheduler,
+        logger: McapLogger | None,
+    ) -> None:
+        knot_times = np.linspace(0.0, self.horizon_s, self.knots)
+        hz = self.control_hz
+        while not stop.is_set():
+            t_obs = time.monotonic() - t0  # "observation" time of this call
+            if stop.wait(self.latency_s):  # stands in for one policy forward pass
+                break
+            # Sample the chunk on the control grid: the first step at or after t_obs.
+            step0 = math.ceil(t_obs * hz - 1e-9)
+            offset = step0 / hz - t_obs
+            knots_now = _reference(t_obs + knot_times, self.dim)
+            chunk = resample_chunk(knots_now, self.horizon_s, hz, start_s=offset)
+            scheduler.submit(chunk, step0 / hz)
+            if logger is not None:
+                logger.log(
+                    "/chunk", int((t0 + t_obs) * 1e9), {"t_obs_s": t_obs, "steps": len(chunk)}
+                )
+            stop.wait(max(0.0, self.replan_s - self.latency_s))
+
+
+@dataclass
+class _TickTimes:
+    """Per-tick timing of a loop: ``lateness`` and ``work`` (seconds), wall ``times``, and the
+    number of deadline ``misses``."""
+
+    lateness: np.ndarray
+    times: np.ndarray
+    work: np.ndarray
+    misses: int
+
+
+def _run_ticks(
+    n_ticks: int,
+    period: float,
+    t0: float,
+    scheduler: ActionScheduler,
+    jerk: JerkAccumulator,
+    logger: McapLogger | None,
+) -> _TickTimes:
+    """The control loop: ``n_ticks`` ticks every ``period`` seconds, each popping the due
+    action, pushing it to the jerk and logging it."""
+    out = _TickTimes(np.zeros(n_ticks), np.zeros(n_ticks), np.zeros(n_ticks), 0)
+    action = np.zeros(scheduler.dim, dtype=np.float32)
+    next_tick = time.monotonic()
+    for i in range(n_ticks):
+        # Sleep most of the way, then spin the last half millisecond for a precise tick.
+        remaining = next_tick - time.monotonic()
+        if remaining > 0.0015:
+            time.sleep(remaining - 0.001)
+        while time.monotonic() < next_tick:
+            pass
+        now = time.monotonic()
+        out.lateness[i] = now - next_tick
+        out.times[i] = now
+        scheduler.pop_into(now - t0, action)
+        jerk.push(action)
+        if logger is not None:
+            logger.log(
+                "/action", int(now * 1e9), {"action": action, "late_ms": out.lateness[i] * 1e3}
+            )
+        out.work[i] = time.monotonic() - now
+        if out.lateness[i] + out.work[i] > period:
+            out.misses += 1
+        next_tick += period
+        if next_tick < time.monotonic():  # fell behind a whole period: resynchronise
+            next_tick = time.monotonic() + period
+    return out
 
 
 def format_report(r: LoopDemoReport) -> str:

@@ -1,6 +1,6 @@
 """``RealtimeRunner``: drive a robot with an exported one-step policy at a fixed control rate.
 
-Two threads (DESIGN.md section 6):
+Two threads (docs/design.md section 6):
 
 - the **control tick** (:class:`~elasticflow.deploy.tick_loop.TickLoop`, on the thread that
   calls :meth:`RealtimeRunner.run`, or a background thread after :meth:`~RealtimeRunner.start`)
@@ -51,13 +51,13 @@ import numpy as np
 import numpy.typing as npt
 
 from elasticflow._core import ActionScheduler
+from elasticflow.checks import MAX_CONTROL_HZ, MAX_SECONDS, check_float
 from elasticflow.deploy.exported import ExportedPolicy, ModelFileError
 from elasticflow.deploy.planner import ChunkModel, Planner
 from elasticflow.deploy.robot import Robot, check_robot
 from elasticflow.deploy.run_log import Histogram as Histogram
 from elasticflow.deploy.run_log import RunLog, StopFlag
 from elasticflow.deploy.tick_loop import TickLoop
-from elasticflow.user_input import MAX_CONTROL_HZ, MAX_SECONDS, check_float
 
 __all__ = ["ChunkModel", "RealtimeRunner", "RunReport", "format_report"]
 
@@ -125,14 +125,16 @@ class RealtimeRunner:
         control_hz: tick rate (Hz); default: the robot's rate, else the model's training rate.
         horizon: fixed control horizon ``T`` (s) within the model's range; ``None``: the model's
             own choice per call (elastic horizon).
-        cfg_scale: guidance scale ``w`` (default: the export's).
+        guidance_scale: guidance scale ``w`` (default: the export's).
         log: write an MCAP log of the run here (observations, actions, chunks, timing,
             instruction, events); ``None``: no log.
-        replan_every: control steps between model calls (default 1: a new plan at every
-            control step, which a 1-NFE call of a few ms affords at 80 Hz; the shipped policy
-            measured 91.1 % on MT50 so, against 84.8 % every 4 steps and 82.0 % every 8, with
-            less jerk: docs/results.md).
-        blend_steps: steps over which a new chunk cross-fades into the current plan.
+        replan_every: control steps between model calls (default: the model's operating
+            point, ``model.operating_point``; the shipped policy's is 1, a new plan at every
+            control step, which a 1-NFE call of a few ms affords at 80 Hz: it measured 91.1 % on
+            MT50 so, against 84.8 % every 4 steps and 82.0 % every 8, with less jerk:
+            docs/results.md; 1 for a model that records none).
+        blend_steps: steps over which a new chunk cross-fades into the current plan (default:
+            the model's operating point; 4 for a model that records none).
         max_failures: consecutive failed model calls after which the run stops.
         inference_timeout_s: a model call slower than this is discarded as a failure.
         threads: torch threads of the model (default 1: the other core stays with the tick).
@@ -152,11 +154,11 @@ class RealtimeRunner:
         robot: Robot,
         control_hz: float | None = None,
         horizon: float | None = None,
-        cfg_scale: float | None = None,
+        guidance_scale: float | None = None,
         log: str | Path | None = None,
         *,
-        replan_every: int = 1,
-        blend_steps: int = 4,
+        replan_every: int | None = None,
+        blend_steps: int | None = None,
         max_failures: int = 5,
         inference_timeout_s: float = 0.25,
         threads: int | None = 1,
@@ -167,12 +169,12 @@ class RealtimeRunner:
         self.robot = robot
         if isinstance(model, (str, Path)):
             self.model: ChunkModel = ExportedPolicy(
-                model, cfg_scale=cfg_scale, horizon_s=horizon, threads=threads, seed=seed
+                model, guidance_scale=guidance_scale, horizon_s=horizon, threads=threads, seed=seed
             )
         else:
-            if cfg_scale is not None or horizon is not None:
+            if guidance_scale is not None or horizon is not None:
                 raise ValueError(
-                    "cfg_scale/horizon: set them on the loaded model (ExportedPolicy(...)),"
+                    "guidance_scale/horizon: set them on the loaded model (ExportedPolicy(...)),"
                     " not on the runner"
                 )
             self.model = model
@@ -191,6 +193,11 @@ class RealtimeRunner:
                 f"model: its actions span [{_fmt(m.action_min)}, {_fmt(m.action_max)}], outside"
                 f" the robot's bounds [{_fmt(self.low)}, {_fmt(self.high)}]"
             )
+        op = getattr(m, "operating_point", None)  # an ExportedPolicy has one
+        if replan_every is None:
+            replan_every = op.replan_every if op is not None else 1
+        if blend_steps is None:
+            blend_steps = op.blend_steps if op is not None else 4
         hz = control_hz if control_hz is not None else (robot.control_hz or m.control_hz)
         hz = check_float("control_hz", hz, low=0.0, low_open=True, high=MAX_CONTROL_HZ)
         if robot.control_hz is not None and abs(robot.control_hz - hz) > 1e-9:
@@ -466,7 +473,9 @@ def format_report(r: RunReport) -> str:
     f = r.failures
     lines = [
         f"ElasticFlow run: {r.robot}, {r.model.get('model')} ({r.model.get('format')},"
-        f" w={r.model.get('cfg_scale')}, horizon {r.model.get('horizon_s')})",
+        f" w={r.model.get('guidance_scale')}, horizon {r.model.get('horizon_s')},"
+        f" replan every {r.settings.get('replan_every', '?')},"
+        f" blend {r.settings.get('blend_steps', '?')})",
         f"  instruction       {r.instruction!r}",
         f"  control rate      {r.control_hz_achieved:8.2f} Hz achieved / {r.control_hz_target:g}"
         f" Hz target  ({r.steps} steps in {r.seconds:.2f} s)",

@@ -3,9 +3,9 @@
 - :class:`Context` -- the encoded conditioning of a batch (state, image and language tokens, their
   mask, and the pooled context vector), shaped ``[B, L, H]`` / ``[B, L]`` / ``[B, H]``.
 - :class:`PolicyBase` -- the base of both backbones
-  (:class:`~elasticflow.modeling.dit.ElasticFlowPolicy`,
-  :class:`~elasticflow.modeling.mlp.MLPPolicy`): the config, the elastic-horizon head,
-  ``from_pretrained`` / ``save_pretrained`` (safetensors + JSON).
+  (:class:`~elasticflow.modeling.mlp.MLPPolicy`, :class:`~elasticflow.modeling.dit.DiTPolicy`):
+  the config, the elastic-horizon head, the call every backbone answers (``encode_context``,
+  ``forward``), ``from_pretrained`` / ``save_pretrained`` (safetensors + JSON).
 - :func:`zero_init_output` -- the zero-initialised AdaLN output layer (a fresh network outputs 0).
 """
 
@@ -19,6 +19,9 @@ import torch
 from torch import nn
 
 from elasticflow.config import ModelConfig
+from elasticflow.modeling import loading
+from elasticflow.modeling.checkpoint import CheckpointError, save_checkpoint
+from elasticflow.modeling.vision import VisionEncoder
 
 __all__ = ["Context", "PolicyBase", "zero_init_output"]
 
@@ -70,47 +73,80 @@ class PolicyBase(nn.Module):
 
     cfg: ModelConfig
     horizon_head: nn.Module
+    #: The image encoder, owned and trained with the policy (``None``: no images).
+    vision: VisionEncoder | None
     #: The checkpoint record of a loaded or trained network: ``config.json``'s fields
     #: (:mod:`elasticflow.modeling.checkpoint`: config, normalisation statistics, control rate,
     #: language encoder, ...), which :meth:`save_pretrained` writes next to the weights;
     #: ``None`` for a network built from a bare :class:`ModelConfig`.
     checkpoint_info: dict[str, Any] | None = None
 
+    def __init_subclass__(cls, backbone: str | None = None, **kwargs: Any) -> None:
+        """``class MLPPolicy(PolicyBase, backbone="mlp")`` makes the class the network of
+        ``model.backbone: mlp`` (:func:`elasticflow.modeling.loading.build_policy`)."""
+        super().__init_subclass__(**kwargs)
+        if backbone is not None:
+            cls.backbone = backbone
+            loading.register_backbone(backbone, cls)
+
+    #: The ``model.backbone`` name of this network class.
+    backbone: str = ""
+
     @classmethod
     def from_pretrained(cls, path: str | Path, weights: str = "ema") -> PolicyBase:
         """The network of a checkpoint folder (or ``.safetensors`` file, or ``"default"``: the
         shipped policy), in eval mode.
 
-        It is the backbone the checkpoint's config names (``model.backbone``: the DiT
-        :class:`ElasticFlowPolicy` or :class:`elasticflow.modeling.mlp.MLPPolicy`), whichever class
-        this is called on. ``weights``: ``"ema"`` (default) or ``"raw"`` (training checkpoints).
-        Reads safetensors and JSON only; nothing is fetched or unpickled. For observation-in,
-        actions-out inference use :class:`elasticflow.modeling.inference.ChunkPolicy` on the same
-        path.
+        Called on :class:`PolicyBase` it returns whichever backbone the checkpoint's config
+        names; called on a backbone class (:class:`~elasticflow.modeling.mlp.MLPPolicy`,
+        :class:`~elasticflow.modeling.dit.DiTPolicy`) it refuses a checkpoint of another one.
+        ``weights``: ``"ema"`` (default) or ``"raw"`` (training checkpoints). Reads safetensors
+        and JSON only; nothing is fetched or unpickled
+        (:func:`elasticflow.modeling.loading.load_policy`, which also returns the language
+        encoder and the operating point). For observation-in, actions-out inference use
+        :class:`elasticflow.modeling.inference.ChunkPolicy` on the same path.
         """
-        from elasticflow.config import config_from_dict
-        from elasticflow.modeling.checkpoint import load_checkpoint, load_weights, select_weights
-        from elasticflow.modeling.encoders import make_language_encoder
-        from elasticflow.modeling.factory import build_policy
-        from elasticflow.modeling.inference import resolve_model_path
+        net = loading.load_policy(path, weights).network
+        if cls is not PolicyBase and not isinstance(net, cls):
+            raise TypeError(
+                f"{cls.__name__}.from_pretrained: {path} is a {type(net).__name__} "
+                f"(model.backbone: {net.backbone}); use {type(net).__name__}.from_pretrained "
+                "or PolicyBase.from_pretrained"
+            )
+        return net
 
-        path = resolve_model_path(path)
-        ck = load_checkpoint(path)
-        cfg = config_from_dict(ck["config"])
-        net = build_policy(cfg, make_language_encoder(ck["language_encoder"]))
-        load_weights(net, select_weights(ck, weights), str(path))
-        info = {k: v for k, v in ck.items() if k not in ("model", "ema", "optimizer", "rng")}
-        info["weights"] = weights
-        net.checkpoint_info = info
-        return net.eval()
+    def encode_context(
+        self,
+        state: torch.Tensor,
+        lang_tokens: torch.Tensor,
+        lang_mask: torch.Tensor,
+        images: torch.Tensor | None = None,
+        drop_language: torch.Tensor | None = None,
+    ) -> Context:
+        """The conditioning of a batch as a :class:`Context`: ``state`` ``[B, S]``
+        (normalised), ``lang_tokens`` ``[B, L, lang_dim]`` with ``lang_mask`` ``[B, L]``,
+        ``images`` ``[B, V, C, H, W]`` for a policy with a vision encoder, ``drop_language``
+        ``[B]`` bool: rows whose instruction is replaced by the learned null token."""
+        raise NotImplementedError
+
+    def forward(
+        self,
+        z: torch.Tensor,
+        r: torch.Tensor,
+        t: torch.Tensor,
+        horizon_s: torch.Tensor,
+        ctx: Context,
+        guidance_scale: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        """``z`` ``[B, K, D]``, ``r``/``t`` ``[B]`` flow times, ``horizon_s`` ``[B]`` seconds,
+        ``guidance_scale`` ``[B]`` (guidance-conditioned models only) -> ``[B, K, D]``."""
+        raise NotImplementedError
 
     def save_pretrained(self, path: str | Path) -> Path:
         """Writes this network's weights and :attr:`checkpoint_info` as a checkpoint folder
         (``model.safetensors`` + ``config.json``), or one file when ``path`` ends in
         ``.safetensors``; returns the path. A folder that holds anything but a checkpoint is not
         replaced."""
-        from elasticflow.modeling.checkpoint import CheckpointError, save_checkpoint
-
         if self.checkpoint_info is None:
             raise CheckpointError(
                 "save_pretrained: this network has no checkpoint record (normalisation "

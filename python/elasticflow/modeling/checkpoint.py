@@ -15,8 +15,9 @@ objective / train config of :mod:`elasticflow.config`; the model section sets th
 ``language_encoder`` (the instruction encoder's name), ``instructions`` (the training phrasings),
 ``weights`` (``"ema"`` or ``"raw"``: which set ``model.safetensors`` holds), ``step`` and
 ``train_seconds`` (training progress), ``commit`` (the git commit that trained it),
-``parameters`` and ``source``. Every key is checked on load: an unknown key, a missing one or a
-value of the wrong type is an error naming the file and the key.
+``parameters`` and ``source``, and optionally ``operating_point`` (how the policy is deployed
+and was measured: :class:`elasticflow.config.OperatingPoint`). Every key is checked on load:
+an unknown key, a missing one or a value of the wrong type is an error naming the file and the key.
 
 The same policy also fits in one file, ``NAME.safetensors``: the weights, with ``config.json``'s
 text in the safetensors header (``__metadata__["elasticflow"]``). It carries no training state.
@@ -28,8 +29,8 @@ with ``torch.load(weights_only=True)``: plain tensors and containers, no code).
 
 :func:`save_checkpoint` / :func:`load_checkpoint` move the checkpoint as one ``dict`` (the keys of
 ``config.json`` plus ``"model"`` and ``"ema"``: state dicts, and for training checkpoints
-``"optimizer"`` and ``"rng"``); ``PolicyBase.from_pretrained`` / ``save_pretrained``
-(:mod:`elasticflow.modeling.dit`) are the typed API on top.
+``"optimizer"`` and ``"rng"``); :func:`elasticflow.modeling.loading.load_policy` and
+``PolicyBase.from_pretrained`` / ``save_pretrained`` are the typed API on top.
 """
 
 from __future__ import annotations
@@ -85,6 +86,7 @@ _FIELDS: dict[str, tuple[tuple[type, ...], bool]] = {
     "commit": ((str, type(None)), True),
     "parameters": ((int,), True),
     "source": ((str, type(None)), False),
+    "operating_point": ((dict,), False),
 }
 _NORM_KEYS = ("action_min", "action_max", "state_mean", "state_std")
 _TENSOR_KEYS = ("model", "ema", "optimizer", "rng")
@@ -165,7 +167,7 @@ def _read_safetensors(p: Path) -> tuple[dict[str, torch.Tensor], dict[str, str] 
 
 
 def _parse_config_json(text: str, where: Path) -> dict[str, Any]:
-    from elasticflow.config import ModelConfig, config_from_dict
+    from elasticflow.config import ModelConfig, OperatingPoint, config_from_dict
 
     try:
         meta = json.loads(text)
@@ -208,6 +210,8 @@ def _parse_config_json(text: str, where: Path) -> dict[str, Any]:
     try:
         config_from_dict(meta["config"])
         _check_norm_stats(meta["norm_stats"])
+        if "operating_point" in meta:
+            OperatingPoint.from_dict(meta["operating_point"])
     except ValueError as e:
         raise CheckpointError(f"checkpoint: {where}: {e}") from e
     return meta

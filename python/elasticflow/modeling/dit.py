@@ -1,6 +1,6 @@
 """The ElasticFlow policy network: a DiT over the ``K`` action-knot tokens of a chunk.
 
-``u = ElasticFlowPolicy(z, r, t, horizon, context)`` predicts, for a noisy chunk ``z`` ``[B, K, D]``
+``u = DiTPolicy(z, r, t, horizon, context)`` predicts, for a noisy chunk ``z`` ``[B, K, D]``
 at flow times ``r <= t``, the MeanFlow average velocity ``u(z, r, t)`` (or, for the baselines, the
 instantaneous velocity / the noise, with ``r = t``), shaped like the chunk.
 
@@ -26,12 +26,12 @@ from torch import nn
 
 from elasticflow.config import ModelConfig
 from elasticflow.modeling.base import Context, PolicyBase, zero_init_output
-from elasticflow.modeling.encoders import VisionEncoder
 from elasticflow.modeling.time_embedding import (
     FlowTimeEmbedding,
     GuidanceEmbedding,
     HorizonEmbedding,
 )
+from elasticflow.modeling.vision import VisionEncoder
 
 
 def _modulate(x: torch.Tensor, shift: torch.Tensor, scale: torch.Tensor) -> torch.Tensor:
@@ -106,7 +106,7 @@ class DiTBlock(nn.Module):
         return x + g3.unsqueeze(1) * mlp
 
 
-class ElasticFlowPolicy(PolicyBase):
+class DiTPolicy(PolicyBase, backbone="dit"):
     """DiT predicting the (average) velocity of an action chunk; see the module docstring.
 
     ``lang_dim``: feature size of the language encoder's tokens. ``vision``: the image encoder
@@ -200,10 +200,10 @@ class ElasticFlowPolicy(PolicyBase):
         t: torch.Tensor,
         horizon_s: torch.Tensor,
         ctx: Context,
-        cfg_scale: torch.Tensor | None = None,
+        guidance_scale: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """``z`` ``[B, K, D]``, ``r``/``t`` ``[B]`` flow times, ``horizon_s`` ``[B]`` seconds,
-        ``cfg_scale`` ``[B]`` (guidance-conditioned models only; default 1) -> ``[B, K, D]``
+        ``guidance_scale`` ``[B]`` (guidance-conditioned models only; default 1) -> ``[B, K, D]``
         (average velocity or clean-chunk estimate for MeanFlow; velocity / noise for the
         baselines)."""
         x = self.knot_in(z) + self.knot_pos
@@ -211,9 +211,9 @@ class ElasticFlowPolicy(PolicyBase):
         if self.cfg.horizon_input:
             c = c + self.horizon_emb(horizon_s)
         if self.guidance_emb is not None:
-            if cfg_scale is None:
-                cfg_scale = torch.ones_like(t)
-            c = c + self.guidance_emb(cfg_scale)
+            if guidance_scale is None:
+                guidance_scale = torch.ones_like(t)
+            c = c + self.guidance_emb(guidance_scale)
         for block in self.blocks:
             x = block(x, c, ctx)
         shift, scale = self.final_ada(c).chunk(2, dim=-1)

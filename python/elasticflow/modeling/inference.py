@@ -10,7 +10,7 @@ in robot units:
   model's own choice from its horizon head when the model was trained on elastic labels).
 
 The Rust :func:`elasticflow._core.resample_chunk` turns them into ``round(T * control_hz)``
-control steps (DESIGN.md section 4).
+control steps (docs/design.md section 4).
 """
 
 from __future__ import annotations
@@ -25,39 +25,21 @@ import numpy as np
 import numpy.typing as npt
 import torch
 
-from elasticflow.config import Config, config_from_dict
-from elasticflow.modeling.base import Context
-from elasticflow.modeling.encoders import LanguageEncoder, make_language_encoder
-from elasticflow.modeling.mlp import PolicyNetwork
-from elasticflow.modeling.normalization import NormStats
-from elasticflow.modeling.objectives import Objective
-from elasticflow.user_input import (
+from elasticflow.checks import (
     MAX_LATENCY_CALLS,
     MAX_NFE,
-    check_cfg_scale,
     check_count,
     check_float,
+    check_guidance_scale,
 )
+from elasticflow.config import Config, OperatingPoint
+from elasticflow.modeling.base import Context, PolicyBase
+from elasticflow.modeling.language import LanguageEncoder
+from elasticflow.modeling.loading import load_policy
+from elasticflow.modeling.normalization import NormStats
+from elasticflow.modeling.objectives import Objective
 
-__all__ = ["DEFAULT_MODEL", "ChunkPolicy", "Chunks", "resolve_model_path"]
-
-#: The policy shipped with the package (``--model default``): a checkpoint folder.
-DEFAULT_MODEL = Path(__file__).resolve().parents[3] / "models" / "elasticflow-mt50"
-
-
-def resolve_model_path(spec: str | Path) -> Path:
-    """``"default"`` -> the shipped policy folder; anything else is a checkpoint folder or file
-    that must exist."""
-    if str(spec) == "default":
-        if not DEFAULT_MODEL.is_dir():
-            raise FileNotFoundError(
-                f"model: the shipped default policy {DEFAULT_MODEL} is missing from this install"
-            )
-        return DEFAULT_MODEL
-    p = Path(spec)
-    if not p.exists():
-        raise FileNotFoundError(f"model: no checkpoint file or folder {p}")
-    return p
+__all__ = ["ChunkPolicy", "Chunks"]
 
 
 @dataclass
@@ -75,7 +57,8 @@ class ChunkPolicy:
         path: a checkpoint folder or ``.safetensors`` file (``elasticflow train`` writes
             ``runs/NAME/last``), or ``"default"`` (the shipped policy).
         nfe: network evaluations per chunk (default: the objective's; MeanFlow: 1).
-        cfg_scale: guidance scale ``w`` (1 = no guidance; default: the objective's).
+        guidance_scale: guidance scale ``w`` (1 = no guidance; default: the checkpoint's
+            operating point).
         horizon_s: fixed control horizon ``T`` in seconds; ``None``: the model's own (its
             horizon head when trained on elastic labels, else the middle of its range).
         weights: ``"ema"`` (default) or ``"raw"`` parameters of a training checkpoint.
@@ -86,36 +69,30 @@ class ChunkPolicy:
         path: str | Path,
         *,
         nfe: int | None = None,
-        cfg_scale: float | None = None,
+        guidance_scale: float | None = None,
         horizon_s: float | None = None,
         weights: str = "ema",
         device: str = "cpu",
         seed: int = 0,
     ) -> None:
-        from elasticflow.modeling.checkpoint import load_checkpoint, load_weights, select_weights
-
-        self.path = resolve_model_path(path)
-        ck = load_checkpoint(self.path)
-        self.config: Config = config_from_dict(ck["config"])
-        self.meta: dict[str, Any] = {
-            k: v for k, v in ck.items() if k not in ("model", "ema", "optimizer", "rng")
-        }
+        loaded = load_policy(path, weights)
+        self.path = loaded.path
+        self.config: Config = loaded.config
+        self.meta: dict[str, Any] = loaded.info
+        #: How the policy is deployed (replanning interval, blend steps, guidance scale).
+        self.operating_point: OperatingPoint = loaded.operating_point
         m = self.config.model
-        self.language: LanguageEncoder = make_language_encoder(str(ck["language_encoder"]))
-        self.stats = NormStats.from_dict(ck["norm_stats"])
-        self.control_hz = float(ck["control_hz"])
+        self.language: LanguageEncoder = loaded.language
+        self.stats = NormStats.from_dict(self.meta["norm_stats"])
+        self.control_hz = float(self.meta["control_hz"])
         self.device = torch.device(device)
-        from elasticflow.modeling.factory import build_policy
-
-        self.model: PolicyNetwork = build_policy(self.config, self.language)
-        load_weights(self.model, select_weights(ck, weights), str(self.path))
+        self.model: PolicyBase = loaded.network
         self.model.to(self.device).eval()
         self.objective = Objective(self.config.objective)
         self.nfe = check_count("nfe", nfe if nfe is not None else self.config.objective.nfe,
                                high=MAX_NFE)  # fmt: skip
-        obj = self.config.objective
-        default_w = 1.0 if obj.guidance == "folded" else obj.cfg_scale
-        self.cfg_scale = check_cfg_scale(default_w if cfg_scale is None else cfg_scale)
+        w = self.operating_point.guidance_scale if guidance_scale is None else guidance_scale
+        self.guidance_scale = check_guidance_scale("guidance_scale", w)
         if horizon_s is not None:
             horizon_s = check_float("horizon", horizon_s, low=0.0, low_open=True)
         self.elastic = self.config.train.horizon == "label"
@@ -149,7 +126,7 @@ class ChunkPolicy:
             "model": str(self.path),
             "objective": self.config.objective.kind,
             "nfe": self.nfe,
-            "cfg_scale": self.cfg_scale,
+            "guidance_scale": self.guidance_scale,
             "horizon_s": self.horizon_s if self.horizon_s is not None else "auto",
             "parameters": self.num_parameters,
             "num_knots": self.num_knots,
@@ -165,7 +142,7 @@ class ChunkPolicy:
         tokens, mask = tokens.to(self.device), mask.to(self.device)
         ctx = self.model.encode_context(state, tokens, mask)
         null = None
-        if self.cfg_scale != 1.0 and not self.config.model.guidance_input:
+        if self.guidance_scale != 1.0 and not self.config.model.guidance_input:
             drop = torch.ones(state.shape[0], dtype=torch.bool, device=self.device)
             null = self.model.encode_context(state, tokens, mask, drop_language=drop)
         return ctx, null
@@ -204,7 +181,7 @@ class ChunkPolicy:
             ctx,
             null,
             nfe=self.nfe,
-            cfg_scale=self.cfg_scale,
+            guidance_scale=self.guidance_scale,
             noise=noise,
             shape=shape,
             generator=self.generator,
@@ -216,7 +193,7 @@ class ChunkPolicy:
         self, state: npt.ArrayLike, instruction: str, calls: int = 200, warmup: int = 20
     ) -> npt.NDArray[np.float64]:
         """Wall time (ms) of ``calls`` batch-1 policy calls after ``warmup``, each one
-        observation in, chunk resampled to control steps out (DESIGN.md section 7).
+        observation in, chunk resampled to control steps out (docs/design.md section 7).
         ``1 <= calls <= 100,000``, ``0 <= warmup <= 100,000``."""
         from elasticflow._core import resample_chunk
 

@@ -1,7 +1,7 @@
 """The MLP backbone: a residual MLP over the flattened action chunk, FiLM-modulated.
 
 ``out = MLPPolicy(z, r, t, horizon_s, ctx)`` is called exactly like the DiT
-(:class:`elasticflow.modeling.dit.ElasticFlowPolicy`) and returns the same ``[B, K, D]`` (the
+(:class:`elasticflow.modeling.dit.DiTPolicy`) and returns the same ``[B, K, D]`` (the
 average velocity ``u``, or the clean-chunk estimate ``x_hat`` when the objective's ``prediction`` is
 ``"x"``). It is the backbone that measures best on state-based policies (docs/results.md); the
 DiT stays for images and large models.
@@ -28,13 +28,12 @@ from torch import nn
 
 from elasticflow.config import ModelConfig
 from elasticflow.modeling.base import Context, PolicyBase, zero_init_output
-from elasticflow.modeling.dit import ElasticFlowPolicy
-from elasticflow.modeling.encoders import VisionEncoder
 from elasticflow.modeling.time_embedding import (
     FlowTimeEmbedding,
     GuidanceEmbedding,
     HorizonEmbedding,
 )
+from elasticflow.modeling.vision import VisionEncoder
 
 
 class FiLMBlock(nn.Module):
@@ -60,7 +59,7 @@ class FiLMBlock(nn.Module):
         return x + gate * h
 
 
-class MLPPolicy(PolicyBase):
+class MLPPolicy(PolicyBase, backbone="mlp"):
     """Residual FiLM-MLP over the flattened chunk; the interface of the DiT (module docstring).
 
     ``lang_dim``: feature size of the language encoder's tokens. ``vision``: an image encoder
@@ -135,24 +134,20 @@ class MLPPolicy(PolicyBase):
         t: torch.Tensor,
         horizon_s: torch.Tensor,
         ctx: Context,
-        cfg_scale: torch.Tensor | None = None,
+        guidance_scale: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """``z`` ``[B, K, D]``, ``r``/``t`` ``[B]`` flow times, ``horizon_s`` ``[B]`` seconds,
-        ``cfg_scale`` ``[B]`` (guidance-conditioned models only) -> ``[B, K, D]``."""
+        ``guidance_scale`` ``[B]`` (guidance-conditioned models only) -> ``[B, K, D]``."""
         c = self.time_emb(r, t) + ctx.pooled
         if self.cfg.horizon_input:
             c = c + self.horizon_emb(horizon_s)
         if self.guidance_emb is not None:
-            if cfg_scale is None:
-                cfg_scale = torch.ones_like(t)
-            c = c + self.guidance_emb(cfg_scale)
+            if guidance_scale is None:
+                guidance_scale = torch.ones_like(t)
+            c = c + self.guidance_emb(guidance_scale)
         x = self.chunk_in(z.flatten(1)) + c
         for block in self.blocks:
             x = block(x, c)
         shift, scale = self.final_ada(c).chunk(2, dim=-1)
         out: torch.Tensor = self.out(self.final_norm(x) * (1 + scale) + shift)
         return out.reshape(z.shape)
-
-
-PolicyNetwork = ElasticFlowPolicy | MLPPolicy
-"""Either backbone: the same call ``model(z, r, t, horizon_s, ctx)`` and the same methods."""

@@ -27,7 +27,7 @@ CONSTANT_RANGE = 1e-6
 
 class _Steps(Protocol):
     """What :meth:`NormStats.from_dataset` reads of a dataset
-    (:class:`elasticflow.training.data.DemoDataset` is one)."""
+    (:class:`elasticflow.training.demo_file.DemoDataset` is one)."""
 
     @property
     def demos(self) -> Any: ...

@@ -1,6 +1,6 @@
 """Training objectives and samplers; one network, selected by :class:`ObjectiveConfig.kind`.
 
-Conventions (DESIGN.md sections 2 and 3): ``t = 0`` is data, ``t = 1`` is noise,
+Conventions (docs/design.md sections 2 and 3): ``t = 0`` is data, ``t = 1`` is noise,
 ``z_t = (1 - t) x + t eps``, ``v = eps - x``; the network is called as
 ``model(z, r, t, horizon_s, ctx)`` on chunks ``[B, K, D]``.
 
@@ -29,7 +29,7 @@ so a single unguided call gives guided actions.
   null, 1))``, with ``w ~ U[1, imf_w_max]`` per row (``w = 1`` on null-instruction rows). One
   unguided call at inference gives guided actions at whatever ``w`` it is given.
 
-Output parameterisation (``prediction``, DESIGN.md section 2), for meanflow, imf and cfm: ``u``
+Output parameterisation (``prediction``, docs/design.md section 2), for meanflow, imf and cfm: ``u``
 (the network is the velocity) or ``x`` (the network is a clean-chunk estimate ``x_hat`` and
 ``u = (z - x_hat) / max(t, x_t_floor)``; the loss is the velocity error times ``t^2``, i.e.
 measured in data units). Every sampler sees the velocity, so the identity and the samplers are
@@ -147,21 +147,21 @@ def guided(
     horizon_s: torch.Tensor,
     ctx: Context,
     null_ctx: Context | None = None,
-    cfg_scale: float = 1.0,
+    guidance_scale: float = 1.0,
 ) -> VelocityFn:
-    """The network with its conditioning bound, guided with scale ``cfg_scale``: conditional
+    """The network with its conditioning bound, guided with scale ``guidance_scale``: conditional
     and null rows in one batched forward pass when a null context is given, or, for a network
     that takes the guidance scale as an input (``model.cfg.guidance_input``), one unguided pass
-    told ``w = cfg_scale``. Returns the raw network output (see :func:`as_velocity`)."""
+    told ``w = guidance_scale``. Returns the raw network output (see :func:`as_velocity`)."""
     if getattr(getattr(model, "cfg", None), "guidance_input", False):
-        w = torch.full_like(horizon_s, float(cfg_scale))
+        w = torch.full_like(horizon_s, float(guidance_scale))
 
         def conditioned(z: torch.Tensor, r: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
-            out: torch.Tensor = model(z, r, t, horizon_s, ctx, cfg_scale=w)
+            out: torch.Tensor = model(z, r, t, horizon_s, ctx, guidance_scale=w)
             return out
 
         return conditioned
-    if null_ctx is None or cfg_scale == 1.0:
+    if null_ctx is None or guidance_scale == 1.0:
 
         def plain(z: torch.Tensor, r: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
             out: torch.Tensor = model(z, r, t, horizon_s, ctx)
@@ -174,7 +174,7 @@ def guided(
     def fn(z: torch.Tensor, r: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
         out: torch.Tensor = model(z.repeat(2, 1, 1), r.repeat(2), t.repeat(2), h2, both)
         cond, null = out.chunk(2)
-        return null + cfg_scale * (cond - null)
+        return null + guidance_scale * (cond - null)
 
     return fn
 
@@ -306,14 +306,16 @@ class Objective:
         draw = 1.0 + (cfg.imf_w_max - 1.0) * torch.rand(b, generator=generator, device=x.device)
         w = torch.where(guidance.dropped, torch.ones_like(draw), draw)
         ones = torch.ones_like(w)
-        u_fn = self._velocity(lambda z_, r_, t_: model(z_, r_, t_, horizon_s, ctx, cfg_scale=w))
+        u_fn = self._velocity(
+            lambda z_, r_, t_: model(z_, r_, t_, horizon_s, ctx, guidance_scale=w)
+        )
         with torch.no_grad():
             # The tangent (the network's own marginal velocity at this row's w) and the null
             # velocity of the guided target, in one batched pass.
             both = Context.cat(ctx, guidance.null)
             h2, z2, t2 = horizon_s.repeat(2), z.repeat(2, 1, 1), t.repeat(2)
             w2 = torch.cat([w, ones])
-            out = self._velocity(lambda z_, r_, t_: model(z_, r_, t_, h2, both, cfg_scale=w2))(
+            out = self._velocity(lambda z_, r_, t_: model(z_, r_, t_, h2, both, guidance_scale=w2))(
                 z2, t2, t2
             )
             v_tan, v_null = out.chunk(2)
@@ -334,7 +336,7 @@ class Objective:
         ctx: Context,
         null_ctx: Context | None = None,
         nfe: int | None = None,
-        cfg_scale: float | None = None,
+        guidance_scale: float | None = None,
         noise: torch.Tensor | None = None,
         shape: tuple[int, int, int] | None = None,
         generator: torch.Generator | None = None,
@@ -342,15 +344,15 @@ class Objective:
         """Chunks ``[B, K, D]`` (normalised) with ``nfe`` network evaluations per chunk.
 
         ``noise`` ``[B, K, D]`` is ``z_1`` (drawn when None, with ``shape``); guidance uses
-        ``null_ctx`` with scale ``cfg_scale`` (default: the config's; folded guidance: 1).
+        ``null_ctx`` with scale ``guidance_scale`` (default: the config's; folded guidance: 1).
         """
         cfg = self.cfg
         k = cfg.nfe if nfe is None else nfe
         if k < 1:
             raise ValueError(f"nfe: must be >= 1, got {k}")
-        if cfg_scale is None:
-            cfg_scale = 1.0 if cfg.guidance == "folded" else cfg.cfg_scale
-        fn = guided(model, horizon_s, ctx, null_ctx, cfg_scale)
+        if guidance_scale is None:
+            guidance_scale = 1.0 if cfg.guidance == "folded" else cfg.guidance_scale
+        fn = guided(model, horizon_s, ctx, null_ctx, guidance_scale)
         if noise is None:
             if shape is None:
                 raise ValueError("shape: needed when no noise is given")

@@ -1,4 +1,4 @@
-"""Flow-time and horizon embeddings (DESIGN.md sections 2 and 4).
+"""Flow-time and horizon embeddings (docs/design.md sections 2 and 4).
 
 ``FF(s) = [sin(2 pi s B), cos(2 pi s B)]`` with a fixed Gaussian frequency vector ``B ~ N(0,
 sigma^2)`` drawn at init and saved with the model (a buffer), the same formula and layout as the

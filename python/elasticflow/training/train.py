@@ -37,14 +37,14 @@ import torch.distributed as dist
 from torch import nn
 
 from elasticflow.config import Config
-from elasticflow.modeling.base import Context
+from elasticflow.modeling.base import Context, PolicyBase
 from elasticflow.modeling.checkpoint import load_checkpoint, save_checkpoint
-from elasticflow.modeling.encoders import LanguageEncoder, make_language_encoder
-from elasticflow.modeling.factory import build_policy
-from elasticflow.modeling.mlp import PolicyNetwork
+from elasticflow.modeling.language import LanguageEncoder, make_language_encoder
+from elasticflow.modeling.loading import build_policy
 from elasticflow.modeling.normalization import NormStats
 from elasticflow.modeling.objectives import GuidanceContext, Objective
-from elasticflow.training.data import ChunkSampler, DemoDataset, collate
+from elasticflow.training.chunks import ChunkSampler, collate
+from elasticflow.training.demo_file import DemoDataset
 
 
 class EMA:
@@ -205,7 +205,7 @@ class PrecomputedBatches:
 
     Each epoch is a fresh permutation of all samples (seeded with ``seed + epoch``); the last
     partial batch is dropped when there is at least one full batch. Yields the dict of
-    :func:`elasticflow.training.data.collate` plus ``"tokens"`` ``[B, L, dim]`` and ``"mask"``
+    :func:`elasticflow.training.chunks.collate` plus ``"tokens"`` ``[B, L, dim]`` and ``"mask"``
     ``[B, L]``.
     """
 
@@ -296,8 +296,8 @@ def _batches(
 class TrainResult:
     """What :func:`train` returns: the trained module, its EMA, and where things were written."""
 
-    model: PolicyNetwork
-    ema: PolicyNetwork
+    model: PolicyBase
+    ema: PolicyBase
     checkpoint: Path | None
     steps: int
     final_loss: float
@@ -333,7 +333,7 @@ def _run_contents(out: Path) -> list[Path]:
 def check_out_dir(out: Path, resume: str | Path | None, overwrite: bool) -> None:
     """Before any work: ``out`` must be a folder we can write, and must not hold an earlier run
     unless it is resumed (``resume``) or replaced (``overwrite``)."""
-    from elasticflow.user_input import check_output
+    from elasticflow.outputs import check_output
 
     if resume is not None and overwrite:
         raise ValueError("--overwrite: cannot be combined with --resume")
@@ -362,7 +362,7 @@ class _Run:
     stats: NormStats
     sampler: ChunkSampler
     language: LanguageEncoder
-    model: PolicyNetwork
+    model: PolicyBase
     net: nn.Module  # the (optionally compiled) network the loss calls
     objective: Objective
     params: list[nn.Parameter]
@@ -615,7 +615,7 @@ def _train_loop(
 
 def _result(run: _Run, last_ckpt: Path | None, loss_value: float) -> TrainResult:
     """The :class:`TrainResult`, the networks carrying the final checkpoint record."""
-    ema_model = typing.cast(PolicyNetwork, run.ema.model)
+    ema_model = typing.cast(PolicyBase, run.ema.model)
     record = _checkpoint_info(run, run.step)
     run.model.checkpoint_info = dict(record, weights="raw")
     ema_model.checkpoint_info = record

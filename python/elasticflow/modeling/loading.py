@@ -1,0 +1,133 @@
+"""Loading a trained policy: the one place where a checkpoint becomes a network.
+
+- :data:`DEFAULT_MODEL` and :func:`resolve_model_path` -- what ``"default"`` means (the shipped
+  checkpoint, inside the installed package).
+- :func:`build_policy` -- the network a config names (``model.backbone``), untrained.
+- :func:`load_policy` -- a checkpoint folder or file to a :class:`LoadedPolicy`: the network in
+  eval mode with its weights, its language encoder, its config and its checkpoint record.
+
+``PolicyBase.from_pretrained``, :class:`~elasticflow.modeling.inference.ChunkPolicy`, export and
+training's ``--resume`` all load through here. The backbones register themselves by name when
+their class is defined (``class MLPPolicy(PolicyBase, backbone="mlp")``), so this module never
+imports them and the imports inside :mod:`elasticflow.modeling` stay free of cycles.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+from elasticflow.config import Config, OperatingPoint, config_from_dict
+from elasticflow.modeling.checkpoint import load_checkpoint, load_weights, select_weights
+from elasticflow.modeling.language import LanguageEncoder, make_language_encoder
+from elasticflow.modeling.vision import make_vision_encoder
+from elasticflow.shipped import DEFAULT_CHECKPOINT
+
+if TYPE_CHECKING:  # type names only: the backbones import this module, not the reverse
+    from elasticflow.modeling.base import PolicyBase
+
+__all__ = [
+    "DEFAULT_MODEL",
+    "LoadedPolicy",
+    "build_policy",
+    "load_policy",
+    "register_backbone",
+    "resolve_model_path",
+]
+
+#: The policy shipped with the package (``--model default``): a checkpoint folder.
+DEFAULT_MODEL = DEFAULT_CHECKPOINT
+
+#: ``model.backbone`` name -> network class (filled by :func:`register_backbone`).
+_BACKBONES: dict[str, type[PolicyBase]] = {}
+
+
+def register_backbone(name: str, cls: type[PolicyBase]) -> None:
+    """Makes ``cls`` the network of ``model.backbone: name`` (``PolicyBase`` subclasses call it
+    through ``backbone=`` in their class statement)."""
+    if name in _BACKBONES and _BACKBONES[name] is not cls:
+        raise ValueError(f"backbone {name!r} is already {_BACKBONES[name].__qualname__}")
+    _BACKBONES[name] = cls
+
+
+def resolve_model_path(spec: str | Path) -> Path:
+    """``"default"`` -> the shipped policy folder; anything else is a checkpoint folder or file
+    that must exist."""
+    if str(spec) == "default":
+        if not DEFAULT_MODEL.is_dir():
+            raise FileNotFoundError(
+                f"model: the shipped default policy {DEFAULT_MODEL} is missing from this "
+                "install; reinstall the elasticflow wheel, or pass a checkpoint folder"
+            )
+        return DEFAULT_MODEL
+    p = Path(spec)
+    if not p.exists():
+        raise FileNotFoundError(f"model: no checkpoint file or folder {p}")
+    return p
+
+
+def build_policy(cfg: Config, language: LanguageEncoder) -> PolicyBase:
+    """The untrained network of ``cfg`` (its ``model.backbone``) for a language encoder (and
+    the configured vision one)."""
+    cls = _BACKBONES.get(cfg.model.backbone)  # elasticflow.modeling imports every backbone
+    if cls is None:
+        raise ValueError(
+            f"model.backbone: no network {cfg.model.backbone!r}; known: {sorted(_BACKBONES)}"
+        )
+    vision = make_vision_encoder(cfg.model.vision_encoder, cfg.model.image_dim)
+    return cls(cfg.model, language.dim, vision)
+
+
+@dataclass
+class LoadedPolicy:
+    """A checkpoint, loaded: ``network`` (eval mode, its :attr:`~PolicyBase.checkpoint_info`
+    set), the ``language`` encoder it was trained with, its whole ``config``, the ``path`` it
+    came from and its :class:`~elasticflow.config.OperatingPoint` (the checkpoint's own, or
+    replanning at every step, 4 blend steps and the objective's guidance scale for a checkpoint
+    that records none)."""
+
+    network: PolicyBase
+    language: LanguageEncoder
+    config: Config
+    path: Path
+    operating_point: OperatingPoint
+
+    @property
+    def info(self) -> dict[str, Any]:
+        """The checkpoint record: ``config.json``'s fields (no tensors)."""
+        info = self.network.checkpoint_info
+        assert info is not None  # set by load_policy
+        return info
+
+
+def default_operating_point(config: Config) -> OperatingPoint:
+    """The operating point of a checkpoint that records none: a plan at every control step,
+    4 blend steps, and the training config's guidance scale (1 for folded guidance)."""
+    obj = config.objective
+    w = 1.0 if obj.guidance == "folded" else obj.guidance_scale
+    return OperatingPoint(replan_every=1, blend_steps=4, guidance_scale=w)
+
+
+def load_policy(path: str | Path, weights: str = "ema") -> LoadedPolicy:
+    """Loads a checkpoint folder, a one-file ``.safetensors`` checkpoint or ``"default"``.
+
+    ``weights``: ``"ema"`` (default) or ``"raw"`` (training checkpoints hold both). Reads
+    safetensors and JSON only: nothing is fetched or unpickled. Raises ``FileNotFoundError``
+    when nothing is at ``path`` and :class:`~elasticflow.modeling.checkpoint.CheckpointError`
+    naming the file and the fault for anything it cannot use.
+    """
+    p = resolve_model_path(path)
+    ck = load_checkpoint(p)
+    config = config_from_dict(ck["config"])
+    language = make_language_encoder(str(ck["language_encoder"]))
+    net = build_policy(config, language)
+    load_weights(net, select_weights(ck, weights), str(p))
+    info = {k: v for k, v in ck.items() if k not in ("model", "ema", "optimizer", "rng")}
+    info["weights"] = weights
+    net.checkpoint_info = info
+    if "operating_point" in ck:
+        op = OperatingPoint.from_dict(ck["operating_point"])
+    else:
+        op = default_operating_point(config)
+    return LoadedPolicy(net.eval(), language, config, p, op)

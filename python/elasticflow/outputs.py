@@ -1,0 +1,189 @@
+"""Output files that never destroy data.
+
+- :func:`check_output` runs **before** the work of a command: it refuses a path that is a
+  directory, a device or anything else that is not a regular file, a path that is one of the
+  command's inputs or other outputs, and a folder that cannot be written (it probes by creating
+  and removing a temporary file there).
+- :func:`write_output` writes through a symbolic link to its target (never replacing the link),
+  refuses anything that is not a regular file or a new path, and replaces the file atomically
+  (temporary file in the same folder, ``fsync``, rename), so a crash never leaves half a report.
+- :func:`json_text` writes non-finite floats as ``null``, so a report is always valid JSON.
+- :func:`distinct_outputs` refuses two outputs of one command that are the same file.
+
+Every refusal is an :class:`elasticflow.checks.InputError` naming the argument.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import stat
+import tempfile
+from collections.abc import Iterable, Sequence
+from pathlib import Path
+from typing import Any
+
+from elasticflow.checks import InputError
+
+__all__ = ["check_output", "distinct_outputs", "json_text", "write_output"]
+
+
+def _same(a: Path, b: Path) -> bool:
+    try:
+        if a.exists() and b.exists():
+            return os.path.samefile(a, b)
+    except OSError:
+        pass
+    return os.path.realpath(a) == os.path.realpath(b)
+
+
+def _inside(path: Path, folder: Path) -> bool:
+    try:
+        Path(os.path.realpath(path)).relative_to(os.path.realpath(folder))
+    except ValueError:
+        return False
+    return True
+
+
+def _held_by(path: Path, folder: Path) -> bool:
+    """Whether ``path`` is inside ``folder``, or is (through a link) one of the files the
+    folder holds: a folder of links, such as the packaged default policy's, holds its
+    targets."""
+    if _inside(path, folder):
+        return True
+    try:
+        entries = list(folder.iterdir())
+    except OSError:
+        return False
+    return any(_same(path, e) for e in entries if e.is_file())
+
+
+def _nearest_folder(path: Path) -> Path:
+    p = Path(os.path.realpath(path)).parent
+    while not p.exists() and p != p.parent:
+        p = p.parent
+    return p
+
+
+def check_output(
+    name: str,
+    path: str | Path,
+    *,
+    inputs: Iterable[str | Path | None] = (),
+    outputs: Iterable[str | Path | None] = (),
+    folder: bool = False,
+) -> Path:
+    """Checks, before any work, that ``path`` can receive an output; returns it as a ``Path``.
+
+    Refused: an existing directory (unless ``folder``), an existing path that is not a regular
+    file (a device, a FIFO, a socket, or a link to one), a path equal to (or, for a folder
+    output, holding) one of ``inputs`` or ``outputs``, a path inside an input folder, and a
+    path whose folder cannot be written. Missing parent folders are fine (the writer creates
+    them) if the nearest existing ancestor can be written.
+    """
+    p = Path(path)
+    inputs, outputs = list(inputs), list(outputs)
+    if str(path) == "":
+        raise InputError(f"{name}: empty path")
+    if p.exists():  # follows links; a dangling link is a new path (its target is created)
+        try:
+            mode = os.stat(p).st_mode
+        except OSError as e:
+            raise InputError(f"{name}: cannot use {p}: {e.strerror}") from None
+        if stat.S_ISDIR(mode):
+            if not folder:
+                raise InputError(f"{name}: {p} is a directory, not a file")
+        elif not stat.S_ISREG(mode):
+            raise InputError(f"{name}: {p} is not a regular file (a device, FIFO or socket?)")
+    for other in [*inputs, *outputs]:
+        if other is None or str(other) == "":
+            continue
+        o = Path(other)
+        role = "input" if other in inputs else "output"
+        if _same(p, o) or (folder and _inside(o, p)):
+            raise InputError(f"{name}: {p} is also this command's {role} {o}")
+        if other in inputs and o.is_dir() and _held_by(p, o):
+            raise InputError(f"{name}: {p} is inside this command's input {o}")
+    parent = _nearest_folder(p) if not p.is_dir() else Path(os.path.realpath(p))
+    if not parent.is_dir():
+        raise InputError(f"{name}: {parent} is not a folder")
+    try:
+        fd, probe = tempfile.mkstemp(prefix=".elasticflow-probe-", dir=parent)
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as e:
+        raise InputError(f"{name}: cannot write in {parent}: {e.strerror}") from None
+    return p
+
+
+def write_output(path: str | Path, data: str | bytes, name: str = "output") -> Path:
+    """Writes ``data`` to ``path`` atomically, through a symbolic link; returns the real path.
+
+    The file is written next to its target and renamed over it, so readers see the old or the
+    new content, never half of it. Anything at ``path`` other than a regular file (or a link
+    to one) is refused, never replaced.
+    """
+    p = Path(path)
+    real = Path(os.path.realpath(p))
+    if real.exists():
+        mode = os.stat(real).st_mode
+        if not stat.S_ISREG(mode):
+            kind = "a directory" if stat.S_ISDIR(mode) else "not a regular file"
+            raise InputError(f"{name}: {p} is {kind}; nothing was written")
+    real.parent.mkdir(parents=True, exist_ok=True)
+    raw = data.encode() if isinstance(data, str) else data
+    fd, tmp = tempfile.mkstemp(prefix=f".{real.name}.", suffix=".tmp", dir=real.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(raw)
+            f.flush()
+            os.fsync(f.fileno())
+        if real.exists():
+            os.chmod(tmp, stat.S_IMODE(os.stat(real).st_mode))
+        else:
+            os.chmod(tmp, 0o666 & ~_umask())
+        os.replace(tmp, real)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return real
+
+
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
+def _finite(obj: Any) -> Any:
+    if hasattr(obj, "tolist") and hasattr(obj, "dtype"):  # numpy arrays and scalars
+        obj = obj.tolist()
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {str(k): _finite(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [_finite(v) for v in obj]
+    if obj is None or isinstance(obj, bool | int | str):
+        return obj
+    return str(obj)  # paths and other objects, by their text
+
+
+def json_text(obj: Any, indent: int | None = 1) -> str:
+    """``obj`` as strict JSON: NaN and infinities become ``null`` (``json.dumps`` would write
+    the invalid tokens ``NaN`` / ``Infinity``), numpy values become numbers and lists, other
+    objects (paths) their text."""
+    return json.dumps(_finite(obj), indent=indent, allow_nan=False)
+
+
+def distinct_outputs(pairs: Sequence[tuple[str, str | Path | None]]) -> None:
+    """Refuses two outputs of one command at the same path (``--log X --json X``)."""
+    seen: list[tuple[str, Path]] = []
+    for name, path in pairs:
+        if path is None:
+            continue
+        for other_name, other in seen:
+            if _same(Path(path), other):
+                raise InputError(f"{name}: {path} is also the {other_name} output")
+        seen.append((name, Path(path)))

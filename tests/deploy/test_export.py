@@ -1,0 +1,237 @@
+"""Export to TorchScript / pt2 (``elasticflow export``) and loading without training code."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import zipfile
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from elasticflow.deploy import export
+from elasticflow.deploy.exported import DEFAULT_EXPORTED_MODEL, ExportedPolicy, ModelFileError
+from elasticflow.modeling.checkpoint import load_checkpoint
+from elasticflow.modeling.inference import ChunkPolicy
+from elasticflow.modeling.loading import DEFAULT_MODEL
+from elasticflow.modeling.mlp import MLPPolicy
+
+pytestmark = [pytest.mark.slow]
+
+INSTRUCTIONS = [
+    "press the button from the top",
+    "open the drawer",
+    "push the puck all the way to the goal on the table",
+]
+
+
+@pytest.fixture(scope="module")
+def exported(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
+    """The shipped checkpoint exported as TorchScript, and as pt2 and AOTInductor (w = 2)."""
+    d = tmp_path_factory.mktemp("export")
+    ts = export.export_model(DEFAULT_MODEL, d / "m.pt")
+    pt2 = export.export_model(DEFAULT_MODEL, d / "m.pt2", fmt="pt2", guidance_scale=2.0)
+    aoti = export.export_model(DEFAULT_MODEL, d / "m_aoti.pt2", fmt="aoti", guidance_scale=2.0)
+    return {"torchscript": ts, "pt2": pt2, "aoti": aoti}
+
+
+def _inputs(batch: int = 3) -> tuple[np.ndarray, torch.Tensor]:
+    """States near the training data (the shipped model's state mean, +- 0.3 std), so the
+    actions are not all clamped to the action bounds, and a fixed noise draw."""
+    stats = load_checkpoint(DEFAULT_MODEL)["norm_stats"]
+    mean, std = np.asarray(stats["state_mean"]), np.asarray(stats["state_std"])
+    rng = np.random.default_rng(0)
+    states = (mean + 0.3 * std * rng.normal(0.0, 1.0, (batch, 39))).astype(np.float32)
+    noise = torch.randn(batch, 16, 4, generator=torch.Generator().manual_seed(1))
+    return states, noise
+
+
+def test_metadata_travels_inside_the_file(exported: dict[str, Path]) -> None:
+    ck = load_checkpoint(DEFAULT_MODEL)
+    metas = {}
+    for kind, path in exported.items():
+        with zipfile.ZipFile(path) as z:
+            name = next(n for n in z.namelist() if n.endswith("extra/elasticflow.json"))
+            meta = json.loads(z.read(name))
+        assert meta["format"] == export.EXPORT_FORMAT and meta["export_format"] == kind
+        assert (meta["action_dim"], meta["state_dim"], meta["num_knots"]) == (4, 39, 16)
+        assert (meta["t_min_s"], meta["t_max_s"], meta["control_hz"]) == (0.2, 1.0, 80.0)
+        assert meta["norm_stats"] == ck["norm_stats"]
+        assert len(meta["fourier"]["b_t"]) == ck["config"]["model"]["fourier_freqs"]
+        assert np.allclose(meta["fourier"]["b_t"], ck["ema"]["time_emb.ff_t.freqs"].numpy())
+        assert meta["language_encoder"] == "minilm" and meta["lang_dim"] == 384
+        assert meta["train_commit"] == ck["commit"] and meta["train_steps"] == ck["step"]
+        assert meta["objective"] == "meanflow" and meta["nfe"] == 1
+        metas[kind] = meta
+    assert [metas[k]["guidance_scale"] for k in ("torchscript", "pt2", "aoti")] == [1.0, 2.0, 2.0]
+
+
+@pytest.mark.parametrize(
+    ("kind", "w"), [("torchscript", 1.0), ("torchscript", 2.0), ("pt2", 2.0), ("aoti", 2.0)]
+)
+def test_exported_actions_equal_the_eager_model(
+    exported: dict[str, Path], kind: str, w: float
+) -> None:
+    states, noise = _inputs()
+    eager = ChunkPolicy(DEFAULT_MODEL, guidance_scale=w)(states, INSTRUCTIONS, noise=noise)
+    model = ExportedPolicy(exported[kind], guidance_scale=w)
+    knots, horizon = model.plan_batch(states, INSTRUCTIONS, noise)
+    assert knots.shape == (3, 16, 4)
+    np.testing.assert_allclose(knots, eager.knots, atol=1e-5, rtol=0)
+    np.testing.assert_allclose(horizon, eager.horizon_s, atol=1e-6, rtol=0)
+    # batch 1 through plan(): the same row as in the batch
+    p = model.plan(states[1], INSTRUCTIONS[1], noise=noise[1:2])
+    np.testing.assert_allclose(p.knots, eager.knots[1], atol=1e-5, rtol=0)
+    # a fixed horizon is honoured
+    fixed = ExportedPolicy(exported[kind], guidance_scale=w, horizon_s=0.4)
+    assert fixed.plan(states[0], INSTRUCTIONS[0]).horizon_s == pytest.approx(0.4)
+
+
+def test_guidance_changes_the_actions(exported: dict[str, Path]) -> None:
+    states, noise = _inputs(1)
+    a = ExportedPolicy(exported["torchscript"], guidance_scale=1.0).plan(
+        states[0], INSTRUCTIONS[0], noise
+    )
+    b = ExportedPolicy(exported["torchscript"], guidance_scale=3.0).plan(
+        states[0], INSTRUCTIONS[0], noise
+    )
+    assert np.abs(a.knots - b.knots).max() > 1e-3
+
+
+def test_instruction_embedding_is_computed_once(exported: dict[str, Path]) -> None:
+    model = ExportedPolicy(exported["torchscript"])
+    model.embed(INSTRUCTIONS[0])
+    calls = []
+    encode = model._language.encode
+
+    def counting(texts: list[str]) -> tuple[torch.Tensor, torch.Tensor]:
+        calls.append(texts)
+        return encode(texts)  # type: ignore[no-any-return]
+
+    model._language.encode = counting
+    for _ in range(5):
+        model.plan(np.zeros(39, np.float32), INSTRUCTIONS[0])
+    model.plan(np.zeros(39, np.float32), INSTRUCTIONS[1])
+    assert calls == [[INSTRUCTIONS[1]]]
+
+
+def test_loading_needs_no_training_code(exported: dict[str, Path]) -> None:
+    code = f"""
+import sys
+# The networks' own modules load with the elasticflow.modeling package (its language encoder is
+# imported for the instruction); the objectives, samplers, eager inference, the exporter and
+# every training module stay unloaded.
+for name in ("elasticflow.modeling.objectives",
+             "elasticflow.modeling.inference", "elasticflow.deploy.export",
+             "elasticflow.training.train", "elasticflow.training.chunks",
+             "elasticflow.training.demo_file"):
+    sys.modules[name] = None  # importing any of them now raises ImportError
+from elasticflow.deploy.exported import ExportedPolicy
+p = ExportedPolicy({str(exported["torchscript"])!r})
+plan = p.plan([0.0] * 39, "open the drawer")
+print(plan.knots.shape, round(plan.horizon_s, 3))
+"""
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert "(16, 4)" in out.stdout
+
+
+def test_bad_model_files_are_clear_errors(exported: dict[str, Path], tmp_path: Path) -> None:
+    junk = tmp_path / "junk.pt"
+    junk.write_bytes(b"\x00not a model at all" * 100)
+    with pytest.raises(ModelFileError, match="not a readable model file"):
+        ExportedPolicy(junk)
+    foreign = tmp_path / "foreign.pt"
+    torch.save({"weights": torch.zeros(3)}, foreign)
+    with pytest.raises(ModelFileError, match="not an exported ElasticFlow model"):
+        ExportedPolicy(foreign)
+    with pytest.raises(ModelFileError, match="elasticflow export"):
+        ExportedPolicy(DEFAULT_MODEL)  # a checkpoint folder, not an export
+    one_file = tmp_path / "policy.safetensors"
+    MLPPolicy.from_pretrained(DEFAULT_MODEL).save_pretrained(one_file)
+    with pytest.raises(ModelFileError, match="elasticflow export"):
+        ExportedPolicy(one_file)  # a one-file checkpoint, not an export
+    truncated = tmp_path / "truncated.pt"
+    truncated.write_bytes(exported["torchscript"].read_bytes()[:200_000])
+    with pytest.raises(ModelFileError):
+        ExportedPolicy(truncated)
+    with pytest.raises(ModelFileError, match="no file"):
+        ExportedPolicy(tmp_path / "missing.pt")
+    with pytest.raises(ModelFileError, match=r"horizon: 3.0 s is outside the model's range"):
+        ExportedPolicy(exported["torchscript"], horizon_s=3.0)
+    with pytest.raises(ModelFileError, match="only its guided entry point"):
+        ExportedPolicy(exported["pt2"], guidance_scale=1.0)
+    with pytest.raises(ModelFileError, match="guidance_scale"):
+        ExportedPolicy(exported["torchscript"], guidance_scale=0.0)
+    model = ExportedPolicy(exported["torchscript"])
+    with pytest.raises(ValueError, match="empty instruction"):
+        model.plan(np.zeros(39), "  ")
+    with pytest.raises(ValueError, match="state: expected 39 values, got 7"):
+        model.plan(np.zeros(7), "open the drawer")
+
+
+def test_export_cli(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "a" / "m.pt"
+    assert export.main([str(DEFAULT_MODEL), "--out", str(out)]) == 0
+    assert "torchscript" in capsys.readouterr().out and out.is_file()
+    with pytest.raises(SystemExit) as bad:  # argparse refuses it, before any work
+        export.main([str(DEFAULT_MODEL), "--out", str(out), "--guidance-scale", "-1"])
+    assert bad.value.code == 2
+    assert "--guidance-scale: must be > 0" in capsys.readouterr().err
+    bogus = tmp_path / "bogus.pt"
+    bogus.write_bytes(b"nope")
+    assert export.main([str(bogus), "--out", str(tmp_path / "x.pt")]) == 2
+    assert "not an ElasticFlow checkpoint" in capsys.readouterr().err
+    assert not (tmp_path / "x.pt").exists()
+
+
+def test_shipped_exported_default_matches_the_shipped_checkpoint() -> None:
+    assert DEFAULT_EXPORTED_MODEL.is_file(), "models/ must ship the exported default policy"
+    states, noise = _inputs()
+    model = ExportedPolicy("default")
+    assert model.kind == "torchscript"
+    eager = ChunkPolicy("default", guidance_scale=model.guidance_scale)(
+        states, INSTRUCTIONS, noise=noise
+    )
+    knots, horizon = model.plan_batch(states, INSTRUCTIONS, noise)
+    np.testing.assert_allclose(knots, eager.knots, atol=1e-5, rtol=0)
+    np.testing.assert_allclose(horizon, eager.horizon_s, atol=1e-6, rtol=0)
+
+
+def test_pt2_with_pickled_payloads_is_refused(exported: dict[str, Path], tmp_path: Path) -> None:
+    """torch.export.load would unpickle such payloads (code could run): refused before torch
+    reads the file, and the code never runs; the pt2 `elasticflow export` writes loads."""
+    import os
+    import pickle
+
+    src = exported["pt2"]
+    ExportedPolicy(src)
+    with zipfile.ZipFile(src) as z:
+        entries = {n: z.read(n) for n in z.namelist()}
+    config_name = next(n for n in entries if n.endswith("_weights_config.json"))
+    sample = next(n for n in entries if "/data/sample_inputs/" in n)
+    marked = json.loads(entries[config_name])
+    first = next(iter(marked["config"]))
+    marked["config"][first]["use_pickle"] = True
+    marker = tmp_path / "pwned"
+
+    class Evil:
+        def __reduce__(self) -> tuple[object, tuple[str]]:
+            return (os.system, (f"touch {marker}",))
+
+    cases = {
+        "marked.pt2": {**entries, config_name: json.dumps(marked).encode()},
+        "evil_inputs.pt2": {**entries, sample: pickle.dumps(Evil())},
+        "opaque.pt2": {**entries, config_name.rsplit("/", 2)[0] + "/constants/opaque_obj_0": b""},
+    }
+    for name, files in cases.items():
+        bad = tmp_path / name
+        with zipfile.ZipFile(bad, "w") as z:
+            for n, data in files.items():
+                z.writestr(n, data)
+        with pytest.raises(ModelFileError, match="unpickle code"):
+            ExportedPolicy(bad)
+        assert not marker.exists(), name

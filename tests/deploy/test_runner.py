@@ -1,0 +1,415 @@
+"""``RealtimeRunner`` and ``elasticflow run`` on the shipped exported policy and real MuJoCo.
+
+Runs are real time on the wall clock, so they are kept to a second or two. Faults are injected by
+wrapping the real model and the real robot; nothing else is stubbed.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+import pytest
+
+import elasticflow
+from elasticflow import _core
+from elasticflow.benchmark.metaworld import MetaWorldRobot
+from elasticflow.benchmark.run import main
+from elasticflow.deploy.exported import ExportedPolicy, ModelFileError, Plan
+from elasticflow.deploy.logger import read_log
+from elasticflow.deploy.robot import Observation
+from elasticflow.deploy.runner import RealtimeRunner, RunReport
+
+TASK = "button-press-topdown-v3"
+INSTRUCTION = "press the button down from above"
+ELASTICFLOW = [sys.executable, "-m", "elasticflow.cli"]
+
+
+@pytest.fixture(scope="module")
+def model() -> ExportedPolicy:
+    m = ExportedPolicy("default", threads=1)
+    m.warmup(INSTRUCTION)
+    return m
+
+
+@pytest.fixture
+def robot() -> Any:
+    r = MetaWorldRobot(TASK, seed=3)
+    yield r
+    r.close()
+
+
+class FaultyModel:
+    """The real model, failing on chosen calls: ``mode`` raise | nan | slow."""
+
+    def __init__(self, inner: ExportedPolicy, mode: str, fail_from: int = 1, every: int = 1):
+        self.inner, self.mode, self.fail_from, self.every = inner, mode, fail_from, every
+        self.calls = 0
+        for name in ("action_dim", "state_dim", "num_knots", "t_min_s", "t_max_s",
+                     "control_hz", "action_min", "action_max"):  # fmt: skip
+            setattr(self, name, getattr(inner, name))
+
+    def embed(self, instruction: str) -> Any:
+        return self.inner.embed(instruction)
+
+    def describe(self) -> dict[str, Any]:
+        return {**self.inner.describe(), "fault": self.mode}
+
+    def plan(self, state: npt.ArrayLike, instruction: str) -> Plan:
+        self.calls += 1
+        p = self.inner.plan(state, instruction)
+        n = self.calls - 1 - self.fail_from
+        if n < 0 or n % self.every:
+            return p
+        if self.mode == "raise":
+            raise RuntimeError("injected model failure")
+        if self.mode == "nan":
+            knots = p.knots.copy()
+            knots[3, 1] = np.nan
+            return Plan(knots, p.horizon_s)
+        time.sleep(0.3)  # slow
+        return p
+
+
+class FaultyRobot:
+    """The real MuJoCo robot, raising on step ``fail_at`` (or reporting other sizes/bounds)."""
+
+    def __init__(self, inner: MetaWorldRobot, fail_at: int | None = None, **override: Any):
+        self.inner, self.fail_at, self.override, self.n = inner, fail_at, override, 0
+
+    def __getattr__(self, name: str) -> Any:
+        if name in self.override:
+            return self.override[name]
+        return getattr(self.inner, name)
+
+    def action_bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        if "bounds" in self.override:
+            return self.override["bounds"]  # type: ignore[no-any-return]
+        return self.inner.action_bounds()
+
+    def act(self, action: npt.NDArray[np.float32]) -> None:
+        self.n += 1
+        if self.fail_at is not None and self.n >= self.fail_at:
+            raise OSError("injected: lost connection to the arm")
+        self.inner.act(action)
+
+    def reset(self) -> Observation:
+        return self.inner.reset()
+
+    def observe(self) -> Observation:
+        return self.inner.observe()
+
+
+def _topics(path: Path) -> dict[str, list[Any]]:
+    log = read_log(path)
+    assert log.complete, "the log must be closed properly (summary and footer written)"
+    out: dict[str, list[Any]] = {}
+    for m in log.messages:
+        out.setdefault(m.topic, []).append(m.data)
+    return out
+
+
+@pytest.mark.mujoco
+def test_public_api_and_protocol(robot: MetaWorldRobot) -> None:
+    assert elasticflow.RealtimeRunner is RealtimeRunner
+    assert isinstance(robot, elasticflow.Robot)
+    assert elasticflow.RunReport is RunReport
+
+
+@pytest.mark.mujoco
+@pytest.mark.realtime
+def test_run_reports_and_logs_every_step(
+    model: ExportedPolicy, robot: MetaWorldRobot, tmp_path: Path
+) -> None:
+    log = tmp_path / "run.mcap"
+    runner = RealtimeRunner(model, robot, log=log)
+    r = runner.run(INSTRUCTION, seconds=1.5)
+    assert r.stop_reason == "seconds" and r.steps == 120 and r.error is None
+    assert r.control_hz_target == 80.0
+    assert 70.0 < r.control_hz_achieved < 90.0
+    assert r.chunks >= 10 and r.failures == {"error": 0, "nonfinite": 0, "timeout": 0}
+    assert r.jerk is not None and r.jerk > 0
+    assert r.success in (True, False)
+    for key in ("p50", "p99", "max"):
+        assert r.tick_jitter_ms[key] >= 0 and r.inference_ms[key] > 0
+    t = _topics(log)
+    assert len(t["/action"]) == len(t["/observation"]) == len(t["/timing"]) == r.steps
+    assert len(t["/chunk"]) == r.chunks and len(t["/instruction"]) == 1
+    events = [e["event"] for e in t["/events"]]
+    assert events[:2] == ["reset", "start"] and events[-1] == "stop"
+    actions = np.array([m["action"] for m in t["/action"]], dtype=np.float32)
+    assert [m["step"] for m in t["/action"]] == list(range(r.steps))
+    assert np.all(np.abs(actions) <= 1.0)
+    # the report's streaming jerk is the batch jerk of the logged executed actions
+    assert _core.jerk(actions, 1 / 80) == pytest.approx(r.jerk, rel=1e-4)
+    chunk = t["/chunk"][0]
+    assert np.array(chunk["knots"]).shape == (16, 4) and 0.2 <= chunk["horizon_s"] <= 1.0
+    meta = read_log(log).metadata
+    assert meta["run"]["instruction"] == INSTRUCTION and meta["model"]["format"] == "torchscript"
+
+
+@pytest.mark.mujoco
+@pytest.mark.realtime
+def test_until_success_and_background_start_stop(model: ExportedPolicy, tmp_path: Path) -> None:
+    base = MetaWorldRobot(TASK, seed=3)
+    success_at = 30
+
+    class Succeeds(FaultyRobot):
+        def observe(self) -> Observation:
+            o = self.inner.observe()
+            return Observation(o.state, self.n >= success_at, False)
+
+    runner = RealtimeRunner(model, Succeeds(base), log=tmp_path / "s.mcap")
+    r = runner.run(INSTRUCTION, seconds=5, until_success=True)
+    assert r.stop_reason == "success" and r.success is True
+    assert r.first_success_step == success_at and r.steps == success_at
+    with RealtimeRunner(model, base) as bg:
+        bg.start(INSTRUCTION)
+        time.sleep(0.6)
+        assert bg.running
+        report = bg.stop()
+    assert report is not None and report.stop_reason == "stopped" and report.steps > 20
+    assert not bg.running
+    base.close()
+
+
+@pytest.mark.mujoco
+@pytest.mark.realtime
+def test_one_loop_per_runner(model: ExportedPolicy, robot: MetaWorldRobot, tmp_path: Path) -> None:
+    """A second run() or start() while a loop runs is an error; the first run and its log are
+    untouched, and the runner runs again once the loop has ended."""
+    log = tmp_path / "one.mcap"
+    runner = RealtimeRunner(model, robot, log=log)
+    runner.start(INSTRUCTION, seconds=30)
+    try:
+        time.sleep(0.3)
+        with pytest.raises(RuntimeError, match="already running"):
+            runner.run(INSTRUCTION, seconds=0.5)
+        with pytest.raises(RuntimeError, match="already running"):
+            runner.start(INSTRUCTION, seconds=0.5)
+        errors: list[BaseException] = []
+
+        def other_thread() -> None:
+            try:
+                runner.run(INSTRUCTION, seconds=0.5)
+            except RuntimeError as e:
+                errors.append(e)
+
+        import threading
+
+        t = threading.Thread(target=other_thread)
+        t.start()
+        t.join(timeout=30)
+        assert len(errors) == 1 and "already running" in str(errors[0])
+        assert runner.running
+    finally:
+        report = runner.stop()
+    assert report is not None and report.stop_reason == "stopped"
+    steps = [m.data["step"] for m in read_log(log).topic("/action")]
+    assert steps == list(range(report.steps))  # one loop wrote the log, no interleaving
+    again = runner.run(INSTRUCTION, seconds=0.3)
+    assert again.steps > 0
+
+
+@pytest.fixture(scope="module")
+def short_model() -> ExportedPolicy:
+    """The shipped policy with a fixed 0.2 s horizon: each plan covers 16 steps."""
+    m = ExportedPolicy("default", threads=1, horizon_s=0.2)
+    m.warmup(INSTRUCTION)
+    return m
+
+
+@pytest.mark.mujoco
+@pytest.mark.realtime
+@pytest.mark.parametrize("mode", ["raise", "nan", "slow"])
+def test_model_faults_hold_the_plan_and_stop_after_n(
+    short_model: ExportedPolicy, robot: MetaWorldRobot, tmp_path: Path, mode: str
+) -> None:
+    faulty = FaultyModel(short_model, mode, fail_from=1)
+    log = tmp_path / "f.mcap"
+    runner = RealtimeRunner(
+        faulty, robot, log=log, max_failures=8, inference_timeout_s=0.1, replan_every=4
+    )
+    r = runner.run(INSTRUCTION, seconds=10)
+    kind = {"raise": "error", "nan": "nonfinite", "slow": "timeout"}[mode]
+    assert r.stop_reason == "model_failures"
+    assert r.failures[kind] >= 8 and r.chunks <= 2
+    t = _topics(log)
+    assert sum(e["event"] == f"model_{kind}" for e in t["/events"]) == r.failures[kind]
+    actions = np.array([m["action"] for m in t["/action"]], dtype=np.float32)
+    assert np.all(np.isfinite(actions)) and len(actions) == r.steps
+    # after the last good plan ran out, the tick held its last action (underruns)
+    assert r.underruns > 0
+    assert np.all(actions[-5:] == actions[-1])
+
+
+@pytest.mark.mujoco
+@pytest.mark.realtime
+def test_intermittent_model_failures_do_not_stop_the_run(
+    model: ExportedPolicy, robot: MetaWorldRobot
+) -> None:
+    faulty = FaultyModel(model, "raise", fail_from=1, every=2)  # every other call fails
+    r = RealtimeRunner(faulty, robot, max_failures=3).run(INSTRUCTION, seconds=1.0)
+    assert r.stop_reason == "seconds" and r.failures["error"] >= 3 and r.chunks >= 3
+
+
+@pytest.mark.mujoco
+@pytest.mark.realtime
+def test_robot_error_stops_flushes_and_reports(
+    model: ExportedPolicy, robot: MetaWorldRobot, tmp_path: Path
+) -> None:
+    log = tmp_path / "r.mcap"
+    r = RealtimeRunner(model, FaultyRobot(robot, fail_at=25), log=log).run(INSTRUCTION)
+    assert r.stop_reason == "robot_error" and "lost connection" in (r.error or "")
+    assert r.steps == 24
+    t = _topics(log)
+    assert len(t["/action"]) == 24
+    assert [e["event"] for e in t["/events"]][-2:] == ["robot_error", "stop"]
+
+
+@pytest.mark.mujoco
+def test_bad_setups_fail_before_the_loop(model: ExportedPolicy, robot: MetaWorldRobot) -> None:
+    with pytest.raises(ModelFileError, match="4-D actions, the robot takes 6-D"):
+        RealtimeRunner(model, FaultyRobot(robot, action_dim=6, bounds=(-np.ones(6), np.ones(6))))
+    with pytest.raises(ModelFileError, match="39-D state, the robot observes 12-D"):
+        RealtimeRunner(model, FaultyRobot(robot, state_dim=12))
+    with pytest.raises(ModelFileError, match="outside the robot's bounds"):
+        RealtimeRunner(model, FaultyRobot(robot, bounds=(-0.5 * np.ones(4), 0.5 * np.ones(4))))
+    with pytest.raises(ModelFileError, match=r"horizon: 2\.0 s is outside"):
+        RealtimeRunner("default", robot, horizon=2.0)
+    with pytest.raises(ValueError, match="robot runs at 80 Hz"):
+        RealtimeRunner(model, robot, control_hz=50.0)
+    with pytest.raises(TypeError, match="Robot protocol"):
+        RealtimeRunner(model, object())  # type: ignore[arg-type]
+    runner = RealtimeRunner(model, robot)
+    with pytest.raises(ValueError, match="empty instruction"):
+        runner.run("   ")
+    with pytest.raises(ValueError, match="seconds"):
+        runner.run(INSTRUCTION, seconds=-1)
+    with pytest.raises(ValueError, match="control_hz"):
+        MetaWorldRobot(TASK, control_hz=77.0)
+
+
+@pytest.mark.mujoco
+@pytest.mark.realtime
+def test_cli_run_writes_the_report(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "r.json"
+    code = main(["--task", TASK, "--seconds", "1", "--json", str(out), "--log",
+                 str(tmp_path / "r.mcap")])  # fmt: skip
+    assert code == 0
+    text = capsys.readouterr().out
+    assert "control rate" in text and "tick jitter" in text
+    rep = json.loads(out.read_text())
+    for key in ("control_hz_achieved", "tick_jitter_ms", "inference_ms", "deadline_misses",
+                "underruns", "jerk", "success", "steps"):  # fmt: skip
+        assert key in rep
+    assert rep["steps"] == 80 and rep["stop_reason"] == "seconds"
+
+
+@pytest.mark.slow
+@pytest.mark.mujoco
+def test_cli_bad_input_is_a_clear_error(tmp_path: Path) -> None:
+    junk = tmp_path / "junk.pt"
+    junk.write_bytes(b"garbage" * 50)
+    cases = [
+        (["--task", "fly-to-the-moon-v3"], "unknown Meta-World task"),
+        (["--task", TASK, "--model", str(junk)], "not a readable model file"),
+        (["--task", TASK, "--model", "models/elasticflow-mt50"], "elasticflow export"),
+        (["--task", TASK, "--horizon", "9"], "outside the model's range"),
+        (["--task", TASK, "--instruction", " "], "empty instruction"),
+        (["--task", TASK, "--control-hz", "77"], "control_hz"),
+        (["--task", TASK, "--seconds", "0"], "seconds"),
+    ]
+    for args, msg in cases:
+        p = subprocess.run([*ELASTICFLOW, "run", *args], capture_output=True, text=True,
+                           timeout=300)  # fmt: skip
+        assert p.returncode == 2, (args, p.stderr[-1000:])
+        assert msg in p.stderr, (args, p.stderr[-1000:])
+        assert "Traceback" not in p.stderr, args
+
+
+def _start_run(tmp_path: Path) -> tuple[subprocess.Popen[str], Path, Path]:
+    log, out = tmp_path / "sig.mcap", tmp_path / "sig.json"
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    proc = subprocess.Popen(
+        [*ELASTICFLOW, "run", "--task", TASK, "--seconds", "60", "--episode-steps", "100000",
+         "--log", str(log), "--json", str(out)],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
+    )  # fmt: skip
+    return proc, log, out
+
+
+def _wait_for_messages(proc: subprocess.Popen[str], log: Path, n: int) -> int:
+    deadline = time.monotonic() + 180
+    while time.monotonic() < deadline:
+        assert proc.poll() is None, proc.communicate()[1][-2000:]
+        if log.exists() and log.stat().st_size > 2000:
+            got = len(read_log(log, topics=["/action"]).messages)
+            if got >= n:
+                return got
+        time.sleep(0.2)
+    raise AssertionError("the run never logged")
+
+
+@pytest.mark.slow
+@pytest.mark.mujoco
+@pytest.mark.realtime
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_signals_stop_cleanly_with_a_complete_log(tmp_path: Path, sig: signal.Signals) -> None:
+    proc, log, out = _start_run(tmp_path)
+    _wait_for_messages(proc, log, 40)
+    proc.send_signal(sig)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 128 + sig, err[-2000:]
+    assert "Traceback" not in err
+    rep = json.loads(out.read_text())
+    assert rep["stop_reason"] == sig.name
+    t = _topics(log)
+    assert len(t["/action"]) == rep["steps"]
+    assert t["/events"][-1] == {"event": "stop", "reason": sig.name, "steps": rep["steps"]}
+
+
+@pytest.mark.slow
+@pytest.mark.mujoco
+@pytest.mark.realtime
+def test_sigkill_keeps_everything_up_to_the_last_flush(tmp_path: Path) -> None:
+    proc, log, _ = _start_run(tmp_path)
+    seen = _wait_for_messages(proc, log, 80)
+    proc.kill()
+    proc.communicate(timeout=60)
+    assert proc.returncode == -signal.SIGKILL
+    contents = read_log(log)
+    assert not contents.complete  # no summary: the writer was killed
+    actions = contents.topic("/action")
+    assert len(actions) >= seen
+    assert [m.data["step"] for m in actions] == list(range(len(actions)))
+    # a valid MCAP file: the official reader, seeking and in log-time order, reads it all
+    from mcap.reader import make_reader
+
+    with open(log, "rb") as f:
+        n = sum(1 for _, ch, _ in make_reader(f).iter_messages() if ch.topic == "/action")
+    assert n == len(actions)
+
+
+def test_histogram_percentiles_are_close_and_memory_is_fixed() -> None:
+    from elasticflow.deploy.runner import Histogram
+
+    rng = np.random.default_rng(0)
+    x = rng.lognormal(np.log(2e-3), 0.8, 20_000)  # inference-like durations (s)
+    h = Histogram()
+    size = h.counts.nbytes
+    for v in x:
+        h.add(float(v))
+    h.add(0.0)
+    for q in (50, 99):
+        assert h.percentile(q) == pytest.approx(np.percentile(np.append(x, 0.0), q), rel=0.03)
+    assert h.max == x.max() and h.n == x.size + 1 and h.counts.nbytes == size
+    assert Histogram().summary()["p50"] != Histogram().summary()["p50"]  # NaN when empty

@@ -1,0 +1,96 @@
+"""Bad settings to ``elasticflow train`` never crash, overwrite an earlier run or show a
+traceback.
+
+CLI cases assert exit code 2, a message naming the setting or file and no traceback; data-loss
+cases assert that what was there is byte-for-byte unchanged.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from pathlib import Path
+
+import pytest
+
+# ---------------------------------------------------------------------------------------------
+# Commands: exit 2, the argument named, no traceback, nothing run
+# ---------------------------------------------------------------------------------------------
+TRAIN = [
+    (["train.steps=0"], "train.steps"),
+    (["train.steps=-5"], "train.steps"),
+    (["train.log_every=0"], "train.log_every"),
+    (["train.ckpt_every=0"], "train.ckpt_every"),
+    (["train.warmup_steps=-1"], "train.warmup_steps"),
+    (["train.threads=-1"], "train.threads"),
+    (["train.lr=1e30"], "must be in (0, 10]"),
+    (["train.lr=.nan"], "finite"),
+    (["train.batch_size=0"], "train.batch_size"),
+    (["train.ema_decay=1"], "train.ema_decay"),
+    (["train.horizon=bogus"], "train.horizon"),
+    (["train.horizon=-1"], "train.horizon"),
+    (["model.hidden=100000"], "model.hidden: must be <= 16384"),
+    (["model.num_knots=100000"], "model.num_knots"),
+    (["train.batch_size=100000000"], "train.batch_size"),
+]
+
+
+@pytest.mark.parametrize(("overrides", "needle"), TRAIN)
+def test_train_bad_settings(
+    overrides: list[str],
+    needle: str,
+    tmp_path: Path,
+    capsys: pytest.CaptureFixture[str],
+    run_cli: Callable[..., tuple[int, str]],
+) -> None:
+    out = tmp_path / "run"
+    code, err = run_cli(["train", "--config", "tiny", *overrides, f"train.out_dir={out}"],
+                        capsys)  # fmt: skip
+    assert code == 2 and needle in err, err
+    assert not out.exists()
+
+
+def test_numbers_yaml_reads_as_text_are_numbers() -> None:
+    """YAML 1.1 reads 1e-3 (no dot) as a string; the config takes it as the number it is."""
+    from elasticflow.config import load_config
+
+    assert load_config("tiny", ["train.lr=1e-3"]).train.lr == 1e-3
+    assert load_config("tiny", ["objective.guidance_scale=2e0"]).objective.guidance_scale == 2.0
+
+
+def test_train_refuses_duplicate_yaml_sections(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], run_cli: Callable[..., tuple[int, str]]
+) -> None:
+    cfg = tmp_path / "dup.yaml"
+    cfg.write_text("model:\n  hidden: 32\ntrain:\n  steps: 2\nmodel:\n  depth: 1\n")
+    code, err = run_cli(["train", "--config", str(cfg)], capsys)
+    assert code == 2 and "duplicate key 'model' on line 5 (first on line 1)" in err, err
+
+
+def test_train_never_overwrites_an_earlier_run(
+    tmp_path: Path,
+    demo_file: Path,
+    capsys: pytest.CaptureFixture[str],
+    run_cli: Callable[..., tuple[int, str]],
+    tree_bytes: Callable[[Path], dict[str, bytes]],
+) -> None:
+    out = tmp_path / "run"
+    (out / "last").mkdir(parents=True)
+    (out / "last" / "config.json").write_text("{}")
+    (out / "log.csv").write_text("step,loss\n1,0.5\n")
+    (out / "config.yaml").write_text("earlier: true\n")
+    before = tree_bytes(out)
+    base = ["train", "--config", "tiny", f"train.data=[{demo_file}]", f"train.out_dir={out}",
+            "train.steps=2", "model.language_encoder=hash:32", "model.state_dim=5",
+            "model.action_dim=3", "--no-progress"]  # fmt: skip
+    code, err = run_cli(base, capsys)
+    assert code == 2 and "--resume" in err and "--overwrite" in err, err
+    assert tree_bytes(out) == before
+    code, err = run_cli([*base, "--overwrite", "--resume"], capsys)
+    assert code == 2 and "--overwrite" in err
+    assert tree_bytes(out) == before
+    (out / "notes.txt").write_text("mine")
+    code, err = run_cli([*base, "--overwrite"], capsys)
+    assert code == 0, err
+    assert (out / "notes.txt").read_text() == "mine"  # only the run's own files are replaced
+    assert (out / "last" / "model.safetensors").exists()
+    assert "earlier" not in (out / "config.yaml").read_text()
