@@ -11,6 +11,7 @@
 
 from __future__ import annotations
 
+import abc
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -67,7 +68,7 @@ def zero_init_output(dim: int, out_features: int) -> tuple[nn.Sequential, nn.Lin
     return nn.Sequential(nn.SiLU(), final_ada), out
 
 
-class PolicyBase(nn.Module):
+class PolicyBase(nn.Module, abc.ABC):
     """What both backbones share: the config, the parameter count and the horizon head that
     reads the context vector ``Context.pooled``."""
 
@@ -115,6 +116,7 @@ class PolicyBase(nn.Module):
             )
         return net
 
+    @abc.abstractmethod
     def encode_context(
         self,
         state: torch.Tensor,
@@ -127,8 +129,8 @@ class PolicyBase(nn.Module):
         (normalised), ``lang_tokens`` ``[B, L, lang_dim]`` with ``lang_mask`` ``[B, L]``,
         ``images`` ``[B, V, C, H, W]`` for a policy with a vision encoder, ``drop_language``
         ``[B]`` bool: rows whose instruction is replaced by the learned null token."""
-        raise NotImplementedError
 
+    @abc.abstractmethod
     def forward(
         self,
         z: torch.Tensor,
@@ -140,7 +142,6 @@ class PolicyBase(nn.Module):
     ) -> torch.Tensor:
         """``z`` ``[B, K, D]``, ``r``/``t`` ``[B]`` flow times, ``horizon_s`` ``[B]`` seconds,
         ``guidance_scale`` ``[B]`` (guidance-conditioned models only) -> ``[B, K, D]``."""
-        raise NotImplementedError
 
     def save_pretrained(self, path: str | Path) -> Path:
         """Writes this network's weights and :attr:`checkpoint_info` as a checkpoint folder
