@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 
@@ -156,6 +157,14 @@ def test_learned_policy_latency_drops_stale_rows(mw_model: Path, tmp_path: Path)
     fixed = evaluate.EvalSettings(model=str(mw_model), episodes=2, max_steps=40, noise="episode")
     first, second = (evaluate.run_task("reach-v3", fixed, policy) for _ in range(2))
     assert first["jerk"] == second["jerk"] and first["steps"] == second["steps"]
+    # fresh noise too: a task's episodes do not depend on what the policy sampled before
+    fresh = evaluate.EvalSettings(model=str(mw_model), episodes=2, max_steps=40)
+    first = evaluate.run_task("reach-v3", fresh, policy)
+    evaluate.run_task("push-v3", fresh, policy)  # moves the policy's generator on
+    second = evaluate.run_task("reach-v3", fresh, policy)
+    assert first["jerk"] == second["jerk"] and first["steps"] == second["steps"]
+    zero = evaluate.run_task("reach-v3", dataclasses.replace(fresh, noise="zero"), policy)
+    assert zero["jerk"] != first["jerk"]  # the fresh draws do reach the sampler
 
 
 @pytest.mark.slow

@@ -87,6 +87,9 @@ PERTURB_M = 0.04
 SCHEDULER_CAPACITY = 1024
 #: Evaluation seeds are offset from demonstration seeds so that no initial state is shared.
 EVAL_SEED_OFFSET = 7919
+#: Offset of the seeds of the sampler noise (``--noise fresh``: one generator seed per wave of
+#: lockstep episodes), apart from the initial states'.
+NOISE_SEED_OFFSET = 104_729
 
 
 @dataclass
@@ -324,6 +327,12 @@ def _run_wave(
     states = np.stack([env.reset(s) for env, s in zip(envs, seeds, strict=True)])
     instr = [_task_instruction(task, settings, e) for e in episodes]
     z = _episode_noise(policy, settings.noise, seeds)
+    if z is None and not isinstance(policy, ExpertPolicy):
+        # Fresh noise comes from a generator seeded by the wave itself, so a task's result does
+        # not depend on which worker runs it or on what that worker ran before.
+        policy.policy.generator.manual_seed(
+            task_seed(settings.seed + NOISE_SEED_OFFSET, task, episodes[0])
+        )
     op_replan, op_blend, _ = operating_point(policy)
     replan = op_replan if settings.replan_every is None else settings.replan_every
     blend = op_blend if settings.blend_steps is None else settings.blend_steps
