@@ -18,11 +18,7 @@ MODELS_DIR = _PACKAGE / "models"
 
 def shipped_model(name: str) -> Path:
     """The path of the shipped file or folder ``name`` (it may be missing: callers check)."""
-    inside = MODELS_DIR / name
-    if inside.exists():
-        return inside
-    checkout = _PACKAGE.parents[1] / "models" / name  # a source tree without the links
-    return checkout if checkout.exists() else inside
+    return MODELS_DIR / name
 
 
 #: The shipped default policy as a checkpoint folder (``config.json`` + ``model.safetensors``):

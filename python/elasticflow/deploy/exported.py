@@ -314,7 +314,7 @@ class ExportedPolicy:
         self.operating_point = (
             OperatingPoint.from_dict(m["operating_point"])
             if "operating_point" in m
-            else OperatingPoint(1, 4, float(m["guidance_scale"]))
+            else OperatingPoint(guidance_scale=float(m["guidance_scale"]))
         )
         if horizon_s is not None:
             if not (math.isfinite(horizon_s) and self.t_min_s <= horizon_s <= self.t_max_s):

@@ -52,6 +52,7 @@ import numpy.typing as npt
 
 from elasticflow._core import ActionScheduler
 from elasticflow.checks import MAX_CONTROL_HZ, MAX_SECONDS, check_float
+from elasticflow.config import OperatingPoint
 from elasticflow.deploy.exported import ExportedPolicy, ModelFileError
 from elasticflow.deploy.planner import ChunkModel, Planner
 from elasticflow.deploy.robot import Robot, check_robot
@@ -193,11 +194,12 @@ class RealtimeRunner:
                 f"model: its actions span [{_fmt(m.action_min)}, {_fmt(m.action_max)}], outside"
                 f" the robot's bounds [{_fmt(self.low)}, {_fmt(self.high)}]"
             )
-        op = getattr(m, "operating_point", None)  # an ExportedPolicy has one
+        # an ExportedPolicy records one; any other ChunkModel gets the defaults
+        op = getattr(m, "operating_point", None) or OperatingPoint()
         if replan_every is None:
-            replan_every = op.replan_every if op is not None else 1
+            replan_every = op.replan_every
         if blend_steps is None:
-            blend_steps = op.blend_steps if op is not None else 4
+            blend_steps = op.blend_steps
         hz = control_hz if control_hz is not None else (robot.control_hz or m.control_hz)
         hz = check_float("control_hz", hz, low=0.0, low_open=True, high=MAX_CONTROL_HZ)
         if robot.control_hz is not None and abs(robot.control_hz - hz) > 1e-9:

@@ -106,7 +106,7 @@ def default_operating_point(config: Config) -> OperatingPoint:
     4 blend steps, and the training config's guidance scale (1 for folded guidance)."""
     obj = config.objective
     w = 1.0 if obj.guidance == "folded" else obj.guidance_scale
-    return OperatingPoint(replan_every=1, blend_steps=4, guidance_scale=w)
+    return OperatingPoint(guidance_scale=w)
 
 
 def load_policy(path: str | Path, weights: str = "ema") -> LoadedPolicy:
