@@ -3,7 +3,8 @@ in-process CLI runner and file snapshots of the bad-input tests (``tests/*/test_
 
 from __future__ import annotations
 
-from collections.abc import Callable
+import subprocess
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import numpy as np
@@ -94,3 +95,22 @@ def run_cli() -> Callable[[list[str], pytest.CaptureFixture[str]], tuple[int, st
 def tree_bytes() -> Callable[[Path], dict[str, bytes]]:
     """``tree_bytes(path) -> {relative path: bytes}`` of a file or a directory tree."""
     return _tree_bytes
+
+
+@pytest.fixture
+def full_disk(tmp_path: Path) -> Iterator[Path]:
+    """A real 2 MB file system (tmpfs) that a test can fill: writes past its size fail with
+    ENOSPC, as on a full disk. Mounting needs root (CAP_SYS_ADMIN); elsewhere the test skips."""
+    mnt = tmp_path / "full"
+    mnt.mkdir()
+    try:
+        r = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=2m", "tmpfs", str(mnt)],
+                           capture_output=True, text=True, timeout=30)  # fmt: skip
+    except (OSError, subprocess.TimeoutExpired) as e:
+        pytest.skip(f"cannot mount a tmpfs: {e}")
+    if r.returncode != 0:
+        pytest.skip(f"cannot mount a tmpfs (needs root): {r.stderr.strip()}")
+    try:
+        yield mnt
+    finally:
+        subprocess.run(["umount", "-l", str(mnt)], capture_output=True, timeout=30)

@@ -45,3 +45,53 @@ def test_an_input_folder_of_links_holds_their_targets(tmp_path: Path) -> None:
     with pytest.raises(InputError, match="inside this command's input"):
         check_output("--json", real / "config.json", inputs=[links])
     assert check_output("--json", tmp_path / "other.json", inputs=[links])
+
+
+def test_write_output_on_a_full_disk_names_the_file_and_leaves_nothing(full_disk):
+    from elasticflow.outputs import OutputError, write_output
+
+    target = full_disk / "report.json"
+    with pytest.raises(OutputError, match=r"--json: cannot write .*report.json: no space left"):
+        write_output(target, b"0" * 3_000_000, "--json")
+    assert list(full_disk.iterdir()) == []
+
+
+def test_free_space_check_refuses_a_write_that_cannot_fit(full_disk):
+    from elasticflow.outputs import OutputError, check_free_space
+
+    check_free_space("--out", full_disk / "small.bin", 1000)
+    with pytest.raises(OutputError, match=r"no space left on device \(needs about 5\.0 MB"):
+        check_free_space("--out", full_disk / "big.bin", 5_000_000)
+
+
+def test_marker_marks_only_real_folders(tmp_path):
+    from elasticflow.outputs import MARKER_FILE, owned_kind, write_marker
+
+    run = tmp_path / "run"
+    run.mkdir()
+    assert owned_kind(run) is None
+    write_marker(run, "run")
+    assert owned_kind(run) == "run"
+    link = tmp_path / "link"
+    link.symlink_to(run)
+    assert owned_kind(link) is None  # a link is never this project's folder
+    (run / MARKER_FILE).write_text("[1, 2]")
+    assert owned_kind(run) is None
+
+
+def test_interrupted_command_exits_130_with_one_line(capsys, monkeypatch):
+    import elasticflow.cli as cli
+
+    def interrupted(argv):
+        raise KeyboardInterrupt
+
+    import sys
+    import types
+
+    monkeypatch.setitem(cli.COMMANDS, "nap", ("tests_interrupt_module", "test"))
+    mod = types.ModuleType("tests_interrupt_module")
+    mod.main = interrupted  # type: ignore[attr-defined]
+    monkeypatch.setitem(sys.modules, "tests_interrupt_module", mod)
+    assert cli.main(["nap"]) == 130
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "interrupted" in err and "Traceback" not in err

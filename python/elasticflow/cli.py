@@ -43,8 +43,17 @@ def _usage() -> str:
     return "\n".join(lines)
 
 
+#: Exit code of a command stopped by Ctrl-C (128 + SIGINT), as shells report it.
+INTERRUPTED = 130
+
+
 def main(argv: list[str] | None = None) -> int:
-    """Dispatches ``elasticflow <command> ...`` to the command's module."""
+    """Dispatches ``elasticflow <command> ...`` to the command's module.
+
+    Ctrl-C ends any command with one line and exit code 130 (:data:`INTERRUPTED`), never a
+    traceback: every output is written to a temporary and renamed into place, so an interrupt
+    leaves each output as it was before or complete. A command with more to say (``train``
+    names its last checkpoint) catches the interrupt itself and returns 130."""
     argv = list(sys.argv[1:] if argv is None else argv)
     if not argv or argv[0] in ("-h", "--help"):
         print(_usage())
@@ -55,8 +64,13 @@ def main(argv: list[str] | None = None) -> int:
               file=sys.stderr)  # fmt: skip
         print(_usage(), file=sys.stderr)
         return 2
-    module = importlib.import_module(COMMANDS[name][0])
-    return int(module.main(rest))
+    try:
+        module = importlib.import_module(COMMANDS[name][0])
+        return int(module.main(rest))
+    except KeyboardInterrupt:
+        print(f"elasticflow {name}: interrupted (Ctrl-C); outputs not completed were not written",
+              file=sys.stderr)  # fmt: skip
+        return INTERRUPTED
 
 
 if __name__ == "__main__":

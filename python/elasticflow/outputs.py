@@ -9,24 +9,133 @@
   (temporary file in the same folder, ``fsync``, rename), so a crash never leaves half a report.
 - :func:`json_text` writes non-finite floats as ``null``, so a report is always valid JSON.
 - :func:`distinct_outputs` refuses two outputs of one command that are the same file.
+- :func:`writing` turns an ``OSError`` of a write (a full disk above all) into one line that
+  names the file; :func:`check_free_space` refuses a large write up front when it is cheap to
+  know that it cannot fit.
+- :func:`temp_path` names temporaries with :mod:`tempfile` next to their target, so a
+  temporary can never be a user's file.
+- :func:`write_marker` / :func:`owned_kind`: every folder this project writes as a whole (a
+  checkpoint folder, a run folder) holds a marker file, :data:`MARKER_FILE`; a command replaces
+  or cleans a folder only when the marker says it wrote it, and only with ``--overwrite``.
 
 Every refusal is an :class:`elasticflow.checks.InputError` naming the argument.
 """
 
 from __future__ import annotations
 
+import contextlib
+import errno
 import json
 import math
 import os
+import shutil
 import stat
 import tempfile
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable, Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
 from elasticflow.checks import InputError
 
-__all__ = ["check_output", "distinct_outputs", "json_text", "write_output"]
+__all__ = [
+    "MARKER_FILE",
+    "OutputError",
+    "check_free_space",
+    "check_output",
+    "distinct_outputs",
+    "json_text",
+    "owned_kind",
+    "temp_path",
+    "write_marker",
+    "write_output",
+    "writing",
+]
+
+#: The file that marks a folder as written by ElasticFlow (a checkpoint or a run folder).
+MARKER_FILE = ".elasticflow"
+MARKER_FORMAT = "elasticflow-output-v1"
+_MARKER_MAX_BYTES = 4096
+_NO_SPACE = (errno.ENOSPC, errno.EDQUOT)
+
+
+class OutputError(InputError):
+    """An output that could not be written (full disk, I/O error); the message names the file
+    and ends in what went wrong, e.g. ``no space left on device``."""
+
+
+def describe_os_error(e: OSError) -> str:
+    """``e`` in words: ``no space left on device`` for ENOSPC / EDQUOT, else its strerror."""
+    if e.errno in _NO_SPACE:
+        return "no space left on device"
+    return (e.strerror or str(e) or type(e).__name__).lower()
+
+
+@contextlib.contextmanager
+def writing(name: str, path: str | Path) -> Iterator[None]:
+    """Runs a write to ``path``; an ``OSError`` inside becomes one :class:`OutputError` line,
+    ``NAME: cannot write PATH: no space left on device``. The caller removes its temporaries
+    (the writers of this module do, on any exception)."""
+    try:
+        yield
+    except OutputError:
+        raise
+    except OSError as e:
+        raise OutputError(f"{name}: cannot write {path}: {describe_os_error(e)}") from None
+
+
+def check_free_space(name: str, path: str | Path, nbytes: int) -> None:
+    """Refuses, before the work, a write of about ``nbytes`` that the disk holding ``path``
+    (or its nearest existing folder) cannot take. A file system that does not report its
+    free space is not refused here; :func:`writing` still reports a write that fails."""
+    folder = Path(path) if Path(path).is_dir() else _nearest_folder(Path(path))
+    try:
+        free = shutil.disk_usage(folder).free
+    except OSError:
+        return
+    if free < nbytes:
+        raise OutputError(
+            f"{name}: cannot write {path}: no space left on device "
+            f"(needs about {nbytes / 1e6:.1f} MB, {free / 1e6:.1f} MB free)"
+        )
+
+
+def temp_path(target: str | Path, *, folder: bool = False, suffix: str = ".tmp") -> Path:
+    """A new, empty temporary file (or folder) next to ``target``, named by :mod:`tempfile`
+    (``.NAME.XXXXXXXX.tmp``) so it can never be an existing file. The caller renames it into
+    place or removes it."""
+    t = Path(target)
+    prefix = f".{t.name}."
+    if folder:
+        return Path(tempfile.mkdtemp(prefix=prefix, suffix=suffix, dir=t.parent))
+    fd, name = tempfile.mkstemp(prefix=prefix, suffix=suffix, dir=t.parent)
+    os.close(fd)
+    return Path(name)
+
+
+def write_marker(folder: str | Path, kind: str) -> None:
+    """Writes :data:`MARKER_FILE` into ``folder``: it was written by ElasticFlow as a ``kind``
+    (``"checkpoint"``, ``"run"``)."""
+    text = json.dumps({"format": MARKER_FORMAT, "kind": kind})
+    (Path(folder) / MARKER_FILE).write_text(text + "\n", encoding="utf-8")
+
+
+def owned_kind(folder: str | Path) -> str | None:
+    """The ``kind`` of an ElasticFlow folder (its marker file), or None when ``folder`` is
+    not a real folder (a link is never owned) or holds no valid marker."""
+    f = Path(folder)
+    m = f / MARKER_FILE
+    try:
+        if f.is_symlink() or not f.is_dir() or m.is_symlink() or not m.is_file():
+            return None
+        if m.stat().st_size > _MARKER_MAX_BYTES:
+            return None
+        d = json.loads(m.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, ValueError):
+        return None
+    if not isinstance(d, dict) or d.get("format") != MARKER_FORMAT:
+        return None
+    kind = d.get("kind")
+    return kind if isinstance(kind, str) else None
 
 
 def _same(a: Path, b: Path) -> bool:
@@ -131,22 +240,24 @@ def write_output(path: str | Path, data: str | bytes, name: str = "output") -> P
         if not stat.S_ISREG(mode):
             kind = "a directory" if stat.S_ISDIR(mode) else "not a regular file"
             raise InputError(f"{name}: {p} is {kind}; nothing was written")
-    real.parent.mkdir(parents=True, exist_ok=True)
+    with writing(name, p):
+        real.parent.mkdir(parents=True, exist_ok=True)
     raw = data.encode() if isinstance(data, str) else data
-    fd, tmp = tempfile.mkstemp(prefix=f".{real.name}.", suffix=".tmp", dir=real.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(raw)
-            f.flush()
-            os.fsync(f.fileno())
-        if real.exists():
-            os.chmod(tmp, stat.S_IMODE(os.stat(real).st_mode))
-        else:
-            os.chmod(tmp, 0o666 & ~_umask())
-        os.replace(tmp, real)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    with writing(name, p):
+        tmp = temp_path(real)
+        try:
+            with open(tmp, "wb") as f:
+                f.write(raw)
+                f.flush()
+                os.fsync(f.fileno())
+            if real.exists():
+                os.chmod(tmp, stat.S_IMODE(os.stat(real).st_mode))
+            else:
+                os.chmod(tmp, 0o666 & ~_umask())
+            os.replace(tmp, real)
+        except BaseException:
+            tmp.unlink(missing_ok=True)
+            raise
     return real
 
 
