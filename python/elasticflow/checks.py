@@ -16,12 +16,17 @@ import math
 from typing import Any
 
 __all__ = [
+    "MAX_CONFIG_BYTES",
     "MAX_CONTROL_HZ",
+    "MAX_DIFFUSION_STEPS",
     "MAX_GUIDANCE_SCALE",
     "MAX_HORIZON_S",
+    "MAX_JSON_DEPTH",
+    "MAX_LANGUAGE_DIM",
     "MAX_LATENCY_CALLS",
     "MAX_LATENCY_MS",
     "MAX_NFE",
+    "MAX_PARAMETERS",
     "MAX_SECONDS",
     "SHARED_OPTIONS",
     "InputError",
@@ -30,6 +35,8 @@ __all__ = [
     "check_count",
     "check_float",
     "check_guidance_scale",
+    "check_json_depth",
+    "check_language_encoder",
 ]
 
 #: Network evaluations per chunk (10 for flow matching, 16 for DDIM in the benchmarks).
@@ -46,6 +53,17 @@ MAX_LATENCY_MS = 60_000.0
 MAX_GUIDANCE_SCALE = 100.0
 #: Policy calls timed for a latency measurement.
 MAX_LATENCY_CALLS = 100_000
+#: Parameters of a policy network (the paper's DiT has about 150M; 300M float32 weights are
+#: 1.2 GB): a config that would build more is refused before anything is allocated.
+MAX_PARAMETERS = 300_000_000
+#: Token size of the hash language encoder (``hash:DIM``; its table is 4096 x DIM floats).
+MAX_LANGUAGE_DIM = 8192
+#: Timesteps of the diffusion baseline's discrete schedule (the benchmarks train with 100).
+MAX_DIFFUSION_STEPS = 10_000
+#: Size of a checkpoint's ``config.json`` (the shipped one is 12 kB).
+MAX_CONFIG_BYTES = 1_000_000
+#: Nesting depth of a JSON document read from a file (``config.json`` nests 3 deep).
+MAX_JSON_DEPTH = 32
 
 
 class InputError(ValueError):
@@ -138,3 +156,50 @@ def add_option(parser: Any, flag: str, default: Any, help: str, **limits: Any) -
     parser.add_argument(
         flag, type=arg_type(check, flag, **(rule | limits)), default=default, help=help
     )
+
+
+def check_json_depth(name: str, text: str, limit: int = MAX_JSON_DEPTH) -> None:
+    """Refuses JSON ``text`` nested deeper than ``limit`` (objects and arrays), before it is
+    parsed: one scan over the characters, strings skipped, no recursion, so a document nested
+    100,000 deep is an error naming ``name`` rather than a ``RecursionError`` in the decoder."""
+    depth, in_string, escaped = 0, False, False
+    for i, ch in enumerate(text):
+        if in_string:
+            if escaped:
+                escaped = False
+            elif ch == "\\":
+                escaped = True
+            elif ch == '"':
+                in_string = False
+        elif ch == '"':
+            in_string = True
+        elif ch in "[{":
+            depth += 1
+            if depth > limit:
+                raise InputError(
+                    f"{name}: nested deeper than {limit} levels (at character {i}); "
+                    "not a file this project wrote"
+                )
+        elif ch in "]}":
+            depth -= 1
+
+
+def check_language_encoder(name: str, spec: Any) -> str:
+    """A language encoder spec: ``"minilm"``, ``"hash"``, ``"hash:DIM"`` with ``1 <= DIM <=
+    MAX_LANGUAGE_DIM``, or ``"t5:/local/dir"``; returns it. Checked wherever a spec is read
+    (config, checkpoint, exported metadata), so the hash table is never sized by a typo."""
+    if not isinstance(spec, str) or not spec.strip():
+        raise InputError(f"{name}: must be 'minilm', 'hash[:DIM]' or 't5:/local/dir', got {spec!r}")
+    kind, sep, arg = spec.strip().partition(":")
+    kind = kind.lower()
+    if kind == "minilm" and not sep:
+        return spec
+    if kind == "hash":
+        if sep:
+            if not arg.strip().isdigit():
+                raise InputError(f"{name}: hash:DIM needs an integer DIM, got {spec!r}")
+            check_count(name, int(arg), low=1, high=MAX_LANGUAGE_DIM)
+        return spec
+    if kind == "t5" and arg.strip():
+        return spec
+    raise InputError(f"{name}: must be 'minilm', 'hash[:DIM]' or 't5:/local/dir', got {spec!r}")

@@ -13,9 +13,18 @@ import types
 import typing
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Literal, NamedTuple
 
-from elasticflow.checks import check_guidance_scale
+from elasticflow.checks import (
+    MAX_CONTROL_HZ,
+    MAX_DIFFUSION_STEPS,
+    MAX_GUIDANCE_SCALE,
+    MAX_HORIZON_S,
+    MAX_NFE,
+    MAX_PARAMETERS,
+    check_guidance_scale,
+    check_language_encoder,
+)
 
 CONFIG_DIR = Path(__file__).parent / "configs"
 
@@ -95,6 +104,29 @@ class ModelConfig:
                 raise ValueError(f"model.{name}: must be <= {high}, got {getattr(self, name)}")
         if self.mlp_ratio > 64:
             raise ValueError(f"model.mlp_ratio: must be <= 64, got {self.mlp_ratio}")
+        check_ranges("model", self)
+        check_language_encoder("model.language_encoder", self.language_encoder)
+        n = self.parameter_estimate()
+        if n > MAX_PARAMETERS:
+            raise ValueError(
+                f"model.hidden/depth/mlp_ratio: hidden={self.hidden}, depth={self.depth}, "
+                f"mlp_ratio={self.mlp_ratio} build at least {n:,} parameters; the limit is "
+                f"{MAX_PARAMETERS:,}"
+            )
+
+    def parameter_estimate(self, lang_dim: int | None = None) -> int:
+        """A lower bound of the network's parameter count, from the sizes alone (nothing is
+        built): every block's MLP and AdaLN weights, and the input projections of the state,
+        the language tokens (``lang_dim``; None: the size the encoder spec implies, 0 for T5)
+        and the chunk. The exact count is the built network's
+        (:func:`elasticflow.modeling.loading.expected_weights`)."""
+        h = self.hidden
+        if lang_dim is None:
+            lang_dim = language_spec_dim(self.language_encoder) or 0
+        ada = 3 if self.backbone == "mlp" else 9
+        per_block = 2 * h * int(h * self.mlp_ratio) + ada * h * h
+        chunk = self.num_knots * self.action_dim if self.backbone == "mlp" else self.action_dim
+        return self.depth * per_block + (lang_dim + self.state_dim + chunk) * h
 
 
 @dataclass
@@ -163,6 +195,7 @@ class ObjectiveConfig:
             raise ValueError(
                 f"objective.prediction: 'x' applies to meanflow, imf and cfm, not {self.kind!r}"
             )
+        check_ranges("objective", self)
 
 
 @dataclass
@@ -226,6 +259,7 @@ class TrainConfig:
             raise ValueError(f"train.device: must be auto, cpu or cuda[:N], got {self.device!r}")
         if not self.out_dir.strip():
             raise ValueError("train.out_dir: empty path")
+        check_ranges("train", self)
 
 
 @dataclass
@@ -303,6 +337,136 @@ class OperatingPoint:
     def to_dict(self) -> dict[str, Any]:
         """Plain dict (JSON-able)."""
         return asdict(self)
+
+
+class Range(NamedTuple):
+    """The allowed values of a number: ``[low, high]``, an end excluded when ``*_open``."""
+
+    low: float
+    high: float
+    low_open: bool = False
+    high_open: bool = False
+
+    def contains(self, x: float) -> bool:
+        """Whether ``x`` (finite) lies in the range."""
+        above = x > self.low if self.low_open else x >= self.low
+        below = x < self.high if self.high_open else x <= self.high
+        return above and below
+
+    def __str__(self) -> str:
+        lo, hi = ("(" if self.low_open else "["), (")" if self.high_open else "]")
+        return f"{lo}{self.low:g}, {self.high:g}{hi}"
+
+
+_SEED = Range(0, 2**63 - 1)
+_STEPS = Range(0, 100_000_000)
+#: The allowed range of every number of the config, ``RANGES[section][field]``: written once,
+#: and used by ``train`` (:meth:`Config.validate`), by every checkpoint load (``config.json``,
+#: :mod:`elasticflow.modeling.checkpoint`) and by the exported metadata's check
+#: (:mod:`elasticflow.deploy.exported`), so the three accept the same values. The validate
+#: methods add the rules between fields (``t_min <= t_max``, ``hidden % heads``, ...).
+RANGES: dict[str, dict[str, Range]] = {
+    "model": {
+        "action_dim": Range(1, 4096), "state_dim": Range(1, 1 << 20),
+        "num_knots": Range(2, 4096), "hidden": Range(1, 16384), "depth": Range(1, 512),
+        "heads": Range(1, 512), "mlp_ratio": Range(0, 64, low_open=True),
+        "dropout": Range(0, 1, high_open=True), "fourier_freqs": Range(1, 4096),
+        "fourier_sigma": Range(0, 1000, low_open=True),
+        "t_min": Range(0, MAX_HORIZON_S, low_open=True),
+        "t_max": Range(0, MAX_HORIZON_S, low_open=True), "image_dim": Range(1, 16384),
+        "seed": _SEED,
+    },
+    "objective": {
+        "x_t_floor": Range(0, 1, True, True), "r_neq_t_fraction": Range(0, 1),
+        "endpoint_fraction": Range(0, 1), "logit_normal_mean": Range(-10, 10),
+        "logit_normal_std": Range(0, 10, low_open=True), "adaptive_p": Range(0, 10),
+        "adaptive_eps": Range(0, 1, low_open=True), "p_drop": Range(0, 1, high_open=True),
+        "guidance_scale": Range(0, MAX_GUIDANCE_SCALE, low_open=True),
+        "folded_w": Range(0, MAX_GUIDANCE_SCALE), "folded_kappa": Range(0, 1),
+        "imf_w_max": Range(1, MAX_GUIDANCE_SCALE),
+        "diffusion_steps": Range(2, MAX_DIFFUSION_STEPS), "nfe": Range(1, MAX_NFE),
+    },
+    "train": {
+        "label_tol": Range(0, 10), "steps": Range(1, 100_000_000),
+        "batch_size": Range(1, 1 << 20), "lr": Range(0, 10, low_open=True),
+        "weight_decay": Range(0, 100), "warmup_steps": _STEPS, "grad_clip": Range(0, 1e6),
+        "ema_decay": Range(0, 1, high_open=True), "horizon_loss_weight": Range(0, 1e6),
+        "seed": _SEED, "log_every": Range(1, 100_000_000),
+        "ckpt_every": Range(1, 100_000_000), "num_workers": Range(0, 1024),
+        "threads": Range(0, 1024),
+    },
+    # the top-level numbers of a checkpoint's config.json
+    "checkpoint": {
+        "control_hz": Range(0, MAX_CONTROL_HZ, low_open=True), "step": _STEPS,
+        "train_seconds": Range(0, 1e9), "parameters": Range(0, MAX_PARAMETERS),
+    },
+}  # fmt: skip
+
+
+def check_range(where: str, value: Any, rng: Range) -> None:
+    """Raises ValueError ``WHERE: must be in RANGE, got VALUE`` for a value outside ``rng``
+    (or not a finite number)."""
+    ok = isinstance(value, int | float) and not isinstance(value, bool)
+    if not ok or not math.isfinite(value) or not rng.contains(value):
+        raise ValueError(f"{where}: must be in {rng}, got {value!r}")
+
+
+def check_ranges(section: str, obj: Any) -> None:
+    """:func:`check_range` of every field of ``obj`` that :data:`RANGES` bounds."""
+    for name, rng in RANGES[section].items():
+        check_range(f"{section}.{name}", getattr(obj, name), rng)
+
+
+def language_spec_dim(spec: str) -> int | None:
+    """The token size a language encoder spec implies without loading anything: ``hash:DIM``
+    -> DIM, ``hash`` -> 64, ``minilm`` -> 384; None for T5 (its folder's config says)."""
+    kind, sep, arg = spec.strip().partition(":")
+    kind = kind.lower()
+    if kind == "hash":
+        return int(arg) if sep and arg.strip().isdigit() else 64
+    if kind == "minilm":
+        return 384
+    return None
+
+
+#: Fields added to the config after checkpoints of this format were first written, with the
+#: value an older ``config.json`` that lacks them means: ``(section, field) -> value``. Every
+#: other field must be in the file (:func:`complete_config`); none of these changes the network.
+ADDED_FIELDS: dict[tuple[str, str], Any] = {("train", "compile"): False}
+
+_SECTIONS = {"model": ModelConfig, "objective": ObjectiveConfig, "train": TrainConfig}
+
+
+def complete_config(d: Any) -> dict[str, Any]:
+    """The ``config`` object of a checkpoint, with every section and every field present:
+    a missing one is a ValueError naming it (a default of this version never stands in for a
+    value the model was trained with), except the :data:`ADDED_FIELDS`, which are filled in.
+    Returns a copy; :func:`config_from_dict` then checks the types and ranges."""
+    if not isinstance(d, dict):
+        raise ValueError(f"config: must be an object, got {type(d).__name__}")
+    out: dict[str, Any] = {}
+    for name, cls in _SECTIONS.items():
+        section = d.get(name)
+        if name not in d:
+            raise ValueError(f"config.{name}: the section is missing")
+        if not isinstance(section, dict):
+            raise ValueError(f"config.{name}: must be an object, got {type(section).__name__}")
+        section = dict(section)
+        renamed = {new: old for (sec, old), new in RENAMED_KEYS.items() if sec == name}
+        for (sec, key), value in ADDED_FIELDS.items():
+            if sec == name:
+                section.setdefault(key, value)
+        missing = sorted(
+            f.name for f in fields(cls)
+            if f.name not in section and renamed.get(f.name) not in section
+        )  # fmt: skip
+        if missing:
+            raise ValueError(f"config.{name} lacks {missing}")
+        out[name] = section
+    unknown = sorted(set(d) - set(_SECTIONS))
+    if unknown:
+        raise ValueError(f"config: unknown section(s) {unknown}; valid: {sorted(_SECTIONS)}")
+    return out
 
 
 def _coerce(value: Any, tp: Any, where: str) -> Any:
@@ -387,12 +551,25 @@ def config_from_dict(d: dict[str, Any]) -> Config:
 
 
 def resolve_config_path(name: str | Path) -> Path:
-    """A path as given, or the name of a built-in config (``tiny``, ``metaworld``, ...)."""
+    """A path as given, or the name of a built-in config (``tiny``, ``metaworld``, ...).
+
+    A path that exists must be a regular file (or a link to one): a FIFO would block the read
+    forever and a device such as ``/dev/zero`` never ends, so both are refused unopened."""
+    import os
+    import stat
+
     p = Path(name)
-    if p.exists():
+    if os.path.lexists(p):
+        try:
+            mode = os.stat(p).st_mode
+        except OSError as e:
+            raise ValueError(f"config: cannot read {p}: {(e.strerror or str(e)).lower()}") from None
+        if not stat.S_ISREG(mode):
+            what = "a directory" if stat.S_ISDIR(mode) else "a FIFO, device or socket"
+            raise ValueError(f"config: {p} is {what}, not a regular YAML file")
         return p
     builtin = CONFIG_DIR / f"{name}.yaml"
-    if builtin.exists():
+    if "/" not in str(name) and builtin.is_file():
         return builtin
     names = sorted(f.stem for f in CONFIG_DIR.glob("*.yaml"))
     raise FileNotFoundError(
@@ -402,11 +579,25 @@ def resolve_config_path(name: str | Path) -> Path:
 
 def _unique_key_loader() -> Any:
     """A ``yaml.SafeLoader`` that refuses a key given twice in one mapping (a second
-    ``model:`` section would otherwise silently replace the first)."""
+    ``model:`` section would otherwise silently replace the first), and a document nested
+    deeper than ``MAX_DEPTH`` (32) levels: the composer recurses once per level, so a file
+    nested 50,000 deep would otherwise exhaust the stack (a config nests three levels)."""
     import yaml
 
     class UniqueKeyLoader(yaml.SafeLoader):
-        pass
+        MAX_DEPTH = 32
+        depth = 0
+
+        def compose_node(self, parent: Any, index: Any) -> Any:
+            self.depth += 1
+            try:
+                if self.depth > self.MAX_DEPTH:
+                    line = self.peek_event().start_mark.line + 1
+                    problem = f"nested deeper than {self.MAX_DEPTH} levels (line {line})"
+                    raise yaml.composer.ComposerError(problem=problem)
+                return super().compose_node(parent, index)
+            finally:
+                self.depth -= 1
 
     def mapping(loader: yaml.SafeLoader, node: yaml.MappingNode, deep: bool = False) -> Any:
         seen: dict[Any, Any] = {}
@@ -428,28 +619,67 @@ def _unique_key_loader() -> Any:
 
 
 def load_config(path: str | Path | None = None, overrides: list[str] | None = None) -> Config:
-    """Reads a YAML config (or the defaults) and applies ``section.key=value`` overrides."""
+    """Reads a YAML config (or the defaults) and applies ``section.key=value`` overrides.
+
+    Bounded: the file must be a regular file (opened without blocking, so a FIFO swapped in
+    cannot hang it) of at most 1 MB of UTF-8, nested at most 32 levels; every section must be
+    a mapping of string keys (an empty ``model:`` is an empty section). Any fault is one
+    ``ValueError`` naming the file (or the override) and the section or key."""
+    import os
+    import stat
+
     import yaml
+
+    max_bytes = 1 << 20
+
+    def parse(text: str, where: str) -> Any:
+        try:
+            return yaml.load(text, Loader=_unique_key_loader())  # a SafeLoader
+        except yaml.YAMLError as e:
+            raise ValueError(f"{where} is not valid YAML: {' '.join(str(e).split())}") from None
+        except RecursionError:  # the loader's depth limit comes first; a last guard
+            raise ValueError(f"{where}: nested too deeply") from None
 
     d: dict[str, Any] = {}
     if path is not None:
         p = resolve_config_path(path)
         try:
-            loaded = yaml.load(p.read_text(), Loader=_unique_key_loader())  # a SafeLoader
-        except yaml.YAMLError as e:
-            raise ValueError(f"config: {p} is not valid YAML: {e}") from e
+            fd = os.open(p, os.O_RDONLY | os.O_NONBLOCK)
+        except OSError as e:
+            raise ValueError(f"config: cannot read {p}: {(e.strerror or str(e)).lower()}") from None
+        with os.fdopen(fd, "rb") as f:
+            if not stat.S_ISREG(os.fstat(fd).st_mode):
+                raise ValueError(f"config: {p} is not a regular file (a FIFO, device or socket?)")
+            raw_bytes = f.read(max_bytes + 1)
+        if len(raw_bytes) > max_bytes:
+            raise ValueError(f"config: {p} is larger than {max_bytes} bytes; not a config")
+        try:
+            text = raw_bytes.decode("utf-8")
+        except UnicodeDecodeError as e:
+            raise ValueError(f"config: {p} is not UTF-8 text (byte {e.start})") from None
+        loaded = parse(text, f"config: {p}")
         if loaded is not None and not isinstance(loaded, dict):
-            raise ValueError(f"config: {p} must hold a mapping of sections")
-        d = loaded or {}
+            raise ValueError(
+                f"config: {p} must hold a mapping of sections, got {type(loaded).__name__}"
+            )
+        for name, section in (loaded or {}).items():
+            if not isinstance(name, str):
+                raise ValueError(f"config: {p}: section name {name!r} is not a string")
+            if section is not None and not isinstance(section, dict):
+                raise ValueError(
+                    f"config: {p}: section {name!r} must be a mapping of keys, got "
+                    f"{type(section).__name__} {str(section)[:40]!r}"
+                )
+            bad = [k for k in section or {} if not isinstance(k, str)]
+            if bad:
+                raise ValueError(f"config: {p}: key {bad[0]!r} of section {name!r} is not a string")
+            d[name] = dict(section or {})
     for item in overrides or []:
         key, sep, raw = item.partition("=")
         if not sep or "." not in key:
             raise ValueError(f"override {item!r}: expected section.key=value, e.g. train.steps=100")
-        section, _, name = key.partition(".")
-        d.setdefault(section, {})
-        if not isinstance(d[section], dict):
-            raise ValueError(f"config: section {section!r} must be a mapping")
-        d[section][name] = yaml.safe_load(raw)
+        section_name, _, name = key.partition(".")
+        d.setdefault(section_name, {})[name] = parse(raw, f"override {key}")
     return config_from_dict(d)
 
 
@@ -462,11 +692,17 @@ def replace(cfg: Config, **sections: dict[str, Any]) -> Config:
 
 
 __all__ = [
+    "ADDED_FIELDS",
+    "RANGES",
     "Config",
     "ModelConfig",
     "ObjectiveConfig",
     "OperatingPoint",
+    "Range",
     "TrainConfig",
+    "check_range",
+    "check_ranges",
+    "complete_config",
     "config_from_dict",
     "load_config",
     "replace",

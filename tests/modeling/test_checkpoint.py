@@ -84,7 +84,7 @@ def test_save_pretrained_from_pretrained_gives_bitwise_identical_actions(tmp_pat
     folder, one_file = tmp_path / "copy", tmp_path / "copy.safetensors"
     net.save_pretrained(folder)
     net.save_pretrained(one_file)
-    assert {p.name for p in folder.iterdir()} == {"model.safetensors", "config.json"}
+    assert {p.name for p in folder.iterdir()} == {"model.safetensors", "config.json", ".elasticflow"}
     assert one_file.is_file()
     rng = np.random.default_rng(0)
     stats = load_checkpoint(DEFAULT_MODEL)["norm_stats"]
@@ -271,7 +271,7 @@ def test_bad_weights_and_folders(tmp_path: Path, capsys: pytest.CaptureFixture[s
                     for k, v in state["ema"].items()}  # fmt: skip
     state["model"] = state["ema"]
     state.pop("format")
-    save_checkpoint(other, state)
+    save_checkpoint(other, state, overwrite=True)
     with pytest.raises(CheckpointError, match=r"'chunk_in\.bias' has shape"):
         ChunkPolicy(other)
     # the CLI: exit code 2, the file named, no traceback

@@ -51,17 +51,19 @@ from torch import nn
 
 from elasticflow.checks import MAX_NFE, add_option, check_count, check_guidance_scale
 from elasticflow.config import Config, OperatingPoint, config_from_dict
+from elasticflow.deploy.exported import ModelFileError, _check_metadata
 from elasticflow.modeling.base import Context, PolicyBase
-from elasticflow.modeling.checkpoint import load_checkpoint, save_checkpoint, select_weights
+from elasticflow.modeling.checkpoint import save_checkpoint, select_weights
 from elasticflow.modeling.loading import (
     LoadedPolicy,
     default_operating_point,
     load_policy,
+    read_checkpoint,
     resolve_model_path,
 )
 from elasticflow.modeling.normalization import STD_FLOOR, NormStats
 from elasticflow.modeling.objectives import Objective
-from elasticflow.outputs import check_output
+from elasticflow.outputs import check_free_space, check_output, temp_path, write_output, writing
 
 __all__ = [
     "EXPORT_FORMAT",
@@ -84,16 +86,22 @@ _DROP = ("optimizer", "rng")
 
 
 def slim_checkpoint(
-    src: str | Path, dst: str | Path, weights: str = "ema", guidance_scale: float | None = None
+    src: str | Path,
+    dst: str | Path,
+    weights: str = "ema",
+    guidance_scale: float | None = None,
+    *,
+    overwrite: bool = False,
 ) -> Path:
     """Writes the policy-only checkpoint of ``src`` to ``dst`` (a folder, or one
     ``.safetensors`` file; :mod:`elasticflow.modeling.checkpoint`): one set of weights, the
     config and statistics, no optimiser state. Returns ``dst``.
 
     ``guidance_scale``: the guidance scale the exported model uses by default (None: keep the
-    training config's ``objective.guidance_scale``).
+    training config's ``objective.guidance_scale``). An existing checkpoint at ``dst`` is
+    replaced only with ``overwrite`` (anything else there never is).
     """
-    ck = load_checkpoint(src)
+    ck = read_checkpoint(src)
     chosen = select_weights(ck, weights)
     if guidance_scale is not None:
         guidance_scale = check_guidance_scale("guidance_scale", guidance_scale)
@@ -109,7 +117,7 @@ def slim_checkpoint(
     out["ema"] = chosen  # the one set of weights
     out["weights"] = weights
     out["source"] = ck.get("source") or str(src)
-    return save_checkpoint(Path(dst), out)
+    return save_checkpoint(Path(dst), out, overwrite=overwrite)
 
 
 class DeployPolicy(nn.Module):
@@ -319,9 +327,7 @@ def _example_inputs(
 def build_deploy_policy(loaded: LoadedPolicy, nfe: int | None = None) -> DeployPolicy:
     """The :class:`DeployPolicy` of a loaded checkpoint (eval mode, CPU, frozen)."""
     cfg = loaded.config
-    k = int(cfg.objective.nfe if nfe is None else nfe)
-    if k < 1:
-        raise ValueError(f"nfe: must be >= 1, got {k}")
+    k = check_count("nfe", cfg.objective.nfe if nfe is None else nfe, low=1, high=MAX_NFE)
     deploy = DeployPolicy(
         loaded.network, Objective(cfg.objective), NormStats.from_dict(loaded.info["norm_stats"]),
         k, cfg.train.horizon == "label",
@@ -339,13 +345,20 @@ def export_model(
     weights: str = "ema",
     guidance_scale: float | None = None,
     nfe: int | None = None,
+    *,
+    overwrite: bool = False,
 ) -> Path:
     """Exports the training (or slim) checkpoint ``src`` to ``dst`` in format ``fmt``
     (:data:`FORMATS`), atomically; returns ``dst``.
 
     ``guidance_scale``: the default guidance scale stored in the metadata (None: the training
     config's); ``nfe``: network evaluations unrolled in the exported sampler (None: the
-    objective's own, 1 for MeanFlow).
+    objective's own, 1 for MeanFlow); ``overwrite``: replace an existing checkpoint (format
+    ``checkpoint``; never anything that is not one). The metadata passes the check of
+    :class:`~elasticflow.deploy.exported.ExportedPolicy` before anything is written, so no
+    export is written that its own loader refuses. The file is made in memory and written with
+    :func:`elasticflow.outputs.write_output` (a full disk is one line naming the file, and
+    nothing is left behind).
     """
     if fmt not in FORMATS:
         raise ValueError(f"format: must be one of {', '.join(FORMATS)}, got {fmt!r}")
@@ -360,53 +373,68 @@ def export_model(
     if fmt == "checkpoint":
         if nfe is not None:
             raise ValueError("nfe: a checkpoint keeps the sampler open; --nfe is for exports")
-        return slim_checkpoint(src, dst, weights, guidance_scale)
+        return slim_checkpoint(src, dst, weights, guidance_scale, overwrite=overwrite)
     if fmt == "aoti" and Path(dst).suffix != ".pt2":
         raise ValueError(f"out: an AOTInductor package must be named *.pt2, got {dst}")
     loaded = load_policy(src, weights)
     w = loaded.operating_point.guidance_scale if guidance_scale is None else guidance_scale
     w = check_guidance_scale("guidance_scale", w)
     deploy = build_deploy_policy(loaded, nfe)
-    lang_dim = loaded.language.dim
     meta = export_metadata(loaded, fmt, w, deploy.nfe)
-    meta["lang_dim"] = int(lang_dim)
+    meta["lang_dim"] = int(loaded.language.dim)
+    try:  # what ExportedPolicy would refuse is never written
+        _check_metadata(Path(dst), json.loads(json.dumps(meta)))
+    except ModelFileError as e:
+        raise ValueError(f"export: not written, ExportedPolicy would refuse it: {e}") from None
     extra = {METADATA_FILE: json.dumps(meta)}
-    example = _example_inputs(deploy.policy, lang_dim, batch=2, length=5)
-    p = Path(os.path.realpath(dst))  # through a link to its target, never replacing the link
-    p.parent.mkdir(parents=True, exist_ok=True)
-    # (AOTInductor insists on a .pt2 package name)
-    tmp = p.with_name(p.name + ".tmp") if fmt != "aoti" else p.with_name(p.stem + ".tmp.pt2")
+    example = _example_inputs(deploy.policy, int(meta["lang_dim"]), batch=2, length=5)
     with torch.no_grad(), warnings.catch_warnings():
         # torch >= 2.9 marks torch.jit deprecated (FutureWarning); it still works on < 2.15.
         warnings.filterwarnings("ignore", category=FutureWarning, module=r"torch\.jit")
+        if fmt == "aoti":
+            _write_aoti(_exported_program(deploy, example, w), Path(dst), extra)
+            return Path(dst)
+        buf = io.BytesIO()
         if fmt == "torchscript":
             traced = torch.jit.trace_module(  # type: ignore[no-untyped-call]
                 deploy,
                 {"forward": example, "forward_unguided": example},
                 check_trace=False,
             )
-            torch.jit.save(traced, str(tmp), _extra_files=extra)
+            torch.jit.save(traced, buf, _extra_files=extra)
         else:
-            entry = _Entry(deploy, guided=w != 1.0)
-            batch = torch.export.Dim("batch", min=1, max=4096)
-            length = torch.export.Dim("length", min=1, max=4096)
-            shapes = (
-                {0: batch},
-                {0: batch, 1: length},
-                {0: batch, 1: length},
-                {0: batch},
-                {0: batch},
-                None,
-            )
-            ep = torch.export.export(entry, example, dynamic_shapes=shapes, strict=False)
-            if fmt == "pt2":
-                buf = io.BytesIO()
-                torch.export.save(ep, buf, extra_files=extra)
-                tmp.write_bytes(buf.getvalue())
-            else:
-                _compile_aoti(ep, tmp, extra)
-    os.replace(tmp, p)
+            torch.export.save(_exported_program(deploy, example, w), buf, extra_files=extra)
+    data = buf.getvalue()
+    check_free_space("out", dst, len(data))
+    write_output(dst, data, "out")  # through a link to its target, atomically
     return Path(dst)
+
+
+def _exported_program(deploy: DeployPolicy, example: tuple[torch.Tensor, ...], w: float) -> Any:
+    """``torch.export`` of the entry point of guidance scale ``w`` (dynamic batch and
+    instruction length)."""
+    entry = _Entry(deploy, guided=w != 1.0)
+    batch = torch.export.Dim("batch", min=1, max=4096)
+    length = torch.export.Dim("length", min=1, max=4096)
+    shapes = ({0: batch}, {0: batch, 1: length}, {0: batch, 1: length}, {0: batch}, {0: batch},
+              None)  # fmt: skip
+    return torch.export.export(entry, example, dynamic_shapes=shapes, strict=False)
+
+
+def _write_aoti(ep: Any, dst: Path, extra: dict[str, str]) -> None:
+    """Compiles ``ep`` into a tempfile-named package next to ``dst`` (through a link to its
+    target) and renames it into place; removed on any failure."""
+    real = Path(os.path.realpath(dst))
+    with writing("out", dst):
+        real.parent.mkdir(parents=True, exist_ok=True)
+        tmp = temp_path(real, suffix=".tmp.pt2")  # AOTInductor insists on a .pt2 name
+    try:
+        with writing("out", dst):
+            _compile_aoti(ep, tmp, extra)
+            os.replace(tmp, real)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
 
 
 def _compile_aoti(ep: Any, path: Path, extra: dict[str, str]) -> None:
@@ -445,11 +473,17 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--weights", default="ema", choices=["ema", "raw"])
     add_option(ap, "--guidance-scale", None, "default guidance scale w")
     add_option(ap, "--nfe", None, "network evaluations per call (default: objective's)")
+    ap.add_argument(
+        "--overwrite", action="store_true",
+        help="replace an existing checkpoint at --out (format checkpoint; only one this "
+        "project wrote, never another folder)",
+    )  # fmt: skip
     args = ap.parse_args(argv)
     try:
         p = export_model(
-            args.checkpoint, args.out, args.format, args.weights, args.guidance_scale, args.nfe
-        )
+            args.checkpoint, args.out, args.format, args.weights, args.guidance_scale, args.nfe,
+            overwrite=args.overwrite,
+        )  # fmt: skip
     except (ValueError, OSError) as e:
         print(f"elasticflow export: {e}", file=sys.stderr)
         return 2

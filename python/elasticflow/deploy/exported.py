@@ -18,6 +18,7 @@ import math
 import threading
 import warnings
 import zipfile
+from collections import OrderedDict
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -26,13 +27,9 @@ import numpy as np
 import numpy.typing as npt
 import torch
 
-from elasticflow.checks import (
-    MAX_CONTROL_HZ,
-    MAX_GUIDANCE_SCALE,
-    MAX_HORIZON_S,
-    check_guidance_scale,
-)
-from elasticflow.config import OperatingPoint
+from elasticflow.checks import check_guidance_scale, check_language_encoder
+from elasticflow.config import RANGES, OperatingPoint, Range
+from elasticflow.modeling.states import check_noise, check_states
 from elasticflow.shipped import DEFAULT_EXPORTED
 
 __all__ = [
@@ -177,42 +174,55 @@ def _read_metadata(path: Path) -> tuple[str, dict[str, Any]]:
     return kind, meta
 
 
+#: The ranges of the metadata's numbers: the checkpoint schema's own
+#: (:data:`elasticflow.config.RANGES`), so export and load accept the same values.
+_META_RANGES: dict[str, Range] = {
+    "action_dim": RANGES["model"]["action_dim"],
+    "state_dim": RANGES["model"]["state_dim"],
+    "num_knots": RANGES["model"]["num_knots"],
+    "t_min_s": RANGES["model"]["t_min"],
+    "t_max_s": RANGES["model"]["t_max"],
+    "control_hz": RANGES["checkpoint"]["control_hz"],
+    "guidance_scale": RANGES["objective"]["guidance_scale"],
+    "nfe": RANGES["objective"]["nfe"],  # optional: checked when present
+}
+_META_COUNTS = ("action_dim", "state_dim", "num_knots", "nfe")
+
+
 def _check_metadata(path: Path, meta: dict[str, Any]) -> None:
-    """Refuses metadata the model could not run with, naming the key, before torch loads it."""
+    """Refuses metadata the model could not run with, naming the key, before torch loads it
+    (``elasticflow export`` runs the same check before it writes a file)."""
 
     def bad(key: str, why: str) -> ModelFileError:
         return ModelFileError(f"model: {path}: inconsistent metadata: {key} {why}")
 
-    def count(key: str, low: int, high: int) -> int:
+    for key, rng in _META_RANGES.items():
+        if key not in meta:
+            continue
         v = meta[key]
-        if isinstance(v, bool) or not isinstance(v, int) or not low <= v <= high:
-            raise bad(key, f"must be an integer in [{low}, {high}], got {v!r}")
-        return v
-
-    def number(key: str, low: float, high: float) -> float:
-        v = meta[key]
-        ok = isinstance(v, int | float) and not isinstance(v, bool)
-        if not ok or not (math.isfinite(v) and low < v <= high):
-            raise bad(key, f"must be a finite number in ({low:g}, {high:g}], got {v!r}")
-        return float(v)
-
-    action_dim = count("action_dim", 1, 4096)
-    state_dim = count("state_dim", 1, 1 << 20)
-    count("num_knots", 2, 4096)
-    t_min, t_max = number("t_min_s", 0.0, MAX_HORIZON_S), number("t_max_s", 0.0, MAX_HORIZON_S)
-    if t_max < t_min:
-        raise bad("t_max_s", f"({t_max:g} s) is below t_min_s ({t_min:g} s)")
-    number("control_hz", 0.0, MAX_CONTROL_HZ)
-    number("guidance_scale", 0.0, MAX_GUIDANCE_SCALE)
+        count = key in _META_COUNTS
+        ok = isinstance(v, int if count else int | float) and not isinstance(v, bool)
+        if not ok or not (math.isfinite(v) and rng.contains(v)):
+            kind = "an integer" if count else "a finite number"
+            raise bad(key, f"must be {kind} in {rng}, got {v!r}")
+    if meta["t_max_s"] < meta["t_min_s"]:
+        raise bad("t_max_s", f"({meta['t_max_s']:g} s) is below t_min_s ({meta['t_min_s']:g} s)")
     if "operating_point" in meta:
         try:
             OperatingPoint.from_dict(meta["operating_point"])
         except ValueError as e:
             raise bad("operating_point", f"is invalid ({e})") from None
     enc = meta["language_encoder"]
-    if not isinstance(enc, str) or not enc:
-        raise bad("language_encoder", f"must be a non-empty string, got {enc!r}")
-    stats = meta["norm_stats"]
+    try:
+        check_language_encoder("language_encoder", enc)
+    except ValueError:
+        raise bad("language_encoder", f"must be a language encoder spec, got {enc!r}") from None
+    _check_norm_stats(meta["norm_stats"], meta["action_dim"], meta["state_dim"], bad)
+
+
+def _check_norm_stats(stats: Any, action_dim: int, state_dim: int, bad: Any) -> None:
+    """The metadata's normalisation statistics: lists of the model's sizes, finite numbers,
+    ``action_min <= action_max``, ``state_std >= 0``."""
     if not isinstance(stats, dict):
         raise bad("norm_stats", f"must be an object, got {type(stats).__name__}")
     sizes = {"action_min": action_dim, "action_max": action_dim, "state_mean": state_dim,
@@ -227,8 +237,8 @@ def _check_metadata(path: Path, meta: dict[str, Any]) -> None:
             arr = np.asarray(v, dtype=np.float64)
         except (TypeError, ValueError):
             raise bad(f"norm_stats.{key}", "must hold numbers only") from None
-        if not np.all(np.isfinite(arr)):
-            raise bad(f"norm_stats.{key}", "holds NaN or inf")
+        if arr.shape != (n,) or not np.all(np.isfinite(arr)):
+            raise bad(f"norm_stats.{key}", "holds NaN, inf or something not a number")
         values[key] = arr
     if np.any(values["action_min"] > values["action_max"]):
         raise bad("norm_stats.action_min", "exceeds action_max")
@@ -246,6 +256,8 @@ class ExportedPolicy:
             model's own choice (elastic horizon head).
         threads: torch intra-op threads for the calls (``None``: leave torch's setting).
         seed: seed of the sampler noise.
+        cache_size: distinct instructions whose embeddings are kept (default 256; the least
+            recently used is dropped first; :meth:`cache_info` counts hits and misses).
 
     Raises:
         ModelFileError: missing, corrupt or foreign file, or a setting the model cannot take.
@@ -259,6 +271,7 @@ class ExportedPolicy:
         horizon_s: float | None = None,
         threads: int | None = None,
         seed: int = 0,
+        cache_size: int = 256,
     ) -> None:
         self.path = resolve_exported_path(path)
         self.kind, self.metadata = _read_metadata(self.path)
@@ -331,8 +344,13 @@ class ExportedPolicy:
             )
         self.threads = threads
         self._generator = torch.Generator().manual_seed(seed)
+        if isinstance(cache_size, bool) or not isinstance(cache_size, int) or cache_size < 1:
+            raise ModelFileError(f"cache_size: must be an integer >= 1, got {cache_size!r}")
         self._language: Any = None
-        self._cache: dict[str, tuple[torch.Tensor, torch.Tensor]] = {}
+        # instruction -> (tokens, mask): a bounded LRU, as the language encoders keep theirs
+        self._cache: OrderedDict[str, tuple[torch.Tensor, torch.Tensor]] = OrderedDict()
+        self._cache_size = cache_size
+        self._cache_hits = self._cache_misses = 0
         self._lock = threading.Lock()
         self._horizon_in = torch.full((1,), -1.0 if horizon_s is None else float(horizon_s))
         self._w = torch.tensor(w)
@@ -355,10 +373,19 @@ class ExportedPolicy:
             "language_encoder": m.get("language_encoder"),
             "train_steps": m.get("train_steps"),
             "train_commit": m.get("train_commit"),
+            "instruction_cache": self.cache_info(),
         }
 
+    def cache_info(self) -> dict[str, int]:
+        """The instruction cache: ``size`` (instructions kept), ``maxsize``, ``hits``,
+        ``misses`` (instructions encoded)."""
+        with self._lock:
+            return {"size": len(self._cache), "maxsize": self._cache_size,
+                    "hits": self._cache_hits, "misses": self._cache_misses}  # fmt: skip
+
     def embed(self, instruction: str) -> tuple[torch.Tensor, torch.Tensor]:
-        """``(tokens [1, L, E], mask [1, L])`` of an instruction, computed once and cached.
+        """``(tokens [1, L, E], mask [1, L])`` of an instruction, computed once and kept in a
+        least-recently-used cache of ``cache_size`` instructions.
 
         Raises:
             ValueError: empty instruction.
@@ -368,7 +395,10 @@ class ExportedPolicy:
         with self._lock:
             hit = self._cache.get(instruction)
             if hit is not None:
+                self._cache.move_to_end(instruction)
+                self._cache_hits += 1
                 return hit
+            self._cache_misses += 1
             if self._language is None:
                 from elasticflow.modeling.language import make_language_encoder
 
@@ -382,6 +412,8 @@ class ExportedPolicy:
                 )
             out = (tokens.float().contiguous(), mask.bool().contiguous())
             self._cache[instruction] = out
+            if len(self._cache) > self._cache_size:
+                self._cache.popitem(last=False)
             return out
 
     def noise(self) -> torch.Tensor:
@@ -406,14 +438,23 @@ class ExportedPolicy:
     ) -> Plan:
         """One policy call: ``state`` ``[S]`` (robot units) and an instruction -> :class:`Plan`.
 
-        ``noise`` ``[1, K, D]``: the sampler's ``z_1`` (fresh from the seeded generator when
-        None).
+        ``noise`` ``[1, K, D]`` (or ``[K, D]``): the sampler's ``z_1`` (fresh from the seeded
+        generator when None).
+
+        Raises:
+            ValueError: before the network call, a state that is not ``[S]`` finite real
+                numbers within :data:`~elasticflow.modeling.states.MAX_STATE_ABS` (the message
+                names the entry and its value), noise of another shape or with NaN/inf, or an
+                empty instruction.
         """
-        s = np.asarray(state, dtype=np.float32).reshape(-1)
-        if s.shape[0] != self.state_dim:
-            raise ValueError(f"state: expected {self.state_dim} values, got {s.shape[0]}")
+        s = check_states(state, self.state_dim)
         tokens, mask = self.embed(instruction)
-        z = self.noise() if noise is None else noise.reshape(1, self.num_knots, self.action_dim)
+        k, d = self.num_knots, self.action_dim
+        if noise is None:
+            z = self.noise()
+        else:
+            shape = (k, d) if getattr(noise, "ndim", 3) == 2 else (1, k, d)
+            z = check_noise(noise, shape).reshape(1, k, d)
         if self.threads is not None and torch.get_num_threads() != self.threads:
             torch.set_num_threads(self.threads)
         fn = self._unguided_fn if self.guidance_scale == 1.0 else self._guided_fn
@@ -429,8 +470,26 @@ class ExportedPolicy:
         horizon_s: float | None = None,
     ) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.float64]]:
         """Batched call (tests, benchmarks): ``states`` ``[B, S]``, ``noise`` ``[B, K, D]`` ->
-        ``(knots [B, K, D], horizon_s [B])``; instructions are padded to one length."""
-        s = torch.as_tensor(np.asarray(states, dtype=np.float32))
+        ``(knots [B, K, D], horizon_s [B])``; instructions are padded to one length.
+
+        Raises:
+            ValueError: before the network call, states, noise, instructions or a horizon
+                that do not fit (as :meth:`plan`; one instruction per state, ``horizon_s``
+                within the model's range).
+        """
+        s = torch.from_numpy(check_states(states, self.state_dim, batch=True, name="states"))
+        b = s.shape[0]
+        if isinstance(instructions, str) or len(instructions) != b:
+            got = "a single str" if isinstance(instructions, str) else len(instructions)
+            raise ValueError(f"instructions: one per state needed ({b}), got {got}")
+        noise = check_noise(noise, (b, self.num_knots, self.action_dim))
+        if horizon_s is not None and not (
+            isinstance(horizon_s, int | float) and self.t_min_s <= horizon_s <= self.t_max_s
+        ):
+            raise ValueError(
+                f"horizon: {horizon_s!r} s is outside the model's range"
+                f" [{self.t_min_s}, {self.t_max_s}] s"
+            )
         embs = [self.embed(t) for t in instructions]
         length = max(t.shape[1] for t, _ in embs)
         dim = embs[0][0].shape[2]

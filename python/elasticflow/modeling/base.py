@@ -143,11 +143,13 @@ class PolicyBase(nn.Module, abc.ABC):
         """``z`` ``[B, K, D]``, ``r``/``t`` ``[B]`` flow times, ``horizon_s`` ``[B]`` seconds,
         ``guidance_scale`` ``[B]`` (guidance-conditioned models only) -> ``[B, K, D]``."""
 
-    def save_pretrained(self, path: str | Path) -> Path:
+    def save_pretrained(self, path: str | Path, *, overwrite: bool = False) -> Path:
         """Writes this network's weights and :attr:`checkpoint_info` as a checkpoint folder
-        (``model.safetensors`` + ``config.json``), or one file when ``path`` ends in
-        ``.safetensors``; returns the path. A folder that holds anything but a checkpoint is not
-        replaced."""
+        (``model.safetensors`` + ``config.json`` + the marker file), or one file when ``path``
+        ends in ``.safetensors``; returns the path. An existing checkpoint at ``path`` is
+        replaced only with ``overwrite=True``; anything else there (a Hugging Face model
+        folder, a file of the user's) never is
+        (:func:`~elasticflow.modeling.checkpoint.save_checkpoint`)."""
         if self.checkpoint_info is None:
             raise CheckpointError(
                 "save_pretrained: this network has no checkpoint record (normalisation "
@@ -158,7 +160,7 @@ class PolicyBase(nn.Module, abc.ABC):
         ck = dict(self.checkpoint_info, model=state, ema=state)
         ck["parameters"] = self.num_parameters()
         ck.pop("format", None)
-        return save_checkpoint(path, ck)
+        return save_checkpoint(path, ck, overwrite=overwrite)
 
     def num_parameters(self) -> int:
         """Number of trainable parameters."""

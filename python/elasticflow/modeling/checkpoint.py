@@ -36,16 +36,29 @@ with ``torch.load(weights_only=True)``: plain tensors and containers, no code).
 from __future__ import annotations
 
 import json
-import math
 import os
 import shutil
 import zipfile
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 import torch
 
+from elasticflow.checks import MAX_CONFIG_BYTES, check_json_depth, check_language_encoder
+from elasticflow.outputs import (
+    MARKER_FILE,
+    check_free_space,
+    check_output,
+    owned_kind,
+    temp_path,
+    write_marker,
+    write_output,
+    writing,
+)
+
 __all__ = [
+    "CHECKPOINT_FILES",
     "CHECKPOINT_FORMAT",
     "CONFIG_FILE",
     "LEGACY_FORMAT",
@@ -53,9 +66,11 @@ __all__ = [
     "TRAINING_STATE_META",
     "WEIGHTS_FILE",
     "CheckpointError",
+    "Expected",
     "convert_legacy",
     "load_checkpoint",
     "load_weights",
+    "parse_config_json",
     "save_checkpoint",
     "select_weights",
 ]
@@ -69,8 +84,14 @@ WEIGHTS_FILE = "model.safetensors"
 CONFIG_FILE = "config.json"
 TRAINING_STATE_FILE = "training_state.safetensors"
 TRAINING_STATE_META = "training_state.json"
+#: Every file a checkpoint folder consists of (the marker included).
+CHECKPOINT_FILES = frozenset(
+    {WEIGHTS_FILE, CONFIG_FILE, TRAINING_STATE_FILE, TRAINING_STATE_META, MARKER_FILE}
+)
 #: Key of the config JSON in a one-file checkpoint's safetensors header.
 HEADER_KEY = "elasticflow"
+#: The ``kind`` of the marker file (:data:`elasticflow.outputs.MARKER_FILE`) of a checkpoint.
+MARKER_KIND = "checkpoint"
 
 #: config.json's fields: name -> (accepted types, required).
 _FIELDS: dict[str, tuple[tuple[type, ...], bool]] = {
@@ -88,8 +109,10 @@ _FIELDS: dict[str, tuple[tuple[type, ...], bool]] = {
     "source": ((str, type(None)), False),
     "operating_point": ((dict,), False),
 }
-_NORM_KEYS = ("action_min", "action_max", "state_mean", "state_std")
 _TENSOR_KEYS = ("model", "ema", "optimizer", "rng")
+#: What the loaders expect of a weights file, from the config alone (no data read): the name
+#: of every tensor -> (shape, safetensors dtype such as ``"F32"``); None: no expectation.
+Expected = Callable[[dict[str, Any]], dict[str, tuple[tuple[int, ...], str]] | None]
 
 
 class CheckpointError(ValueError):
@@ -101,36 +124,42 @@ class CheckpointError(ValueError):
 # ------------------------------------------------------------------------------------------
 
 
-def load_checkpoint(path: str | Path) -> dict[str, Any]:
+def load_checkpoint(path: str | Path, *, expect: Expected | None = None) -> dict[str, Any]:
     """Reads a checkpoint folder (or one-file ``.safetensors`` checkpoint) into one dict.
 
     The dict has the keys of ``config.json`` and ``"model"`` / ``"ema"`` (state dicts of
     float tensors; the same tensors when the file has one set of weights). For a training
     checkpoint, also ``"model"`` = the raw weights,
     ``"optimizer"`` (an optimiser ``state_dict``) and ``"rng"`` (``{"torch": uint8 tensor}``).
+
+    ``config.json`` is checked whole first (:func:`parse_config_json`): nothing is allocated
+    for a file that fails. ``expect`` (:func:`elasticflow.modeling.loading.expected_weights`)
+    gives the tensor names, shapes and dtypes the config builds; they are compared with the
+    safetensors header before any tensor data is read.
     Raises :class:`CheckpointError` (a ``ValueError``) naming the file for anything it cannot
     read, and ``FileNotFoundError`` when nothing is there.
     """
     p = Path(path)
     if p.is_dir():
-        return _load_folder(p)
+        return _load_folder(p, expect)
     if not p.exists():
         raise FileNotFoundError(f"checkpoint: no file or folder {p}")
     if not p.is_file():
         raise CheckpointError(f"checkpoint: {p} is neither a regular file nor a folder")
     if p.suffix == ".safetensors":
-        tensors, header = _read_safetensors(p)
+        header = _safetensors_header(p)
         if header is None or HEADER_KEY not in header:
             raise CheckpointError(
                 f"checkpoint: {p} holds tensors but no ElasticFlow config in its header "
                 f"(__metadata__[{HEADER_KEY!r}]); a policy folder keeps it in {CONFIG_FILE}"
             )
-        meta = _parse_config_json(header[HEADER_KEY], p)
+        meta = parse_config_json(header[HEADER_KEY], p)
+        tensors = _read_safetensors(p, expect(meta) if expect else None)
         return _assemble(meta, tensors, None, p)
     raise CheckpointError(_refusal(p))
 
 
-def _load_folder(p: Path) -> dict[str, Any]:
+def _load_folder(p: Path, expect: Expected | None) -> dict[str, Any]:
     cfg_path, w_path = p / CONFIG_FILE, p / WEIGHTS_FILE
     if not cfg_path.is_file():
         raise CheckpointError(
@@ -139,40 +168,122 @@ def _load_folder(p: Path) -> dict[str, Any]:
         )
     if not w_path.is_file():
         raise CheckpointError(f"checkpoint: {p} has no weights ({WEIGHTS_FILE} is missing)")
-    try:
-        text = cfg_path.read_text(encoding="utf-8")
-    except (OSError, UnicodeDecodeError) as e:
-        raise CheckpointError(f"checkpoint: cannot read {cfg_path}: {e}") from e
-    meta = _parse_config_json(text, cfg_path)
-    tensors, _ = _read_safetensors(w_path)
+    meta = parse_config_json(_read_json_text(cfg_path), cfg_path)
+    want = expect(meta) if expect else None
+    tensors = _read_safetensors(w_path, want)
     train = None
     ts_path, tj_path = p / TRAINING_STATE_FILE, p / TRAINING_STATE_META
     if ts_path.exists() or tj_path.exists():
-        train = _read_training_state(ts_path, tj_path)
+        train = _read_training_state(ts_path, tj_path, want)
     return _assemble(meta, tensors, train, w_path)
 
 
-def _read_safetensors(p: Path) -> tuple[dict[str, torch.Tensor], dict[str, str] | None]:
+def _read_json_text(path: Path) -> str:
+    """The text of a JSON file of at most :data:`MAX_CONFIG_BYTES` (a larger one is refused
+    before it is read)."""
+    try:
+        with open(path, "rb") as f:
+            raw = f.read(MAX_CONFIG_BYTES + 1)
+        if len(raw) > MAX_CONFIG_BYTES:
+            raise CheckpointError(
+                f"checkpoint: {path}: larger than {MAX_CONFIG_BYTES:,} bytes; not a file this "
+                "project wrote"
+            )
+        return raw.decode("utf-8")
+    except (OSError, UnicodeDecodeError) as e:
+        raise CheckpointError(f"checkpoint: cannot read {path}: {e}") from e
+
+
+def _safetensors_header(p: Path) -> dict[str, str] | None:
     from safetensors import SafetensorError, safe_open
 
     try:
         with safe_open(str(p), framework="pt", device="cpu") as f:
-            header = f.metadata()
-            tensors = {k: f.get_tensor(k) for k in f.keys()}
+            header: dict[str, str] | None = f.metadata()
+            return header
     except (SafetensorError, OSError, ValueError, RuntimeError) as e:
         raise CheckpointError(
             f"checkpoint: {p} is not a readable safetensors file (truncated or corrupt?): {e}"
         ) from e
-    return tensors, header
 
 
-def _parse_config_json(text: str, where: Path) -> dict[str, Any]:
-    from elasticflow.config import ModelConfig, OperatingPoint, config_from_dict
+def _check_header(
+    p: Path, f: Any, want: dict[str, tuple[tuple[int, ...], str]], prefix: str
+) -> None:
+    """Every tensor of ``want`` is in ``f`` (a ``safe_open`` handle) under ``prefix`` with its
+    shape and dtype, and no other tensor of that prefix is; read from the header only."""
+    have = {k[len(prefix) :] for k in f.keys() if k.startswith(prefix)}
+    missing, unexpected = sorted(set(want) - have), sorted(have - set(want))
+    if missing or unexpected:
+        raise CheckpointError(
+            f"checkpoint: {p}: the weights do not match the config "
+            f"(missing {missing[:3]}{'...' if len(missing) > 3 else ''}, "
+            f"unexpected {unexpected[:3]}{'...' if len(unexpected) > 3 else ''})"
+        )
+    for k, (shape, dtype) in want.items():
+        sl = f.get_slice(prefix + k)
+        got = tuple(int(n) for n in sl.get_shape())
+        if got != tuple(shape):
+            raise CheckpointError(
+                f"checkpoint: {p}: weight {k!r} has shape {list(got)}, the config builds "
+                f"{list(shape)}"
+            )
+        if sl.get_dtype() != dtype:
+            raise CheckpointError(
+                f"checkpoint: {p}: weight {k!r} is {sl.get_dtype()}, expected {dtype}"
+            )
+
+
+def _read_safetensors(
+    p: Path, want: dict[str, tuple[tuple[int, ...], str]] | None = None, prefix: str = ""
+) -> dict[str, torch.Tensor]:
+    """The tensors of ``p``; with ``want``, the header is checked against it first
+    (:func:`_check_header`), so a file that does not fit its config reads no data."""
+    from safetensors import SafetensorError, safe_open
 
     try:
-        meta = json.loads(text)
+        with safe_open(str(p), framework="pt", device="cpu") as f:
+            if want is not None:
+                _check_header(p, f, want, prefix)
+            return {k: f.get_tensor(k) for k in f.keys()}
+    except CheckpointError:
+        raise
+    except (SafetensorError, OSError, ValueError, RuntimeError) as e:
+        raise CheckpointError(
+            f"checkpoint: {p} is not a readable safetensors file (truncated or corrupt?): {e}"
+        ) from e
+
+
+def _bounded_json(text: str, where: Path) -> Any:
+    """``json.loads`` of a text of at most :data:`MAX_CONFIG_BYTES`, nested at most
+    :data:`~elasticflow.checks.MAX_JSON_DEPTH` deep (checked before parsing)."""
+    if len(text) > MAX_CONFIG_BYTES:
+        raise CheckpointError(
+            f"checkpoint: {where}: larger than {MAX_CONFIG_BYTES:,} bytes; not a file this "
+            "project wrote"
+        )
+    try:
+        check_json_depth(str(where), text)
+        return json.loads(text)
     except json.JSONDecodeError as e:
         raise CheckpointError(f"checkpoint: {where} is not valid JSON: {e}") from e
+    except ValueError as e:
+        raise CheckpointError(f"checkpoint: {e}") from e
+
+
+def parse_config_json(text: str, where: Path) -> dict[str, Any]:
+    """``config.json``'s text, checked whole against the schema; returns it as a dict (its
+    ``config`` completed with :data:`elasticflow.config.ADDED_FIELDS`).
+
+    Checked: the size and nesting of the text; ``format``; every key known and every required
+    one present, of its type; ``config`` with every section and field
+    (:func:`elasticflow.config.complete_config`), each field's type and range
+    (:data:`elasticflow.config.RANGES`) and the parameter count it builds; the top-level
+    numbers' ranges; the language encoder spec; the normalisation statistics against the
+    state and action sizes; the operating point. A fault is a :class:`CheckpointError` of one
+    line naming the file, the key, the value and the allowed range.
+    """
+    meta = _bounded_json(text, where)
     if not isinstance(meta, dict):
         raise CheckpointError(f"checkpoint: {where} must hold a JSON object")
     if meta.get("format") != CHECKPOINT_FORMAT:
@@ -193,61 +304,56 @@ def _parse_config_json(text: str, where: Path) -> dict[str, Any]:
             raise CheckpointError(
                 f"checkpoint: {where}: {key!r} must be {want}, got {type(v).__name__}"
             )
-    if meta["weights"] not in ("ema", "raw"):
-        raise CheckpointError(f"checkpoint: {where}: 'weights' must be 'ema' or 'raw'")
-    if not (math.isfinite(meta["control_hz"]) and meta["control_hz"] > 0):
-        raise CheckpointError(f"checkpoint: {where}: 'control_hz' must be a finite number > 0")
-    if not all(isinstance(s, str) for s in meta["instructions"]):
-        raise CheckpointError(f"checkpoint: {where}: 'instructions' must be a list of strings")
-    model_section = meta["config"].get("model")
-    if not isinstance(model_section, dict):
-        raise CheckpointError(f"checkpoint: {where}: config.model is missing")
-    from dataclasses import fields
-
-    missing = sorted({f.name for f in fields(ModelConfig)} - set(model_section))
-    if missing:  # the architecture must be explicit, never a default of this version
-        raise CheckpointError(f"checkpoint: {where}: config.model lacks {missing}")
     try:
-        config_from_dict(meta["config"])
-        _check_norm_stats(meta["norm_stats"])
-        if "operating_point" in meta:
-            OperatingPoint.from_dict(meta["operating_point"])
+        _check_fields(meta)
     except ValueError as e:
-        raise CheckpointError(f"checkpoint: {where}: {e}") from e
+        raise CheckpointError(f"checkpoint: {where}: {e}") from None
     return meta
 
 
-def _check_norm_stats(d: dict[str, Any]) -> None:
-    from elasticflow.modeling.normalization import NormStats
+def _check_fields(meta: dict[str, Any]) -> None:
+    """The checks of :func:`parse_config_json` past the keys' types; completes
+    ``meta["config"]`` in place. Raises ValueError naming the key."""
+    from elasticflow.config import (
+        RANGES,
+        OperatingPoint,
+        check_range,
+        complete_config,
+        config_from_dict,
+    )
+    from elasticflow.modeling.normalization import check_norm_stats
 
-    unknown = sorted(set(d) - set(_NORM_KEYS))
-    if unknown:
-        raise ValueError(f"norm_stats: unknown key(s) {unknown}")
-    for k in _NORM_KEYS:
-        v = d.get(k)
-        if not isinstance(v, list) or not all(
-            isinstance(x, (int, float)) and not isinstance(x, bool) for x in v
-        ):
-            raise ValueError(f"norm_stats.{k}: must be a list of numbers")
-    NormStats.from_dict(d)
+    if meta["weights"] not in ("ema", "raw"):
+        raise ValueError(f"weights: must be 'ema' or 'raw', got {meta['weights']!r}")
+    for key, rng in RANGES["checkpoint"].items():
+        check_range(key, meta[key], rng)
+    if not all(isinstance(s, str) for s in meta["instructions"]):
+        raise ValueError("instructions: must be a list of strings")
+    check_language_encoder("language_encoder", meta["language_encoder"])
+    meta["config"] = complete_config(meta["config"])
+    cfg = config_from_dict(meta["config"])
+    check_norm_stats(meta["norm_stats"], cfg.model.action_dim, cfg.model.state_dim)
+    if "operating_point" in meta:
+        OperatingPoint.from_dict(meta["operating_point"])
 
 
-def _read_training_state(ts_path: Path, tj_path: Path) -> dict[str, Any]:
+def _read_training_state(
+    ts_path: Path, tj_path: Path, want: dict[str, tuple[tuple[int, ...], str]] | None
+) -> dict[str, Any]:
     if not (ts_path.is_file() and tj_path.is_file()):
         raise CheckpointError(
             f"checkpoint: {ts_path.parent}: training state needs both {TRAINING_STATE_FILE} "
             f"and {TRAINING_STATE_META}"
         )
-    try:
-        meta = json.loads(tj_path.read_text(encoding="utf-8"))
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise CheckpointError(f"checkpoint: cannot read {tj_path}: {e}") from e
+    meta = _bounded_json(_read_json_text(tj_path), tj_path)
     if not isinstance(meta, dict) or meta.get("format") != TRAINING_FORMAT:
         raise CheckpointError(f"checkpoint: {tj_path}: format must be {TRAINING_FORMAT!r}")
     groups, state_keys = meta.get("param_groups"), meta.get("state")
     if not isinstance(groups, list) or not isinstance(state_keys, dict):
         raise CheckpointError(f"checkpoint: {tj_path}: needs 'param_groups' and 'state'")
-    tensors, _ = _read_safetensors(ts_path)
+    tensors = _read_safetensors(ts_path, want, prefix="model.") if want else None
+    if tensors is None:
+        tensors = _read_safetensors(ts_path)
     raw = {k[len("model.") :]: v for k, v in tensors.items() if k.startswith("model.")}
     opt_state: dict[int, dict[str, Any]] = {}
     try:
@@ -285,7 +391,8 @@ def _assemble(
 def _refusal(p: Path) -> str:
     """Why a file that is not a v2 checkpoint is refused, and what to do instead."""
     try:
-        head = p.read_bytes()[:4]
+        with open(p, "rb") as f:
+            head = f.read(4)
     except OSError as e:
         return f"checkpoint: cannot read {p}: {e}"
     names: list[str] = []
@@ -334,13 +441,10 @@ def _config_json(ck: dict[str, Any]) -> str:
     extra = sorted(set(ck) - set(_FIELDS) - set(_TENSOR_KEYS))
     if extra:
         raise CheckpointError(f"checkpoint: cannot save unknown key(s) {extra}")
-    return json.dumps(meta, indent=1, allow_nan=False)
-
-
-def _umask_mode() -> int:
-    mask = os.umask(0)
-    os.umask(mask)
-    return 0o666 & ~mask
+    try:
+        return json.dumps(meta, indent=1, allow_nan=False)
+    except (TypeError, ValueError) as e:  # NaN, inf or an object that is not JSON
+        raise CheckpointError(f"checkpoint: cannot save the config as JSON ({e})") from None
 
 
 def _flat(state: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
@@ -367,61 +471,146 @@ def _training_files(ck: dict[str, Any]) -> tuple[dict[str, torch.Tensor], dict[s
     return tensors, meta
 
 
-def save_checkpoint(path: str | Path, ck: dict[str, Any]) -> Path:
+def _replaceable(p: Path) -> bool:
+    """Whether the existing folder ``p`` is recognisably an ElasticFlow checkpoint: its marker
+    file says so, or (a folder written before the marker existed) its ``config.json`` has
+    :data:`CHECKPOINT_FORMAT` and it holds nothing but :data:`CHECKPOINT_FILES`. A link is
+    never replaced."""
+    if p.is_symlink() or not p.is_dir():
+        return False
+    if owned_kind(p) == MARKER_KIND:
+        return True
+    try:
+        entries = list(p.iterdir())
+        if any(e.name not in CHECKPOINT_FILES or not e.is_file() or e.is_symlink()
+               for e in entries):  # fmt: skip
+            return False
+        meta = json.loads(_read_json_text(p / CONFIG_FILE))
+    except (OSError, ValueError):
+        return False
+    return isinstance(meta, dict) and meta.get("format") == CHECKPOINT_FORMAT
+
+
+def _refuse_existing(p: Path, overwrite: bool) -> None:
+    """Refuses to replace ``p`` unless ``overwrite`` and it is this project's checkpoint."""
+    if p.is_symlink() and p.suffix != ".safetensors":
+        raise CheckpointError(f"checkpoint: {p} is a symbolic link; not replaced")
+    if not p.exists():
+        return
+    if p.suffix == ".safetensors":
+        if not p.is_file():
+            raise CheckpointError(f"checkpoint: {p} is not a regular file; not replaced")
+        try:
+            ours = HEADER_KEY in (_safetensors_header(p) or {})
+        except CheckpointError:
+            ours = False
+        what = "a one-file ElasticFlow checkpoint"
+    else:
+        if not p.is_dir():
+            raise CheckpointError(f"checkpoint: {p} exists and is not a folder; not replaced")
+        if not any(p.iterdir()):
+            return  # an empty folder: nothing to lose
+        ours, what = _replaceable(p), "an ElasticFlow checkpoint folder"
+    if not ours:
+        raise CheckpointError(
+            f"checkpoint: {p} holds something other than {what} (files this project did not "
+            "write); not replaced"
+        )
+    if not overwrite:
+        raise CheckpointError(
+            f"checkpoint: {p} already holds a checkpoint; not replaced (pass --overwrite, or "
+            "overwrite=True, to replace it)"
+        )
+
+
+def _write_file(path: Path, data: bytes) -> None:
+    with open(path, "wb") as f:
+        f.write(data)
+        f.flush()
+        os.fsync(f.fileno())
+
+
+def _folder_files(ck: dict[str, Any], text: str) -> dict[str, bytes]:
+    """The files of a checkpoint folder, as bytes (written to disk only once all are made)."""
+    from safetensors.torch import save
+
+    files = {WEIGHTS_FILE: save(_flat(ck["ema"]))}
+    if "optimizer" in ck:
+        tensors, meta = _training_files(ck)
+        files[TRAINING_STATE_FILE] = save(tensors)
+        files[TRAINING_STATE_META] = json.dumps(meta, indent=1).encode()
+    files[CONFIG_FILE] = text.encode()
+    return files
+
+
+def save_checkpoint(path: str | Path, ck: dict[str, Any], *, overwrite: bool = False) -> Path:
     """Writes the checkpoint dict ``ck`` (the layout of :func:`load_checkpoint`) to ``path``.
 
     ``path`` ending in ``.safetensors``: one file with the policy weights (``ck["ema"]``)
-    and the config in its header. Anything else: a folder, replaced as a whole (written next to
-    it, then renamed into place), with the training state when ``ck`` has ``"optimizer"``.
-    """
-    from safetensors.torch import save_file
+    and the config in its header. Anything else: a folder holding the marker file
+    (:data:`elasticflow.outputs.MARKER_FILE`, kind ``"checkpoint"``), with the training state
+    when ``ck`` has ``"optimizer"``, written in a ``tempfile`` folder next to it and renamed
+    into place, so a crash or a full disk leaves the old checkpoint or the new one, never half.
 
+    An existing ``path`` is replaced only with ``overwrite=True`` (``--overwrite``), and only
+    when it is recognisably this project's checkpoint: the marker, or for folders written
+    before it, a ``config.json`` of :data:`CHECKPOINT_FORMAT` and no other files than
+    :data:`CHECKPOINT_FILES`; a one-file checkpoint by the config in its header. Anything else
+    (a Hugging Face model folder, a folder of notes, a link) is never replaced. The trainer
+    passes ``overwrite=True`` for the ``ckpt_*/`` and ``last/`` folders of its own run.
+    A write that fails (a full disk) is one :class:`elasticflow.outputs.OutputError` line
+    naming the path, and leaves nothing behind.
+    """
     p = Path(path)
     text = _config_json(ck)
-    weights = _flat(ck["ema"])
+    _refuse_existing(p, overwrite)
     if p.suffix == ".safetensors":
-        if p.is_dir():
-            raise CheckpointError(f"checkpoint: {p} is a folder; a one-file checkpoint is a file")
-        if p.exists() and not p.is_file():
-            raise CheckpointError(f"checkpoint: {p} is not a regular file; not replaced")
-        given, p = p, Path(os.path.realpath(p))  # through a link, never replacing it
+        from safetensors.torch import save
+
+        data = save(_flat(ck["ema"]), metadata={HEADER_KEY: text})
+        check_free_space("checkpoint", p, len(data))
+        write_output(p, data, "checkpoint")
+        return p
+    files = _folder_files(ck, text)
+    check_free_space("checkpoint", p, sum(len(b) for b in files.values()))
+    with writing("checkpoint", p):
         p.parent.mkdir(parents=True, exist_ok=True)
-        tmp = p.with_name(f".{p.name}.{os.getpid()}.tmp")
-        save_file(weights, str(tmp), metadata={HEADER_KEY: text})
-        os.chmod(tmp, _umask_mode())  # safetensors creates files readable by the owner only
-        os.replace(tmp, p)
-        return given
-    if p.exists() and not p.is_dir():
-        raise CheckpointError(f"checkpoint: {p} exists and is not a folder; not replaced")
-    if p.is_dir() and any(p.iterdir()) and not (p / CONFIG_FILE).is_file():
-        raise CheckpointError(
-            f"checkpoint: {p} is a folder that holds something other than a checkpoint; "
-            "not replaced"
-        )
-    p.parent.mkdir(parents=True, exist_ok=True)
-    tmp = p.with_name(f".{p.name}.{os.getpid()}.tmp")
-    if tmp.exists():
-        shutil.rmtree(tmp)
-    tmp.mkdir()
+        tmp = temp_path(p, folder=True)
     try:
-        save_file(weights, str(tmp / WEIGHTS_FILE))
-        if "optimizer" in ck:
-            tensors, meta = _training_files(ck)
-            save_file(tensors, str(tmp / TRAINING_STATE_FILE))
-            (tmp / TRAINING_STATE_META).write_text(json.dumps(meta, indent=1))
-        (tmp / CONFIG_FILE).write_text(text)
-        for f in tmp.iterdir():
-            os.chmod(f, _umask_mode())
-        old = p.with_name(f".{p.name}.{os.getpid()}.old")
-        if p.exists():
-            os.replace(p, old)
-        os.replace(tmp, p)
-        if old.exists():
-            shutil.rmtree(old)
+        with writing("checkpoint", p):
+            os.chmod(tmp, 0o777 & ~_umask())
+            for name, data in files.items():
+                _write_file(tmp / name, data)
+            write_marker(tmp, MARKER_KIND)
+            for f in tmp.iterdir():
+                os.chmod(f, 0o666 & ~_umask())
+            _swap_in(tmp, p)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     return p
+
+
+def _swap_in(tmp: Path, p: Path) -> None:
+    """Renames the folder ``tmp`` to ``p``; an existing ``p`` (checked replaceable) is moved
+    aside first and removed after, and put back if the rename fails."""
+    if not p.exists():
+        os.replace(tmp, p)
+        return
+    old = temp_path(p, folder=True, suffix=".old")
+    os.replace(p, old)  # onto the empty temporary folder
+    try:
+        os.replace(tmp, p)
+    except BaseException:
+        os.replace(old, p)
+        raise
+    shutil.rmtree(old, ignore_errors=True)
+
+
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
 
 
 # ------------------------------------------------------------------------------------------
@@ -429,17 +618,94 @@ def save_checkpoint(path: str | Path, ck: dict[str, Any]) -> Path:
 # ------------------------------------------------------------------------------------------
 
 
+def _legacy_state(v: Any, key: str) -> dict[str, torch.Tensor]:
+    """A state dict of a legacy file: str -> finite tensor. Raises ValueError naming the key."""
+    if not isinstance(v, dict) or not v:
+        raise ValueError(f"{key!r} must be a non-empty dict of tensors, got {type(v).__name__}")
+    for k, t in v.items():
+        if not isinstance(k, str) or not isinstance(t, torch.Tensor):
+            raise ValueError(f"{key}[{k!r}] must be a tensor, got {type(t).__name__}")
+        if t.is_floating_point() and not bool(torch.isfinite(t).all()):
+            raise ValueError(f"{key}[{k!r}] holds NaN or inf")
+    return v
+
+
+def _legacy_optimizer(v: Any) -> dict[str, Any]:
+    if not isinstance(v, dict) or not isinstance(v.get("state"), dict):
+        raise ValueError("'optimizer' must be a dict with a dict 'state'")
+    if not isinstance(v.get("param_groups"), list) or not all(
+        isinstance(g, dict) for g in v["param_groups"]
+    ):
+        raise ValueError("optimizer.param_groups must be a list of dicts")
+    for idx, slot in v["state"].items():
+        if not isinstance(idx, int) or not isinstance(slot, dict):
+            raise ValueError(f"optimizer.state[{idx!r}] must be a dict under an integer index")
+        for name, x in slot.items():
+            where = f"optimizer.state[{idx}][{name!r}]"
+            if isinstance(x, torch.Tensor):
+                if x.is_floating_point() and not bool(torch.isfinite(x).all()):
+                    raise ValueError(f"{where} holds NaN or inf")
+            elif isinstance(x, bool) or not isinstance(x, int | float):
+                raise ValueError(f"{where} must be a tensor or a number, got {type(x).__name__}")
+    return v
+
+
+def _legacy_norm_stats(v: Any) -> dict[str, list[float]]:
+    from elasticflow.modeling.normalization import NORM_KEYS
+
+    if not isinstance(v, dict):
+        raise ValueError(f"'norm_stats' must be a dict, got {type(v).__name__}")
+    out = {}
+    for k in NORM_KEYS:
+        if k not in v:
+            raise ValueError(f"norm_stats lacks {k!r}")
+        x = v[k]
+        if isinstance(x, str | bytes | dict) or x is None:
+            raise ValueError(f"norm_stats.{k} must be a tensor or list, got {type(x).__name__}")
+        try:
+            out[k] = [float(e) for e in torch.as_tensor(x, dtype=torch.float64).flatten()]
+        except (TypeError, ValueError, RuntimeError):
+            raise ValueError(f"norm_stats.{k} must hold numbers, got {type(x).__name__}") from None
+    return out
+
+
+def _legacy_ck(old: dict[str, Any], s: Path) -> dict[str, Any]:
+    """The v2 checkpoint dict of a v1 one, every key checked (ValueError naming it)."""
+    ck = {k: v for k, v in old.items() if k in _FIELDS or k in _TENSOR_KEYS}
+    ck.pop("format", None)
+    ck.setdefault("weights", "ema")
+    ck.setdefault("source", str(s))
+    if "ema" not in ck:
+        raise ValueError("lacks key 'ema' (the policy's weights)")
+    ck["ema"] = _legacy_state(ck["ema"], "ema")
+    ck["model"] = _legacy_state(ck.get("model", ck["ema"]), "model")
+    if "optimizer" in ck:
+        ck["optimizer"] = _legacy_optimizer(ck["optimizer"])
+    rng = ck.get("rng", {})
+    if not isinstance(rng, dict) or not all(isinstance(t, torch.Tensor) for t in rng.values()):
+        raise ValueError("'rng' must be a dict of tensors")
+    for key, (_types, required) in _FIELDS.items():
+        if required and key not in ck and key != "format":
+            raise ValueError(f"lacks key {key!r}")
+    ck["norm_stats"] = _legacy_norm_stats(ck["norm_stats"])
+    return ck
+
+
 def convert_legacy(src: str | Path, dst: str | Path) -> Path:
     """Converts a v1 ``torch.save`` checkpoint to a v2 folder (or ``.safetensors`` file).
 
     Reads with ``torch.load(weights_only=True)``: only tensors and plain containers
-    unpickle, so a file whose unpickling would run code is refused, not run.
+    unpickle, so a file whose unpickling would run code is refused, not run. Every key is
+    checked (a list where a dict belongs, a string where a tensor belongs, a missing key, NaN
+    weights: one :class:`CheckpointError` line naming the key) and the result must pass the
+    schema of every load (:func:`parse_config_json`) before anything is written.
     """
     s, d = Path(src), Path(dst)
     if not s.is_file():
         raise FileNotFoundError(f"convert: no file {s}")
-    if d.exists():
+    if d.exists() or d.is_symlink():
         raise CheckpointError(f"convert: {d} exists; choose a new path")
+    check_output("NEW", d, inputs=[s], folder=d.suffix != ".safetensors")
     try:
         old = torch.load(s, map_location="cpu", weights_only=True)
     except Exception as e:  # UnpicklingError for code-carrying pickles, zip/EOF errors, ...
@@ -450,18 +716,15 @@ def convert_legacy(src: str | Path, dst: str | Path) -> Path:
         ) from e
     if not isinstance(old, dict) or old.get("format") != LEGACY_FORMAT:
         raise CheckpointError(f"convert: {s} is not an ElasticFlow {LEGACY_FORMAT} checkpoint")
-    ck = {k: v for k, v in old.items() if k in _FIELDS or k in _TENSOR_KEYS}
-    ck.pop("format", None)
-    ck.setdefault("weights", "ema")
-    ck.setdefault("source", str(s))
-    ck["norm_stats"] = {
-        k: [float(x) for x in torch.as_tensor(ck["norm_stats"][k]).flatten().tolist()]
-        for k in _NORM_KEYS
-    }
+    try:
+        ck = _legacy_ck(old, s)
+    except ValueError as e:
+        raise CheckpointError(f"convert: {s}: {e}") from None
     if d.suffix == ".safetensors":  # one file: the policy only
         ck.pop("optimizer", None)
         ck.pop("rng", None)
-    _parse_config_json(_config_json(ck), s)  # what is written must load
+    meta = parse_config_json(_config_json(ck), s)  # what is written must load
+    ck["config"] = meta["config"]
     return save_checkpoint(d, ck)
 
 

@@ -18,9 +18,17 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+import torch
+
+from elasticflow.checks import MAX_PARAMETERS
 from elasticflow.config import Config, OperatingPoint, config_from_dict
-from elasticflow.modeling.checkpoint import load_checkpoint, load_weights, select_weights
-from elasticflow.modeling.language import LanguageEncoder, make_language_encoder
+from elasticflow.modeling.checkpoint import (
+    CheckpointError,
+    load_checkpoint,
+    load_weights,
+    select_weights,
+)
+from elasticflow.modeling.language import LanguageEncoder, language_dim, make_language_encoder
 from elasticflow.modeling.vision import make_vision_encoder
 from elasticflow.shipped import DEFAULT_CHECKPOINT
 
@@ -31,7 +39,9 @@ __all__ = [
     "DEFAULT_MODEL",
     "LoadedPolicy",
     "build_policy",
+    "expected_weights",
     "load_policy",
+    "read_checkpoint",
     "register_backbone",
     "resolve_model_path",
 ]
@@ -79,6 +89,54 @@ def build_policy(cfg: Config, language: LanguageEncoder) -> PolicyBase:
     return cls(cfg.model, language.dim, vision)
 
 
+#: safetensors' names of the torch dtypes a network holds.
+_SAFETENSORS_DTYPES = {
+    torch.float32: "F32", torch.float64: "F64", torch.float16: "F16", torch.bfloat16: "BF16",
+    torch.int64: "I64", torch.int32: "I32", torch.int16: "I16", torch.int8: "I8",
+    torch.uint8: "U8", torch.bool: "BOOL",
+}  # fmt: skip
+
+
+def expected_weights(meta: dict[str, Any]) -> dict[str, tuple[tuple[int, ...], str]] | None:
+    """The tensors (name -> shape, safetensors dtype) that the checkpoint record ``meta``
+    (a checked ``config.json``) builds, found by building the network on PyTorch's ``meta``
+    device: no memory is allocated and no data read. Refuses a network of more than
+    :data:`~elasticflow.checks.MAX_PARAMETERS` parameters. None for a SigLIP vision encoder,
+    whose size only its own folder knows (its weights are then checked after reading).
+
+    Raises:
+        CheckpointError: too many parameters, naming the sizes.
+    """
+    config = config_from_dict(meta["config"])
+    spec = config.model.vision_encoder
+    if spec is not None and spec.strip().lower().startswith("siglip"):
+        return None
+    lang = language_dim(str(meta["language_encoder"]))
+    cls = _BACKBONES.get(config.model.backbone)
+    if cls is None:
+        raise CheckpointError(f"model.backbone: no network {config.model.backbone!r}")
+    with torch.device("meta"):
+        vision = make_vision_encoder(spec, config.model.image_dim)
+        net = cls(config.model, lang, vision)
+    n = sum(p.numel() for p in net.parameters())
+    if n > MAX_PARAMETERS:
+        m = config.model
+        raise CheckpointError(
+            f"config.model: hidden={m.hidden}, depth={m.depth}, mlp_ratio={m.mlp_ratio} with "
+            f"{lang}-D language tokens build {n:,} parameters; the limit is {MAX_PARAMETERS:,}"
+        )
+    return {k: (tuple(v.shape), _SAFETENSORS_DTYPES.get(v.dtype, str(v.dtype)))
+            for k, v in net.state_dict().items()}  # fmt: skip
+
+
+def read_checkpoint(path: str | Path) -> dict[str, Any]:
+    """:func:`~elasticflow.modeling.checkpoint.load_checkpoint` with every check of a load:
+    ``config.json`` against the schema, then the weights' names, shapes and dtypes in the
+    safetensors header against the network the config builds (:func:`expected_weights`),
+    all before any tensor data is read. What ``load_policy``, export and ``--resume`` use."""
+    return load_checkpoint(path, expect=expected_weights)
+
+
 @dataclass
 class LoadedPolicy:
     """A checkpoint, loaded: ``network`` (eval mode, its :attr:`~PolicyBase.checkpoint_info`
@@ -118,7 +176,7 @@ def load_policy(path: str | Path, weights: str = "ema") -> LoadedPolicy:
     naming the file and the fault for anything it cannot use.
     """
     p = resolve_model_path(path)
-    ck = load_checkpoint(p)
+    ck = read_checkpoint(p)
     config = config_from_dict(ck["config"])
     language = make_language_encoder(str(ck["language_encoder"]))
     net = build_policy(config, language)

@@ -15,7 +15,7 @@ import numpy as np
 import numpy.typing as npt
 import torch
 
-__all__ = ["CONSTANT_RANGE", "STD_FLOOR", "NormStats"]
+__all__ = ["CONSTANT_RANGE", "NORM_KEYS", "STD_FLOOR", "NormStats", "check_norm_stats"]
 
 F32 = npt.NDArray[np.float32]
 
@@ -23,6 +23,42 @@ F32 = npt.NDArray[np.float32]
 STD_FLOOR = 1e-6
 #: An action dimension whose ``max - min`` is at most this is constant (normalised to 0).
 CONSTANT_RANGE = 1e-6
+
+
+#: The keys of :meth:`NormStats.to_dict`, each a list of numbers.
+NORM_KEYS = ("action_min", "action_max", "state_mean", "state_std")
+
+
+def check_norm_stats(d: Any, action_dim: int, state_dim: int) -> None:
+    """Refuses normalisation statistics (:meth:`NormStats.to_dict`'s layout, read from a file)
+    that do not fit a model of ``action_dim`` actions and ``state_dim`` state values: every
+    key present and no other, each a list of that many finite numbers, ``action_min <=
+    action_max`` and ``state_std >= 0``. The ValueError names the key, e.g. ``norm_stats.
+    state_mean: must be a list of 39 numbers, got 5``."""
+    if not isinstance(d, dict):
+        raise ValueError(f"norm_stats: must be an object, got {type(d).__name__}")
+    unknown = sorted(set(d) - set(NORM_KEYS))
+    if unknown:
+        raise ValueError(f"norm_stats: unknown key(s) {unknown}; valid: {list(NORM_KEYS)}")
+    sizes = dict(zip(NORM_KEYS, (action_dim, action_dim, state_dim, state_dim), strict=True))
+    values: dict[str, np.ndarray] = {}
+    for key, n in sizes.items():
+        v = d.get(key)
+        if not isinstance(v, list) or len(v) != n:
+            got = f"{len(v)}" if isinstance(v, list) else type(v).__name__
+            raise ValueError(f"norm_stats.{key}: must be a list of {n} numbers, got {got}")
+        if not all(isinstance(x, int | float) and not isinstance(x, bool) for x in v):
+            raise ValueError(f"norm_stats.{key}: must hold numbers only")
+        arr = np.asarray(v, dtype=np.float64)
+        if not np.all(np.isfinite(arr)) or np.any(np.abs(arr) > np.finfo(np.float32).max):
+            raise ValueError(f"norm_stats.{key}: holds NaN, inf or a number beyond float32")
+        values[key] = arr
+    if np.any(values["action_min"] > values["action_max"]):
+        i = int(np.argmax(values["action_min"] > values["action_max"]))
+        raise ValueError(f"norm_stats.action_min: exceeds action_max at index {i}")
+    if np.any(values["state_std"] < 0):  # 0 for constant entries (floored at STD_FLOOR)
+        i = int(np.argmax(values["state_std"] < 0))
+        raise ValueError(f"norm_stats.state_std: must be >= 0, got {values['state_std'][i]} at {i}")
 
 
 class _Steps(Protocol):
