@@ -9,6 +9,7 @@ loaded machine rather than assuming every deadline is met.
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -50,13 +51,16 @@ class IdleModel:
 class FakeRobot:
     """2-D actions, 3-D state (``state[0]``: observations so far). ``fail_at``: ``act`` raises
     on that call; ``success_at`` / ``done_at``: the observation of that call reports it;
-    ``state_dim_seen``: the size of the state it observes."""
+    ``state_dim_seen``: the size of the state it observes; ``corrupt(n, state)``: what the
+    ``n``-th observation reports instead of ``state`` (a sensor gone bad)."""
 
     action_dim, state_dim, control_hz = 2, 3, None
 
     def __init__(self, fail_at: int | None = None, success_at: int | None = None,
-                 done_at: int | None = None, state_dim_seen: int = 3) -> None:  # fmt: skip
+                 done_at: int | None = None, state_dim_seen: int = 3,
+                 corrupt: Callable[[int, Any], Any] | None = None) -> None:  # fmt: skip
         self.fail_at, self.success_at, self.done_at = fail_at, success_at, done_at
+        self.corrupt = corrupt
         self.state_dim_seen = state_dim_seen
         self.actions: list[npt.NDArray[np.float32]] = []
         self.n_obs = 0
@@ -77,19 +81,23 @@ class FakeRobot:
         n = self.n_obs
         success = None if self.success_at is None else n >= self.success_at
         done = self.done_at is not None and n >= self.done_at
-        return Observation(np.full(self.state_dim_seen, n, np.float32), success, done)
+        state: Any = np.full(self.state_dim_seen, n, np.float32)
+        if self.corrupt is not None:
+            state = self.corrupt(n, state)
+        return Observation(state, success, done)
 
     def close(self) -> None:
         pass
 
 
 def make(
-    robot: FakeRobot, tmp_path: Path | None = None, **planner_kw: Any
+    robot: FakeRobot, tmp_path: Path | None = None, max_sensor_faults: int = 5, **planner_kw: Any
 ) -> tuple[TickLoop, Planner, ActionScheduler, RunLog]:
     sched = ActionScheduler(2, 512, HZ)
     log = RunLog(None if tmp_path is None else tmp_path / "t.mcap")
     stop = StopFlag()
-    loop = TickLoop(robot, sched, LOW, HIGH, HZ, state_dim=3, log=log, stop_flag=stop)
+    loop = TickLoop(robot, sched, LOW, HIGH, HZ, state_dim=3, log=log, stop_flag=stop,
+                    max_sensor_faults=max_sensor_faults)  # fmt: skip
     kw: dict[str, Any] = {"replan_every": 1, "inference_timeout_s": 0.25, "max_failures": 5}
     kw.update(planner_kw)
     planner = Planner(IdleModel(), "do it", sched, HZ, log=log, stop_flag=stop, **kw)
@@ -157,13 +165,67 @@ def test_a_robot_that_raises_stops_with_robot_error(tmp_path: Path) -> None:
     assert "OSError" in last["trace"]
 
 
-def test_a_bad_observed_state_stops_with_robot_error() -> None:
-    loop, planner, _, _ = make(FakeRobot(state_dim_seen=4))
+def _nan_from(first: int, value: Any = np.nan) -> Callable[[int, Any], Any]:
+    def corrupt(n: int, state: Any) -> Any:
+        if n < first:
+            return state
+        bad = state.astype(np.asarray(value).dtype)
+        bad[1] = value
+        return bad
+
+    return corrupt
+
+
+@pytest.mark.parametrize(
+    ("value", "shown"), [(np.nan, "nan"), (np.inf, "inf"), (-1e30, "-1e+30"), (2e6, "2000000.0")]
+)
+def test_a_refused_state_is_a_sensor_fault_held_then_stopped(
+    tmp_path: Path, value: float, shown: str
+) -> None:
+    """Observations 3.. report a bad entry: each is refused (not planned from, not logged as an
+    observation), counted and logged; the tick goes on holding, and the 4th in a row stops."""
+    robot = FakeRobot(corrupt=_nan_from(3, value))
+    loop, planner, _, log = make(robot, tmp_path, max_sensor_faults=4)
     loop.run(planner, 2.0, until_success=False)
-    assert loop.stop_flag.reason == "robot_error" and loop.step == 0
-    assert loop.error == "ValueError: robot: observed a 4-D state, the model takes 3"
-    with pytest.raises(ValueError, match="NaN/inf"):
-        loop.state(Observation(np.array([0.0, np.nan, 0.0])))
+    log.close()
+    assert loop.stop_flag.reason == "sensor_faults" and loop.error is None
+    assert loop.sensor_faults == loop.sensor_faults_in_row == 4
+    assert loop.n_ticks == 6 and len(robot.actions) == 6  # 2 good readings, then 4 refused
+    assert planner.latest is not None and planner.latest[1] == 2  # the last good state only
+    contents = read_log(tmp_path / "t.mcap")
+    faults = [m.data for m in contents.topic("/events") if m.data["event"] == "sensor_fault"]
+    assert [f["consecutive"] for f in faults] == [1, 2, 3, 4]
+    assert all(f"robot: state[1] is {shown}" in f["detail"] for f in faults), faults[0]
+    assert len(contents.topic("/observation")) == 2
+    assert [m.data["step"] for m in contents.topic("/action")] == list(range(6))
+
+
+def test_sensor_faults_that_do_not_repeat_do_not_stop_the_run() -> None:
+    every_other = _nan_from(1)
+    robot = FakeRobot(corrupt=lambda n, s: every_other(n, s) if n % 2 else s)
+    loop, planner, _, _ = make(robot, max_sensor_faults=2)
+    loop.run(planner, 0.1, until_success=False)  # 20 steps
+    assert loop.stop_flag.reason == "seconds"
+    assert loop.sensor_faults >= 9 and loop.sensor_faults_in_row <= 1
+
+
+@pytest.mark.parametrize(
+    ("corrupt", "message"),
+    [
+        (lambda n, s: np.zeros(4, np.float32), "expected 3 values, got 4"),
+        (lambda n, s: s.reshape(1, 3), r"expected shape \[3\], got \[1, 3\]"),
+        (lambda n, s: s + 1j, "must be real numbers, got dtype complex"),
+        (lambda n, s: np.array([0.0, None, 1.0], dtype=object), "None at robot: state\\[1\\]"),
+        (lambda n, s: ["a", "b", "c"], "must be real numbers, got dtype <U1"),
+    ],
+)
+def test_a_state_of_another_kind_is_a_sensor_fault(corrupt: Any, message: str) -> None:
+    loop, planner, _, _ = make(FakeRobot(corrupt=corrupt), max_sensor_faults=3)
+    loop.run(planner, 2.0, until_success=False)
+    assert loop.stop_flag.reason == "sensor_faults" and loop.sensor_faults == 3
+    assert loop.step == 3 and planner.latest is None  # nothing reached the planner
+    with pytest.raises(ValueError, match=message):
+        loop.state(Observation(corrupt(1, np.zeros(3, np.float32))))
 
 
 @pytest.mark.parametrize("until_success", [True, False])

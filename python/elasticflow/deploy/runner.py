@@ -26,9 +26,15 @@ at step ``k + 1``.
 Faults: a model call that raises, returns NaN/inf, or takes longer than
 ``inference_timeout_s`` is discarded, logged (``/events``) and counted; the tick keeps executing
 the plan it has, then holds the last action (an underrun). After ``max_failures`` consecutive
-failures the runner stops (``stop_reason="model_failures"``). A robot that raises stops the run;
-the log is flushed and closed either way, and SIGINT/SIGTERM (when :meth:`run` is on the main
-thread) stop the run cleanly with a complete log.
+failures the runner stops (``stop_reason="model_failures"``). An observed state that is not
+finite, real and of the model's size (NaN, inf, beyond
+:data:`~elasticflow.modeling.states.MAX_STATE_ABS`, complex, another size) is a sensor fault
+under the same policy: it is refused before it reaches the model, logged (``sensor_fault``)
+and counted, the tick holds the plan it has, and ``max_failures`` refused states in a row stop
+the run (``stop_reason="sensor_faults"``), also before the clock starts, on the state read at
+reset. A robot that raises stops the run; the log is flushed and closed either way, and
+SIGINT/SIGTERM (when :meth:`run` is on the main thread) stop the run cleanly with a complete log
+(``signal`` in the report names it, even when it arrived after another stop reason).
 """
 
 from __future__ import annotations
@@ -76,11 +82,16 @@ class RunReport:
     - ``deadline_misses``: ticks that finished after the next tick's deadline, plus ticks skipped
       after falling a whole period behind; ``underruns``: ticks with no planned action (the last
       action was held); ``dropped``: planned steps that arrived too late to execute.
-    - ``failures``: discarded model calls by kind (``error``, ``nonfinite``, ``timeout``).
+    - ``failures``: discarded model calls by kind (``error``, ``nonfinite``, ``timeout``);
+      ``sensor_faults``: observed states refused (NaN, inf, out of bounds, wrong size).
     - ``jerk``: mean squared jerk of the executed (clamped) actions, (action units)^2/s^6.
     - ``success``: whether the robot reported success during the run (``None``: it cannot tell).
     - ``stop_reason``: ``seconds``, ``success``, ``episode_end``, ``stopped``, ``SIGINT``,
-      ``SIGTERM``, ``model_failures`` or ``robot_error`` (then ``error`` says what happened).
+      ``SIGTERM``, ``model_failures``, ``sensor_faults`` or ``robot_error`` (then ``error``
+      says what happened); ``signal``: the signal that arrived during the run (``SIGINT``,
+      ``SIGTERM``), also when another reason had already stopped it, else ``None``.
+    - ``model["instruction_cache"]`` (an exported model): its instruction cache's ``size``,
+      ``maxsize``, ``hits`` and ``misses``.
     """
 
     instruction: str
@@ -109,6 +120,8 @@ class RunReport:
     log_path: str | None = None
     log_messages: int = 0
     settings: dict[str, Any] = field(default_factory=dict)
+    sensor_faults: int = 0
+    signal: str | None = None
 
     def to_dict(self) -> dict[str, Any]:
         """The report as JSON-able values."""
@@ -136,7 +149,8 @@ class RealtimeRunner:
             docs/results.md; 1 for a model that records none).
         blend_steps: steps over which a new chunk cross-fades into the current plan (default:
             the model's operating point; 4 for a model that records none).
-        max_failures: consecutive failed model calls after which the run stops.
+        max_failures: consecutive failed model calls, or consecutive refused sensor states,
+            after which the run stops.
         inference_timeout_s: a model call slower than this is discarded as a failure.
         threads: torch threads of the model (default 1: the other core stays with the tick).
         seed: seed of the sampler noise (a loaded model keeps its own).
@@ -233,6 +247,7 @@ class RealtimeRunner:
         self._thread: threading.Thread | None = None
         self._report: RunReport | None = None
         self._run_error: BaseException | None = None
+        self._signal: str | None = None  # the signal that arrived during the current run
 
     # ---------------------------------------------------------------------------------------
     # Public API
@@ -257,6 +272,7 @@ class RealtimeRunner:
         self._claim("run")
         try:
             self._stop.clear()
+            self._signal = None
             with self._signals():
                 return self._run(instruction, seconds, until_success)
         finally:
@@ -342,7 +358,9 @@ class RealtimeRunner:
             return
 
         def handler(signum: int, frame: FrameType | None) -> None:
-            self._stop.request(signal.Signals(signum).name)
+            name = signal.Signals(signum).name
+            self._signal = self._signal or name
+            self._stop.request(name)
 
         old = {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}
         try:
@@ -361,7 +379,7 @@ class RealtimeRunner:
         sched = ActionScheduler(robot.action_dim, cap, hz, self.blend_steps)
         log = RunLog(self.log_path, self.flush_every_s)
         loop = TickLoop(robot, sched, self.low, self.high, hz, state_dim=model.state_dim,
-                        log=log, stop_flag=stop)  # fmt: skip
+                        log=log, stop_flag=stop, max_sensor_faults=self.max_failures)  # fmt: skip
         planner = Planner(model, instruction, sched, hz, replan_every=self.replan_every,
                           inference_timeout_s=self.inference_timeout_s,
                           max_failures=self.max_failures, log=log, stop_flag=stop)  # fmt: skip
@@ -370,7 +388,7 @@ class RealtimeRunner:
             if log.logger is not None:
                 log.logger.add_metadata("model", {k: str(v) for k, v in model.describe().items()})
                 log.logger.add_metadata("run", self._settings(instruction, seconds, until_success))
-            state = loop.state(robot.reset())
+            state = self._first_state(loop)
             log.event("reset")
             log.log("/instruction", time.time_ns(), {"instruction": instruction, "step": 0})
             # The first plan before the clock starts: the run opens on a planned action, and
@@ -399,6 +417,19 @@ class RealtimeRunner:
         return self._build_report(
             instruction, seconds, until_success, sched, planner, loop, reason, messages
         )
+
+    def _first_state(self, loop: TickLoop) -> npt.NDArray[np.float32]:
+        """The state read at reset; a refused one is a sensor fault and the robot is read again
+        (``observe``), until ``max_failures`` in a row stop the run (:class:`_Abort`)."""
+        obs = self.robot.reset()
+        while True:
+            try:
+                return loop.state(obs)
+            except ValueError as e:
+                loop.sensor_fault(0, str(e))
+                if self._stop.is_set():
+                    raise _Abort from None
+            obs = self.robot.observe()
 
     def _build_report(
         self,
@@ -443,6 +474,8 @@ class RealtimeRunner:
             log_path=None if self.log_path is None else str(self.log_path),
             log_messages=messages,
             settings=self._settings(instruction, seconds, until_success),
+            sensor_faults=loop.sensor_faults,
+            signal=self._signal,
         )
 
     def _settings(self, instruction: str, seconds: float | None, until: bool) -> dict[str, str]:
@@ -493,10 +526,15 @@ def format_report(r: RunReport) -> str:
         f" {r.overwritten} overwritten",
         f"  model failures    {f['error']} errors, {f['nonfinite']} NaN/inf,"
         f" {f['timeout']} timeouts",
+        f"  sensor faults     {r.sensor_faults} states refused",
         f"  jerk              {jerk}",
         f"  success           {succ}",
         f"  stopped           {r.stop_reason}" + (f": {r.error}" if r.error else ""),
     ]
+    cache = r.model.get("instruction_cache")
+    if isinstance(cache, dict):
+        size, most, hits, misses = (cache.get(k) for k in ("size", "maxsize", "hits", "misses"))
+        lines.insert(2, f"  instruction cache {size} of {most} kept, {hits} hits, {misses} encoded")
     if r.log_path:
         lines.append(f"  log               {r.log_path} ({r.log_messages} messages)")
     return "\n".join(lines)

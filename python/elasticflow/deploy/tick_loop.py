@@ -5,10 +5,20 @@ It owns :class:`TickLoop`: the Rust :class:`Ticker` (the deadlines), the Rust
 robot's bounds, stream the jerk, log action/observation/timing), the action buffer, the tick's
 histograms and counters (lateness, overhead, robot time, deadline misses), the success
 bookkeeping and the tick-side stops (``seconds``, ``success``, ``episode_end``,
-``robot_error``). It never calls the model and never waits for it: it hands each observation
-to the :class:`~elasticflow.deploy.planner.Planner` and checks it for hanging calls. It imports
-:mod:`elasticflow._core` and other :mod:`elasticflow.deploy` modules (never
-:mod:`elasticflow.training` or :mod:`elasticflow.benchmark`).
+``robot_error``, ``sensor_faults``). It never calls the model and never waits for it: it hands
+each observation to the :class:`~elasticflow.deploy.planner.Planner` and checks it for hanging
+calls.
+
+Sensor faults: an observed state that is not finite, real and of the model's size
+(:func:`~elasticflow.modeling.states.check_states`: NaN, inf, beyond
+:data:`~elasticflow.modeling.states.MAX_STATE_ABS`, complex, another size) is refused before
+it reaches the planner, logged (``sensor_fault`` on ``/events``, naming the entry and value;
+the step's ``/action`` is logged, its ``/observation`` is not) and counted. The tick keeps
+executing the plan it has, then holds the last action, as for a failed model call; after
+``max_sensor_faults`` refused states in a row it stops the run (``sensor_faults``). It imports
+:mod:`elasticflow._core`, :mod:`elasticflow.modeling.states` and other
+:mod:`elasticflow.deploy` modules (never :mod:`elasticflow.training` or
+:mod:`elasticflow.benchmark`).
 """
 
 from __future__ import annotations
@@ -23,6 +33,7 @@ from elasticflow._core import ActionScheduler, ControlTick, Ticker
 from elasticflow.deploy.planner import Planner
 from elasticflow.deploy.robot import Observation, Robot
 from elasticflow.deploy.run_log import Histogram, RunLog, StopFlag
+from elasticflow.modeling.states import check_states
 
 __all__ = ["TickLoop"]
 
@@ -36,7 +47,8 @@ class TickLoop:
     started, s after the start), ``misses`` (ticks that overran the next deadline, plus skipped
     ticks), ``any_success`` / ``success_step``, ``error`` (what the robot raised) and the
     histograms ``late`` (lateness), ``overhead`` (the tick's own work, robot excluded) and
-    ``robot_s`` (``act`` + ``observe``), all in seconds.
+    ``robot_s`` (``act`` + ``observe``), all in seconds; ``sensor_faults`` (observed states
+    refused, in all) and ``sensor_faults_in_row`` (the current run of them).
 
     Args:
         robot: the robot driven.
@@ -44,6 +56,8 @@ class TickLoop:
         low, high: the robot's action bounds (actions are clamped to them).
         control_hz: tick rate (Hz).
         state_dim: the model's state size (an observed state must have it).
+        max_sensor_faults: refused states in a row after which the run stops
+            (``sensor_faults``).
         log: the run's log (``/action``, ``/observation``, ``/timing``, ``/events``).
         stop_flag: the run's stop flag: the loop ends when it is set, and sets it to stop.
         t0_ns: wall time (ns since the epoch) the logged tick times count from (default: now).
@@ -61,6 +75,7 @@ class TickLoop:
         log: RunLog,
         stop_flag: StopFlag,
         t0_ns: int | None = None,
+        max_sensor_faults: int = 5,
     ) -> None:
         self.robot = robot
         self.control_hz = float(control_hz)
@@ -83,18 +98,40 @@ class TickLoop:
         self.any_success: bool | None = None
         self.success_step: int | None = None
         self.error: str | None = None
+        self.max_sensor_faults = int(max_sensor_faults)
+        self.sensor_faults = 0
+        self.sensor_faults_in_row = 0
 
     def state(self, obs: Observation) -> npt.NDArray[np.float32]:
-        """The observed state as float32 ``[state_dim]``; ``ValueError`` if it has another size
-        or NaN/inf."""
-        s = np.asarray(obs.state, dtype=np.float32).reshape(-1)
-        if s.shape[0] != self.state_dim:
-            raise ValueError(
-                f"robot: observed a {s.shape[0]}-D state, the model takes {self.state_dim}"
-            )
-        if not np.isfinite(s).all():
-            raise ValueError("robot: observed a state with NaN/inf")
-        return s
+        """The observed state as float32 ``[state_dim]``.
+
+        Raises:
+            ValueError: not ``state_dim`` finite real numbers within
+                :data:`~elasticflow.modeling.states.MAX_STATE_ABS` (the message names the
+                entry and its value).
+        """
+        return check_states(obs.state, self.state_dim, name="robot: state")
+
+    def sensor_fault(
+        self,
+        step: int,
+        detail: str,
+        action: npt.NDArray[np.float32] | None = None,
+        t_ns: int | None = None,
+    ) -> None:
+        """Counts a refused observation (read after control step ``step``): logs
+        ``sensor_fault`` on ``/events`` (and ``action``, the step's executed action, on
+        ``/action`` at ``t_ns``, ns since the epoch), and at ``max_sensor_faults`` in a row
+        requests the stop (``sensor_faults``)."""
+        self.sensor_faults += 1
+        self.sensor_faults_in_row += 1
+        n = self.sensor_faults_in_row
+        if action is not None:
+            t = self.t0_ns + int(step * self.period_s * 1e9) if t_ns is None else t_ns
+            self.log.log("/action", t, {"step": step, "action": action.tolist()})
+        self.log.event("sensor_fault", step=step, detail=detail, consecutive=n)
+        if n >= self.max_sensor_faults:
+            self.stop_flag.request("sensor_faults")
 
     def run(self, planner: Planner, seconds: float | None, until_success: bool) -> None:
         """Starts the clock and ticks until the stop flag is set: by ``seconds`` of control
@@ -133,7 +170,6 @@ class TickLoop:
                 try:
                     act(action)
                     obs = observe()
-                    state = state_of(obs)
                 except Exception as e:
                     self.error = f"{type(e).__name__}: {e}"
                     event("robot_error", step=k, detail=self.error, trace=traceback.format_exc())
@@ -143,22 +179,32 @@ class TickLoop:
                 robot_add(t_back - t_robot)
                 step = k + 1
                 t_ns = t0_ns + int((k * period + lateness) * 1e9)
-                success = None if obs.success is None else bool(obs.success)
-                log_step(k, t_ns, state, success, lateness, t_back - t_robot, prev_overhead)
-                if obs.success is not None:
-                    any_success = bool(any_success) or bool(obs.success)
-                    if obs.success and success_step is None:
-                        success_step = step
-                        event("success", step=step)
-                        if until_success:
-                            request_stop("success")
+                state: npt.NDArray[np.float32] | None
+                try:
+                    state = state_of(obs)
+                except ValueError as e:  # a sensor fault: not planned from, not logged as one
+                    state = None
+                    self.sensor_fault(k, str(e), action, t_ns)
+                if state is not None:
+                    if self.sensor_faults_in_row:
+                        self.sensor_faults_in_row = 0
+                    success = None if obs.success is None else bool(obs.success)
+                    log_step(k, t_ns, state, success, lateness, t_back - t_robot, prev_overhead)
+                    if obs.success is not None:
+                        any_success = bool(any_success) or bool(obs.success)
+                        if obs.success and success_step is None:
+                            success_step = step
+                            event("success", step=step)
+                            if until_success:
+                                request_stop("success")
                 if obs.done:
                     request_stop("episode_end")
                 if limit is not None and step >= limit:
                     request_stop("seconds")
                 if planner.in_flight_since is not None:
                     check_timeout(k)  # a call past its timeout counts once per timeout interval
-                offer(state, step)  # wakes the inference thread only when a plan is due
+                if state is not None:
+                    offer(state, step)  # wakes the inference thread only when a plan is due
                 work = perf_counter() - t_tick
                 prev_overhead = work - (t_back - t_robot)
                 overhead_add(prev_overhead)

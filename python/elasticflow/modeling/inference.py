@@ -38,6 +38,7 @@ from elasticflow.modeling.language import LanguageEncoder
 from elasticflow.modeling.loading import load_policy
 from elasticflow.modeling.normalization import NormStats
 from elasticflow.modeling.objectives import Objective
+from elasticflow.modeling.states import check_noise, check_states
 
 __all__ = ["ChunkPolicy", "Chunks"]
 
@@ -151,12 +152,18 @@ class ChunkPolicy:
     def __call__(
         self, states: npt.ArrayLike, instructions: Sequence[str], noise: torch.Tensor | None = None
     ) -> Chunks:
-        """``states`` [B, S] in robot units, one instruction per row -> :class:`Chunks`."""
-        s = np.asarray(states, dtype=np.float32)
-        if s.ndim == 1:
-            s = s[None]
-        if s.ndim != 2 or s.shape[1] != self.state_dim:
-            raise ValueError(f"states: expected [B, {self.state_dim}], got {s.shape}")
+        """``states`` [B, S] (or one state [S]) in robot units, one instruction per row, and
+        optionally the sampler's ``noise`` ``z_1`` [B, K, D] -> :class:`Chunks`.
+
+        Raises:
+            ValueError: before the network call, states that are not finite real numbers of
+                the model's size within :data:`~elasticflow.modeling.states.MAX_STATE_ABS`
+                (the message names the entry and its value), noise of another shape or with
+                NaN/inf, or instructions that are empty or not one per state.
+        """
+        s = check_states(states, self.state_dim, batch=True, name="states")
+        if isinstance(instructions, str):
+            raise ValueError("instructions: a list of one instruction per state, not a str")
         if len(instructions) != s.shape[0]:
             raise ValueError(
                 f"instructions: {len(instructions)} given for a batch of {s.shape[0]} states"
@@ -165,6 +172,8 @@ class ChunkPolicy:
             if not isinstance(text, str) or not text.strip():
                 raise ValueError("instruction: empty instruction")
         b = s.shape[0]
+        if noise is not None:
+            noise = check_noise(noise, (b, self.num_knots, self.action_dim)).to(self.device)
         state = self.stats.normalize_state(torch.from_numpy(s).to(self.device))
         ctx, null = self._context(state, instructions)
         if self.horizon_s is not None:
