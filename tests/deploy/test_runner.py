@@ -26,7 +26,7 @@ from elasticflow.benchmark.run import main
 from elasticflow.deploy.exported import ExportedPolicy, ModelFileError, Plan
 from elasticflow.deploy.logger import read_log
 from elasticflow.deploy.robot import Observation
-from elasticflow.deploy.runner import RealtimeRunner, RunReport
+from elasticflow.deploy.runner import RealtimeRunner, RunReport, format_report
 
 TASK = "button-press-topdown-v3"
 INSTRUCTION = "press the button down from above"
@@ -80,10 +80,26 @@ class FaultyModel:
 
 
 class FaultyRobot:
-    """The real MuJoCo robot, raising on step ``fail_at`` (or reporting other sizes/bounds)."""
+    """The real MuJoCo robot, raising on step ``fail_at`` (or reporting other sizes/bounds);
+    ``nan_from``: the state observed after that many actions and later has ``state[4] = NaN``
+    (a sensor gone bad); ``nan_readings``: the first readings (at reset, and the observes
+    before any action) that have it; ``signal_at``: SIGINT this process after that action."""
 
-    def __init__(self, inner: MetaWorldRobot, fail_at: int | None = None, **override: Any):
+    def __init__(self, inner: MetaWorldRobot, fail_at: int | None = None,
+                 nan_from: int | None = None, nan_readings: int = 0,
+                 signal_at: int | None = None, **override: Any):  # fmt: skip
         self.inner, self.fail_at, self.override, self.n = inner, fail_at, override, 0
+        self.nan_from, self.nan_readings, self.signal_at = nan_from, nan_readings, signal_at
+        self.readings = 0
+
+    def _read(self, obs: Observation) -> Observation:
+        self.readings += 1
+        bad = self.readings <= self.nan_readings
+        if bad or (self.nan_from is not None and self.n >= self.nan_from):
+            state = np.array(obs.state, dtype=np.float64)
+            state[4] = np.nan
+            return Observation(state, obs.success, obs.done)
+        return obs
 
     def __getattr__(self, name: str) -> Any:
         if name in self.override:
@@ -100,12 +116,14 @@ class FaultyRobot:
         if self.fail_at is not None and self.n >= self.fail_at:
             raise OSError("injected: lost connection to the arm")
         self.inner.act(action)
+        if self.n == self.signal_at:
+            os.kill(os.getpid(), signal.SIGINT)
 
     def reset(self) -> Observation:
-        return self.inner.reset()
+        return self._read(self.inner.reset())
 
     def observe(self) -> Observation:
-        return self.inner.observe()
+        return self._read(self.inner.observe())
 
 
 def _topics(path: Path) -> dict[str, list[Any]]:
@@ -273,6 +291,54 @@ def test_robot_error_stops_flushes_and_reports(
     t = _topics(log)
     assert len(t["/action"]) == 24
     assert [e["event"] for e in t["/events"]][-2:] == ["robot_error", "stop"]
+
+
+@pytest.mark.mujoco
+@pytest.mark.realtime
+def test_a_nan_state_is_a_sensor_fault_held_then_stopped(
+    model: ExportedPolicy, robot: MetaWorldRobot, tmp_path: Path
+) -> None:
+    """The state turns NaN after 20 steps: each reading is refused before the model (no chunk is
+    planned from it), logged and counted; the tick executes the plan it has, and the 6th refused
+    reading in a row stops the run with every sent action finite."""
+    log = tmp_path / "s.mcap"
+    bad = FaultyRobot(robot, nan_from=20)
+    r = RealtimeRunner(model, bad, log=log, max_failures=6).run(INSTRUCTION, seconds=10)
+    assert r.stop_reason == "sensor_faults" and r.sensor_faults == 6
+    assert bad.n == 25 and r.failures == {"error": 0, "nonfinite": 0, "timeout": 0}
+    t = _topics(log)
+    faults = [e for e in t["/events"] if e["event"] == "sensor_fault"]
+    assert [e["consecutive"] for e in faults] == [1, 2, 3, 4, 5, 6]
+    assert all(e["detail"].startswith("robot: state[4] is nan") for e in faults)
+    assert max(c["obs_step"] for c in t["/chunk"]) <= 19  # nothing planned from a NaN
+    actions = np.array([m["action"] for m in t["/action"]], dtype=np.float32)
+    assert len(actions) == 25 and np.all(np.isfinite(actions))
+    assert len(t["/observation"]) == 19
+    assert "sensor faults     6 states refused" in format_report(r)
+    cache = r.model["instruction_cache"]
+    assert cache["size"] >= 1 and cache["hits"] > 0
+
+
+@pytest.mark.mujoco
+def test_a_nan_state_at_reset_sends_nothing(model: ExportedPolicy, robot: MetaWorldRobot) -> None:
+    bad = FaultyRobot(robot, nan_readings=100)
+    r = RealtimeRunner(model, bad, max_failures=3).run(INSTRUCTION, seconds=5)
+    assert r.stop_reason == "sensor_faults" and r.sensor_faults == 3
+    assert r.steps == 0 and bad.n == 0 and r.chunks == 0  # nothing was sent to the robot
+    once = FaultyRobot(robot, nan_readings=1)  # one bad reading, then the sensor recovers
+    r = RealtimeRunner(model, once, max_failures=3).run(INSTRUCTION, seconds=0.2)
+    assert r.stop_reason == "seconds" and r.sensor_faults == 1 and r.steps >= 16
+
+
+@pytest.mark.mujoco
+@pytest.mark.realtime
+def test_sigint_names_the_signal_in_the_report(
+    model: ExportedPolicy, robot: MetaWorldRobot
+) -> None:
+    r = RealtimeRunner(model, FaultyRobot(robot, signal_at=10)).run(INSTRUCTION, seconds=5)
+    assert r.stop_reason == "SIGINT" and r.signal == "SIGINT" and 10 <= r.steps <= 12
+    r = RealtimeRunner(model, robot).run(INSTRUCTION, seconds=0.1)
+    assert r.signal is None
 
 
 @pytest.mark.mujoco

@@ -3,7 +3,12 @@
 The command-line glue between the deployment runtime and the MuJoCo benchmark: it builds a
 :class:`~elasticflow.benchmark.metaworld.MetaWorldRobot`, runs the exported policy on it in real
 time and prints (and optionally saves) the :class:`~elasticflow.deploy.runner.RunReport`. Exit
-codes: 0 done, 1 a fault stopped the run, 2 bad input (nothing ran), 128 + N a signal.
+codes: 0 done, 1 a fault stopped the run (model failures, sensor faults, a robot error), 2 bad
+input (nothing ran), 128 + N a signal (130 for Ctrl-C, also when it arrived as the run was
+ending for another reason). On a signal the run stops cleanly: the report is printed, the
+``--log`` is closed complete and the ``--json`` report written whole; a Ctrl-C before the run
+starts (while the model loads) or after it (while the report is written) ends with one line and
+130, and leaves no partial ``--json``.
 """
 
 from __future__ import annotations
@@ -135,9 +140,9 @@ def main(argv: list[str] | None = None) -> int:
             print(f"elasticflow run: warning: {w.message}", file=sys.stderr)
         report = runner.run(instruction, seconds=args.seconds, until_success=args.until_success)
     except (ValueError, TypeError, FileNotFoundError) as e:
-        robot.close()
         return bad(str(e))
-    robot.close()
+    finally:
+        robot.close()
     print(format_report(report))
     if args.json is not None:
         try:
@@ -146,8 +151,11 @@ def main(argv: list[str] | None = None) -> int:
             print(f"elasticflow run: error: {e}; the report above was not saved", file=sys.stderr)
             return EXIT_FAULT
         print(f"  report            {args.json}")
-    if report.stop_reason in ("SIGINT", "SIGTERM"):
-        return 128 + int(signal.Signals[report.stop_reason])
-    if report.stop_reason in ("model_failures", "robot_error", "runner_error"):
+    stopped_by = report.signal or (
+        report.stop_reason if report.stop_reason in ("SIGINT", "SIGTERM") else None
+    )
+    if stopped_by is not None:
+        return 128 + int(signal.Signals[stopped_by])
+    if report.stop_reason in ("model_failures", "sensor_faults", "robot_error", "runner_error"):
         return EXIT_FAULT
     return 0
