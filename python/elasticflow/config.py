@@ -85,6 +85,8 @@ class ModelConfig:
             raise ValueError(
                 f"model.hidden: {self.hidden} must be divisible by model.heads={self.heads}"
             )
+        for name in ("t_min", "t_max"):
+            check_range(f"model.{name}", getattr(self, name), RANGES["model"][name])
         if not 0 < self.t_min <= self.t_max:
             raise ValueError(
                 f"model.t_min/t_max: need 0 < t_min <= t_max, got {self.t_min}, {self.t_max}"
@@ -592,7 +594,7 @@ def _unique_key_loader() -> Any:
             self.depth += 1
             try:
                 if self.depth > self.MAX_DEPTH:
-                    line = self.peek_event().start_mark.line + 1
+                    line = self.peek_event().start_mark.line + 1  # type: ignore[no-untyped-call]
                     problem = f"nested deeper than {self.MAX_DEPTH} levels (line {line})"
                     raise yaml.composer.ComposerError(problem=problem)
                 return super().compose_node(parent, index)

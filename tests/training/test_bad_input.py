@@ -74,14 +74,12 @@ def test_train_never_overwrites_an_earlier_run(
     tree_bytes: Callable[[Path], dict[str, bytes]],
 ) -> None:
     out = tmp_path / "run"
-    (out / "last").mkdir(parents=True)
-    (out / "last" / "config.json").write_text("{}")
-    (out / "log.csv").write_text("step,loss\n1,0.5\n")
-    (out / "config.yaml").write_text("earlier: true\n")
-    before = tree_bytes(out)
     base = ["train", "--config", "tiny", f"train.data=[{demo_file}]", f"train.out_dir={out}",
             "train.steps=2", "model.language_encoder=hash:32", "model.state_dim=5",
             "model.action_dim=3", "--no-progress"]  # fmt: skip
+    code, err = run_cli(base, capsys)
+    assert code == 0, err
+    before = tree_bytes(out)
     code, err = run_cli(base, capsys)
     assert code == 2 and "--resume" in err and "--overwrite" in err, err
     assert tree_bytes(out) == before
@@ -89,8 +87,9 @@ def test_train_never_overwrites_an_earlier_run(
     assert code == 2 and "--overwrite" in err
     assert tree_bytes(out) == before
     (out / "notes.txt").write_text("mine")
-    code, err = run_cli([*base, "--overwrite"], capsys)
+    code, err = run_cli(["train.steps=1" if a == "train.steps=2" else a for a in base]
+                        + ["--overwrite"], capsys)  # fmt: skip
     assert code == 0, err
     assert (out / "notes.txt").read_text() == "mine"  # only the run's own files are replaced
     assert (out / "last" / "model.safetensors").exists()
-    assert "earlier" not in (out / "config.yaml").read_text()
+    assert "steps: 1" in (out / "config.yaml").read_text()

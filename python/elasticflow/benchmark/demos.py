@@ -20,9 +20,11 @@ Layout written (read back by :class:`elasticflow.training.demo_file.DemoDataset`
 from __future__ import annotations
 
 import argparse
+import io
 import json
 import multiprocessing as mp
 import os
+import signal
 import sys
 import time
 from dataclasses import dataclass
@@ -43,9 +45,9 @@ from elasticflow.benchmark.metaworld import (
     task_seed,
 )
 from elasticflow.checks import add_option, check_count, check_float
-from elasticflow.outputs import check_output
+from elasticflow.outputs import check_free_space, check_output, write_output
 
-__all__ = ["Episode", "collect_task", "main", "write_hdf5"]
+__all__ = ["Episode", "collect_task", "hdf5_bytes", "main", "write_hdf5"]
 
 #: Per-step correlation of the injected action noise.
 NOISE_RHO = 0.9
@@ -118,14 +120,25 @@ def _collect_star(args: tuple[Any, ...]) -> list[Episode]:
     return collect_task(*args)
 
 
-def write_hdf5(path: Path, kept: list[Episode], env_args: dict[str, Any], stats: Any) -> None:
-    """Writes ``kept`` episodes atomically (a temporary file renamed into place)."""
+def _ignore_sigint() -> None:
+    """Pool workers leave Ctrl-C to the parent, which stops the pool and prints one line
+    (a worker that took the interrupt itself would print its own traceback)."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
+#: Bytes per recorded step without images (39-D state and 4-D action, float32), and the fewest
+#: steps an expert episode takes: the lower bound of the file size checked before collecting.
+STEP_BYTES = (39 + 4) * 4
+MIN_EPISODE_STEPS = 20
+
+
+def hdf5_bytes(kept: list[Episode], env_args: dict[str, Any], stats: Any) -> bytes:
+    """The HDF5 file of ``kept`` episodes, built in memory (libhdf5 never writes to disk, so a
+    full disk cannot crash it; the bytes are written by :func:`write_hdf5`)."""
     import h5py  # type: ignore[import-untyped]
 
-    path = Path(os.path.realpath(path))  # through a link to its target, never replacing it
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    with h5py.File(tmp, "w") as f:
+    buf = io.BytesIO()
+    with h5py.File(buf, "w") as f:
         data = f.create_group("data")
         data.attrs["env_args"] = json.dumps(env_args)
         data.attrs["control_hz"] = CONTROL_HZ
@@ -144,7 +157,17 @@ def write_hdf5(path: Path, kept: list[Episode], env_args: dict[str, Any], stats:
             g.attrs["seed"] = e.seed
             g.attrs["num_samples"] = len(e.actions)
             g.attrs["success_step"] = len(e.actions)
-    os.replace(tmp, path)
+    return buf.getvalue()
+
+
+def write_hdf5(path: Path, kept: list[Episode], env_args: dict[str, Any], stats: Any) -> None:
+    """Writes ``kept`` episodes atomically, through a link to its target: the file is built in
+    memory, its size checked against the free space, then written to a ``tempfile`` temporary
+    and renamed into place (:func:`elasticflow.outputs.write_output`). A full disk is one
+    :class:`~elasticflow.outputs.OutputError` naming ``--out``; nothing is left behind."""
+    data = hdf5_bytes(kept, env_args, stats)
+    check_free_space("--out", path, len(data))
+    write_output(path, data, name="--out")
 
 
 #: Largest ``--expert-noise`` (standard deviation, in the action units of [-1, 1]).
@@ -192,6 +215,8 @@ def main(argv: list[str] | None = None) -> int:
             choose_gl_backend()
         require_metaworld()
         tasks = resolve_tasks(args.tasks)
+        least = len(tasks) * args.episodes_per_task * MIN_EPISODE_STEPS * STEP_BYTES
+        check_free_space("--out", out, least)
     except (ValueError, ImportError, RuntimeError) as e:
         print(f"elasticflow data: {e}", file=sys.stderr)
         return 2
@@ -207,7 +232,7 @@ def main(argv: list[str] | None = None) -> int:
     t0 = time.perf_counter()
     results: list[list[Episode]] = []
     ctx = mp.get_context("spawn")
-    with ctx.Pool(min(workers, len(jobs))) as pool:
+    with ctx.Pool(min(workers, len(jobs)), initializer=_ignore_sigint) as pool:
         for r in tqdm(pool.imap(_collect_star, jobs), total=len(jobs), desc="tasks", unit="task"):
             results.append(r)
     kept: list[Episode] = []
@@ -243,7 +268,11 @@ def main(argv: list[str] | None = None) -> int:
             file=sys.stderr,
         )
         return 1
-    write_hdf5(out, kept, env_args, stats)
+    try:
+        write_hdf5(out, kept, env_args, stats)
+    except ValueError as e:  # a full disk (OutputError), or --out replaced by a folder meanwhile
+        print(f"elasticflow data: {e}", file=sys.stderr)
+        return 2
     discarded = sum(int(s["discarded"]) for s in stats.values())
     print(f"{'task':30s} {'kept':>5s} {'discarded':>9s} {'mean steps':>10s}")
     for task, s in stats.items():

@@ -19,6 +19,10 @@ the demo and, where it applies, the key and the first bad step.
 Turning the loaded demos into training samples is :mod:`elasticflow.training.chunks`; their
 normalisation statistics are :class:`elasticflow.modeling.normalization.NormStats`.
 
+Bounds: every action and low-dim state value is real (integer or float, not complex),
+finite and at most :data:`MAX_ABS_VALUE` in magnitude; a declared control rate is in
+``(0, MAX_CONTROL_HZ]``; a data file is a regular file (a FIFO would block the open forever).
+
 Units: rates in Hz; a demo step lasts ``1 / control_hz`` seconds.
 """
 
@@ -26,7 +30,9 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import re
+import stat
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -36,9 +42,17 @@ import h5py  # type: ignore[import-untyped]
 import numpy as np
 import numpy.typing as npt
 
-__all__ = ["Demo", "DemoDataset"]
+from elasticflow.checks import MAX_CONTROL_HZ
+
+__all__ = ["MAX_ABS_VALUE", "Demo", "DemoDataset"]
 
 F32 = npt.NDArray[np.float32]
+
+#: Largest magnitude of an action or low-dim state value read from a demonstration file (in the
+#: file's units). Robot actions and states (joint angles, positions, velocities, forces) are far
+#: below it; a value beyond it is a corrupt or mis-scaled file, and would overflow the float32
+#: normalisation statistics.
+MAX_ABS_VALUE = 1e6
 
 
 @dataclass(eq=False)
@@ -103,11 +117,57 @@ def _first_bad_row(x: np.ndarray) -> tuple[int, int] | None:
     return (int(rows[0]), int(rows.size)) if rows.size else None
 
 
+def _is_real(dtype: np.dtype[Any]) -> bool:
+    """Integer or floating point (not bool, complex, strings or objects)."""
+    return bool(np.issubdtype(dtype, np.integer) or np.issubdtype(dtype, np.floating))
+
+
+def _check_values(at: str, what: str, raw: np.ndarray) -> F32:
+    """``raw`` (``[L, N]``, real) as float32, checked finite and within ±:data:`MAX_ABS_VALUE`
+    (in float64, before the cast could turn 1e39 into inf); the error names ``what`` (the
+    key) and the first bad step."""
+    wide = raw.astype(np.float64, copy=False)
+    bad = _first_bad_row(wide)
+    if bad is not None:
+        raise ValueError(
+            f"{at}: {what} contains NaN/inf, first at step {bad[0]} ({bad[1]} bad steps)"
+        )
+    big = np.abs(wide).max(axis=1) > MAX_ABS_VALUE if wide.size else np.zeros(0, bool)
+    rows = np.flatnonzero(big)
+    if rows.size:
+        value = float(np.abs(wide[rows[0]]).max())
+        raise ValueError(
+            f"{at}: {what} has a value of magnitude {value:.3g} at step {int(rows[0])} "
+            f"({rows.size} such steps); values must be within ±{MAX_ABS_VALUE:g}"
+        )
+    return wide.astype(np.float32)
+
+
+def _attr_count(g: h5py.Group, key: str, at: str) -> int | None:
+    """Integer attribute ``key`` of ``g`` (a scalar or 1-element array), ``None`` if absent."""
+    if key not in g.attrs:
+        return None
+    v = np.asarray(g.attrs[key])
+    first = v.reshape(-1)[0] if v.size == 1 else None
+    whole = first is not None and (
+        np.issubdtype(v.dtype, np.integer)
+        or (np.issubdtype(v.dtype, np.floating) and float(first).is_integer())
+    )
+    if not whole:
+        raise ValueError(f"{at}: attrs[{key!r}] must be a whole number, got {v.tolist()!r:.60}")
+    return int(v.reshape(-1)[0])
+
+
 def _file_control_hz(data: h5py.Group, path: Path) -> tuple[float | None, str]:
     """The control rate a file declares: ``data.attrs["control_hz"]``, else robomimic's
     ``env_args["env_kwargs"]["control_freq"]``; ``(None, "")`` if neither."""
     if "control_hz" in data.attrs:
-        return float(data.attrs["control_hz"]), "data.attrs['control_hz']"
+        v = np.asarray(data.attrs["control_hz"])
+        if v.size != 1 or not _is_real(v.dtype):
+            raise ValueError(
+                f"{path}: data.attrs['control_hz'] must be a number (Hz), got {v.tolist()!r:.60}"
+            )
+        return float(v.reshape(-1)[0]), "data.attrs['control_hz']"
     env = _attr_json(data.attrs.get("env_args"), f"{path}: data.attrs['env_args']")
     if env is not None:
         kwargs = env.get("env_kwargs")
@@ -119,34 +179,29 @@ def _file_control_hz(data: h5py.Group, path: Path) -> tuple[float | None, str]:
 def _read_actions(at: str, g: h5py.Group) -> F32:
     """A demo's ``actions`` as float32 ``[L, D]``, checked: numeric, 2-D, ``L >= 1``, ``L``
     equal to ``attrs['num_samples']`` when given, finite (``at``: "<file>: demo <name>")."""
-    if "actions" not in g:
+    if "actions" not in g or not isinstance(g["actions"], h5py.Dataset):
         raise ValueError(f"{at}: no 'actions' dataset; keys in the demo: {sorted(g.keys())}")
-    actions = np.asarray(g["actions"][()])
-    if actions.ndim != 2 or not np.issubdtype(actions.dtype, np.number):
+    ds = g["actions"]
+    if ds.ndim != 2 or not _is_real(ds.dtype) or ds.shape[1] < 1:
         raise ValueError(
-            f"{at}: actions must be a numeric [L, D] array, got {actions.dtype} {actions.shape}"
+            f"{at}: actions must be a real [L, D] array (D >= 1), got {ds.dtype} {ds.shape}"
         )
-    actions = actions.astype(np.float32, copy=False)
-    length = actions.shape[0]
+    length = int(ds.shape[0])
     if length == 0:
         raise ValueError(f"{at}: actions has no steps")
-    if "num_samples" in g.attrs and int(g.attrs["num_samples"]) != length:
+    num_samples = _attr_count(g, "num_samples", at)
+    if num_samples is not None and num_samples != length:
         raise ValueError(
-            f"{at}: attrs['num_samples'] = {int(g.attrs['num_samples'])} but actions has "
+            f"{at}: attrs['num_samples'] = {num_samples} but actions has "
             f"{length} rows (truncated demo?)"
         )
-    bad = _first_bad_row(actions)
-    if bad is not None:
-        raise ValueError(
-            f"{at}: actions contain NaN/inf, first at step {bad[0]} ({bad[1]} bad steps)"
-        )
-    return actions
+    return _check_values(at, "actions", np.asarray(ds[()]))
 
 
 def _low_dim_keys(
     obs_group: Any, obs_keys: list[str], image_keys: tuple[str, ...]
 ) -> tuple[str, ...]:
-    """The state keys chosen when none are given: the (sorted) ``obs_keys`` that are numeric
+    """The state keys chosen when none are given: the (sorted) ``obs_keys`` that are real
     2-D datasets, not uint8 and not image keys."""
     return tuple(
         k
@@ -155,7 +210,7 @@ def _low_dim_keys(
         and isinstance(obs_group[k], h5py.Dataset)
         and obs_group[k].ndim == 2
         and obs_group[k].dtype != np.uint8
-        and np.issubdtype(obs_group[k].dtype, np.number)
+        and _is_real(obs_group[k].dtype)
     )
 
 
@@ -166,6 +221,8 @@ def _obs_dataset(
     if key not in obs_keys or not isinstance(obs_group[key], h5py.Dataset):
         raise ValueError(f"{at}: obs key {key!r} missing; available obs keys: {obs_keys}")
     ds = obs_group[key]
+    if ds.ndim < 1:
+        raise ValueError(f"{at}: obs/{key} is a scalar, not one row per step")
     if ds.shape[0] != length:
         raise ValueError(f"{at}: obs/{key} has {ds.shape[0]} steps but actions has {length}")
     return ds
@@ -295,6 +352,13 @@ class DemoDataset:
                 files.append(p)
             else:
                 raise FileNotFoundError(f"{p}: no such demonstration file")
+        for f in files:  # a FIFO would block the open forever, a device never ends
+            try:
+                mode = os.stat(f).st_mode
+            except OSError as e:
+                raise ValueError(f"{f}: cannot read: {(e.strerror or str(e)).lower()}") from None
+            if not stat.S_ISREG(mode):
+                raise ValueError(f"{f}: not a regular file (a FIFO, device or socket?)")
         return files
 
     def _read_file(self, path: Path, control_hz: float | None) -> tuple[Path, float, str]:
@@ -396,21 +460,15 @@ class DemoDataset:
     def _read_state_key(self, at: str, key: str, ds: h5py.Dataset) -> F32:
         """Low-dim ``obs/<key>`` as float32 ``[L, S_key]`` (1-D becomes ``[L, 1]``), checked:
         numeric, finite, and ``S_key`` the same as in the demos read before."""
+        if ds.ndim not in (1, 2) or not _is_real(ds.dtype):
+            raise ValueError(
+                f"{at}: obs/{key} is not low-dim ({ds.dtype} {ds.shape}); a state key is a "
+                "real [L, S] array, images belong in image_keys"
+            )
         raw = np.asarray(ds[()])
         if raw.ndim == 1:
             raw = raw[:, None]
-        if raw.ndim != 2 or not np.issubdtype(raw.dtype, np.number):
-            raise ValueError(
-                f"{at}: obs/{key} is not low-dim ({raw.dtype} {raw.shape}); "
-                "images belong in image_keys"
-            )
-        value = raw.astype(np.float32, copy=False)
-        bad = _first_bad_row(value)
-        if bad is not None:
-            raise ValueError(
-                f"{at}: state obs/{key} contains NaN/inf, first at step {bad[0]} "
-                f"({bad[1]} bad steps)"
-            )
+        value = _check_values(at, f"state obs/{key}", raw)
         dim = self._key_dims.setdefault(key, value.shape[1])
         if value.shape[1] != dim:
             raise ValueError(f"{at}: obs/{key} has dimension {value.shape[1]}, expected {dim}")
@@ -452,8 +510,10 @@ class DemoDataset:
     def _resolve_rate(rates: list[tuple[Path, float, str]], argument: float | None) -> float:
         path0, hz, source0 = rates[0]
         for path, rate, source in rates:
-            if not (math.isfinite(rate) and rate > 0):
-                raise ValueError(f"{path}: control rate {rate} Hz ({source}) is not > 0")
+            if not (math.isfinite(rate) and 0 < rate <= MAX_CONTROL_HZ):
+                raise ValueError(
+                    f"{path}: control rate {rate} Hz ({source}) is not in (0, {MAX_CONTROL_HZ:g}]"
+                )
             if argument is not None and not math.isclose(rate, argument, rel_tol=1e-9):
                 raise ValueError(
                     f"{path}: control rate {rate} Hz ({source}) differs from the control_hz "

@@ -17,13 +17,23 @@ data order after resuming is a new draw).
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import csv
+import dataclasses
+import fcntl
+import inspect
+import json
 import math
 import os
 import random
+import re
+import shutil
+import signal
+import stat
 import subprocess
 import sys
+import threading
 import time
 import typing
 from collections.abc import Iterator
@@ -38,11 +48,20 @@ from torch import nn
 
 from elasticflow.config import Config
 from elasticflow.modeling.base import Context, PolicyBase
-from elasticflow.modeling.checkpoint import load_checkpoint, save_checkpoint
+from elasticflow.modeling.checkpoint import load_checkpoint, load_weights, save_checkpoint
 from elasticflow.modeling.language import LanguageEncoder, make_language_encoder
 from elasticflow.modeling.loading import build_policy
 from elasticflow.modeling.normalization import NormStats
 from elasticflow.modeling.objectives import GuidanceContext, Objective
+from elasticflow.outputs import (
+    MARKER_FILE,
+    OutputError,
+    check_output,
+    owned_kind,
+    write_marker,
+    write_output,
+    writing,
+)
 from elasticflow.training.chunks import ChunkSampler, collate
 from elasticflow.training.demo_file import DemoDataset
 
@@ -302,51 +321,250 @@ class TrainResult:
     steps: int
     final_loss: float
     seconds: float
+    complete: bool = False  # resumed at train.steps: nothing was trained or written
 
 
 def _auto_resume_path(out: Path) -> Path:
     """``out/last``, or the newest ``out/ckpt_<step>`` when ``last`` is missing (a run killed
     while it replaced ``last``)."""
     last = out / "last"
-    if last.exists():
+    if last.is_dir() and not last.is_symlink():
         return last
-    steps = sorted(out.glob("ckpt_*/config.json"))
+    steps = sorted(
+        (int(p.name[5:]), p)
+        for p in (out.iterdir() if out.is_dir() else [])
+        if _CKPT_NAME.fullmatch(p.name) and (p / "config.json").is_file()
+    )
     if steps:
-        return steps[-1].parent
+        return steps[-1][1]
     raise FileNotFoundError(f"resume: no checkpoint in {out} (neither last/ nor ckpt_*/)")
 
 
-#: What a training run writes in ``train.out_dir`` (and ``overwrite`` removes).
+#: What a training run writes in ``train.out_dir`` besides its checkpoint folders ``last/`` and
+#: ``ckpt_<step>/`` (and what ``--overwrite`` removes, once each is recognised as ours).
 RUN_FILES = ("config.yaml", "log.csv")
+#: The lock a run holds on its folder (``fcntl.flock``) while it trains.
+LOCK_FILE = ".elasticflow.lock"
+_CKPT_NAME = re.compile(r"ckpt_\d+")
+#: The files a checkpoint folder of this project holds (modeling/checkpoint.py).
+_CKPT_FILES = frozenset({"model.safetensors", "config.json", "training_state.safetensors",
+                         "training_state.json", MARKER_FILE})  # fmt: skip
+#: Temporaries a killed run leaves (checkpoint folders written next to their target, outputs'
+#: tempfile names, ``check_output``'s probe): ours by name inside a run folder.
+_TEMP_NAME = re.compile(
+    r"\.(last|ckpt_\d+|config\.yaml|log\.csv)\..+\.(tmp|old)|\.elasticflow-probe-.+"
+)
+_LOG_HEADER = ["step", "loss", "mse", "horizon_loss", "lr", "steps_per_s", "time_s"]
+_MAX_META_BYTES = 16 << 20
 
 
-def _run_contents(out: Path) -> list[Path]:
-    """The files and checkpoint folders of an earlier run in ``out``."""
-    if not out.is_dir():
-        return []
-    found = [out / n for n in RUN_FILES if (out / n).exists()]
-    found += sorted(p for p in out.iterdir() if p.is_dir() and
-                    (p.name == "last" or p.name.startswith("ckpt_")))  # fmt: skip
-    return found
+def _is_run_name(name: str) -> bool:
+    """Whether ``name`` is one a run writes (or keeps) at the top of its folder."""
+    return (name in RUN_FILES or name == "last" or name in (LOCK_FILE, MARKER_FILE)
+            or _CKPT_NAME.fullmatch(name) is not None)  # fmt: skip
 
 
-def check_out_dir(out: Path, resume: str | Path | None, overwrite: bool) -> None:
-    """Before any work: ``out`` must be a folder we can write, and must not hold an earlier run
-    unless it is resumed (``resume``) or replaced (``overwrite``)."""
-    from elasticflow.outputs import check_output
+def _head(p: Path, n: int) -> bytes:
+    with open(p, "rb") as f:
+        return f.read(n)
 
+
+def _not_checkpoint(p: Path) -> str | None:
+    """Why folder ``p`` is not a checkpoint this project wrote (None when it is one): only
+    checkpoint files, no links, a ``config.json`` whose ``format`` is an ElasticFlow one."""
+    if not p.is_dir():
+        return "is not a folder"
+    for e in sorted(p.iterdir()):
+        if e.is_symlink() or not e.is_file() or e.name not in _CKPT_FILES:
+            return f"holds {e.name!r}, which is not a checkpoint file"
+    cfg = p / "config.json"
+    if not cfg.is_file() or cfg.stat().st_size > _MAX_META_BYTES:
+        return "holds no checkpoint config.json"
+    try:
+        fmt = json.loads(cfg.read_text(encoding="utf-8")).get("format", "")
+    except (ValueError, AttributeError, RecursionError):
+        fmt = ""
+    if not (isinstance(fmt, str) and fmt.startswith("elasticflow-checkpoint-")):
+        return "has a config.json that is not an ElasticFlow checkpoint's"
+    return None
+
+
+def _not_ours(p: Path) -> str | None:
+    """Why the entry ``p`` (at a run name) is not what a run wrote there; None when it is."""
+    try:
+        if p.is_symlink():
+            return "is a symbolic link (never followed)"
+        if p.name in (LOCK_FILE, MARKER_FILE):
+            return None if p.is_file() else "is not a regular file"
+        if p.name in RUN_FILES:
+            if not p.is_file():
+                return "is not a regular file"
+            head = _head(p, 64)
+            if p.name == "log.csv" and not head.startswith(b"step,loss,"):
+                return "is not a training log (its first line is not step,loss,...)"
+            if p.name == "config.yaml" and not head.startswith(b"model:\n"):
+                return "is not a config this project wrote"
+            return None
+        return _not_checkpoint(p)
+    except OSError as e:
+        return f"cannot be read ({(e.strerror or str(e)).lower()})"
+
+
+@dataclass
+class RunFolder:
+    """What ``train.out_dir`` holds, sorted before anything is removed: ``runs`` (the run
+    files and checkpoint folders of an earlier run, recognised as ours), ``temps`` (stale
+    temporaries of a killed run, ours by name), ``foreign`` (entries at a run's names that it
+    did not write: a link, a folder named ``log.csv``, a ``ckpt_<n>/`` holding other files;
+    with the reason) and ``other`` (the user's files, never touched)."""
+
+    path: Path
+    kind: str | None = None  # the folder's marker (``"run"``), None without one
+    runs: list[Path] = field(default_factory=list)
+    temps: list[Path] = field(default_factory=list)
+    foreign: list[tuple[Path, str]] = field(default_factory=list)
+    other: list[Path] = field(default_factory=list)
+
+    @classmethod
+    def scan(cls, out: Path) -> RunFolder:
+        """Sorts every entry of ``out`` (nothing when it does not exist)."""
+        rf = cls(out, owned_kind(out))
+        for p in sorted(out.iterdir()) if out.is_dir() else []:
+            if _TEMP_NAME.fullmatch(p.name) and not p.is_symlink():
+                rf.temps.append(p)
+            elif not _is_run_name(p.name):
+                rf.other.append(p)
+            elif (why := _not_ours(p)) is not None:
+                rf.foreign.append((p, why))
+            elif p.name not in (LOCK_FILE, MARKER_FILE):
+                rf.runs.append(p)
+        return rf
+
+
+def check_out_dir(out: Path, resume: str | Path | None, overwrite: bool) -> RunFolder:
+    """Before any work, and writing nothing: ``out`` must be a folder we can write, whose
+    entries at a run's names are all ours (no links; see :class:`RunFolder`), holding no
+    earlier run unless it is resumed (``resume``) or replaced (``overwrite``). ``overwrite``
+    of a folder without the run marker needs it to hold only recognisable run files (a run
+    from before the marker existed): the user's files there would say it is not a run folder.
+    """
     if resume is not None and overwrite:
         raise ValueError("--overwrite: cannot be combined with --resume")
     if out.exists() and not out.is_dir():
         raise ValueError(f"train.out_dir: {out} exists and is not a folder")
     check_output("train.out_dir", out, folder=True)
-    earlier = _run_contents(out)
-    if earlier and resume is None and not overwrite:
-        names = ", ".join(p.name + ("/" if p.is_dir() else "") for p in earlier[:4])
+    rf = RunFolder.scan(out)
+    if rf.kind not in (None, "run"):
+        raise ValueError(f"train.out_dir: {out} is an ElasticFlow {rf.kind} folder, not a run's")
+    if rf.foreign:
+        p, why = rf.foreign[0]
+        raise ValueError(
+            f"train.out_dir: {p} {why}, so it is not a run file of this project; nothing was "
+            "changed: move it away or choose another train.out_dir"
+        )
+    if rf.runs and resume is None and not overwrite:
+        names = ", ".join(p.name + ("/" if p.is_dir() else "") for p in rf.runs[:4])
         raise FileExistsError(
             f"train.out_dir: {out} already holds a run ({names}); pass --resume to continue it,"
             " --overwrite to replace it, or choose another train.out_dir"
         )
+    if overwrite and rf.kind is None and rf.other:
+        raise ValueError(
+            f"--overwrite: {out} is not marked as a run folder ({MARKER_FILE}) and holds "
+            f"{rf.other[0].name!r}, which no run writes; nothing was removed: choose another "
+            "train.out_dir"
+        )
+    return rf
+
+
+class RunLock:
+    """An exclusive ``fcntl.flock`` on ``out/.elasticflow.lock``, held while a run trains: a
+    second run into the same folder is refused with one line (the lock ends with the process,
+    so a killed run never leaves it held)."""
+
+    def __init__(self, out: Path) -> None:
+        self.path = out / LOCK_FILE
+        with writing("train.out_dir", out):
+            out.mkdir(parents=True, exist_ok=True)
+            fd = os.open(self.path, os.O_RDWR | os.O_CREAT | os.O_NOFOLLOW | os.O_CLOEXEC, 0o644)
+        try:
+            if not stat.S_ISREG(os.fstat(fd).st_mode):
+                raise ValueError(f"train.out_dir: {self.path} is not a regular file")
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                holder = os.pread(fd, 32, 0).decode(errors="replace").strip() or "?"
+                raise ValueError(
+                    f"train.out_dir: {out} is in use by another training run (pid {holder}); "
+                    "wait for it to end, or choose another train.out_dir"
+                ) from None
+            os.ftruncate(fd, 0)
+            os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+        except BaseException:
+            os.close(fd)
+            raise
+        self.fd: int | None = fd
+
+    def release(self) -> None:
+        """Unlocks (closing the file releases the lock)."""
+        if self.fd is not None:
+            os.close(self.fd)
+            self.fd = None
+
+
+def _remove(p: Path) -> None:
+    """Removes a run entry or temporary: a real folder as a tree (links inside are unlinked,
+    never followed), anything else as one name."""
+    if p.is_dir() and not p.is_symlink():
+        shutil.rmtree(p)
+    else:
+        p.unlink(missing_ok=True)
+
+
+def _prepare_out_dir(out: Path, resume: str | Path | None, overwrite: bool) -> None:
+    """Under the run's lock: checks ``out`` again (:func:`check_out_dir`), removes the earlier
+    run with ``overwrite`` (only what was recognised as ours, all of it checked first), marks
+    the folder as a run's and removes the stale temporaries of a killed run."""
+    rf = check_out_dir(out, resume, overwrite)
+    with writing("train.out_dir", out):
+        for p in (rf.runs if overwrite else []) + rf.temps:
+            _remove(p)
+        if rf.kind is None:
+            write_marker(out, "run")
+
+
+@contextlib.contextmanager
+def _interrupt_deferred() -> Iterator[None]:
+    """Runs a checkpoint save to its end through a Ctrl-C: the interrupt is raised when the
+    save is complete (a second Ctrl-C stops it at once; the save then removes its temporary,
+    and the checkpoints before it are untouched). Only the main thread can handle signals."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    pending: list[int] = []
+
+    def handler(signum: int, frame: Any) -> None:
+        if pending:
+            raise KeyboardInterrupt
+        pending.append(signum)
+
+    previous = signal.signal(signal.SIGINT, handler)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous if previous is not None else signal.SIG_DFL)
+    if pending:
+        raise KeyboardInterrupt
+
+
+class TrainingInterrupted(KeyboardInterrupt):
+    """Ctrl-C during :func:`train`: ``step`` reached, ``checkpoint`` the last complete one
+    (None when none was written)."""
+
+    def __init__(self, step: int, checkpoint: Path | None) -> None:
+        super().__init__(step, checkpoint)
+        self.step = step
+        self.checkpoint = checkpoint
 
 
 @dataclass
@@ -373,6 +591,7 @@ class _Run:
     step: int = 0
     trained_before: float = 0.0
     t0: float = 0.0
+    last_ckpt: Path | None = None  # the last complete checkpoint (written or resumed)
     gen: torch.Generator = field(init=False)  # the per-step draws, seeded after a resume
 
 
@@ -382,16 +601,6 @@ class _RunLog:
 
     file: typing.TextIO
     writer: Any
-
-
-def _prepare_out_dir(out: Path, resume: str | Path | None, overwrite: bool) -> None:
-    """Checks ``out`` (:func:`check_out_dir`) and, with ``overwrite``, removes the earlier run."""
-    check_out_dir(out, resume, overwrite)
-    if overwrite:
-        import shutil
-
-        for old in _run_contents(out):
-            shutil.rmtree(old) if old.is_dir() else old.unlink()
 
 
 def _seed_process(cfg: Config, env: DistEnv) -> None:
@@ -423,9 +632,71 @@ def _build_run(cfg: Config, env: DistEnv, device: torch.device) -> _Run:
                 opt, ema, Path(t.out_dir), fold)  # fmt: skip
 
 
-def _resume_from(run: _Run, resume: str | Path) -> None:
+def _check_same_config(cfg: Config, saved: dict[str, Any], where: Path) -> None:
+    """Refuses a checkpoint trained with another network: every ``model`` field, and the
+    objective's ``kind`` and ``prediction`` (what the network's output means), must be the
+    same; the error names each field that differs."""
+    mine = cfg.to_dict()
+    diffs = []
+    for section, keys in (("model", list(mine["model"])), ("objective", ["kind", "prediction"])):
+        theirs = saved.get(section)
+        theirs = theirs if isinstance(theirs, dict) else {}
+        for k in keys:
+            if k in theirs and theirs[k] != mine[section][k]:
+                diffs.append(f"{section}.{k} = {theirs[k]!r} there, {mine[section][k]!r} here")
+    if diffs:
+        more = f" and {len(diffs) - 4} more" if len(diffs) > 4 else ""
+        raise ValueError(
+            f"resume: {where} was trained with another config ({'; '.join(diffs[:4])}{more}); "
+            "resume with the config it was trained with, or start a new train.out_dir"
+        )
+
+
+def _plain_number(v: Any) -> bool:
+    return isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
+
+
+def _load_optimizer(run: _Run, state: dict[str, Any], where: str) -> None:
+    """Loads AdamW's state after checking it fits this model: as many parameter groups and
+    parameters, every moment tensor of its parameter's shape and finite, every
+    hyper-parameter a finite number (or a flag)."""
+    groups, slots = state.get("param_groups"), state.get("state")
+    mine = run.opt.param_groups
+    if not isinstance(groups, list) or len(groups) != len(mine) or not isinstance(slots, dict):
+        raise ValueError(f"resume: {where}: the optimiser state has another layout")
+    for g, m in zip(groups, mine, strict=True):
+        if not isinstance(g, dict) or len(g.get("params", ())) != len(m["params"]):
+            raise ValueError(f"resume: {where}: the optimiser state is for another network")
+        for k, v in g.items():
+            ok = v is None or isinstance(v, bool) or _plain_number(v) or (
+                isinstance(v, list | tuple) and all(_plain_number(x) for x in v))  # fmt: skip
+            if not ok:
+                raise ValueError(f"resume: {where}: optimiser setting {k!r} = {v!r:.40} is invalid")
+    params = [p for m in mine for p in m["params"]]
+    for idx, slot in slots.items():
+        if not isinstance(idx, int) or not 0 <= idx < len(params) or not isinstance(slot, dict):
+            raise ValueError(f"resume: {where}: optimiser state entry {idx!r} is invalid")
+        for name, t in slot.items():
+            if not isinstance(t, torch.Tensor):
+                continue
+            shape_ok = t.shape == params[idx].shape or (name == "step" and t.numel() == 1)
+            if not shape_ok or not bool(torch.isfinite(t).all()):
+                raise ValueError(
+                    f"resume: {where}: optimiser tensor {idx}.{name} has shape "
+                    f"{list(t.shape)} (parameter {list(params[idx].shape)}) or holds NaN/inf"
+                )
+    try:
+        run.opt.load_state_dict(state)
+    except (ValueError, KeyError, TypeError, RuntimeError) as e:
+        raise ValueError(f"resume: {where}: the optimiser state does not fit ({e})") from None
+
+
+def _resume_from(run: _Run, resume: str | Path) -> bool:
     """Loads the weights, EMA, optimiser, step and training time of a training checkpoint
-    (``"auto"``: the run directory's newest), and its torch RNG state in one process."""
+    (``"auto"``: the run directory's newest), and its torch RNG state in one process, each
+    checked first (same config, finite weights of the right shapes, ``0 <= step``); returns
+    whether the checkpoint is already at ``train.steps`` (training complete). A step past
+    ``train.steps`` is an error (the config asks for fewer steps than were done)."""
     ck_path = _auto_resume_path(run.out) if str(resume) == "auto" else Path(resume)
     ck = load_checkpoint(ck_path)
     if "optimizer" not in ck:
@@ -433,28 +704,49 @@ def _resume_from(run: _Run, resume: str | Path) -> None:
             f"resume: {ck_path} holds a policy but no training state "
             "(training_state.safetensors); resume from a training checkpoint"
         )
-    run.model.load_state_dict(ck["model"])
-    run.ema.model.load_state_dict(ck["ema"])
-    run.opt.load_state_dict(ck["optimizer"])
-    run.step = int(ck["step"])
-    run.trained_before = float(ck.get("train_seconds", 0.0))
-    if run.env.world == 1 and "torch" in ck.get("rng", {}):
-        torch.set_rng_state(ck["rng"]["torch"])
+    _check_same_config(run.cfg, ck["config"], ck_path)
+    step, seconds, steps = ck["step"], ck.get("train_seconds", 0.0), run.cfg.train.steps
+    if step < 0:
+        raise ValueError(f"resume: {ck_path / 'config.json'}: step is {step}, must be >= 0")
+    if not (_plain_number(seconds) and seconds >= 0):
+        raise ValueError(f"resume: {ck_path / 'config.json'}: train_seconds is {seconds!r}")
+    if step > steps:
+        raise ValueError(
+            f"train.steps: {steps}, but {ck_path} is already at step {step}; raise train.steps "
+            "to continue it"
+        )
+    load_weights(run.model, ck["model"], str(ck_path / "training_state.safetensors"))
+    load_weights(run.ema.model, ck["ema"], str(ck_path / "model.safetensors"))
+    _load_optimizer(run, ck["optimizer"], str(ck_path / "training_state.safetensors"))
+    run.step = int(step)
+    run.trained_before = float(seconds)
+    run.last_ckpt = ck_path
+    rng = ck.get("rng", {}).get("torch")
+    if run.env.world == 1 and rng is not None:
+        try:
+            torch.set_rng_state(rng)
+        except (RuntimeError, TypeError) as e:
+            raise ValueError(f"resume: {ck_path}: invalid RNG state ({e})") from None
+    return bool(step == steps)
 
 
 def _open_log(run: _Run, resume: str | Path | None) -> _RunLog:
-    """Writes ``config.yaml`` and opens ``log.csv`` (appended to on a resume that has one; a new
-    file starts with the header row)."""
-    out = run.out
-    out.mkdir(parents=True, exist_ok=True)
+    """Writes ``config.yaml`` (atomically) and opens ``log.csv`` (appended to on a resume that
+    has one; a new file starts with the header row). Both were checked to be regular files of
+    this project, never links (:func:`check_out_dir`)."""
     import yaml
 
-    (out / "config.yaml").write_text(yaml.safe_dump(run.cfg.to_dict(), sort_keys=False))
-    new = not (out / "log.csv").exists() or resume is None
-    log_file = open(out / "log.csv", "w" if new else "a", newline="")
-    writer = csv.writer(log_file)
-    if new:
-        writer.writerow(["step", "loss", "mse", "horizon_loss", "lr", "steps_per_s", "time_s"])
+    out = run.out
+    write_output(out / "config.yaml", yaml.safe_dump(run.cfg.to_dict(), sort_keys=False),
+                 name="train.out_dir")  # fmt: skip
+    path = out / "log.csv"
+    new = not path.exists() or resume is None
+    with writing("train.out_dir", path):
+        log_file = open(path, "w" if new else "a", newline="")
+        writer = csv.writer(log_file)
+        if new:
+            writer.writerow(_LOG_HEADER)
+            log_file.flush()
     return _RunLog(log_file, writer)
 
 
@@ -474,9 +766,20 @@ def _checkpoint_info(run: _Run, at: int) -> dict[str, Any]:
     }
 
 
+def _save(path: Path, state: dict[str, Any]) -> None:
+    """One checkpoint folder of this run, replacing the run's own earlier one at ``path``
+    (``overwrite=True`` where :func:`save_checkpoint` asks for it). A Ctrl-C waits for the
+    save to end; a full disk is one line naming the folder."""
+    kwargs: dict[str, Any] = {}
+    if "overwrite" in inspect.signature(save_checkpoint).parameters:
+        kwargs["overwrite"] = True
+    with _interrupt_deferred(), writing("train.out_dir", path):
+        save_checkpoint(path, state, **kwargs)
+
+
 def _save_training_checkpoint(run: _Run, at: int) -> Path:
     """Writes ``ckpt_<at>/`` and ``last/`` (record, weights, EMA, optimiser, RNG); returns the
-    former."""
+    former, which is then the run's last complete checkpoint."""
     state = dict(
         _checkpoint_info(run, at),
         model=run.model.state_dict(),
@@ -485,8 +788,9 @@ def _save_training_checkpoint(run: _Run, at: int) -> Path:
         rng={"torch": torch.get_rng_state()},
     )
     path = run.out / f"ckpt_{at:07d}"
-    save_checkpoint(path, state)
-    save_checkpoint(run.out / "last", state)
+    _save(path, state)
+    run.last_ckpt = path
+    _save(run.out / "last", state)
     return path
 
 
@@ -566,11 +870,12 @@ def _log_row(
     ``time.monotonic``) and flushes it."""
     step = run.step
     h_value = float(h_loss.detach())
-    log.writer.writerow(
-        [step, f"{loss_value:.6g}", f"{metrics['mse']:.6g}", f"{h_value:.6g}",
-         f"{lr_at(step - 1, run.cfg):.3g}", f"{rate:.3f}", f"{now - run.t0:.1f}"]
-    )  # fmt: skip
-    log.file.flush()
+    with writing("train.out_dir", run.out / "log.csv"):
+        log.writer.writerow(
+            [step, f"{loss_value:.6g}", f"{metrics['mse']:.6g}", f"{h_value:.6g}",
+             f"{lr_at(step - 1, run.cfg):.3g}", f"{rate:.3f}", f"{now - run.t0:.1f}"]
+        )  # fmt: skip
+        log.file.flush()
 
 
 def _progress_bar(run: _Run) -> Any:
@@ -632,40 +937,79 @@ def train(
 ) -> TrainResult:
     """Trains the policy of ``cfg``; returns the model and the last checkpoint written.
 
-    ``resume``: a checkpoint folder (or the run directory's ``last`` when ``"auto"``).
-    ``overwrite``: replace an earlier run in ``train.out_dir`` (its ``config.yaml``,
-    ``log.csv``, ``last/`` and ``ckpt_*/``; nothing else there is touched). Without either, a
-    folder that holds a run is an error (``FileExistsError``) before any work.
+    ``resume``: a checkpoint folder (or the run directory's newest when ``"auto"``) trained
+    with the same model config; one already at ``train.steps`` returns at once
+    (``TrainResult.complete``). ``overwrite``: replace an earlier run in ``train.out_dir``
+    (its ``config.yaml``, ``log.csv``, ``last/`` and ``ckpt_*/``, each recognised as this
+    project's; nothing else there is touched). Without either, a folder that holds a run is an
+    error (``FileExistsError``) before any work. The folder is checked (:func:`check_out_dir`)
+    before the data is read, and written only after the data, the network and the checkpoint
+    resumed from have been read and checked, under the folder's lock (:class:`RunLock`).
+    Ctrl-C raises :class:`TrainingInterrupted`, naming the last complete checkpoint.
     ``sync=False`` skips the gradient all-reduce (only for testing that it matters).
     """
     cfg.validate()
     t = cfg.train
     env = init_distributed("cuda" if pick_device(t.device, DistEnv()).type == "cuda" else "cpu")
     if env.main:
-        _prepare_out_dir(Path(t.out_dir), resume, overwrite)
+        check_out_dir(Path(t.out_dir), resume, overwrite)
     device = pick_device(t.device, env)
     _seed_process(cfg, env)
     run = _build_run(cfg, env, device)
-    if resume is not None:
-        _resume_from(run, resume)
+    if resume is not None and _resume_from(run, resume):
+        return dataclasses.replace(_result(run, run.last_ckpt, float("nan")), complete=True)
     broadcast_parameters(run.model, env)
     run.gen = torch.Generator(device=device).manual_seed(t.seed * 1000 + env.rank + run.step)
-    log = _open_log(run, resume) if env.main else None
-    batches = _batches(run.sampler, cfg, env, start_epoch=run.step, language=run.language)
-    bar = _progress_bar(run) if progress and env.main else None
-    run.t0 = time.monotonic()
-    last_ckpt, loss_value = _train_loop(run, batches, log, bar, sync)
-    if bar is not None:
-        bar.close()
-    if log is not None:
-        log.file.close()
+    lock = RunLock(run.out) if env.main else None
+    log, bar = None, None
+    try:
+        if env.main:
+            _prepare_out_dir(run.out, resume, overwrite)
+            log = _open_log(run, resume)
+        batches = _batches(run.sampler, cfg, env, start_epoch=run.step, language=run.language)
+        bar = _progress_bar(run) if progress and env.main else None
+        run.t0 = time.monotonic()
+        last_ckpt, loss_value = _train_loop(run, batches, log, bar, sync)
+    except KeyboardInterrupt:
+        raise TrainingInterrupted(run.step, run.last_ckpt) from None
+    except OutputError as e:
+        raise OutputError(f"{e}; the last complete checkpoint is {run.last_ckpt}") from None
+    finally:
+        _close(bar, log)
+        if env.main:
+            _clean_temporaries(run.out)
+        if lock is not None:
+            lock.release()
     if env.world > 1:
         dist.barrier()
     return _result(run, last_ckpt, loss_value)
 
 
+def _close(bar: Any, log: _RunLog | None) -> None:
+    """Closes the progress bar and ``log.csv`` (a close that fails on a full disk is not a
+    second error: the write before it was already reported)."""
+    if bar is not None:
+        bar.close()
+    if log is not None:
+        try:
+            log.file.close()
+        except OSError:
+            pass
+
+
+def _clean_temporaries(out: Path) -> None:
+    """Removes the temporaries a failed or interrupted save left in the run folder."""
+    for p in RunFolder.scan(out).temps:
+        try:
+            _remove(p)
+        except OSError:
+            pass
+
+
 def main(argv: list[str] | None = None) -> int:
-    """``elasticflow train`` entry point."""
+    """``elasticflow train`` entry point: 0 trained (or already complete), 2 a bad input, a
+    full disk or a refused folder (one line), 130 Ctrl-C (one line naming the last complete
+    checkpoint)."""
     import argparse
 
     from elasticflow.config import load_config
@@ -695,10 +1039,23 @@ def main(argv: list[str] | None = None) -> int:
         result = train(
             cfg, resume=args.resume, progress=not args.no_progress, overwrite=args.overwrite
         )
+    except TrainingInterrupted as e:
+        where = f"last complete checkpoint {e.checkpoint}" if e.checkpoint else "no checkpoint"
+        print(f"elasticflow train: interrupted (Ctrl-C) at step {e.step}; {where}",
+              file=sys.stderr)  # fmt: skip
+        return 130
+    except KeyboardInterrupt:
+        print("elasticflow train: interrupted (Ctrl-C) before training; nothing was written",
+              file=sys.stderr)  # fmt: skip
+        return 130
     except (ValueError, OSError, FloatingPointError) as e:
-        print(f"elasticflow train: error: {e}", file=sys.stderr)
+        print(f"elasticflow train: error: {' '.join(str(e).split())}", file=sys.stderr)
         return 2
-    if result.checkpoint is not None:
+    if result.complete:
+        print(f"elasticflow train: {result.checkpoint} is at step {result.steps} = train.steps;"
+              " training is already complete, nothing was written (raise train.steps to "
+              "continue it)")  # fmt: skip
+    elif result.checkpoint is not None:
         print(
             f"trained {result.steps} steps in {result.seconds:.1f} s, final loss "
             f"{result.final_loss:.4g}; checkpoint {result.checkpoint}"
