@@ -84,7 +84,8 @@ def test_save_pretrained_from_pretrained_gives_bitwise_identical_actions(tmp_pat
     folder, one_file = tmp_path / "copy", tmp_path / "copy.safetensors"
     net.save_pretrained(folder)
     net.save_pretrained(one_file)
-    assert {p.name for p in folder.iterdir()} == {"model.safetensors", "config.json", ".elasticflow"}
+    names = {p.name for p in folder.iterdir()}
+    assert names == {"model.safetensors", "config.json", ".elasticflow"}
     assert one_file.is_file()
     rng = np.random.default_rng(0)
     stats = load_checkpoint(DEFAULT_MODEL)["norm_stats"]

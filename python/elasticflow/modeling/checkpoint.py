@@ -491,8 +491,10 @@ def _replaceable(p: Path) -> bool:
     return isinstance(meta, dict) and meta.get("format") == CHECKPOINT_FORMAT
 
 
-def _refuse_existing(p: Path, overwrite: bool) -> None:
-    """Refuses to replace ``p`` unless ``overwrite`` and it is this project's checkpoint."""
+def _refuse_existing(p: Path, overwrite: bool, training: bool) -> None:
+    """Refuses to replace ``p`` unless ``overwrite`` and it is this project's checkpoint (and,
+    when it holds a training state, the new one, ``training``, does too: a policy-only export
+    never replaces a run's checkpoint)."""
     if p.is_symlink() and p.suffix != ".safetensors":
         raise CheckpointError(f"checkpoint: {p} is a symbolic link; not replaced")
     if not p.exists():
@@ -511,6 +513,12 @@ def _refuse_existing(p: Path, overwrite: bool) -> None:
         if not any(p.iterdir()):
             return  # an empty folder: nothing to lose
         ours, what = _replaceable(p), "an ElasticFlow checkpoint folder"
+        state = (p / TRAINING_STATE_FILE).exists() or (p / TRAINING_STATE_META).exists()
+        if ours and not training and state:
+            raise CheckpointError(
+                f"checkpoint: {p} is a training checkpoint (it holds {TRAINING_STATE_FILE}); "
+                "not replaced by a policy-only one"
+            )
     if not ours:
         raise CheckpointError(
             f"checkpoint: {p} holds something other than {what} (files this project did not "
@@ -563,7 +571,7 @@ def save_checkpoint(path: str | Path, ck: dict[str, Any], *, overwrite: bool = F
     """
     p = Path(path)
     text = _config_json(ck)
-    _refuse_existing(p, overwrite)
+    _refuse_existing(p, overwrite, "optimizer" in ck)
     if p.suffix == ".safetensors":
         from safetensors.torch import save
 
