@@ -26,6 +26,10 @@ Modes:
 
 Episodes of one task run in lockstep in one worker process so that their planning requests are
 batched into one network call (the measured latency is still batch 1). Workers split the tasks.
+The progress bar (stderr) advances per finished episode, so a long task shows it is moving.
+Ctrl-C stops the evaluation with one line and exit code 130: the workers ignore SIGINT (the
+terminal sends it to the whole process group) and are terminated by the parent, and the
+``--json`` and ``--plot`` outputs are not written (an existing file stays as it was).
 
 Output JSON::
 
@@ -45,9 +49,13 @@ import argparse
 import math
 import multiprocessing as mp
 import os
+import queue
+import signal
 import sys
+import threading
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -239,11 +247,21 @@ def resolve_operating_point(args: argparse.Namespace, settings: EvalSettings, po
 _WORKER: dict[str, Any] = {}
 
 
-def _init_worker(settings: EvalSettings) -> None:
+def _init_worker(settings: EvalSettings, progress: Any = None) -> None:
+    """A worker process's setup (:func:`_setup_worker`); it ignores SIGINT: a Ctrl-C reaches
+    every process of the group, and the parent ends the workers itself."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    _setup_worker(settings, progress)
+
+
+def _setup_worker(settings: EvalSettings, progress: Any = None) -> None:
+    """The policy and environments of this process, and ``progress`` (a queue that gets the
+    number of episodes each time some finish; None: no reports)."""
     import torch
 
     torch.set_num_threads(1)
     _WORKER["settings"] = settings
+    _WORKER["progress"] = progress
     _WORKER["policy"] = make_policy(settings)
     _WORKER["envs"] = {}
 
@@ -290,11 +308,17 @@ def _episode_noise(policy: Any, mode: str, seeds: list[int]) -> Any:
     return z.to(p.device)
 
 
-def run_task(task: str, settings: EvalSettings, policy: Any | None = None) -> dict[str, Any]:
+def run_task(
+    task: str,
+    settings: EvalSettings,
+    policy: Any | None = None,
+    progress: Callable[[int], object] | None = None,
+) -> dict[str, Any]:
     """Runs ``settings.episodes`` episodes of ``task``, ``settings.lockstep`` at a time in
     lockstep (their planning requests batched), reusing that many environments; returns raw
     per-episode results: ``success`` [E] bool, ``steps`` [E], ``jerk`` [E], ``jerk_ee`` [E],
-    ``horizon_s`` (every chunk's T), ``underruns``, ``dropped``."""
+    ``horizon_s`` (every chunk's T), ``underruns``, ``dropped``. ``progress(n)`` is called
+    as episodes finish (``n`` of them; ``settings.episodes`` in all)."""
     policy = policy if policy is not None else _WORKER["policy"]
     width = max(1, min(settings.lockstep, settings.episodes))
     own = policy is _WORKER.get("policy")
@@ -304,7 +328,7 @@ def run_task(task: str, settings: EvalSettings, policy: Any | None = None) -> di
                            "underruns": 0, "dropped": 0}  # fmt: skip
     for first in range(0, settings.episodes, width):
         episodes = list(range(first, min(settings.episodes, first + width)))
-        wave = _run_wave(task, settings, policy, envs[: len(episodes)], episodes)
+        wave = _run_wave(task, settings, policy, envs[: len(episodes)], episodes, progress)
         for key in ("success", "steps", "jerk", "jerk_ee"):
             out[key] += wave[key]
         out["underruns"] += wave["underruns"]
@@ -317,9 +341,16 @@ def run_task(task: str, settings: EvalSettings, policy: Any | None = None) -> di
 
 
 def _run_wave(
-    task: str, settings: EvalSettings, policy: Any, envs: list[MetaWorldTask], episodes: list[int]
+    task: str,
+    settings: EvalSettings,
+    policy: Any,
+    envs: list[MetaWorldTask],
+    episodes: list[int],
+    progress: Callable[[int], object] | None = None,
 ) -> dict[str, Any]:
     from elasticflow._core import ActionScheduler, JerkAccumulator
+
+    done = progress or (lambda n: None)
 
     n = len(episodes)
     seeds = [task_seed(settings.seed + EVAL_SEED_OFFSET, task, e) for e in episodes]
@@ -386,11 +417,13 @@ def _run_wave(
             if r.success:
                 success[i] = True
                 steps[i] = k + 1
+                done(1)
             else:
                 still.append(i)
         active = still
         if not active:
             break
+    done(len(active))  # the episodes that ran to the step limit
 
     def value(acc: Any) -> float:
         v = acc.value
@@ -408,7 +441,8 @@ def _run_wave(
 
 
 def _run_task_worker(task: str) -> dict[str, Any]:
-    return run_task(task, _WORKER["settings"])
+    q = _WORKER.get("progress")
+    return run_task(task, _WORKER["settings"], progress=None if q is None else q.put)
 
 
 # ------------------------------------------------------------------------------------------
@@ -610,30 +644,72 @@ def _measure_latency(
     }
 
 
+@contextmanager
+def _sigint_ignored() -> Iterator[None]:
+    """SIGINT ignored while the block runs (on the main thread; elsewhere a no-op): processes
+    started in it inherit the ignored signal from their first instruction on."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    old = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, old)
+
+
 def _run_tasks(
     tasks: list[str], settings: EvalSettings, workers: int, name: str
 ) -> list[dict[str, Any]]:
     """:func:`run_task` results of every task: in this process with one worker, else in a pool
-    of ``workers`` spawned processes (in completion order), with a progress bar."""
+    of ``workers`` spawned processes (in completion order), with a progress bar (stderr) that
+    advances per finished episode. On Ctrl-C the bar is closed and the workers terminated
+    before the ``KeyboardInterrupt`` goes on (``elasticflow`` reports it in one line)."""
     from tqdm import tqdm
 
     raw: list[dict[str, Any]] = []
-    bar = tqdm(total=len(tasks), desc=f"eval {name}", unit="task")
-    if workers == 1:
-        _init_worker(settings)
-        for t in tasks:
-            raw.append(_run_task_worker(t))
-            bar.update(1)
-    else:
-        ctx = mp.get_context("spawn")
-        with ctx.Pool(workers, initializer=_init_worker, initargs=(settings,)) as pool:
-            for r in pool.imap_unordered(_run_task_worker, tasks):
-                raw.append(r)
-                bar.update(1)
-                done = [x["success"] for x in raw]
-                bar.set_postfix(success=f"{100 * np.mean(np.concatenate(done)):.1f}%")
-    bar.close()
+    bar = tqdm(total=len(tasks) * settings.episodes, desc=f"eval {name}", unit="episode")
+
+    def finished(r: dict[str, Any]) -> None:
+        raw.append(r)
+        rate = 100 * np.mean(np.concatenate([x["success"] for x in raw]))
+        bar.set_postfix(tasks=f"{len(raw)}/{len(tasks)}", success=f"{rate:.1f}%")
+
+    try:
+        if workers == 1:
+            _setup_worker(settings)
+            for t in tasks:
+                finished(run_task(t, settings, progress=bar.update))
+        else:
+            ctx = mp.get_context("spawn")
+            reports = ctx.Queue()
+            with _sigint_ignored():  # the workers start with SIGINT ignored
+                pool = ctx.Pool(workers, initializer=_init_worker, initargs=(settings, reports))
+            with pool:
+                results = pool.imap_unordered(_run_task_worker, tasks)
+                while len(raw) < len(tasks):
+                    try:
+                        finished(results.next(timeout=0.2))
+                    except mp.TimeoutError:
+                        pass
+                    _drain(reports, bar)
+                _drain(reports, bar)
+            reports.close()
+    finally:
+        bar.close()
     return raw
+
+
+def _drain(reports: Any, bar: Any) -> None:
+    """Advances ``bar`` by the episodes the workers reported finished."""
+    n = 0
+    try:
+        while True:
+            n += int(reports.get_nowait())
+    except queue.Empty:
+        pass
+    if n:
+        bar.update(n)
 
 
 def _run_config(
