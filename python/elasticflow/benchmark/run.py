@@ -21,7 +21,7 @@ from typing import Any
 
 from elasticflow.checks import check_float
 from elasticflow.deploy.robot import Robot
-from elasticflow.deploy.runner import RealtimeRunner, format_report
+from elasticflow.deploy.runner import RealtimeRunner, RunReport, format_report
 
 __all__ = ["EXIT_BAD_INPUT", "EXIT_FAULT", "main"]
 
@@ -151,6 +151,12 @@ def main(argv: list[str] | None = None) -> int:
             print(f"elasticflow run: error: {e}; the report above was not saved", file=sys.stderr)
             return EXIT_FAULT
         print(f"  report            {args.json}")
+    return _exit_code(report)
+
+
+def _exit_code(report: RunReport) -> int:
+    """128 + N when signal N arrived during the run (also after another stop reason), 1 when a
+    fault stopped it, else 0."""
     stopped_by = report.signal or (
         report.stop_reason if report.stop_reason in ("SIGINT", "SIGTERM") else None
     )
