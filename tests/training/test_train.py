@@ -48,8 +48,10 @@ def test_cli_trains_logs_checkpoints_and_resumes(demo_file: Path, tmp_path: Path
         "ckpt_0000010", "ckpt_0000020", "ckpt_0000030", "last"
     }  # fmt: skip
     assert {p.name for p in (out / "last").iterdir()} == {
-        "model.safetensors", "config.json", "training_state.safetensors", "training_state.json"
+        "model.safetensors", "config.json", "training_state.safetensors", "training_state.json",
+        ".elasticflow",  # the checkpoint's marker (outputs.MARKER_FILE)
     }  # fmt: skip
+    assert (out / ".elasticflow").is_file() and (out / ".elasticflow.lock").is_file()
     ck = load_checkpoint(out / "last")
     assert ck["step"] == 30 and ck["control_hz"] == 20.0
     assert set(ck["norm_stats"]) >= {"action_min", "action_max", "state_mean", "state_std"}
