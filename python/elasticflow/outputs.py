@@ -95,8 +95,16 @@ def check_free_space(name: str, path: str | Path, nbytes: int) -> None:
     if free < nbytes:
         raise OutputError(
             f"{name}: cannot write {path}: no space left on device "
-            f"(needs about {nbytes / 1e6:.1f} MB, {free / 1e6:.1f} MB free)"
+            f"(needs about {_size(nbytes)}, {_size(free)} free)"
         )
+
+
+def _size(nbytes: int) -> str:
+    """A byte count in words: ``512 B``, ``3.2 kB``, ``8.1 MB``, ``2.0 GB``."""
+    for unit, scale in (("GB", 1e9), ("MB", 1e6), ("kB", 1e3)):
+        if nbytes >= scale:
+            return f"{nbytes / scale:.1f} {unit}"
+    return f"{nbytes} B"
 
 
 def temp_path(target: str | Path, *, folder: bool = False, suffix: str = ".tmp") -> Path:
