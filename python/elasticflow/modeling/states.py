@@ -78,8 +78,8 @@ def check_states(
         raise ValueError(f"{name}: expected shape {want}, got {list(a.shape)}")
     if a.shape[-1] != state_dim:
         raise ValueError(f"{name}: expected {state_dim} values, got {a.shape[-1]}")
-    ok = np.abs(a) <= MAX_STATE_ABS  # False for NaN
-    if not ok.all():
+    if a.size and not np.abs(a).max() <= MAX_STATE_ABS:  # the max of NaN is NaN: refused
+        ok = np.abs(a) <= MAX_STATE_ABS
         at = np.unravel_index(int(np.flatnonzero(~ok)[0]), a.shape)
         raise ValueError(
             f"{name}{_where(at)} is {_plain(a[at])!r}: a state entry must be a finite number of"
