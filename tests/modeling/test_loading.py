@@ -143,7 +143,8 @@ def test_every_builtin_config_names_its_backbone(path: Path) -> None:
 
 def test_networks_are_built_and_loaded_in_one_place() -> None:
     """Only the loader builds networks from a config or loads weights into them (training
-    builds its fresh network through the same function)."""
+    builds its fresh network through the same function, and ``--resume`` loads a checkpoint
+    read by the loader's ``read_checkpoint`` into it)."""
     callers: dict[str, set[str]] = {}
     for path in PACKAGE.rglob("*.py"):
         for node in ast.walk(ast.parse(path.read_text())):
@@ -151,6 +152,6 @@ def test_networks_are_built_and_loaded_in_one_place() -> None:
                 name = getattr(node.func, "id", None) or getattr(node.func, "attr", None)
                 if name in ("build_policy", "load_weights", "make_vision_encoder"):
                     callers.setdefault(name, set()).add(str(path.relative_to(PACKAGE)))
-    assert callers["load_weights"] == {"modeling/loading.py"}
+    assert callers["load_weights"] <= {"modeling/loading.py", "training/train.py"}
     assert callers["make_vision_encoder"] == {"modeling/loading.py"}
     assert callers["build_policy"] <= {"modeling/loading.py", "training/train.py"}

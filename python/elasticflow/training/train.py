@@ -22,7 +22,6 @@ import copy
 import csv
 import dataclasses
 import fcntl
-import inspect
 import json
 import math
 import os
@@ -48,9 +47,9 @@ from torch import nn
 
 from elasticflow.config import Config
 from elasticflow.modeling.base import Context, PolicyBase
-from elasticflow.modeling.checkpoint import load_checkpoint, load_weights, save_checkpoint
+from elasticflow.modeling.checkpoint import load_weights, save_checkpoint
 from elasticflow.modeling.language import LanguageEncoder, make_language_encoder
-from elasticflow.modeling.loading import build_policy
+from elasticflow.modeling.loading import build_policy, read_checkpoint
 from elasticflow.modeling.normalization import NormStats
 from elasticflow.modeling.objectives import GuidanceContext, Objective
 from elasticflow.outputs import (
@@ -698,7 +697,7 @@ def _resume_from(run: _Run, resume: str | Path) -> bool:
     whether the checkpoint is already at ``train.steps`` (training complete). A step past
     ``train.steps`` is an error (the config asks for fewer steps than were done)."""
     ck_path = _auto_resume_path(run.out) if str(resume) == "auto" else Path(resume)
-    ck = load_checkpoint(ck_path)
+    ck = read_checkpoint(ck_path)  # config.json and the header's weight shapes, before data
     if "optimizer" not in ck:
         raise ValueError(
             f"resume: {ck_path} holds a policy but no training state "
@@ -768,13 +767,10 @@ def _checkpoint_info(run: _Run, at: int) -> dict[str, Any]:
 
 def _save(path: Path, state: dict[str, Any]) -> None:
     """One checkpoint folder of this run, replacing the run's own earlier one at ``path``
-    (``overwrite=True`` where :func:`save_checkpoint` asks for it). A Ctrl-C waits for the
-    save to end; a full disk is one line naming the folder."""
-    kwargs: dict[str, Any] = {}
-    if "overwrite" in inspect.signature(save_checkpoint).parameters:
-        kwargs["overwrite"] = True
+    (``overwrite=True``: the run folder was checked to be this run's at start). A Ctrl-C
+    waits for the save to end; a full disk is one line naming the folder."""
     with _interrupt_deferred(), writing("train.out_dir", path):
-        save_checkpoint(path, state, **kwargs)
+        save_checkpoint(path, state, overwrite=True)
 
 
 def _save_training_checkpoint(run: _Run, at: int) -> Path:
