@@ -187,7 +187,7 @@ impl McapLogger {
                 return Err(io_err(&path, "it is not a regular file"));
             }
         }
-        let file = File::create(&path).map_err(|e| io_err(&path, e))?;
+        let file = File::create(&path).map_err(|e| io_err(&path, describe_io_error(&e)))?;
         let closing = Arc::new(std::sync::atomic::AtomicBool::new(false));
         let mut writer = mcap::WriteOptions::new()
             .compression(options.compression.to_mcap())
@@ -195,10 +195,18 @@ impl McapLogger {
             .compression_threads(0)
             .disable_seeking(true) // chunks are built in memory and reach the file whole
             .library(concat!("elasticflow/", env!("CARGO_PKG_VERSION")))
-            .create(DurableFile::new(file, Arc::clone(&closing)))
-            .map_err(|e| io_err(&path, e))?;
+            .create(DurableFile::new(
+                file,
+                Arc::clone(&closing),
+                DURABLE_HOLD_BYTES,
+            ))
+            .map_err(|e| io_err(&path, mcap_error_text(&e)))?;
         // the header alone, then the provisional trailer: a valid (empty) MCAP file from here on
-        writer.flush().map_err(|e| io_err(&path, e))?;
+        if let Err(e) = writer.flush() {
+            drop(writer);
+            let _ = std::fs::remove_file(&path); // empty: not even the header fitted
+            return Err(io_err(&path, mcap_error_text(&e)));
+        }
         let shared = Arc::new(Shared::default());
         let (tx, rx) = mpsc::channel();
         let worker = {
@@ -394,52 +402,114 @@ fn provisional_trailer() -> Vec<u8> {
 
 /// The file under the MCAP writer (which runs with seeking disabled, so it builds each chunk in
 /// memory and hands it over whole). Bytes are held until [`Write::flush`] (or until
-/// [`DURABLE_HOLD_BYTES`] accumulate), then written at the end of the data in one call followed
-/// by [`provisional_trailer`]; the next write starts where that trailer starts. Once `closing`
-/// is set (before the writer writes its real summary and footer) no trailer is added, and
-/// [`DurableFile::finish`] cuts the file to the real end.
+/// [`DURABLE_HOLD_BYTES`] accumulate, then up to the end of the last complete record), then
+/// written at the end of the data in one call followed by [`provisional_trailer`]; the next
+/// write starts where that trailer starts. Once `closing` is set (before the writer writes its
+/// real summary and footer) no trailer is added, and [`DurableFile::finish`] cuts the file to
+/// the real end.
+///
+/// A failed write (a full disk) puts the provisional trailer back right after the data of the
+/// last successful write and cuts off what the failed one left, so the file stays the valid
+/// MCAP file it was after that write; every later write fails without touching the file.
 struct DurableFile {
     file: File,
     /// Bytes of MCAP data in the file (the provisional trailer, if any, follows them).
     written: u64,
     /// Bytes from the writer not yet in the file.
     held: Vec<u8>,
+    /// End (absolute offset) of the last complete record among the bytes written and held.
+    record_end: u64,
+    /// A write failed: the file is as it was after the last good write; nothing more is written.
+    failed: bool,
+    /// Most bytes held before whole records are written without waiting for a flush.
+    hold_bytes: usize,
     closing: Arc<std::sync::atomic::AtomicBool>,
     trailer: Vec<u8>,
 }
 
 impl DurableFile {
-    fn new(file: File, closing: Arc<std::sync::atomic::AtomicBool>) -> Self {
+    fn new(file: File, closing: Arc<std::sync::atomic::AtomicBool>, hold_bytes: usize) -> Self {
         DurableFile {
             file,
             written: 0,
             held: Vec::with_capacity(1 << 16),
+            record_end: mcap::MAGIC.len() as u64, // the records start after the magic
+            failed: false,
+            hold_bytes,
             closing,
             trailer: provisional_trailer(),
         }
     }
 
-    fn write_out(&mut self) -> std::io::Result<()> {
+    /// Moves `record_end` over every record (opcode, u64 length, body) now complete in `held`.
+    fn advance_record_end(&mut self) {
+        let end = self.written + self.held.len() as u64;
+        self.record_end = self.record_end.max(self.written);
+        while self.record_end + 9 <= end {
+            let i = (self.record_end - self.written) as usize;
+            let mut len = [0u8; 8];
+            len.copy_from_slice(&self.held[i + 1..i + 9]);
+            match (self.record_end + 9).checked_add(u64::from_le_bytes(len)) {
+                Some(next) if next <= end => self.record_end = next,
+                _ => break,
+            }
+        }
+    }
+
+    /// Writes the held bytes up to the absolute offset `upto` (all of them when closing).
+    fn write_out(&mut self, upto: u64) -> std::io::Result<()> {
+        if self.failed {
+            return Err(std::io::Error::other(
+                "an earlier write to this file failed",
+            ));
+        }
         let closing = self.closing.load(Ordering::Acquire);
-        if self.held.is_empty() && closing {
+        let n = if closing {
+            self.held.len()
+        } else {
+            (upto.saturating_sub(self.written) as usize).min(self.held.len())
+        };
+        if n == 0 && closing {
             return Ok(());
         }
-        let n = self.held.len() as u64;
+        let rest = self.held.split_off(n);
         if !closing {
             self.held.extend_from_slice(&self.trailer);
         }
-        self.file.seek(SeekFrom::Start(self.written))?;
-        let result = self.file.write_all(&self.held);
-        self.held.clear();
-        result?;
-        self.written += n;
+        let result = self
+            .file
+            .seek(SeekFrom::Start(self.written))
+            .and_then(|_| self.file.write_all(&self.held));
+        self.held = rest;
+        if let Err(e) = result {
+            self.failed = true;
+            self.held = Vec::new();
+            self.restore();
+            return Err(e);
+        }
+        self.written += n as u64;
         Ok(())
+    }
+
+    /// After a failed write: the file ends with the provisional trailer right after the data
+    /// of the last good write, as it did before the failed one. Neither step needs new space:
+    /// the cut frees what the failed write took, and the trailer goes where it already was.
+    fn restore(&mut self) {
+        if self.written == 0 {
+            let _ = self.file.set_len(0); // not even the header was written
+            return;
+        }
+        let _ = self.file.set_len(self.written + self.trailer.len() as u64);
+        let _ = self
+            .file
+            .seek(SeekFrom::Start(self.written))
+            .and_then(|_| self.file.write_all(&self.trailer));
     }
 
     /// Writes what is held, cuts off a provisional trailer past the real end and `fsync`s.
     fn finish(mut self) -> std::io::Result<()> {
         self.closing.store(true, Ordering::Release);
-        self.write_out()?;
+        self.write_out(u64::MAX)?;
         self.file.set_len(self.written)?;
         self.file.sync_all()
     }
@@ -447,15 +517,31 @@ impl DurableFile {
 
 impl Write for DurableFile {
     fn write(&mut self, buf: &[u8]) -> std::io::Result<usize> {
+        if self.failed {
+            return Err(std::io::Error::other(
+                "an earlier write to this file failed",
+            ));
+        }
         self.held.extend_from_slice(buf);
-        if self.held.len() >= DURABLE_HOLD_BYTES {
-            self.write_out()?;
+        if self.held.len() >= self.hold_bytes {
+            if self.closing.load(Ordering::Acquire) {
+                self.write_out(u64::MAX)?;
+            } else {
+                // only whole records reach the file, so it stays valid MCAP at every moment
+                self.advance_record_end();
+                if self.record_end > self.written {
+                    self.write_out(self.record_end)?;
+                }
+            }
         }
         Ok(buf.len())
     }
 
+    /// Called by the MCAP writer at a record boundary (after a chunk, at a flush).
     fn flush(&mut self) -> std::io::Result<()> {
-        self.write_out()
+        self.write_out(u64::MAX)?;
+        self.record_end = self.written;
+        Ok(())
     }
 }
 
@@ -483,6 +569,7 @@ fn handle(
     st: &mut WriterState,
     cmd: Command,
     shared: &Shared,
+    path: &Path,
 ) -> mcap::McapResult<()> {
     match cmd {
         Command::Channel { topic, schema } => {
@@ -518,14 +605,51 @@ fn handle(
             st.dirty = true;
         }
         Command::Flush(ack) => {
-            w.flush()?;
             st.dirty = false;
             st.last_flush = Instant::now();
-            shared.flushes.fetch_add(1, Ordering::Relaxed);
-            let _ = ack.send(Ok(()));
+            match w.flush() {
+                Ok(()) => {
+                    shared.flushes.fetch_add(1, Ordering::Relaxed);
+                    let _ = ack.send(Ok(()));
+                }
+                Err(e) => {
+                    // the error is set before the caller hears of it, so both say the same
+                    shared.set_error(write_error(path, &e));
+                    let _ = ack.send(Err(shared.error().unwrap_or_default()));
+                }
+            }
         }
     }
     Ok(())
+}
+
+/// A write error in words: `no space left on device` for a full disk or quota, else the
+/// error's own text (an I/O error's, not the MCAP writer's generic wrapper).
+pub fn describe_io_error(e: &std::io::Error) -> String {
+    use std::io::ErrorKind;
+    match e.kind() {
+        ErrorKind::StorageFull | ErrorKind::QuotaExceeded => "no space left on device".into(),
+        _ => e.to_string(),
+    }
+}
+
+/// An MCAP writer error in words (an I/O error's own text, not the writer's generic wrapper).
+fn mcap_error_text(e: &mcap::McapError) -> String {
+    match e {
+        mcap::McapError::Io(io) => describe_io_error(io),
+        other => other.to_string(),
+    }
+}
+
+/// The one-line error of a failed write to the log at `path`: what went wrong and what the
+/// file still holds.
+fn write_error(path: &Path, e: &mcap::McapError) -> String {
+    let what = mcap_error_text(e);
+    format!(
+        "cannot write MCAP file {}: {what}; it keeps every message up to the last flush \
+         (elasticflow recover-log completes it)",
+        path.display()
+    )
 }
 
 fn writer_loop(
@@ -541,9 +665,7 @@ fn writer_loop(
         dirty: false,
         last_flush: Instant::now(),
     };
-    let fail = |e: &dyn std::fmt::Display| {
-        shared.set_error(format!("writing MCAP file {} failed: {e}", path.display()))
-    };
+    let fail = |e: &mcap::McapError| shared.set_error(write_error(path, e));
     // While messages keep coming, the writer polls the queue every POLL instead of blocking on
     // it: a sender then never has to wake this thread (a futex syscall, and on a VM often an
     // inter-processor interrupt) for every message it logs from the control tick. After IDLE
@@ -558,7 +680,7 @@ fn writer_loop(
             }
             return; // keep draining so loggers never block; the error is reported
         }
-        if let Err(e) = handle(w, st, cmd, shared) {
+        if let Err(e) = handle(w, st, cmd, shared, path) {
             fail(&e);
         }
     };
@@ -611,7 +733,7 @@ fn writer_loop(
         return;
     }
     if let Err(e) = w.into_inner().finish() {
-        fail(&e);
+        fail(&mcap::McapError::Io(e));
     }
 }
 
@@ -855,5 +977,154 @@ mod tests {
                 .collect();
             assert_eq!(seq, (0..250).collect::<Vec<_>>());
         }
+    }
+
+    #[test]
+    fn held_bytes_reach_the_file_as_whole_records() {
+        // The data records of a real log, handed to a DurableFile in 7-byte pieces that cut
+        // through every record, with a hold limit of 100 bytes: after every piece the file on
+        // disk is valid MCAP (as a SIGKILL would leave it), holding a growing prefix.
+        let dir = tempfile::tempdir().unwrap();
+        let src = dir.path().join("src.mcap");
+        let log = McapLogger::create(
+            &src,
+            LoggerOptions {
+                compression: LogCompression::None,
+                chunk_size: 400,
+                ..Default::default()
+            },
+        )
+        .unwrap();
+        for i in 0..60u64 {
+            log.log("/a", i, json!({"i": i, "pad": "p".repeat(i as usize)}))
+                .unwrap();
+        }
+        log.close().unwrap();
+        let data = std::fs::read(&src).unwrap();
+        let mut end = mcap::MAGIC.len();
+        while data[end] != 0x0F {
+            let mut len = [0u8; 8];
+            len.copy_from_slice(&data[end + 1..end + 9]);
+            end += 9 + u64::from_le_bytes(len) as usize;
+        }
+        let path = dir.path().join("held.mcap");
+        let closing = Arc::new(std::sync::atomic::AtomicBool::new(false));
+        let mut f = DurableFile::new(File::create(&path).unwrap(), closing, 100);
+        let mut seen = 0;
+        for piece in data[..end].chunks(7) {
+            f.write_all(piece).unwrap();
+            let on_disk = std::fs::read(&path).unwrap();
+            if !on_disk.is_empty() {
+                let got = strict_messages(&on_disk);
+                assert!(got.len() >= seen);
+                assert_eq!(got, (0..got.len() as u64).collect::<Vec<_>>());
+                seen = got.len();
+            }
+        }
+        f.flush().unwrap();
+        assert_eq!(strict_messages(&std::fs::read(&path).unwrap()).len(), 60);
+    }
+
+    /// A real 2 MB file system that fills up (tmpfs; needs root), unmounted on drop.
+    struct FullDisk {
+        dir: tempfile::TempDir,
+    }
+
+    impl FullDisk {
+        fn mount() -> Option<FullDisk> {
+            let dir = tempfile::tempdir().ok()?;
+            let ok = std::process::Command::new("mount")
+                .args(["-t", "tmpfs", "-o", "size=2m", "tmpfs"])
+                .arg(dir.path())
+                .output()
+                .map(|o| o.status.success())
+                .unwrap_or(false);
+            if !ok {
+                eprintln!("skipped: cannot mount a tmpfs (needs root)");
+            }
+            ok.then_some(FullDisk { dir })
+        }
+    }
+
+    impl Drop for FullDisk {
+        fn drop(&mut self) {
+            let _ = std::process::Command::new("umount")
+                .arg("-l")
+                .arg(self.dir.path())
+                .output();
+        }
+    }
+
+    #[test]
+    fn a_full_disk_keeps_the_last_flushed_prefix_and_names_the_file() {
+        let Some(disk) = FullDisk::mount() else {
+            return;
+        };
+        for comp in [LogCompression::None, LogCompression::Zstd] {
+            let path = disk.dir.path().join(format!("full-{comp:?}.mcap"));
+            let log = McapLogger::create(
+                &path,
+                LoggerOptions {
+                    compression: comp,
+                    chunk_size: 50_000,
+                    ..Default::default()
+                },
+            )
+            .unwrap();
+            let mut flushed = 0u64; // messages logged before the last flush that succeeded
+            let mut seed = 1u64;
+            let err = (0..1_000_000u64)
+                .find_map(|i| {
+                    // incompressible text, so zstd fills the disk as well
+                    let text: String = (0..64)
+                        .map(|_| {
+                            seed = seed.wrapping_mul(6364136223846793005).wrapping_add(1);
+                            char::from(b'a' + (seed >> 59) as u8)
+                        })
+                        .collect();
+                    if let Err(e) = log.log("/a", i, json!({"i": i, "t": text})) {
+                        return Some(e);
+                    }
+                    if i % 100 == 99 {
+                        match log.flush() {
+                            Ok(()) => flushed = i + 1,
+                            Err(e) => return Some(e),
+                        }
+                    }
+                    None
+                })
+                .expect("the disk filled up");
+            let msg = err.to_string();
+            assert!(msg.contains(&path.display().to_string()), "{msg}");
+            assert!(msg.contains("no space left on device"), "{msg}");
+            assert!(!msg.contains('\n'), "{msg}");
+            assert_eq!(log.close().unwrap_err().to_string(), msg);
+            assert!(flushed > 0);
+            let got = strict_messages(&std::fs::read(&path).unwrap());
+            assert!(got.len() as u64 >= flushed, "{} < {flushed}", got.len());
+            assert_eq!(got, (0..got.len() as u64).collect::<Vec<_>>());
+            // the next log has the space this one leaves
+            std::fs::remove_file(&path).unwrap();
+        }
+    }
+
+    #[test]
+    fn a_log_that_cannot_start_on_a_full_disk_is_an_error() {
+        let Some(disk) = FullDisk::mount() else {
+            return;
+        };
+        let filler = disk.dir.path().join("filler");
+        let mut f = File::create(&filler).unwrap();
+        let block = vec![7u8; 1 << 16];
+        while f.write_all(&block).is_ok() {}
+        while f.write_all(&block[..1]).is_ok() {}
+        drop(f);
+        let path = disk.dir.path().join("x.mcap");
+        let Err(err) = McapLogger::create(&path, LoggerOptions::default()) else {
+            panic!("a log started on a full disk");
+        };
+        let msg = err.to_string();
+        assert!(msg.contains("no space left on device"), "{msg}");
+        assert!(!path.exists());
     }
 }
