@@ -95,3 +95,47 @@ def test_interrupted_command_exits_130_with_one_line(capsys, monkeypatch):
     assert cli.main(["nap"]) == 130
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "interrupted" in err and "Traceback" not in err
+
+
+def test_an_existing_file_is_replaced_only_with_overwrite_and_only_if_ours(tmp_path):
+    from elasticflow.outputs import report_text
+
+    ours = tmp_path / "eval.json"
+    ours.write_text(report_text({"mean_success": 0.9}, "eval"))
+    theirs = tmp_path / "notes.json"
+    theirs.write_text('{"mean_success": 0.9}')
+    with pytest.raises(InputError, match=r"--json: .*eval.json exists; pass --overwrite"):
+        check_output("--json", ours)
+    assert check_output("--json", ours, overwrite=True) == ours
+    with pytest.raises(InputError, match="not an ElasticFlow output"):
+        check_output("--json", theirs, overwrite=True)
+    assert json.loads(ours.read_text())["written_by"] == "elasticflow eval"
+
+
+def test_signatures_of_every_format_this_project_writes(tmp_path):
+    import h5py
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from elasticflow._core import McapLogger
+    from elasticflow.outputs import WRITTEN_BY, written_by_elasticflow
+
+    png, other_png = tmp_path / "a.png", tmp_path / "b.png"
+    fig = plt.figure()
+    fig.savefig(png, metadata={"Software": WRITTEN_BY})
+    fig.savefig(other_png)
+    plt.close(fig)
+    h5, other_h5 = tmp_path / "a.hdf5", tmp_path / "b.hdf5"
+    with h5py.File(h5, "w") as f:
+        f.attrs["written_by"] = "elasticflow data metaworld"
+    with h5py.File(other_h5, "w") as f:
+        f.attrs["written_by"] = "robomimic"
+    log = tmp_path / "a.mcap"
+    logger = McapLogger(str(log))
+    logger.close()
+    garbage = tmp_path / "c.bin"
+    garbage.write_bytes(b"\x00" * 100)
+    assert [written_by_elasticflow(p) for p in (png, h5, log)] == [True, True, True]
+    assert [written_by_elasticflow(p) for p in (other_png, other_h5, garbage)] == [False] * 3

@@ -17,6 +17,13 @@
 - :func:`write_marker` / :func:`owned_kind`: every folder this project writes as a whole (a
   checkpoint folder, a run folder) holds a marker file, :data:`MARKER_FILE`; a command replaces
   or cleans a folder only when the marker says it wrote it, and only with ``--overwrite``.
+- Files alike: :func:`check_output` refuses an existing file unless ``overwrite`` (the
+  command's ``--overwrite``), and even then unless the file carries this project's signature
+  (:func:`written_by_elasticflow`): a JSON report whose first key is ``written_by``
+  (:func:`report_text`), a PNG whose ``Software`` text is ``elasticflow``, an MCAP log whose
+  header names the ``elasticflow/`` library, an HDF5 file whose root attribute ``written_by``
+  says so, an exported model (``extra/elasticflow.json`` in its zip) and a one-file checkpoint
+  (``elasticflow`` in its safetensors header).
 
 Every refusal is an :class:`elasticflow.checks.InputError` naming the argument.
 """
@@ -28,6 +35,7 @@ import errno
 import json
 import math
 import os
+import re
 import shutil
 import stat
 import tempfile
@@ -45,10 +53,12 @@ __all__ = [
     "distinct_outputs",
     "json_text",
     "owned_kind",
+    "report_text",
     "temp_path",
     "write_marker",
     "write_output",
     "writing",
+    "written_by_elasticflow",
 ]
 
 #: The file that marks a folder as written by ElasticFlow (a checkpoint or a run folder).
@@ -146,6 +156,90 @@ def owned_kind(folder: str | Path) -> str | None:
     return kind if isinstance(kind, str) else None
 
 
+#: The ``written_by`` value of every JSON report, PNG ``Software`` text and HDF5 attribute.
+WRITTEN_BY = "elasticflow"
+_HEAD_BYTES = 1 << 16
+_JSON_SIGNATURE = re.compile(rb'\A\s*\{\s*"written_by"\s*:\s*"elasticflow')
+
+
+def report_text(obj: dict[str, Any], command: str, indent: int | None = 1) -> str:
+    """A JSON report (:func:`json_text`) whose first key, ``written_by``, names this project
+    and the command (``"elasticflow eval"``): the signature that lets ``--overwrite`` replace
+    it later."""
+    return json_text({"written_by": f"{WRITTEN_BY} {command}", **obj}, indent=indent)
+
+
+def written_by_elasticflow(path: str | Path) -> bool:
+    """Whether the regular file at ``path`` carries this project's signature (the formats of
+    the module docstring); reads at most its first 64 kB, or its zip directory."""
+    p = Path(path)
+    try:
+        with open(p, "rb") as f:
+            head = f.read(_HEAD_BYTES)
+    except OSError:
+        return False
+    if _JSON_SIGNATURE.match(head):
+        return True
+    if head.startswith(b"\x89PNG\r\n\x1a\n"):
+        return b"tEXtSoftware\x00" + WRITTEN_BY.encode() in head
+    if head.startswith(b"\x89MCAP0\r\n"):
+        return _mcap_library(head).startswith("elasticflow/")
+    if head.startswith(b"\x89HDF\r\n\x1a\n"):
+        return _hdf5_written_by(p)
+    if head.startswith(b"PK"):
+        return _zip_has_metadata(p)
+    return _safetensors_signed(head)
+
+
+def _mcap_library(head: bytes) -> str:
+    """The ``library`` string of an MCAP header record (opcode 0x01 after the magic)."""
+    try:
+        if head[8] != 0x01:
+            return ""
+        at = 17  # magic (8), opcode (1), record length (8)
+        n = int.from_bytes(head[at : at + 4], "little")
+        at += 4 + n  # the profile string
+        n = int.from_bytes(head[at : at + 4], "little")
+        return head[at + 4 : at + 4 + n].decode("utf-8")
+    except (IndexError, UnicodeDecodeError):
+        return ""
+
+
+def _hdf5_written_by(p: Path) -> bool:
+    try:
+        import h5py
+
+        with h5py.File(p, "r") as f:
+            value = f.attrs.get("written_by", "")
+    except Exception:  # h5py raises OSError, KeyError, ... on a damaged file: not ours
+        return False
+    if isinstance(value, bytes):
+        value = value.decode("utf-8", "replace")
+    return isinstance(value, str) and value.startswith(WRITTEN_BY)
+
+
+def _zip_has_metadata(p: Path) -> bool:
+    import zipfile
+
+    try:
+        with zipfile.ZipFile(p) as z:
+            return any(n.endswith("extra/elasticflow.json") for n in z.namelist())
+    except (zipfile.BadZipFile, OSError, ValueError):
+        return False
+
+
+def _safetensors_signed(head: bytes) -> bool:
+    n = int.from_bytes(head[:8], "little") if len(head) >= 8 else 0
+    if not 2 <= n <= len(head) - 8:
+        return False
+    try:
+        header = json.loads(head[8 : 8 + n])
+    except (ValueError, UnicodeDecodeError):
+        return False
+    meta = header.get("__metadata__") if isinstance(header, dict) else None
+    return isinstance(meta, dict) and "elasticflow" in meta
+
+
 def _same(a: Path, b: Path) -> bool:
     try:
         if a.exists() and b.exists():
@@ -190,6 +284,7 @@ def check_output(
     inputs: Iterable[str | Path | None] = (),
     outputs: Iterable[str | Path | None] = (),
     folder: bool = False,
+    overwrite: bool = False,
 ) -> Path:
     """Checks, before any work, that ``path`` can receive an output; returns it as a ``Path``.
 
@@ -197,7 +292,9 @@ def check_output(
     file (a device, a FIFO, a socket, or a link to one), a path equal to (or, for a folder
     output, holding) one of ``inputs`` or ``outputs``, a path inside an input folder, and a
     path whose folder cannot be written. Missing parent folders are fine (the writer creates
-    them) if the nearest existing ancestor can be written.
+    them) if the nearest existing ancestor can be written. An existing file is refused unless
+    ``overwrite``, and with it unless :func:`written_by_elasticflow` recognises it (an existing
+    folder output is the caller's to check: its marker, :func:`owned_kind`).
     """
     p = Path(path)
     inputs, outputs = list(inputs), list(outputs)
@@ -222,6 +319,13 @@ def check_output(
             raise InputError(f"{name}: {p} is also this command's {role} {o}")
         if other in inputs and o.is_dir() and _held_by(p, o):
             raise InputError(f"{name}: {p} is inside this command's input {o}")
+    if p.is_file() and not overwrite:
+        raise InputError(f"{name}: {p} exists; pass --overwrite to replace it")
+    if p.is_file() and not written_by_elasticflow(p):
+        raise InputError(
+            f"{name}: {p} exists and is not an ElasticFlow output (it carries no ElasticFlow "
+            "signature); not replaced, even with --overwrite"
+        )
     parent = _nearest_folder(p) if not p.is_dir() else Path(os.path.realpath(p))
     if not parent.is_dir():
         raise InputError(f"{name}: {parent} is not a folder")

@@ -152,6 +152,30 @@ def test_data_never_replaces_an_existing_file_unasked(
     code, err = run_cli(["data", "metaworld", "--tasks", "reach-v3", "--out", str(tmp_path)],
                         capsys)  # fmt: skip
     assert code == 2 and "directory" in err
+    code, err = run_cli(["data", "metaworld", "--tasks", "reach-v3", "--out", str(out),
+                         "--overwrite"], capsys)  # fmt: skip
+    assert code == 2 and "not an ElasticFlow output" in err  # not ours: never replaced
+    assert out.read_bytes() == b"my demonstrations"
+
+
+@pytest.mark.mujoco
+def test_eval_replaces_its_own_report_only_with_overwrite(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], run_cli: Callable[..., tuple[int, str]]
+) -> None:
+    report, plot = tmp_path / "eval.json", tmp_path / "eval.png"
+    args = ["eval", "--model", "expert", "--tasks", "reach-v3", "--episodes", "1",
+            "--json", str(report), "--plot", str(plot)]  # fmt: skip
+    assert run_cli(args, capsys)[0] == 0
+    first = report.read_bytes()
+    assert first.startswith(b'{\n "written_by": "elasticflow eval"')
+    code, err = run_cli(args, capsys)
+    assert code == 2 and "exists; pass --overwrite" in err and report.read_bytes() == first
+    assert run_cli([*args, "--overwrite"], capsys)[0] == 0  # its own report and plot
+    mine = tmp_path / "mine.json"
+    mine.write_text('{"my": "numbers"}')
+    code, err = run_cli([*args[:-4], "--json", str(mine), "--overwrite"], capsys)
+    assert code == 2 and "not an ElasticFlow output" in err
+    assert mine.read_text() == '{"my": "numbers"}'
 
 
 @pytest.mark.slow

@@ -45,7 +45,7 @@ from elasticflow.benchmark.metaworld import (
     task_seed,
 )
 from elasticflow.checks import add_option, check_count, check_float
-from elasticflow.outputs import check_free_space, check_output, write_output
+from elasticflow.outputs import WRITTEN_BY, check_free_space, check_output, write_output
 
 __all__ = ["Episode", "collect_task", "hdf5_bytes", "main", "write_hdf5"]
 
@@ -139,6 +139,7 @@ def hdf5_bytes(kept: list[Episode], env_args: dict[str, Any], stats: Any) -> byt
 
     buf = io.BytesIO()
     with h5py.File(buf, "w") as f:
+        f.attrs["written_by"] = f"{WRITTEN_BY} data metaworld"  # what --overwrite recognises
         data = f.create_group("data")
         data.attrs["env_args"] = json.dumps(env_args)
         data.attrs["control_hz"] = CONTROL_HZ
@@ -185,7 +186,11 @@ def _parser() -> argparse.ArgumentParser:
                high=100_000)  # fmt: skip
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", required=True, help="output .hdf5 file")
-    p.add_argument("--overwrite", action="store_true", help="replace an existing --out file")
+    p.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="replace an existing --out file written by elasticflow",
+    )
     p.add_argument("--images", action="store_true", help="also store rendered camera images")
     add_option(p, "--image-size", 64, "image side in pixels", **count, low=8, high=1024)
     p.add_argument("--camera", default="corner2", help="Meta-World camera name")
@@ -205,11 +210,7 @@ def main(argv: list[str] | None = None) -> int:
         return 0 if argv and argv[0] in ("-h", "--help") else 2
     args = _parser().parse_args(argv[1:])
     try:
-        out = check_output("--out", args.out)
-        if out.exists() and not args.overwrite:
-            raise ValueError(
-                f"--out: {out} exists; pass --overwrite to replace it, or choose another path"
-            )
+        out = check_output("--out", args.out, overwrite=args.overwrite)
         if args.images:
             # before anything imports mujoco, which reads MUJOCO_GL once
             choose_gl_backend()

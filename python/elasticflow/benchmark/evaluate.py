@@ -83,7 +83,13 @@ from elasticflow.checks import (
     check_count,
     check_float,
 )
-from elasticflow.outputs import check_output, distinct_outputs, json_text, write_output
+from elasticflow.outputs import (
+    WRITTEN_BY,
+    check_output,
+    distinct_outputs,
+    report_text,
+    write_output,
+)
 
 __all__ = ["EvalSettings", "ExpertPolicy", "main", "run_task", "summarize"]
 
@@ -517,7 +523,7 @@ def plot(result: dict[str, Any], path: Path, title: str) -> None:
     import io
 
     buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=120)
+    fig.savefig(buf, format="png", dpi=120, metadata={"Software": WRITTEN_BY})
     plt.close(fig)
     write_output(path, buf.getvalue(), "--plot")
 
@@ -571,6 +577,8 @@ def _parser() -> argparse.ArgumentParser:
     add_option(p, "--workers", 0, "processes (0: number of cores)")
     p.add_argument("--json", required=True, help="output JSON")
     p.add_argument("--plot", default=None, help="output PNG (per-task bar chart)")
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace an existing --json / --plot written by elasticflow")  # fmt: skip
     p.add_argument("--name", default=None, help="label for plots and tables")
     return p
 
@@ -581,9 +589,9 @@ def _validate(args: argparse.Namespace) -> None:
     from elasticflow.shipped import DEFAULT_CHECKPOINT as DEFAULT_MODEL
 
     model = {"default": DEFAULT_MODEL, "expert": None}.get(args.model, args.model)
-    check_output("--json", args.json, inputs=[model])
+    check_output("--json", args.json, inputs=[model], overwrite=args.overwrite)
     if args.plot is not None:
-        check_output("--plot", args.plot, inputs=[model])
+        check_output("--plot", args.plot, inputs=[model], overwrite=args.overwrite)
     if args.horizon_mismatch and args.horizon is not None:
         raise ValueError("--horizon-mismatch: chooses T itself; drop --horizon")
     if args.latency not in ("none", "measured"):
@@ -735,7 +743,7 @@ def _run_config(
 
 def _write_outputs(result: dict[str, Any], args: argparse.Namespace, name: str) -> None:
     """Writes the ``--json`` file and, when asked for, the ``--plot`` PNG."""
-    write_output(Path(args.json), json_text(result), "--json")
+    write_output(Path(args.json), report_text(result, "eval"), "--json")
     if args.plot:
         plot(result, Path(args.plot), name)
 

@@ -36,9 +36,9 @@ EXIT_FAULT = 1
 
 def _write_json(path: Path, data: dict[str, Any]) -> None:
     """The report as strict JSON (NaN and inf as null), written through a link, atomically."""
-    from elasticflow.outputs import json_text, write_output
+    from elasticflow.outputs import report_text, write_output
 
-    write_output(path, json_text(data, indent=2), "--json")
+    write_output(path, report_text(data, "run", indent=2), "--json")
 
 
 def _make_runner(args: Any, robot: Robot) -> RealtimeRunner:
@@ -101,6 +101,8 @@ def main(argv: list[str] | None = None) -> int:
                low=1, high=10_000_000)  # fmt: skip
     ap.add_argument("--log", type=Path, default=None, help="write an MCAP log here")
     ap.add_argument("--json", type=Path, default=None, help="write the report as JSON here")
+    ap.add_argument("--overwrite", action="store_true",
+                    help="replace an existing --log / --json written by elasticflow")  # fmt: skip
     args = ap.parse_args(argv)
 
     def bad(msg: str) -> int:
@@ -123,7 +125,7 @@ def main(argv: list[str] | None = None) -> int:
         model_file = DEFAULT_EXPORTED_MODEL if args.model == "default" else args.model
         for name, p in (("--log", args.log), ("--json", args.json)):
             if p is not None:
-                check_output(name, p, inputs=[model_file])
+                check_output(name, p, inputs=[model_file], overwrite=args.overwrite)
         robot = MetaWorldRobot(
             task,
             seed=args.seed,

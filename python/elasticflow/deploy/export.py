@@ -353,12 +353,12 @@ def export_model(
 
     ``guidance_scale``: the default guidance scale stored in the metadata (None: the training
     config's); ``nfe``: network evaluations unrolled in the exported sampler (None: the
-    objective's own, 1 for MeanFlow); ``overwrite``: replace an existing checkpoint (format
-    ``checkpoint``; never anything that is not one). The metadata passes the check of
-    :class:`~elasticflow.deploy.exported.ExportedPolicy` before anything is written, so no
-    export is written that its own loader refuses. The file is made in memory and written with
-    :func:`elasticflow.outputs.write_output` (a full disk is one line naming the file, and
-    nothing is left behind).
+    objective's own, 1 for MeanFlow); ``overwrite``: replace an existing output that this
+    project wrote (an exported model, a checkpoint; never anything else). The metadata
+    passes the check of :class:`~elasticflow.deploy.exported.ExportedPolicy` before anything
+    is written, so no export is written that its own loader refuses. The file is made in
+    memory and written with :func:`elasticflow.outputs.write_output` (a full disk is one line
+    naming the file, and nothing is left behind).
     """
     if fmt not in FORMATS:
         raise ValueError(f"format: must be one of {', '.join(FORMATS)}, got {fmt!r}")
@@ -369,7 +369,7 @@ def export_model(
     src = resolve_model_path(src)  # "default": the shipped checkpoint
     # the output is checked before any work, and is never the checkpoint it is made from
     folder_out = fmt == "checkpoint" and Path(dst).suffix != ".safetensors"
-    check_output("out", dst, inputs=[src], folder=folder_out)
+    check_output("out", dst, inputs=[src], folder=folder_out, overwrite=overwrite)
     if fmt == "checkpoint":
         if nfe is not None:
             raise ValueError("nfe: a checkpoint keeps the sampler open; --nfe is for exports")
@@ -475,8 +475,8 @@ def main(argv: list[str] | None = None) -> int:
     add_option(ap, "--nfe", None, "network evaluations per call (default: objective's)")
     ap.add_argument(
         "--overwrite", action="store_true",
-        help="replace an existing checkpoint at --out (format checkpoint; only one this "
-        "project wrote, never another folder)",
+        help="replace an existing --out that this project wrote (a checkpoint folder with its "
+        "marker, or an exported model); never anything else",
     )  # fmt: skip
     args = ap.parse_args(argv)
     try:
