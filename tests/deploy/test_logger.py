@@ -2,7 +2,9 @@
 
 import json
 import os
+import re
 import signal
+import struct
 import subprocess
 import sys
 import textwrap
@@ -14,7 +16,7 @@ from mcap.reader import NonSeekingReader, make_reader
 
 from elasticflow import McapLogger
 from elasticflow.cli import main as cli_main
-from elasticflow.deploy.logger import read_log
+from elasticflow.deploy.logger import LogError, read_log
 
 
 def official_messages(path: Path) -> list[tuple[str, int, dict]]:
@@ -231,3 +233,291 @@ def test_threads_log_while_another_flushes(tmp_path: Path) -> None:
     log.close()
     assert log.stats()["written"] == 3000
     assert [m[2]["i"] for m in official_messages(path)] == list(range(3000))
+
+
+# --- damaged logs: recover-log and read_log never trace back, and say where the damage is ---
+
+RECOVER_TMP = re.compile(r"^\.out\.mcap\..*\.tmp$")
+
+
+def _small_log(path: Path, compression: str | None) -> list[tuple[str, int, dict]]:
+    """A real log of 3 flushed chunks and metadata; returns its messages (topic, t, data)."""
+    sent = []
+    with McapLogger(path, compression=compression) as log:
+        log.add_metadata("run", {"k": "v"})
+        for i in range(45):
+            topic = "/e" if i % 9 == 0 else "/a"
+            data = {"i": i, "x": [i / 3, -1.0], "ok": i % 2 == 0}
+            log.log(topic, 1000 + i, data)
+            sent.append((topic, 1000 + i, data))
+            if i % 15 == 14:
+                log.flush()
+    return sent
+
+
+def _records(data: bytes) -> list[tuple[int, int]]:
+    """(offset, opcode) of every record of a valid MCAP file."""
+    out, pos = [], 8
+    while pos + 9 <= len(data):
+        out.append((pos, data[pos]))
+        pos += 9 + struct.unpack_from("<Q", data, pos + 1)[0]
+    return out
+
+
+def _check_recovery(code: int, err: str, out: Path, sent: list, where: str) -> None:
+    """The rule for one damaged log: exit 0 with a complete output that holds only messages
+    that were logged, in order (nothing garbled kept), every problem one line naming its byte
+    and record; or exit 1, one line, nothing written."""
+    lines = err.splitlines()
+    assert all(line.startswith("elasticflow recover-log: ") for line in lines), (where, err)
+    if code == 1:
+        assert len(lines) == 1 and "nothing recoverable" in err, (where, err)
+        assert not out.exists(), where
+        return
+    assert code == 0, (where, code, err)
+    problems = [line for line in lines if "nothing" not in line]
+    assert all(re.search(r": byte \d+ \(record \d+", line) for line in problems), (where, err)
+    got = read_log(out)
+    assert got.complete and got.damage == [], where
+    kept = [(m.topic, m.log_time_ns, m.data) for m in got.messages]
+    it = iter(sent)
+    assert all(m in it for m in kept), (where, "a message was kept that was never logged")
+    out.unlink()
+
+
+@pytest.mark.parametrize("compression", ["zstd", None])
+def test_damaged_log_sweep(tmp_path: Path, capsys, run_cli, compression: str | None) -> None:
+    """A real small log, a byte flipped at many offsets (every record header among them) and
+    cut at many offsets: no traceback, a recovery report or 'nothing recoverable' (exit 1),
+    read_log agreeing with it, and no temporary left."""
+    src, bad, out = tmp_path / "src.mcap", tmp_path / "bad.mcap", tmp_path / "out.mcap"
+    sent = _small_log(src, compression)
+    data = src.read_bytes()
+    heads = [p + d for p, _ in _records(data) for d in (0, 1, 4)]  # opcodes and lengths
+    step = max(1, len(data) // 90)
+    cases = [("flip", o) for o in sorted({*range(0, len(data), step), *heads} - {*range(8)})]
+    cases += [("cut", o) for o in range(8, len(data), max(1, len(data) // 50))]
+    codes = {0: 0, 1: 0}
+    for kind, o in cases:
+        b = bytearray(data)
+        if kind == "flip":
+            b[o] ^= 0x5A
+        else:
+            del b[o:]
+        bad.write_bytes(bytes(b))
+        code, err = run_cli(["recover-log", str(bad), str(out)], capsys)
+        codes[code] = codes.get(code, 0) + 1
+        _check_recovery(code, err, out, sent, f"{kind} at byte {o}")
+        skipped = read_log(bad, damaged="skip")
+        assert (code == 1) == (skipped.messages == []), (kind, o)
+        try:
+            strict = read_log(bad)
+        except LogError as e:
+            assert "\n" not in str(e) and re.search(r"byte \d+ \(record \d+\)", str(e)), str(e)
+        else:
+            assert [m.data for m in strict.messages] == [m.data for m in skipped.messages]
+        left = sorted(p.name for p in tmp_path.iterdir())
+        assert left == ["bad.mcap", "src.mcap"], (kind, o, left)
+    assert codes[0] > len(cases) // 2 and codes[1] > 0, codes
+    assert len(cases) > 120
+
+
+def _rec(op: int, body: bytes) -> bytes:
+    return bytes([op]) + struct.pack("<Q", len(body)) + body
+
+
+def _s(text: str) -> bytes:
+    return struct.pack("<I", len(text.encode())) + text.encode()
+
+
+MAGIC = b"\x89MCAP0\r\n"
+HEADER = _rec(1, _s("") + _s("test"))
+SCHEMA = _rec(3, struct.pack("<H", 1) + _s("/a") + _s("jsonschema") + struct.pack("<I", 2) + b"{}")
+CHANNEL = _rec(4, struct.pack("<HH", 1, 1) + _s("/a") + _s("json") + struct.pack("<I", 0))
+END = _rec(0x0F, bytes(4)) + _rec(2, bytes(20)) + MAGIC
+
+
+def _msg(payload: bytes, channel: int = 1) -> bytes:
+    return _rec(5, struct.pack("<HIQQ", channel, 0, 7, 7) + payload)
+
+
+OK = _msg(b'{"v": 1}')
+DAMAGED_LOGS = {
+    # name: (file bytes, exit code, text on stderr)
+    "undefined channel": (MAGIC + HEADER + _msg(b'{"v": 1}') + END, 1,
+                          "message on channel 1, which no earlier record defines"),
+    "undefined channel, one good": (MAGIC + HEADER + SCHEMA + CHANNEL + _msg(b"{}", 9) + OK + END,
+                                    0, "byte 97 (record 4): a message on channel 9"),
+    "array payload": (MAGIC + HEADER + SCHEMA + CHANNEL + _msg(b"[1, 2]") + END, 1,
+                      "its payload is a JSON array, not an object"),
+    "number payload": (MAGIC + HEADER + SCHEMA + CHANNEL + _msg(b"3") + END, 1,
+                       "its payload is a JSON number, not an object"),
+    "array 100,000 deep": (MAGIC + HEADER + SCHEMA + CHANNEL
+                           + _msg(b"[" * 100_000 + b"]" * 100_000) + OK + END, 0,
+                           "its payload is nested deeper than 65 levels"),
+    "object 100,000 deep": (MAGIC + HEADER + SCHEMA + CHANNEL
+                            + _msg(b'{"a":' * 100_000 + b"1" + b"}" * 100_000) + END, 1,
+                            "its payload is nested deeper than 65 levels"),
+    "NaN and 1e999": (MAGIC + HEADER + SCHEMA + CHANNEL + _msg(b'{"a": NaN}')
+                      + _msg(b'{"a": 1e999}') + OK + END, 0, "its payload is not JSON"),
+    "integer past 64 bits": (MAGIC + HEADER + SCHEMA + CHANNEL + _msg(b'{"a": 1' + b"0" * 30
+                             + b"}") + OK + END, 0, "integer does not fit in 64 bits"),
+    "only the magic": (MAGIC, 1, "it ends right after the MCAP magic"),
+    "magic, random bytes": (MAGIC + bytes([0xC5]) + np.random.default_rng(0).bytes(4000), 1,
+                            "byte 8 (record 1): unknown record opcode 0xc5"),
+    "huge length": (MAGIC + bytes([1]) + struct.pack("<Q", 2**63) + b"x" * 100, 1,
+                    "claims 9,223,372,036,854,775,808 bytes, 100 are left in the file"),
+    "empty log": (MAGIC + HEADER + END, 1, "it holds no messages"),
+    "not MCAP": (b"hello world", 2, "is not an MCAP file (no MCAP magic at byte 0)"),
+}  # fmt: skip
+
+
+@pytest.mark.parametrize("name", list(DAMAGED_LOGS))
+def test_damaged_logs(tmp_path: Path, capsys, run_cli, name: str) -> None:
+    content, want_code, text = DAMAGED_LOGS[name]
+    bad, out = tmp_path / "bad.mcap", tmp_path / "out.mcap"
+    bad.write_bytes(content)
+    code, err = run_cli(["recover-log", str(bad), str(out)], capsys)
+    assert code == want_code and text in err, (code, err)
+    assert out.exists() == (code == 0)
+    if code == 0:
+        assert [m.data for m in read_log(out).messages] == [{"v": 1}]
+    else:
+        assert len(err.splitlines()) == 1, err
+    # read_log: the same place in one line (a claimed length is never allocated); what it
+    # reads without complaint is valid MCAP (an integer past 64 bits is JSON, only the writer
+    # refuses it)
+    if name in ("only the magic", "empty log", "integer past 64 bits"):
+        assert len(read_log(bad).messages) == (name == "integer past 64 bits") * 2
+    elif code != 2:
+        with pytest.raises(LogError) as e:
+            read_log(bad)
+        assert text in str(e.value) and "\n" not in str(e.value), str(e.value)
+    left = sorted(p.name for p in tmp_path.iterdir())
+    assert left == ["bad.mcap", *(["out.mcap"] * (code == 0))]
+
+
+def test_a_damaged_chunk_is_skipped_and_counted(tmp_path: Path, capsys) -> None:
+    src, out = tmp_path / "src.mcap", tmp_path / "out.mcap"
+    sent = _small_log(src, "zstd")
+    data = bytearray(src.read_bytes())
+    first_chunk = next(p for p, op in _records(data) if op == 0x06)
+    data[first_chunk + 80] ^= 0xFF  # inside its compressed records
+    src.write_bytes(bytes(data))
+    assert cli_main(["recover-log", str(src), str(out)]) == 0
+    cap = capsys.readouterr()
+    assert f"byte {first_chunk} (record 3): damaged chunk" in cap.err
+    assert "lost: 1 damaged chunk" in cap.out and "bytes" in cap.out
+    kept = [(m.topic, m.log_time_ns, m.data) for m in read_log(out).messages]
+    assert kept == sent[15:]  # the first flush's chunk is gone, the other two are whole
+    with pytest.raises(LogError, match=rf"byte {first_chunk} \(record 3\): damaged chunk"):
+        read_log(src)
+    assert read_log(src, damaged="skip").chunks_skipped == 1
+
+
+def test_a_corrupt_length_resumes_at_the_next_intact_chunk(tmp_path: Path, capsys) -> None:
+    src, out = tmp_path / "src.mcap", tmp_path / "out.mcap"
+    sent = _small_log(src, None)
+    data = bytearray(src.read_bytes())
+    first_chunk = next(p for p, op in _records(data) if op == 0x06)
+    data[first_chunk + 1 : first_chunk + 9] = struct.pack("<Q", 2**62)
+    src.write_bytes(bytes(data))
+    assert cli_main(["recover-log", str(src), str(out)]) == 0
+    assert "reading resumes at the next intact chunk" in capsys.readouterr().err
+    assert [(m.topic, m.log_time_ns, m.data) for m in read_log(out).messages] == sent[15:]
+
+
+def test_recover_log_leaves_a_users_file_named_like_a_temporary(tmp_path: Path) -> None:
+    src, out = tmp_path / "src.mcap", tmp_path / "out.mcap"
+    sent = _small_log(src, "zstd")
+    users = [tmp_path / ".out.mcap.partial", tmp_path / ".out.mcap.tmp"]
+    for u in users:
+        u.write_bytes(b"the user's own")
+    assert cli_main(["recover-log", str(src), str(out)]) == 0
+    assert all(u.read_bytes() == b"the user's own" for u in users)
+    assert len(read_log(out).messages) == len(sent)
+    names = sorted(p.name for p in tmp_path.iterdir())
+    assert names == [".out.mcap.partial", ".out.mcap.tmp", "out.mcap", "src.mcap"]
+
+
+def test_recover_log_never_writes_into_the_shipped_models(tmp_path: Path, capsys) -> None:
+    from elasticflow.shipped import DEFAULT_CHECKPOINT, MODELS_DIR
+
+    src = tmp_path / "src.mcap"
+    _small_log(src, None)
+    targets = [MODELS_DIR / "x.mcap", DEFAULT_CHECKPOINT / "x.mcap"]
+    real = Path(os.path.realpath(DEFAULT_CHECKPOINT / "config.json")).parent
+    targets.append(real / "x.mcap")  # in a checkout: the repository's models/ folder
+    for out in targets:
+        try:
+            assert cli_main(["recover-log", str(src), str(out)]) == 2
+            assert "is inside this command's input" in capsys.readouterr().err
+            assert not out.exists()
+        finally:
+            out.unlink(missing_ok=True)
+
+
+# --- a full disk ---
+
+
+def _fill(folder: Path, leave: int = 0) -> Path:
+    """Fills the file system of ``folder`` with one file, then frees ``leave`` bytes of it."""
+    filler = folder / "filler"
+    fd = os.open(filler, os.O_WRONLY | os.O_CREAT, 0o600)
+    try:
+        while True:
+            os.write(fd, bytes(1 << 16))
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+    os.truncate(filler, max(0, filler.stat().st_size - leave))
+    return filler
+
+
+def test_a_log_written_until_the_disk_filled_is_recoverable(
+    full_disk: Path, tmp_path: Path, capsys, run_cli
+) -> None:
+    path = full_disk / "run.mcap"
+    log = McapLogger(path, flush_every_s=60.0)
+    rng = np.random.default_rng(0)
+    flushed, error = 0, None
+    for i in range(100_000):
+        try:
+            log.log("/a", i, {"i": i, "noise": rng.random(64)})
+            if i % 20 == 19:
+                log.flush()
+                flushed = i + 1
+        except ValueError as e:
+            error = str(e)
+            break
+    assert error is not None and flushed > 100, (error, flushed)
+    assert f"cannot write MCAP file {path}: no space left on device" in error
+    assert "\n" not in error
+    with pytest.raises(ValueError) as closed:
+        log.close()  # no panic, no abort: the same one line
+    assert str(closed.value) == error
+    # The file is valid MCAP: every reader reads every flushed message, with no error.
+    got = read_log(path)
+    assert not got.complete and got.damage == []
+    assert [m.data["i"] for m in got.messages][:flushed] == list(range(flushed))
+    with open(path, "rb") as f:  # the official reader too, raising on any error
+        official = [json.loads(m.data)["i"] for _, _, m in NonSeekingReader(f).iter_messages()]
+    assert official == [m.data["i"] for m in got.messages]
+    out = tmp_path / "fixed.mcap"
+    code, err = run_cli(["recover-log", str(path), str(out)], capsys)
+    assert code == 0 and err == "", err
+    assert [m[2]["i"] for m in official_messages(out)] == [m.data["i"] for m in got.messages]
+
+
+def test_recover_log_onto_a_full_disk(full_disk: Path, tmp_path: Path, capsys, run_cli) -> None:
+    src = tmp_path / "src.mcap"
+    with McapLogger(src, compression=None) as log:
+        for i in range(3000):
+            log.log("/a", i, {"i": i, "pad": "p" * 50})
+    _fill(full_disk)
+    out = full_disk / "out.mcap"
+    code, err = run_cli(["recover-log", str(src), str(out)], capsys)
+    assert code == 2 and len(err.splitlines()) == 1, err
+    assert f"out: cannot write MCAP file {out}: no space left on device" in err
+    assert sorted(p.name for p in full_disk.iterdir()) == ["filler"]

@@ -1,6 +1,7 @@
 """The main-job demo runs the Rust hot path at a real control rate and logs it."""
 
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -45,3 +46,32 @@ def test_cli_rejects_unknown_commands(argv: list[str]) -> None:
     assert r.returncode == 2
     if argv:
         assert "unknown command 'frobnicate'" in r.stderr
+
+
+def test_loop_demo_log_on_a_full_disk(full_disk: Path, tmp_path: Path, capsys, run_cli) -> None:
+    """The disk fills while the demo logs: one line naming the log and 'no space left on
+    device', exit 2, no traceback; the log keeps what was flushed and recover-log completes it."""
+    filler = full_disk / "filler"
+    fd = os.open(filler, os.O_WRONLY | os.O_CREAT, 0o600)
+    try:
+        while True:
+            os.write(fd, bytes(1 << 16))
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+    os.truncate(filler, filler.stat().st_size - 12_288)  # three pages left for the log
+    log = full_disk / "demo.mcap"
+    args = ["loop-demo", "--seconds", "20", "--control-hz", "1000", "--log", str(log)]
+    code, err = run_cli(args, capsys)
+    assert code == 2 and len(err.splitlines()) == 1, err
+    assert f"cannot write MCAP file {log}: no space left on device" in err
+    assert sorted(p.name for p in full_disk.iterdir()) == ["demo.mcap", "filler"]
+    written = read_log(log)  # valid MCAP as it is: no damage, only the summary is missing
+    assert not written.complete and written.damage == [] and len(written.messages) > 10
+    filler.unlink()
+    fixed = tmp_path / "fixed.mcap"
+    code, err = run_cli(["recover-log", str(log), str(fixed)], capsys)
+    assert code == 0 and err == "", err
+    assert read_log(fixed).complete
+    assert read_log(fixed).messages == written.messages

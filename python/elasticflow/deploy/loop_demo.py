@@ -42,7 +42,13 @@ from elasticflow.checks import (
     check_count,
     check_float,
 )
-from elasticflow.outputs import check_output, distinct_outputs, json_text, write_output
+from elasticflow.outputs import (
+    OutputError,
+    check_output,
+    distinct_outputs,
+    report_text,
+    write_output,
+)
 
 #: Longest demo, seconds, and most ticks of one demo (its timing arrays take 24 bytes a tick).
 MAX_DEMO_SECONDS = 3600.0
@@ -98,7 +104,9 @@ def run_loop_demo(
     ``ValueError`` naming it): ``0 < seconds <= 3600``, ``0 < control_hz <= 10 kHz``, at most
     10 million ticks, ``0 < horizon_s <= 60``, ``0 < replan_s <= 3600``,
     ``0 <= latency_ms <= 60,000``. A ``KeyboardInterrupt`` stops the loop; the log is closed
-    (complete) before it propagates.
+    (complete) before it propagates. A log that cannot be written (a full disk) stops the demo
+    with an :class:`~elasticflow.outputs.OutputError` naming the file; the log keeps every
+    message up to its last flush (``elasticflow recover-log`` completes it).
     """
     seconds = check_float("seconds", seconds, low=0.0, low_open=True, high=MAX_DEMO_SECONDS)
     control_hz = check_float("control_hz", control_hz, low=0, low_open=True, high=MAX_CONTROL_HZ)
@@ -127,8 +135,11 @@ def run_loop_demo(
     )
     worker.start()
     n_ticks = max(1, int(seconds * control_hz))
+    failed: ValueError | None = None
     try:
         ticks = _run_ticks(n_ticks, period, t0, scheduler, jerk, logger)
+    except _LogFailed as e:
+        failed = e.error
     finally:
         stop.set()
         worker.join()
@@ -136,7 +147,12 @@ def run_loop_demo(
         messages = 0
         if logger is not None:
             messages = logger.stats()["logged"]
-            logger.close()
+            try:
+                logger.close()
+            except ValueError as e:  # the writer failed (it says so once, here or above)
+                failed = failed or e
+    if failed is not None:
+        raise OutputError(f"log: {str(failed).removeprefix('path: ')}") from None
     stats = scheduler.stats()
     jit = np.abs(ticks.lateness) * 1e3
     work = ticks.work
@@ -197,10 +213,21 @@ class _SyntheticPlan:
             chunk = resample_chunk(knots_now, self.horizon_s, hz, start_s=offset)
             scheduler.submit(chunk, step0 / hz)
             if logger is not None:
-                logger.log(
-                    "/chunk", int((t0 + t_obs) * 1e9), {"t_obs_s": t_obs, "steps": len(chunk)}
-                )
+                try:
+                    logger.log(
+                        "/chunk", int((t0 + t_obs) * 1e9), {"t_obs_s": t_obs, "steps": len(chunk)}
+                    )
+                except ValueError:
+                    return  # the log failed (a full disk): the control loop reports it, once
             stop.wait(max(0.0, self.replan_s - self.latency_s))
+
+
+class _LogFailed(Exception):
+    """The log's writer failed during the loop (``error``: the logger's one-line error)."""
+
+    def __init__(self, error: ValueError) -> None:
+        super().__init__(str(error))
+        self.error = error
 
 
 @dataclass
@@ -240,9 +267,12 @@ def _run_ticks(
         scheduler.pop_into(now - t0, action)
         jerk.push(action)
         if logger is not None:
-            logger.log(
-                "/action", int(now * 1e9), {"action": action, "late_ms": out.lateness[i] * 1e3}
-            )
+            try:
+                logger.log(
+                    "/action", int(now * 1e9), {"action": action, "late_ms": out.lateness[i] * 1e3}
+                )
+            except ValueError as e:  # only a failed writer: the payload is always valid
+                raise _LogFailed(e) from None
         out.work[i] = time.monotonic() - now
         if out.lateness[i] + out.work[i] > period:
             out.misses += 1
@@ -275,7 +305,8 @@ def format_report(r: LoopDemoReport) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """``elasticflow loop-demo`` entry point; returns the exit code (2: bad arguments)."""
+    """``elasticflow loop-demo`` entry point; returns the exit code (2: bad arguments, or an
+    output that cannot be written, such as a log on a full disk)."""
     p = argparse.ArgumentParser(prog="elasticflow loop-demo", description=__doc__.splitlines()[0])
     add_option(p, "--seconds", 5.0, "wall time to run (s, <= 3600)", high=MAX_DEMO_SECONDS)
     add_option(p, "--control-hz", 80.0, "control rate (Hz)")
@@ -283,13 +314,17 @@ def main(argv: list[str] | None = None) -> int:
     add_option(p, "--latency-ms", 8.0, "simulated policy latency (ms)")
     p.add_argument("--log", type=Path, default=None, help="write an MCAP log here")
     p.add_argument("--json", type=Path, default=None, help="write the report as JSON here")
+    p.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="replace an existing --log / --json written by elasticflow",
+    )
     args = p.parse_args(argv)  # fmt: skip
     try:
         distinct_outputs([("--log", args.log), ("--json", args.json)])
-        if args.log is not None:
-            check_output("--log", args.log)
-        if args.json is not None:
-            check_output("--json", args.json)
+        for name, path in (("--log", args.log), ("--json", args.json)):
+            if path is not None:
+                check_output(name, path, overwrite=args.overwrite)
         report = run_loop_demo(
             seconds=args.seconds,
             control_hz=args.control_hz,
@@ -306,7 +341,7 @@ def main(argv: list[str] | None = None) -> int:
     print(format_report(report))
     if args.json is not None:
         try:
-            write_output(args.json, json_text(asdict(report), indent=2), "--json")
+            write_output(args.json, report_text(asdict(report), "loop-demo", indent=2), "--json")
         except (ValueError, OSError) as e:
             print(f"elasticflow loop-demo: {e}", file=sys.stderr)
             return 2
