@@ -140,6 +140,10 @@ class McapLogger:
     must be a new or regular file (a device or FIFO is refused). ``log`` raises ``ValueError``
     / ``TypeError`` naming the topic for a payload it cannot store (non-finite floats, keys
     that are not str, nesting deeper than 64 levels or a payload that contains itself).
+
+    A write that fails (a full disk) leaves the file as it was at the last good write, still
+    valid MCAP, and writes nothing more: the next ``log``, ``flush`` or ``close`` raises one
+    ``ValueError``, ``path: cannot write MCAP file PATH: no space left on device; ...``.
     """
 
     def __new__(

@@ -399,7 +399,9 @@ impl ActionScheduler {
 
 /// MCAP log written by a background thread: `log` queues and returns at once. Topics are JSON
 /// channels with a JSON schema inferred from their first message. Use as a context manager.
-/// The file is valid MCAP after every flush, so a killed process loses nothing flushed.
+/// The file is valid MCAP after every flush, so a killed process loses nothing flushed; a write
+/// that fails (a full disk) leaves it as it was at the last good write, and the next call
+/// raises one `ValueError` naming the file and the cause ("no space left on device").
 #[pyclass(module = "elasticflow._core", frozen)]
 struct McapLogger {
     inner: core::McapLogger,

@@ -278,6 +278,8 @@ class _Scanner:
         self.schemas: dict[int, tuple[str, bytes]] = {}  # id -> (encoding, data)
         self.channels: dict[int, tuple[str, str]] = {}  # id -> (topic, message encoding)
         self.noted_channels: set[int] = set()
+        st = os.fstat(f.fileno())
+        self.stamp = (st.st_size, st.st_mtime_ns)
 
     def read_at(self, offset: int, n: int) -> bytes:
         """Up to ``n`` bytes at ``offset`` (fewer at the end of the file)."""
@@ -293,12 +295,21 @@ class _Scanner:
         """Notes one surprise at ``where`` (``lost`` bytes of the file lost with it; ``action``:
         what the reader did about it, e.g. ``skipped``)."""
         line = f"{where}: {what}"
-        if self.strict and not tail:
+        if self.strict and not tail and not self.changed():
             raise LogError(f"log: {self.path}: {line}")
         self.problems += 1
         if len(self.out.damage) < MAX_DAMAGE_LINES:
             self.out.damage.append(f"{line} ({action})" if action else line)
         self.out.bytes_lost += lost
+
+    def changed(self) -> bool:
+        """Whether the file changed since it was opened: a log still being written, whose end
+        may be read half overwritten (its damage is noted, not raised)."""
+        try:
+            st = os.fstat(self.f.fileno())
+        except OSError:
+            return False
+        return (st.st_size, st.st_mtime_ns) != self.stamp
 
     def skipped(self, op: int) -> None:
         if op == _CHUNK:
@@ -732,7 +743,8 @@ def recover_log(
                 os.chmod(tmp, 0o666 & ~_umask())
                 os.replace(tmp, dst)
         except BaseException:
-            log.close() if not log.closed else None
+            with contextlib.suppress(ValueError):  # a failed writer: already being reported
+                log.close()
             tmp.unlink(missing_ok=True)
             raise
     return RecoveryReport(messages, topics, metadata, scan.problems, scan.out)
