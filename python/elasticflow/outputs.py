@@ -207,7 +207,7 @@ def _mcap_library(head: bytes) -> str:
 
 def _hdf5_written_by(p: Path) -> bool:
     try:
-        import h5py
+        import h5py  # type: ignore[import-untyped]
 
         with h5py.File(p, "r") as f:
             value = f.attrs.get("written_by", "")

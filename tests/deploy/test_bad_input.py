@@ -77,10 +77,12 @@ def test_loop_demo_json_through_a_link_and_strict(
 ) -> None:
     target = tmp_path / "real" / "report.json"
     target.parent.mkdir()
-    target.write_text("old")
+    target.write_text('{"written_by": "elasticflow loop-demo", "ticks": 0}')  # an older report
     link = tmp_path / "link.json"
     link.symlink_to(target)
-    code, _ = run_cli(["loop-demo", "--seconds", "0.2", "--json", str(link)], capsys)
+    code, err = run_cli(["loop-demo", "--seconds", "0.2", "--json", str(link)], capsys)
+    assert code == 2 and "--overwrite" in err  # an existing report: replaced only when asked
+    code, _ = run_cli(["loop-demo", "--seconds", "0.2", "--json", str(link), "--overwrite"], capsys)
     assert code == 0
     assert link.is_symlink() and os.readlink(link) == str(target)  # the link was followed
     report = json.loads(target.read_text())  # strict JSON (NaN would not parse)

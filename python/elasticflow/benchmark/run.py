@@ -164,6 +164,7 @@ def _exit_code(report: RunReport) -> int:
     )
     if stopped_by is not None:
         return 128 + int(signal.Signals[stopped_by])
-    if report.stop_reason in ("model_failures", "sensor_faults", "robot_error", "runner_error"):
+    faults = ("model_failures", "sensor_faults", "robot_error", "runner_error", "log_error")
+    if report.stop_reason in faults:
         return EXIT_FAULT
     return 0

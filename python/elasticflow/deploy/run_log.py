@@ -15,6 +15,7 @@ from __future__ import annotations
 import math
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -25,25 +26,56 @@ from elasticflow._core import McapLogger
 __all__ = ["Histogram", "RunLog", "StopFlag"]
 
 
+#: What the Rust logger's errors say once a write has failed (a full disk): the file keeps every
+#: message up to its last flush, and the logger writes nothing more.
+WRITE_FAILED = "cannot write MCAP file"
+
+
 class RunLog:
     """A run's MCAP log, or nothing: every method is a no-op without a path.
+
+    A write that fails (a full disk) is not an exception in the control loop: the first one is
+    kept in :attr:`failed` (one line naming the file), ``on_failure`` is called with it (the
+    runner stops the run, ``stop_reason="log_error"``) and logging becomes a no-op; the file
+    stays valid MCAP up to its last flush (``elasticflow recover-log`` completes it).
 
     Args:
         path: the MCAP file to write; ``None``: no log.
         flush_every_s: the log's flush interval (s): what a killed process can lose at most.
+        on_failure: called once, with the message, when a write fails.
     """
 
-    __slots__ = ("logger",)
+    __slots__ = ("failed", "logger", "on_failure")
 
-    def __init__(self, path: str | Path | None, flush_every_s: float = 0.1) -> None:
+    def __init__(
+        self,
+        path: str | Path | None,
+        flush_every_s: float = 0.1,
+        on_failure: Callable[[str], None] | None = None,
+    ) -> None:
         self.logger: McapLogger | None = (
             None if path is None else McapLogger(str(path), flush_every_s=flush_every_s)
         )
+        self.failed: str | None = None
+        self.on_failure = on_failure
 
     def log(self, topic: str, t_ns: int, payload: dict[str, Any]) -> None:
         """Logs ``payload`` on ``topic`` at wall time ``t_ns`` (ns since the epoch)."""
-        if self.logger is not None:
-            self.logger.log(topic, t_ns, payload)
+        if self.logger is not None and self.failed is None:
+            try:
+                self.logger.log(topic, t_ns, payload)
+            except ValueError as e:
+                self.write_failed(e)
+
+    def write_failed(self, e: ValueError) -> None:
+        """Records a failed write (re-raises any other ``ValueError``: a payload the log
+        cannot store is a bug of the caller, not of the disk)."""
+        if WRITE_FAILED not in str(e):
+            raise e
+        if self.failed is None:
+            self.failed = str(e).removeprefix("path: ")
+            if self.on_failure is not None:
+                self.on_failure(self.failed)
 
     def event(self, kind: str, **info: Any) -> None:
         """Logs ``{"event": kind, **info}`` on ``/events``, stamped now."""
@@ -54,7 +86,10 @@ class RunLog:
         if self.logger is None:
             return 0
         messages = self.logger.stats()["logged"]
-        self.logger.close()
+        try:
+            self.logger.close()
+        except ValueError as e:
+            self.write_failed(e)
         return messages
 
 

@@ -87,9 +87,11 @@ class RunReport:
     - ``jerk``: mean squared jerk of the executed (clamped) actions, (action units)^2/s^6.
     - ``success``: whether the robot reported success during the run (``None``: it cannot tell).
     - ``stop_reason``: ``seconds``, ``success``, ``episode_end``, ``stopped``, ``SIGINT``,
-      ``SIGTERM``, ``model_failures``, ``sensor_faults`` or ``robot_error`` (then ``error``
-      says what happened); ``signal``: the signal that arrived during the run (``SIGINT``,
-      ``SIGTERM``), also when another reason had already stopped it, else ``None``.
+      ``SIGTERM``, ``model_failures``, ``sensor_faults``, ``robot_error`` or ``log_error`` (a
+      write of the log failed, e.g. a full disk; the file keeps every message up to its last
+      flush); ``error`` says what happened. ``signal``: the signal that arrived during the run
+      (``SIGINT``, ``SIGTERM``), also when another reason had already stopped it, else
+      ``None``.
     - ``model["instruction_cache"]`` (an exported model): its instruction cache's ``size``,
       ``maxsize``, ``hits`` and ``misses``.
     """
@@ -377,7 +379,8 @@ class RealtimeRunner:
             warm(instruction)
         cap = 4 * (round(model.t_max_s * hz) + 1) + 4 * self.replan_every  # steps
         sched = ActionScheduler(robot.action_dim, cap, hz, self.blend_steps)
-        log = RunLog(self.log_path, self.flush_every_s)
+        log = RunLog(self.log_path, self.flush_every_s,
+                     on_failure=lambda _: stop.request("log_error"))  # fmt: skip
         loop = TickLoop(robot, sched, self.low, self.high, hz, state_dim=model.state_dim,
                         log=log, stop_flag=stop, max_sensor_faults=self.max_failures)  # fmt: skip
         planner = Planner(model, instruction, sched, hz, replan_every=self.replan_every,
@@ -386,8 +389,14 @@ class RealtimeRunner:
         old_switch = sys.getswitchinterval()
         try:
             if log.logger is not None:
-                log.logger.add_metadata("model", {k: str(v) for k, v in model.describe().items()})
-                log.logger.add_metadata("run", self._settings(instruction, seconds, until_success))
+                described = {k: str(v) for k, v in model.describe().items()}
+                try:
+                    log.logger.add_metadata("model", described)
+                    log.logger.add_metadata(
+                        "run", self._settings(instruction, seconds, until_success)
+                    )
+                except ValueError as e:
+                    log.write_failed(e)
             state = self._first_state(loop)
             log.event("reset")
             log.log("/instruction", time.time_ns(), {"instruction": instruction, "step": 0})
@@ -414,6 +423,8 @@ class RealtimeRunner:
             reason = stop.reason or "stopped"
             log.event("stop", reason=reason, steps=loop.step)
             messages = log.close()
+            if log.failed is not None and loop.error is None:
+                loop.error = log.failed  # the report says why the log stopped the run
         return self._build_report(
             instruction, seconds, until_success, sched, planner, loop, reason, messages
         )

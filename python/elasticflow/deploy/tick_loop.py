@@ -189,7 +189,11 @@ class TickLoop:
                     if self.sensor_faults_in_row:
                         self.sensor_faults_in_row = 0
                     success = None if obs.success is None else bool(obs.success)
-                    log_step(k, t_ns, state, success, lateness, t_back - t_robot, prev_overhead)
+                    try:
+                        log_step(k, t_ns, state, success, lateness, t_back - t_robot,
+                                 prev_overhead)  # fmt: skip
+                    except ValueError as e:  # the log's disk is full: the run stops on it
+                        self.log.write_failed(e)
                     if obs.success is not None:
                         any_success = bool(any_success) or bool(obs.success)
                         if obs.success and success_step is None:
