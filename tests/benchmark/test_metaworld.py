@@ -215,7 +215,7 @@ def test_export_slim_checkpoint_acts_like_the_training_one(mw_model: Path, tmp_p
     assert export_main([str(mw_model), "--out", str(slim), "--format", "checkpoint"]) == 0
     ck = load_checkpoint(slim)
     assert "optimizer" not in ck and ck["weights"] == "ema"
-    assert {p.name for p in slim.iterdir()} == {"model.safetensors", "config.json"}
+    assert {p.name for p in slim.iterdir()} == {"model.safetensors", "config.json", ".elasticflow"}
 
     def size(d: Path) -> int:
         return sum(f.stat().st_size for f in d.iterdir())
