@@ -45,6 +45,8 @@ SHIPPED = REPO / "models" / "elasticflow-mt50"
 SHIPPED_TS = REPO / "models" / "elasticflow-mt50.torchscript.pt"
 CASE_TIMEOUT_S = 120.0
 MISSING = object()  # "delete this key"
+#: config.json keys a checkpoint may leave out (docs/checkpoints.md)
+OPTIONAL_KEYS = {"source", "operating_point"}
 
 
 @dataclass
@@ -147,13 +149,17 @@ def checkpoint_cases(root: Path, commands: list[str]) -> list[Case]:
         if path == "format":
             continue
         for label, new, must_fail in _mutations(value) + extra.get(path, []):
+            if label == "deleted" and path in OPTIONAL_KEYS:
+                must_fail = False
             meta = copy.deepcopy(base)
             _set(meta, path, new)
             name = f"{path}={label}"
             folder = _checkpoint_folder(root, name.replace("/", "_"), meta)
             leaf = path.rsplit(".", 1)[-1]
             for cmd in commands:
-                out = root / f"{folder.name}.{cmd}.out"
+                out_dir = root / f"{folder.name}.{cmd}"  # one folder per case: its leftovers
+                out_dir.mkdir()
+                out = out_dir / "out"
                 if cmd == "export":
                     args = ["export", str(folder), "--out", str(out)]
                 else:
@@ -161,7 +167,7 @@ def checkpoint_cases(root: Path, commands: list[str]) -> list[Case]:
                             "--episodes", "1", "--workers", "0", "--json", str(out)]  # fmt: skip
                 cases.append(Case(
                     "checkpoint", f"{cmd} {name}", "cli", args, key=leaf,
-                    must_fail=must_fail, outputs=[str(out)], folder=str(root),
+                    must_fail=must_fail, outputs=[str(out)], folder=str(out_dir),
                     check_export=str(out) if cmd == "export" else None,
                 ))  # fmt: skip
     return cases
@@ -200,9 +206,11 @@ def legacy_cases(root: Path) -> list[Case]:
     for i, (label, obj, must_fail) in enumerate(variants):
         src = root / f"legacy_{i}.pt"
         torch.save(obj, src)
-        out = root / f"legacy_{i}_out"
+        out_dir = root / f"legacy_{i}"
+        out_dir.mkdir()
+        out = out_dir / "out"
         cases.append(Case("legacy", label, "cli", ["convert", str(src), str(out)],
-                          must_fail=must_fail, outputs=[str(out)], folder=str(root)))  # fmt: skip
+                          must_fail=must_fail, outputs=[str(out)], folder=str(out_dir)))  # fmt: skip
     return cases
 
 
@@ -272,7 +280,8 @@ def _temporaries(folder: str | None, before: set[str]) -> list[str]:
     if folder is None:
         return []
     now = {p.name for p in Path(folder).iterdir()}
-    return sorted(n for n in now - before if n.startswith(".") or n.endswith((".tmp", ".partial")))
+    new = now - before - {n for n in now if n.startswith(".elasticflow-probe-")}  # other workers'
+    return sorted(n for n in new if n.startswith(".") or n.endswith((".tmp", ".partial")))
 
 
 def _load_export(path: str) -> str | None:

@@ -106,6 +106,16 @@ class ModelConfig:
                 raise ValueError(f"model.{name}: must be <= {high}, got {getattr(self, name)}")
         if self.mlp_ratio > 64:
             raise ValueError(f"model.mlp_ratio: must be <= 64, got {self.mlp_ratio}")
+        if self.vision_encoder is not None:
+            kind, sep, arg = self.vision_encoder.strip().partition(":")
+            kind = kind.lower()
+            if not (
+                (kind in ("", "none", "cnn") and not sep) or (kind == "siglip" and arg.strip())
+            ):
+                raise ValueError(
+                    f"model.vision_encoder: unknown encoder {self.vision_encoder!r}; valid forms: "
+                    "null, 'none', 'cnn', 'siglip:/local/dir'"
+                )
         check_ranges("model", self)
         check_language_encoder("model.language_encoder", self.language_encoder)
         n = self.parameter_estimate()

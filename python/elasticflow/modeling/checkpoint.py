@@ -754,7 +754,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         out = convert_legacy(args.old, args.new)
     except (ValueError, FileNotFoundError, OSError) as e:
-        print(f"elasticflow convert: {e}", file=sys.stderr)
+        print(f"elasticflow convert: {str(e).removeprefix('convert: ')}", file=sys.stderr)
         return 2
     print(f"wrote {out}")
     return 0

@@ -181,6 +181,11 @@ def load_policy(path: str | Path, weights: str = "ema") -> LoadedPolicy:
     language = make_language_encoder(str(ck["language_encoder"]))
     net = build_policy(config, language)
     load_weights(net, select_weights(ck, weights), str(p))
+    if ck["parameters"] != net.num_parameters():  # the record must describe its network
+        raise CheckpointError(
+            f"checkpoint: {p}: parameters is {ck['parameters']!r}, the config builds "
+            f"{net.num_parameters():,} trainable parameters"
+        )
     info = {k: v for k, v in ck.items() if k not in ("model", "ema", "optimizer", "rng")}
     info["weights"] = weights
     net.checkpoint_info = info
