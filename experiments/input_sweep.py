@@ -209,8 +209,9 @@ def legacy_cases(root: Path) -> list[Case]:
         out_dir = root / f"legacy_{i}"
         out_dir.mkdir()
         out = out_dir / "out"
-        cases.append(Case("legacy", label, "cli", ["convert", str(src), str(out)],
-                          must_fail=must_fail, outputs=[str(out)], folder=str(out_dir)))  # fmt: skip
+        args = ["convert", str(src), str(out)]
+        cases.append(Case("legacy", label, "cli", args, must_fail=must_fail,
+                          outputs=[str(out)], folder=str(out_dir)))  # fmt: skip
     return cases
 
 

@@ -22,7 +22,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     ),
     "run": ("elasticflow.benchmark.run", "run an exported policy on a MuJoCo task in real time"),
     "convert": (
-        "elasticflow.modeling.checkpoint",
+        "elasticflow.modeling.convert",
         "convert a legacy .pt checkpoint to safetensors + JSON",
     ),
     "loop-demo": (

@@ -20,13 +20,9 @@ from elasticflow.config import load_config
 from elasticflow.deploy import export
 from elasticflow.deploy.exported import DEFAULT_EXPORTED_MODEL
 from elasticflow.modeling.base import PolicyBase
-from elasticflow.modeling.checkpoint import (
-    CheckpointError,
-    convert_legacy,
-    load_checkpoint,
-    save_checkpoint,
-)
-from elasticflow.modeling.checkpoint import main as convert_main
+from elasticflow.modeling.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from elasticflow.modeling.convert import convert_legacy
+from elasticflow.modeling.convert import main as convert_main
 from elasticflow.modeling.dit import DiTPolicy
 from elasticflow.modeling.inference import ChunkPolicy
 from elasticflow.modeling.loading import DEFAULT_MODEL

@@ -371,6 +371,8 @@ LEGACY_CASES = [
     ("config.model", DELETE, "config.model"),
     ("control_hz", DELETE, "'control_hz'"),
     ("instructions", "reach", "'instructions' must be list"),
+    ("parameters", 3, "parameters is 3, the config builds"),
+    ("config.model.hidden", 48, "the config builds"),  # weights of another network
 ]
 
 

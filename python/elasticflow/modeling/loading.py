@@ -41,6 +41,7 @@ __all__ = [
     "build_policy",
     "expected_weights",
     "load_policy",
+    "network_for",
     "read_checkpoint",
     "register_backbone",
     "resolve_model_path",
@@ -97,15 +98,15 @@ _SAFETENSORS_DTYPES = {
 }  # fmt: skip
 
 
-def expected_weights(meta: dict[str, Any]) -> dict[str, tuple[tuple[int, ...], str]] | None:
-    """The tensors (name -> shape, safetensors dtype) that the checkpoint record ``meta``
-    (a checked ``config.json``) builds, found by building the network on PyTorch's ``meta``
-    device: no memory is allocated and no data read. Refuses a network of more than
-    :data:`~elasticflow.checks.MAX_PARAMETERS` parameters. None for a SigLIP vision encoder,
-    whose size only its own folder knows (its weights are then checked after reading).
+def network_for(meta: dict[str, Any]) -> PolicyBase | None:
+    """The network that the checkpoint record ``meta`` (a checked ``config.json``) builds,
+    on PyTorch's ``meta`` device: its names, shapes and parameter count, with no memory
+    allocated and no data read. None for a SigLIP vision encoder, whose size only its own
+    folder knows (its weights are then checked after reading).
 
     Raises:
-        CheckpointError: too many parameters, naming the sizes.
+        CheckpointError: more than :data:`~elasticflow.checks.MAX_PARAMETERS` parameters,
+            naming the sizes.
     """
     config = config_from_dict(meta["config"])
     spec = config.model.vision_encoder
@@ -125,6 +126,15 @@ def expected_weights(meta: dict[str, Any]) -> dict[str, tuple[tuple[int, ...], s
             f"config.model: hidden={m.hidden}, depth={m.depth}, mlp_ratio={m.mlp_ratio} with "
             f"{lang}-D language tokens build {n:,} parameters; the limit is {MAX_PARAMETERS:,}"
         )
+    return net
+
+
+def expected_weights(meta: dict[str, Any]) -> dict[str, tuple[tuple[int, ...], str]] | None:
+    """The tensors (name -> shape, safetensors dtype) that the checkpoint record ``meta``
+    builds (:func:`network_for`; None for a SigLIP vision encoder)."""
+    net = network_for(meta)
+    if net is None:
+        return None
     return {k: (tuple(v.shape), _SAFETENSORS_DTYPES.get(v.dtype, str(v.dtype)))
             for k, v in net.state_dict().items()}  # fmt: skip
 
