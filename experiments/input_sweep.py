@@ -186,9 +186,9 @@ def legacy_cases(root: Path) -> list[Case]:
     first = next(iter(good["ema"]))
     variants: list[tuple[str, Any, bool]] = [("valid", good, False)]
     # optional keys, and replacements that are legal values of their field
-    optional = {"source", "operating_point", "model"}
+    optional = {"source", "operating_point", "model", "weights"}  # weights: "ema" by default
     legal = {("step", "int"), ("commit", "none"), ("commit", "str"), ("source", "str"),
-             ("source", "none"), ("train_seconds", "int")}  # fmt: skip
+             ("source", "none"), ("train_seconds", "int"), ("control_hz", "int")}  # fmt: skip
     for key in list(good):
         variants.append((f"{key} deleted", {k: v for k, v in good.items() if k != key},
                          key not in optional))  # fmt: skip
