@@ -1,10 +1,14 @@
 """Soak test of the real-time runner: the shipped policy on a MuJoCo task at 80 Hz for minutes.
 
 Runs :class:`elasticflow.RealtimeRunner` (MCAP logging on) for ``--seconds`` of wall time in the
-background, samples the process's resident memory every second, and reports the run's timing
-(rate, jitter, tick overhead, inference), underruns and deadline misses, and the memory trend
-after a warm-up (least-squares slope, MB per minute). The plot shows memory, per-tick lateness
-and inference time over the run, read back from the MCAP log.
+background, samples the process's resident memory (``VmRSS``, MB = MiB) every ``--rss-every``
+seconds (default 1), and reports the run's timing (rate, jitter, tick overhead, inference),
+underruns and deadline misses, and the memory trend after a warm-up (``--warmup``, default one
+minute from the control loop's first tick, i.e. after the policy's load and warm-up calls,
+which take seconds): the least-squares slope of RSS against time, MB per minute, with its
+standard error, beside the issue-21 target (<= 0.05 MB/min, printed as PASS / FAIL text, never
+asserted; a run shorter than the warm-up has no slope). The plot shows memory, per-tick
+lateness and inference time over the run, read back from the MCAP log.
 
     .venv/bin/python benches/soak.py [--seconds 600] [--json OUT.json] [--plot OUT.png]
 """
@@ -27,14 +31,61 @@ from elasticflow.benchmark.metaworld import MetaWorldRobot
 from elasticflow.deploy.logger import read_log
 from elasticflow.deploy.runner import RealtimeRunner, format_report
 
+#: Issue 21's target for the RSS growth after the warm-up (MB per minute).
+TARGET_MB_PER_MIN = 0.05
 
-def rss_mb() -> float:
-    """Resident set size of this process (MB), from /proc."""
+
+def rss_mb(field: str = "VmRSS") -> float:
+    """Resident set size of this process (MB), from /proc (``field="VmHWM"``: its peak)."""
     with open("/proc/self/status") as f:
         for line in f:
-            if line.startswith("VmRSS:"):
+            if line.startswith(field + ":"):
                 return int(line.split()[1]) / 1024.0
     return float("nan")
+
+
+def memory_trend(t: np.ndarray, m: np.ndarray, warmup: float) -> dict[str, Any]:
+    """RSS ``m`` (MB) sampled at ``t`` (s since the loop's first tick) -> the trend after
+    ``warmup`` seconds: the least-squares slope (MB/min) and its standard error, NaN with fewer
+    than 3 samples after the warm-up, and the target's verdict (``None`` without a slope)."""
+    after = t >= warmup
+    n = int(after.sum())
+    slope = stderr = float("nan")
+    if n > 2 and np.ptp(t[after]) > 0:
+        (a, b), cov = np.polyfit(t[after], m[after], 1, cov="unscaled")
+        resid = m[after] - (a * t[after] + b)
+        sigma2 = float(resid @ resid) / (n - 2)
+        slope, stderr = float(a * 60), float(np.sqrt(cov[0, 0] * sigma2) * 60)
+    return {
+        "rss_mb_at_warmup": float(m[after][0]) if after.any() else float("nan"),
+        "rss_mb_end": float(m[-1]) if m.size else float("nan"),
+        "rss_mb_max": float(m.max()) if m.size else float("nan"),
+        "slope_mb_per_min_after_warmup": slope,
+        "slope_stderr_mb_per_min": stderr,
+        "samples": int(m.size),
+        "fit_samples": n,
+        "warmup_s": warmup,
+        "target_mb_per_min": TARGET_MB_PER_MIN,
+        "meets_target": None if np.isnan(slope) else bool(slope <= TARGET_MB_PER_MIN),
+    }
+
+
+def print_memory(memory: dict[str, Any]) -> None:
+    """Prints the memory trend of :func:`memory_trend` beside the target."""
+    slope, verdict = memory["slope_mb_per_min_after_warmup"], memory["meets_target"]
+    warmup = memory["warmup_s"]
+    print(f"  memory            {memory['rss_mb_at_warmup']:.1f} MB at {warmup:g} s into the loop"
+          f" -> {memory['rss_mb_end']:.1f} MB at the end (max {memory['rss_mb_max']:.1f} MB),"
+          f" slope {slope:+.3f} MB/min")  # fmt: skip
+    growth = (
+        f"{slope:+.3f} +- {memory['slope_stderr_mb_per_min']:.3f} MB/min over"
+        f" {memory['fit_samples']} samples after {warmup:g} s"
+        if verdict is not None
+        else f"n/a (fewer than 3 samples after the {warmup:g} s warm-up)"
+    )
+    mark = {True: "PASS", False: "FAIL", None: "n/a"}[verdict]
+    print(f"  RSS growth        {growth}; target <= {TARGET_MB_PER_MIN} MB/min: {mark}"
+          f" (peak RSS {memory['hwm_mb_end']:.1f} MB)")  # fmt: skip
 
 
 def cpu_times() -> dict[str, float]:
@@ -50,11 +101,14 @@ def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--seconds", type=float, default=600.0)
     p.add_argument("--task", default="drawer-open-v3")
-    p.add_argument("--warmup", type=float, default=30.0, help="seconds before the memory fit")
+    p.add_argument("--warmup", type=float, default=60.0, help="seconds before the memory fit")
+    p.add_argument("--rss-every", type=float, default=1.0, help="RSS sampling period (s)")
     p.add_argument("--log", type=Path, default=None, help="MCAP log (default: a temp file)")
     p.add_argument("--json", type=Path, default=None)
     p.add_argument("--plot", type=Path, default=None)
     args = p.parse_args()
+    if not (args.rss_every > 0 and args.seconds > 0):
+        p.error("--seconds and --rss-every must be > 0")
     log = args.log or Path(tempfile.mkdtemp(prefix="ef-soak-")) / "soak.mcap"
     robot = MetaWorldRobot(args.task, seed=0, episode_steps=10**9)
     runner = RealtimeRunner("default", robot, log=log)
@@ -64,7 +118,8 @@ def main() -> int:
     runner.start(canonical(args.task), seconds=args.seconds)
     while runner.running:
         samples.append((time.monotonic() - t0, rss_mb()))
-        time.sleep(1.0)
+        time.sleep(max(0.0, args.rss_every - (time.monotonic() - t0) % args.rss_every))
+    samples.append((time.monotonic() - t0, rss_mb()))  # the end of the run
     report = runner.wait()
     cpu1 = cpu_times()
     robot.close()
@@ -73,18 +128,15 @@ def main() -> int:
     print(format_report(report))
     t = np.array([s[0] for s in samples])
     m = np.array([s[1] for s in samples])
-    after = t >= args.warmup
-    slope = float(np.polyfit(t[after], m[after], 1)[0] * 60) if after.sum() > 2 else float("nan")
-    memory = {
-        "rss_mb_at_warmup": float(m[after][0]) if after.any() else float("nan"),
-        "rss_mb_end": float(m[-1]),
-        "rss_mb_max": float(m.max()),
-        "slope_mb_per_min_after_warmup": slope,
-        "samples": len(samples),
-    }
-    print(f"  memory            {memory['rss_mb_at_warmup']:.1f} MB at {args.warmup:g} s ->"
-          f" {memory['rss_mb_end']:.1f} MB at the end (max {memory['rss_mb_max']:.1f} MB),"
-          f" slope {slope:+.3f} MB/min")  # fmt: skip
+    # the loop ran report.seconds and ended just before the last sample: the warm-up counts
+    # from its first tick, not from the policy's load
+    loop_start = max(0.0, float(t[-1]) - report.seconds) if t.size else 0.0
+    memory = memory_trend(t - loop_start, m, args.warmup)
+    memory["loop_start_s"] = loop_start
+    memory["hwm_mb_end"] = rss_mb("VmHWM")
+    memory["sample_every_s"] = args.rss_every
+    memory["rss_samples"] = [[round(a, 2), round(b, 3)] for a, b in samples]
+    print_memory(memory)
     size = log.stat().st_size / 1e6
     print(f"  log size          {size:.1f} MB")
     print(f"  machine CPU time  busy {cpu['busy']:.1f} s, idle {cpu['idle']:.1f} s,"
@@ -118,7 +170,7 @@ def main() -> int:
         inf_t = np.array([x.data["obs_step"] for x in chunks]) / report.control_hz_target
         inf_ms = np.array([x.data["inference_ms"] for x in chunks])
         fig, ax = plt.subplots(3, 1, figsize=(9, 8), sharex=True)
-        ax[0].plot(t, m)
+        ax[0].plot(t - loop_start, m)  # the same clock as the ticks below
         ax[0].set_ylabel("RSS (MB)")
         ax[0].set_title(f"soak: {args.task}, {report.control_hz_target:g} Hz, "
                         f"{report.steps} ticks, {report.underruns} underruns, "
@@ -128,7 +180,7 @@ def main() -> int:
         ax[1].set_yscale("symlog", linthresh=0.01)
         ax[2].plot(inf_t, inf_ms, ",", alpha=0.6)
         ax[2].set_ylabel("inference (ms)")
-        ax[2].set_xlabel("time (s)")
+        ax[2].set_xlabel("time since the first tick (s)")
         fig.tight_layout()
         args.plot.parent.mkdir(parents=True, exist_ok=True)
         fig.savefig(args.plot, dpi=110)
