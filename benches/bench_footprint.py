@@ -185,9 +185,12 @@ def run_one(args: Any) -> dict[str, Any]:
     if args.threads is not None:
         cmd += ["--threads", str(args.threads)]
     launch = time.monotonic()
-    proc = subprocess.run(
-        [*cmd, "--launch", repr(launch)], capture_output=True, text=True, timeout=args.timeout
-    )
+    try:
+        proc = subprocess.run(
+            [*cmd, "--launch", repr(launch)], capture_output=True, text=True, timeout=args.timeout
+        )
+    except subprocess.TimeoutExpired:
+        raise RuntimeError(f"the child process ran past --timeout {args.timeout:g} s") from None
     lines = [x for x in proc.stdout.splitlines() if x.startswith(MARKER)]
     if proc.returncode != 0 or not lines:
         raise RuntimeError(
@@ -341,7 +344,11 @@ def main(argv: list[str]) -> int:
     load0 = os.getloadavg()
     runs = []
     for i in range(n):
-        runs.append(run_one(args))
+        try:
+            runs.append(run_one(args))
+        except (RuntimeError, OSError, ValueError) as e:
+            print(f"bench_footprint: run {i + 1} failed: {e}", file=sys.stderr)
+            return 1
         print(
             f"run {i + 1}/{n}: first action {runs[-1]['first_action_s']:.3f} s, "
             f"{runs[-1]['rss_at_first_action_mb']:.0f} MB",
