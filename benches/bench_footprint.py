@@ -156,6 +156,7 @@ def child(launch: float, model: str, instruction: str, calls: int, threads: int 
         "torch": torch.__version__,
         "torch_threads": torch.get_num_threads(),
         "elasticflow": elasticflow.__version__,
+        "elasticflow_file": elasticflow.__file__,  # which tree ran (PYTHONPATH, venv)
         "policy": str(policy.path),
         "format": policy.kind,
         "runner_class": RealtimeRunner.__name__,
