@@ -76,6 +76,18 @@ def resolve_exported_path(spec: str | Path) -> Path:
     return resolve_model_file(spec, DEFAULT_EXPORTED_MODEL)
 
 
+def _require_language_packages(path: Path, spec: str) -> None:
+    """Refuses, in one line naming the ``pip install``, a model whose language encoder needs a
+    package this install lacks (a T5 encoder needs ``transformers``: ``elasticflow[train]``).
+    The encoder itself is built at the first instruction; its packages are checked at load,
+    without importing them."""
+    from elasticflow.modeling.language import missing_language_packages
+
+    missing = missing_language_packages(spec)
+    if missing is not None:
+        raise ModelFileError(f"model: {path}: {missing}")
+
+
 @dataclass(frozen=True)
 class Plan:
     """One policy call's result: ``knots`` float32 ``[K, D]`` in robot units over
@@ -260,7 +272,9 @@ class ExportedPolicy:
             recently used is dropped first; :meth:`cache_info` counts hits and misses).
 
     Raises:
-        ModelFileError: missing, corrupt or foreign file, or a setting the model cannot take.
+        ModelFileError: missing, corrupt or foreign file, a setting the model cannot take, or a
+            language encoder whose packages this install lacks (one line naming the
+            ``pip install``: a T5 encoder needs ``elasticflow[train]``).
     """
 
     def __init__(
@@ -346,6 +360,7 @@ class ExportedPolicy:
         self._generator = torch.Generator().manual_seed(seed)
         if isinstance(cache_size, bool) or not isinstance(cache_size, int) or cache_size < 1:
             raise ModelFileError(f"cache_size: must be an integer >= 1, got {cache_size!r}")
+        _require_language_packages(self.path, str(m["language_encoder"]))
         self._language: Any = None
         # instruction -> (tokens, mask): a bounded LRU, as the language encoders keep theirs
         self._cache: OrderedDict[str, tuple[torch.Tensor, torch.Tensor]] = OrderedDict()
