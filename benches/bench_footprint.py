@@ -33,6 +33,7 @@ import json
 import os
 import sys
 import time
+from array import array
 from typing import Any
 
 #: Packages whose presence at the first action the issue asks about (no ``transformers``).
@@ -128,7 +129,9 @@ def child(launch: float, model: str, instruction: str, calls: int, threads: int 
     names = list(sys.modules)
     loaded = sorted({n.split(".")[0] for n in names} & set(WATCHED))
     forbidden = sorted(n for n in names if n.split(".")[0] in FORBIDDEN)
-    durations: list[float] = [0.0] * calls  # allocated before the loop: no growth from it
+    # raw doubles, allocated before the loop: a list would keep one new float object (32 bytes)
+    # per call, a growth of the bench's own
+    durations = array("d", bytes(8 * calls))
     rss_at: dict[str, float] = {}
     for i in range(calls):
         t0 = time.perf_counter()
