@@ -70,6 +70,23 @@ def memory_trend(t: np.ndarray, m: np.ndarray, warmup: float) -> dict[str, Any]:
     }
 
 
+def sample_rss(runner: RealtimeRunner, t0: float, every: float, seconds: float) -> np.ndarray:
+    """``[N, 2]``: (s since ``t0``, RSS MB) every ``every`` seconds while ``runner`` runs, and
+    once at its end. The buffer is allocated up front (room for the run and 5 minutes of
+    loading), so the sampling adds no memory growth of its own to the trend it measures."""
+    buf = np.full((int((seconds + 300.0) / every) + 8, 2), np.nan)
+    n = 0
+    while True:
+        running = runner.running
+        if n == len(buf):  # a run much slower to start than expected: grow, rarely
+            buf = np.concatenate([buf, np.full_like(buf, np.nan)])
+        buf[n] = time.monotonic() - t0, rss_mb()
+        n += 1
+        if not running:  # the end of the run
+            return buf[:n]
+        time.sleep(max(0.0, every - (time.monotonic() - t0) % every))
+
+
 def print_memory(memory: dict[str, Any]) -> None:
     """Prints the memory trend of :func:`memory_trend` beside the target."""
     slope, verdict = memory["slope_mb_per_min_after_warmup"], memory["meets_target"]
@@ -112,22 +129,17 @@ def main() -> int:
     log = args.log or Path(tempfile.mkdtemp(prefix="ef-soak-")) / "soak.mcap"
     robot = MetaWorldRobot(args.task, seed=0, episode_steps=10**9)
     runner = RealtimeRunner("default", robot, log=log)
-    samples: list[tuple[float, float]] = []
     t0 = time.monotonic()
     cpu0 = cpu_times()
     runner.start(canonical(args.task), seconds=args.seconds)
-    while runner.running:
-        samples.append((time.monotonic() - t0, rss_mb()))
-        time.sleep(max(0.0, args.rss_every - (time.monotonic() - t0) % args.rss_every))
-    samples.append((time.monotonic() - t0, rss_mb()))  # the end of the run
+    samples = sample_rss(runner, t0, args.rss_every, args.seconds)
     report = runner.wait()
     cpu1 = cpu_times()
     robot.close()
     cpu = {k: cpu1[k] - cpu0[k] for k in cpu0}
     assert report is not None
     print(format_report(report))
-    t = np.array([s[0] for s in samples])
-    m = np.array([s[1] for s in samples])
+    t, m = samples[:, 0], samples[:, 1]
     # the loop ran report.seconds and ended just before the last sample: the warm-up counts
     # from its first tick, not from the policy's load
     loop_start = max(0.0, float(t[-1]) - report.seconds) if t.size else 0.0
@@ -135,7 +147,7 @@ def main() -> int:
     memory["loop_start_s"] = loop_start
     memory["hwm_mb_end"] = rss_mb("VmHWM")
     memory["sample_every_s"] = args.rss_every
-    memory["rss_samples"] = [[round(a, 2), round(b, 3)] for a, b in samples]
+    memory["rss_samples"] = [[round(float(a), 2), round(float(b), 3)] for a, b in samples]
     print_memory(memory)
     size = log.stat().st_size / 1e6
     print(f"  log size          {size:.1f} MB")
