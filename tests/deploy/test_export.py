@@ -30,9 +30,10 @@ INSTRUCTIONS = [
 
 @pytest.fixture(scope="module")
 def exported(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
-    """The shipped checkpoint exported as TorchScript, and as pt2 and AOTInductor (w = 2)."""
+    """The shipped checkpoint exported as TorchScript, and as pt2 and AOTInductor (w = 2; the
+    default format of an MLP policy, ``auto``, where a C++ compiler is found)."""
     d = tmp_path_factory.mktemp("export")
-    ts = export.export_model(DEFAULT_MODEL, d / "m.pt")
+    ts = export.export_model(DEFAULT_MODEL, d / "m.pt", fmt="torchscript")
     pt2 = export.export_model(DEFAULT_MODEL, d / "m.pt2", fmt="pt2", guidance_scale=2.0)
     aoti = export.export_model(DEFAULT_MODEL, d / "m_aoti.pt2", fmt="aoti", guidance_scale=2.0)
     return {"torchscript": ts, "pt2": pt2, "aoti": aoti}
@@ -70,7 +71,8 @@ def test_metadata_travels_inside_the_file(exported: dict[str, Path]) -> None:
 
 
 @pytest.mark.parametrize(
-    ("kind", "w"), [("torchscript", 1.0), ("torchscript", 2.0), ("pt2", 2.0), ("aoti", 2.0)]
+    ("kind", "w"),
+    [("torchscript", 1.0), ("torchscript", 2.0), ("pt2", 2.0), ("aoti", 2.0), ("aoti", 1.0)],
 )
 def test_exported_actions_equal_the_eager_model(
     exported: dict[str, Path], kind: str, w: float
@@ -78,6 +80,9 @@ def test_exported_actions_equal_the_eager_model(
     states, noise = _inputs()
     eager = ChunkPolicy(DEFAULT_MODEL, guidance_scale=w)(states, INSTRUCTIONS, noise=noise)
     model = ExportedPolicy(exported[kind], guidance_scale=w)
+    # an aoti package compiled for w = 2 runs w = 1 on the TorchScript export it carries
+    fallback = (kind, w) == ("aoti", 1.0)
+    assert model.backend == ("torchscript (fallback: compiled for w = 2.0)" if fallback else kind)
     knots, horizon = model.plan_batch(states, INSTRUCTIONS, noise)
     assert knots.shape == (3, 16, 4)
     np.testing.assert_allclose(knots, eager.knots, atol=1e-5, rtol=0)
@@ -88,6 +93,56 @@ def test_exported_actions_equal_the_eager_model(
     # a fixed horizon is honoured
     fixed = ExportedPolicy(exported[kind], guidance_scale=w, horizon_s=0.4)
     assert fixed.plan(states[0], INSTRUCTIONS[0]).horizon_s == pytest.approx(0.4)
+
+
+def _copy_zip(src: Path, dst: Path, edit: dict[str, bytes | None]) -> Path:
+    """``src`` with the members whose names end with a key of ``edit`` replaced (None: left
+    out)."""
+    with zipfile.ZipFile(src) as zin, zipfile.ZipFile(dst, "w") as zout:
+        for item in zin.infolist():
+            hit = [k for k in edit if item.filename.endswith(k)]
+            if not hit:
+                zout.writestr(item, zin.read(item.filename))
+            elif edit[hit[0]] is not None:
+                zout.writestr(item, edit[hit[0]])  # type: ignore[arg-type]
+    return dst
+
+
+def test_aoti_falls_back_to_its_torchscript_and_old_packages_load(
+    exported: dict[str, Path], tmp_path: Path
+) -> None:
+    """A package whose native library does not load (another CPU or torch ABI: here a
+    corrupt library) runs the TorchScript export it carries, with a warning and the same
+    actions; a package written before the fallback existed still loads and acts the same."""
+    states, noise = _inputs()
+    ref = ExportedPolicy(exported["aoti"]).plan_batch(states, INSTRUCTIONS, noise)
+    with zipfile.ZipFile(exported["aoti"]) as z:
+        lib = next(n for n in z.namelist() if n.endswith(".so"))
+    broken = _copy_zip(exported["aoti"], tmp_path / "broken.pt2", {lib: b"\x7fELF junk"})
+    with pytest.warns(RuntimeWarning, match="compiled library did not load"):
+        model = ExportedPolicy(broken)
+    assert model.backend.startswith("torchscript (fallback")
+    got = model.plan_batch(states, INSTRUCTIONS, noise)
+    np.testing.assert_allclose(got[0], ref[0], atol=1e-5, rtol=0)
+    old = _copy_zip(exported["aoti"], tmp_path / "old.pt2", {export.TORCHSCRIPT_FALLBACK: None})
+    model = ExportedPolicy(old)
+    assert model.backend == "aoti"
+    np.testing.assert_array_equal(model.plan_batch(states, INSTRUCTIONS, noise)[0], ref[0])
+    with pytest.raises(ModelFileError, match="only its guided entry point"):
+        ExportedPolicy(old, guidance_scale=1.0)
+    # the standard torch loader still reads the package (the fallback is not under extra/)
+    from torch._inductor import aoti_load_package
+
+    assert aoti_load_package(str(exported["aoti"])) is not None
+
+
+def test_the_default_format_of_an_mlp_policy_is_aoti() -> None:
+    import shutil
+
+    has_compiler = any(shutil.which(c) for c in ("c++", "g++", "clang++"))
+    assert export.resolve_format("auto", "mlp") == ("aoti" if has_compiler else "torchscript")
+    assert export.resolve_format("auto", "dit") == "torchscript"
+    assert export.resolve_format("pt2", "mlp") == "pt2"
 
 
 def test_guidance_changes_the_actions(exported: dict[str, Path]) -> None:
@@ -175,7 +230,7 @@ def test_bad_model_files_are_clear_errors(exported: dict[str, Path], tmp_path: P
 
 def test_export_cli(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     out = tmp_path / "a" / "m.pt"
-    assert export.main([str(DEFAULT_MODEL), "--out", str(out)]) == 0
+    assert export.main([str(DEFAULT_MODEL), "--out", str(out), "--format", "torchscript"]) == 0
     assert "torchscript" in capsys.readouterr().out and out.is_file()
     with pytest.raises(SystemExit) as bad:  # argparse refuses it, before any work
         export.main([str(DEFAULT_MODEL), "--out", str(out), "--guidance-scale", "-1"])

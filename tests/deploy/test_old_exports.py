@@ -28,3 +28,21 @@ def test_an_old_export_loads_with_its_guidance_scale(
     a, b = old.plan(state, "open the drawer"), new.plan(state, "open the drawer")
     np.testing.assert_array_equal(a.knots, b.knots)
     assert a.horizon_s == b.horizon_s
+
+
+def test_the_shipped_torchscript_acts_as_it_did_under_no_grad() -> None:
+    """plan() runs under inference_mode since issue 21; today's TorchScript file gives the
+    actions its graph gave under no_grad (the call before), bit for bit."""
+    import torch
+
+    model = ExportedPolicy("default", seed=3)
+    state = np.linspace(-0.3, 0.3, 39).astype(np.float32)
+    noise = torch.randn(1, 16, 4, generator=torch.Generator().manual_seed(5))
+    tokens, mask = model.embed("open the drawer")
+    with torch.no_grad():
+        knots, horizon = model._unguided_fn(
+            torch.from_numpy(state)[None], tokens, mask, noise, model._horizon_in, model._w
+        )
+    p = model.plan(state, "open the drawer", noise)
+    np.testing.assert_array_equal(p.knots, knots[0].numpy())
+    assert p.horizon_s == float(horizon[0]) and model.backend == "torchscript"

@@ -2,7 +2,10 @@
 
 Formats (``--format``):
 
-- ``torchscript`` (default): a TorchScript module whose ``forward`` is one complete, guided policy
+- ``auto`` (default): ``aoti`` for MLP policies when a C++ compiler is found (the fastest
+  call: 0.2-0.3 ms against 0.6-1.3 ms for TorchScript at batch 1 on the 2-core development
+  machine, ``benches/bench_policy_call.py``), ``torchscript`` otherwise.
+- ``torchscript``: a TorchScript module whose ``forward`` is one complete, guided policy
   call (state and instruction embedding in, chunk knots in robot units and the horizon ``T`` out;
   see :class:`DeployPolicy`), with ``forward_unguided`` beside it for ``w = 1``, and the model's
   metadata (:func:`export_metadata`) inside the file as ``elasticflow.json``. It loads with
@@ -12,8 +15,14 @@ Formats (``--format``):
   ``torch.export.save``, dynamic batch and instruction length), the format that outlives
   TorchScript; it holds one entry point, guided iff the export's guidance scale is not 1.
 - ``aoti``: the ``pt2`` program compiled ahead of time by AOTInductor into a package with a
-  native library (C++ compiler needed at export, about a minute on 2 cores): the fastest format
-  on the CPU, but tied to the platform and the torch version it was compiled with.
+  native library (C++ compiler needed at export, about a minute on 2 cores; its matrix products
+  are Inductor's own C++ kernels, ``max_autotune`` with the ``CPP`` GEMM backend, not MKL's,
+  which are twice as slow at batch 1 on AMD CPUs): the fastest format on the CPU, but tied to
+  the platform and the torch version it was compiled with. So the package also carries the
+  TorchScript export (``elasticflow/torchscript.pt``, both entry points):
+  :class:`~elasticflow.deploy.exported.ExportedPolicy` falls back to it where the native
+  library does not load (another CPU architecture or torch ABI) and for a guidance scale the
+  compiled entry point was not made for.
 - ``checkpoint``: a policy-only checkpoint folder (or one ``.safetensors`` file when ``--out``
   ends so; :mod:`elasticflow.modeling.checkpoint`): EMA or raw weights, config, statistics, no
   optimiser state, for :class:`elasticflow.modeling.inference.ChunkPolicy` and ``elasticflow eval``.
@@ -66,6 +75,7 @@ from elasticflow.modeling.objectives import Objective
 from elasticflow.outputs import check_free_space, check_output, temp_path, write_output, writing
 
 __all__ = [
+    "AOTI_CONFIGS",
     "EXPORT_FORMAT",
     "FORMATS",
     "METADATA_FILE",
@@ -73,6 +83,7 @@ __all__ = [
     "export_metadata",
     "export_model",
     "main",
+    "resolve_format",
     "slim_checkpoint",
 ]
 
@@ -80,7 +91,12 @@ __all__ = [
 EXPORT_FORMAT = "elasticflow-export-v1"
 #: Name of the metadata record inside an exported file.
 METADATA_FILE = "elasticflow.json"
-FORMATS = ("torchscript", "pt2", "aoti", "checkpoint")
+FORMATS = ("auto", "torchscript", "pt2", "aoti", "checkpoint")
+#: Member (under the package's root) of the TorchScript fallback inside an ``aoti`` package
+#: (not under ``extra/``: torch reads those as text).
+TORCHSCRIPT_FALLBACK = "elasticflow/torchscript.pt"
+#: Inductor settings of the ``aoti`` format: its own C++ GEMM kernels for the matrix products.
+AOTI_CONFIGS: dict[str, Any] = {"max_autotune": True, "max_autotune_gemm_backends": "CPP"}
 
 _DROP = ("optimizer", "rng")
 
@@ -338,10 +354,24 @@ def build_deploy_policy(loaded: LoadedPolicy, nfe: int | None = None) -> DeployP
     return deploy
 
 
+def resolve_format(fmt: str, backbone: str) -> str:
+    """The format ``auto`` stands for: ``aoti`` for an MLP ``backbone`` when a C++ compiler
+    is found (``$CXX``, ``c++``, ``g++``, ``clang++``), ``torchscript`` otherwise; any other
+    ``fmt`` is itself."""
+    if fmt != "auto":
+        return fmt
+    import shutil
+
+    compilers = (os.environ.get("CXX"), "c++", "g++", "clang++")
+    if backbone == "mlp" and any(c and shutil.which(c) for c in compilers):
+        return "aoti"
+    return "torchscript"
+
+
 def export_model(
     src: str | Path,
     dst: str | Path,
-    fmt: str = "torchscript",
+    fmt: str = "auto",
     weights: str = "ema",
     guidance_scale: float | None = None,
     nfe: int | None = None,
@@ -349,7 +379,7 @@ def export_model(
     overwrite: bool = False,
 ) -> Path:
     """Exports the training (or slim) checkpoint ``src`` to ``dst`` in format ``fmt``
-    (:data:`FORMATS`), atomically; returns ``dst``.
+    (:data:`FORMATS`; ``auto``: :func:`resolve_format`), atomically; returns ``dst``.
 
     ``guidance_scale``: the default guidance scale stored in the metadata (None: the training
     config's); ``nfe``: network evaluations unrolled in the exported sampler (None: the
@@ -374,9 +404,8 @@ def export_model(
         if nfe is not None:
             raise ValueError("nfe: a checkpoint keeps the sampler open; --nfe is for exports")
         return slim_checkpoint(src, dst, weights, guidance_scale, overwrite=overwrite)
-    if fmt == "aoti" and Path(dst).suffix != ".pt2":
-        raise ValueError(f"out: an AOTInductor package must be named *.pt2, got {dst}")
     loaded = load_policy(src, weights)
+    fmt = resolve_format(fmt, loaded.config.model.backbone)
     w = loaded.operating_point.guidance_scale if guidance_scale is None else guidance_scale
     w = check_guidance_scale("guidance_scale", w)
     deploy = build_deploy_policy(loaded, nfe)
@@ -391,18 +420,19 @@ def export_model(
     with torch.no_grad(), warnings.catch_warnings():
         # torch >= 2.9 marks torch.jit deprecated (FutureWarning); it still works on < 2.15.
         warnings.filterwarnings("ignore", category=FutureWarning, module=r"torch\.jit")
-        if fmt == "aoti":
-            _write_aoti(_exported_program(deploy, example, w), Path(dst), extra)
-            return Path(dst)
         buf = io.BytesIO()
-        if fmt == "torchscript":
+        if fmt in ("torchscript", "aoti"):
             traced = torch.jit.trace_module(  # type: ignore[no-untyped-call]
                 deploy,
                 {"forward": example, "forward_unguided": example},
                 check_trace=False,
             )
             torch.jit.save(traced, buf, _extra_files=extra)
-        else:
+        if fmt == "aoti":
+            ep = _exported_program(deploy, example, w)
+            _write_aoti(ep, Path(dst), extra, buf.getvalue())
+            return Path(dst)
+        if fmt == "pt2":
             torch.export.save(_exported_program(deploy, example, w), buf, extra_files=extra)
     data = buf.getvalue()
     check_free_space("out", dst, len(data))
@@ -421,24 +451,26 @@ def _exported_program(deploy: DeployPolicy, example: tuple[torch.Tensor, ...], w
     return torch.export.export(entry, example, dynamic_shapes=shapes, strict=False)
 
 
-def _write_aoti(ep: Any, dst: Path, extra: dict[str, str]) -> None:
-    """Compiles ``ep`` into a tempfile-named package next to ``dst`` (through a link to its
-    target) and renames it into place; removed on any failure."""
+def _write_aoti(ep: Any, dst: Path, extra: dict[str, str], fallback: bytes) -> None:
+    """Compiles ``ep`` (with ``extra`` and the TorchScript ``fallback``) into a tempfile-named
+    package next to ``dst`` (through a link to its target) and renames it into place; removed
+    on any failure."""
     real = Path(os.path.realpath(dst))
     with writing("out", dst):
         real.parent.mkdir(parents=True, exist_ok=True)
         tmp = temp_path(real, suffix=".tmp.pt2")  # AOTInductor insists on a .pt2 name
     try:
         with writing("out", dst):
-            _compile_aoti(ep, tmp, extra)
+            _compile_aoti(ep, tmp, extra, fallback)
             os.replace(tmp, real)
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
 
 
-def _compile_aoti(ep: Any, path: Path, extra: dict[str, str]) -> None:
-    """AOTInductor package of ``ep`` at ``path`` with ``extra`` files added under ``extra/``."""
+def _compile_aoti(ep: Any, path: Path, extra: dict[str, str], fallback: bytes) -> None:
+    """AOTInductor package of ``ep`` at ``path`` (:data:`AOTI_CONFIGS`) with ``extra`` files
+    added under ``extra/`` and the TorchScript export as :data:`TORCHSCRIPT_FALLBACK`."""
     import zipfile
 
     try:
@@ -448,17 +480,18 @@ def _compile_aoti(ep: Any, path: Path, extra: dict[str, str]) -> None:
     if path.exists():
         path.unlink()
     try:
-        aoti_compile_and_package(ep, package_path=str(path))
+        aoti_compile_and_package(ep, package_path=str(path), inductor_configs=AOTI_CONFIGS)
     except Exception as e:  # the C++ toolchain is missing or failed
         raise ValueError(f"format: AOTInductor compilation failed ({type(e).__name__}: {e})") from e
     with zipfile.ZipFile(path, "a") as z:
         root = z.namelist()[0].split("/")[0]
         for name, text in extra.items():
             z.writestr(f"{root}/extra/{name}", text)
+        z.writestr(f"{root}/{TORCHSCRIPT_FALLBACK}", fallback)
 
 
 def main(argv: list[str] | None = None) -> int:
-    """``elasticflow export CHECKPOINT --out FILE [--format torchscript|pt2|checkpoint]``."""
+    """``elasticflow export CHECKPOINT --out FILE [--format FORMAT]`` (:data:`FORMATS`)."""
     ap = argparse.ArgumentParser(
         prog="elasticflow export",
         description="Export a trained policy for deployment (see elasticflow.deploy.export).",
@@ -469,7 +502,11 @@ def main(argv: list[str] | None = None) -> int:
         help="output file (e.g. models/NAME.pt; a folder or NAME.safetensors for --format "
         "checkpoint)",
     )  # fmt: skip
-    ap.add_argument("--format", default="torchscript", choices=list(FORMATS))
+    ap.add_argument(
+        "--format", default="auto", choices=list(FORMATS),
+        help="auto (default): aoti for MLP policies when a C++ compiler is found, else "
+        "torchscript",
+    )  # fmt: skip
     ap.add_argument("--weights", default="ema", choices=["ema", "raw"])
     add_option(ap, "--guidance-scale", None, "default guidance scale w")
     add_option(ap, "--nfe", None, "network evaluations per call (default: objective's)")
@@ -488,7 +525,12 @@ def main(argv: list[str] | None = None) -> int:
         print(f"elasticflow export: {e}", file=sys.stderr)
         return 2
     mb = p.stat().st_size / 1e6
-    print(f"wrote {p} ({args.format}, {mb:.1f} MB, {args.weights} weights)")
+    fmt = args.format
+    if fmt == "auto" and p.is_file():
+        from elasticflow.deploy.exported import _read_metadata
+
+        fmt = f"auto: {_read_metadata(p)[0]}"
+    print(f"wrote {p} ({fmt}, {mb:.1f} MB, {args.weights} weights)")
     return 0
 
 

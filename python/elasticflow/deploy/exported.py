@@ -258,6 +258,58 @@ def _check_norm_stats(stats: Any, action_dim: int, state_dim: int, bad: Any) -> 
         raise bad("norm_stats.state_std", "must be >= 0")
 
 
+#: Member (under the package's root) of an ``aoti`` package that holds its TorchScript export
+#: (= elasticflow.deploy.export.TORCHSCRIPT_FALLBACK).
+TORCHSCRIPT_FALLBACK = "elasticflow/torchscript.pt"
+
+
+def _load_fallback(path: Path) -> tuple[Any, Any, Any] | None:
+    """``(module, guided, unguided)`` of the TorchScript export inside an ``aoti`` package;
+    None for a package without one (written before issue 21)."""
+    import io
+
+    with zipfile.ZipFile(path) as z:
+        hit = [n for n in z.namelist() if n.endswith("/" + TORCHSCRIPT_FALLBACK)]
+        if not hit:
+            return None
+        data = z.read(hit[0])
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", category=FutureWarning)
+        module = torch.jit.load(io.BytesIO(data), map_location="cpu")  # type: ignore[no-untyped-call]
+    return module, module.forward, module.forward_unguided
+
+
+def _load_aoti(path: Path) -> tuple[Any, Any, Any, str]:
+    """``(loader, guided, unguided, backend)`` of an AOTInductor package.
+
+    The native library is loaded with torch's C++ package loader (no ``torch._inductor``
+    import: that costs 1.7 s and 175 MB at start), and a call is its ``boxed_run`` on the six
+    input tensors, returning ``[knots, horizon_s]`` (no per-call parsing of the call spec and
+    pytree flattening, which ``aoti_load_package``'s wrapper does: 30-60 us). Where the
+    library does not load (another CPU architecture, another torch ABI), the package's
+    TorchScript export runs instead, with a warning."""
+    try:
+        loader = torch._C._aoti.AOTIModelPackageLoader(str(path), "model", False, 1, -1)
+    except Exception as e:  # torch raises RuntimeError / OSError variants
+        fallback = _load_fallback(path)
+        if fallback is None:
+            raise
+        why = f"{type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}"
+        warnings.warn(
+            f"model: {path}: the compiled library did not load ({why}); running its "
+            "TorchScript export instead (slower)",
+            RuntimeWarning,
+            stacklevel=3,
+        )
+        return (*fallback, "torchscript (fallback: the compiled library did not load)")
+    run = loader.boxed_run
+
+    def call(*args: torch.Tensor) -> list[torch.Tensor]:
+        return run(list(args))
+
+    return loader, call, call, "aoti"
+
+
 class ExportedPolicy:
     """An exported policy, ready to call from a control loop's inference thread.
 
@@ -293,11 +345,12 @@ class ExportedPolicy:
         try:
             with warnings.catch_warnings():
                 warnings.filterwarnings("ignore", category=FutureWarning)
+                #: what runs the calls: the file's own format, or its TorchScript fallback
+                self.backend = self.kind
                 if self.kind == "aoti":
-                    from torch._inductor import aoti_load_package
-
-                    self._module: Any = aoti_load_package(str(self.path))
-                    self._guided_fn = self._unguided_fn = self._module
+                    graph = _load_aoti(self.path)
+                    self._module: Any = graph[0]
+                    self._guided_fn, self._unguided_fn, self.backend = graph[1:]
                 elif self.kind == "pt2":
                     ep = torch.export.load(str(self.path))
                     self._module = ep.module()
@@ -327,7 +380,12 @@ class ExportedPolicy:
             )
         except ValueError as e:
             raise ModelFileError(str(e)) from None
-        if self.kind in ("pt2", "aoti") and (w != 1.0) != bool(m.get("guided_entry")):
+        mismatch = self.kind in ("pt2", "aoti") and (w != 1.0) != bool(m.get("guided_entry"))
+        fallback = _load_fallback(self.path) if mismatch and self.kind == "aoti" else None
+        if fallback is not None:  # the compiled entry point is the other one: TorchScript's
+            self._module, self._guided_fn, self._unguided_fn = fallback
+            self.backend = f"torchscript (fallback: compiled for w = {m['guidance_scale']})"
+        elif mismatch:
             have = "guided" if m.get("guided_entry") else "unguided"
             raise ModelFileError(
                 f"guidance_scale: this {self.kind} file has only its {have} entry point"
@@ -377,6 +435,7 @@ class ExportedPolicy:
         return {
             "model": str(self.path),
             "format": self.kind,
+            "backend": self.backend,
             "objective": m.get("objective"),
             "nfe": m.get("nfe"),
             "guidance_scale": self.guidance_scale,
@@ -444,7 +503,7 @@ class ExportedPolicy:
             self.plan(np.zeros(self.state_dim, np.float32), instruction)
         self._generator.set_state(g)
 
-    @torch.no_grad()
+    @torch.inference_mode()
     def plan(
         self,
         state: npt.ArrayLike,
@@ -476,7 +535,7 @@ class ExportedPolicy:
         knots, horizon = fn(torch.from_numpy(s)[None], tokens, mask, z, self._horizon_in, self._w)
         return Plan(knots[0].numpy().astype(np.float32, copy=False), float(horizon[0]))
 
-    @torch.no_grad()
+    @torch.inference_mode()
     def plan_batch(
         self,
         states: npt.ArrayLike,

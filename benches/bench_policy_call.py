@@ -1,0 +1,218 @@
+"""One batch-1 policy call (``ExportedPolicy.plan``, the instruction cached, ``w = 1``: the
+unguided single row) in every export format, side by side in one run, against today's format
+(TorchScript, the shipped file's before issue 21).
+
+Rows (each measured in interleaved rounds, ``--rounds`` x ``--calls`` calls after warm-up, so
+machine noise hits them alike; p50 / p99 in ms and ``today / this`` of the p50s):
+
+- ``plan``: the whole call through :class:`~elasticflow.deploy.exported.ExportedPolicy` for
+  ``torchscript`` (today's), ``pt2``, ``aoti`` with MKL's matrix products (Inductor's default
+  settings; not with ``--quick``) and ``auto`` (the default of ``elasticflow export``: for an
+  MLP policy ``aoti`` with Inductor's C++ GEMM kernels), at ``--threads`` intra-op threads and,
+  for today's and the default, at 2 threads.
+- ``graph``: the exported graph alone (no state check, no cache look-up, no conversions):
+  TorchScript under ``no_grad`` (today's ``plan``) and under ``inference_mode``, TorchScript
+  frozen and ``optimize_for_inference``-d, the AOTInductor package through
+  ``aoti_load_package``'s wrapper and through its loader's ``boxed_run`` (what ``plan`` uses);
+- ``parts``: the 21 matrix-vector products of the network alone through ``F.linear`` (MKL),
+  through ``addmm`` on pre-transposed weights, and through numpy (OpenBLAS): the memory-bound
+  floor of 8.1 MB of float32 weights per call.
+
+Every format's actions are checked against today's (max difference, same noise, 8 states).
+
+    .venv/bin/python benches/bench_policy_call.py [--quick] [--threads 1] [--json OUT]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import tempfile
+import time
+import warnings
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from elasticflow.deploy.export import export_model
+from elasticflow.deploy.exported import ExportedPolicy
+from elasticflow.modeling.loading import DEFAULT_MODEL, load_policy
+
+TEXT = "pick up the puck and place it at the goal"
+Call = Callable[[], object]
+
+
+def export_all(src: Path, tmp: Path, quick: bool) -> dict[str, Path]:
+    """The exports to compare: today's TorchScript, the new default, and the tried ones."""
+    out = {"torchscript": export_model(src, tmp / "m.pt", fmt="torchscript")}
+    out["auto"] = export_model(src, tmp / "m_auto.pt2")  # the default
+    if not quick:
+        out["pt2"] = export_model(src, tmp / "m.pt2", fmt="pt2")
+        import elasticflow.deploy.export as ex
+
+        configs = ex.AOTI_CONFIGS
+        ex.AOTI_CONFIGS = {}  # Inductor's defaults: extern MKL matrix products
+        try:
+            out["aoti, MKL"] = export_model(src, tmp / "m_aoti_mkl.pt2", fmt="aoti")
+        finally:
+            ex.AOTI_CONFIGS = configs
+    return out
+
+
+def plan_calls(paths: dict[str, Path], state: np.ndarray, threads: int) -> dict[str, Call]:
+    """``plan()`` of each export at ``threads`` threads, and today's and the default's at 2."""
+    calls: dict[str, Call] = {}
+    for name, path in paths.items():
+        for t in sorted({threads, 2} if name in ("torchscript", "auto") else {threads}):
+            m = ExportedPolicy(path, threads=t)
+            m.warmup(TEXT, 20)
+            label = f"plan  {name if name != 'auto' else 'auto (new default)'}, {t} thr"
+            calls[label] = lambda m=m: m.plan(state, TEXT)
+    return calls
+
+
+def graph_calls(paths: dict[str, Path], state: np.ndarray) -> dict[str, Call]:
+    """The exported graphs alone, with the inputs ``plan`` would pass."""
+    ts = ExportedPolicy(paths["torchscript"], threads=1)
+    tokens, mask = ts.embed(TEXT)
+    args = (torch.from_numpy(state)[None], tokens, mask, ts.noise(), ts._horizon_in, ts._w)
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", category=FutureWarning)
+        frozen = torch.jit.optimize_for_inference(  # type: ignore[no-untyped-call]
+            torch.jit.freeze(ts._module.eval(), preserved_attrs=["forward_unguided"]),  # type: ignore[no-untyped-call]
+            other_methods=["forward_unguided"],
+        )
+    from torch._inductor import aoti_load_package
+
+    wrapped = aoti_load_package(str(paths["auto"]))
+    boxed = ExportedPolicy(paths["auto"])._unguided_fn
+
+    def no_grad() -> object:
+        with torch.no_grad():
+            return ts._unguided_fn(*args)
+
+    def inference(fn: Callable[..., object]) -> Call:
+        def call() -> object:
+            with torch.inference_mode():
+                return fn(*args)
+
+        return call
+
+    return {
+        "graph torchscript, no_grad (today's plan)": no_grad,
+        "graph torchscript, inference_mode": inference(ts._unguided_fn),
+        "graph torchscript frozen + optimize_for_inference": inference(frozen.forward_unguided),
+        "graph aoti, aoti_load_package wrapper": inference(wrapped),
+        "graph aoti, loader.boxed_run (plan's)": inference(boxed),
+    }
+
+
+def part_calls() -> dict[str, Call]:
+    """The network's 21 matrix-vector products alone (its weights, batch 1)."""
+    net = load_policy(DEFAULT_MODEL).network
+    lins = [m for m in net.modules() if isinstance(m, torch.nn.Linear)]
+    ws = [(m.weight.detach(), m.bias.detach(), torch.randn(1, m.in_features)) for m in lins]
+    wt = [(w.t().contiguous(), b, x) for w, b, x in ws]
+    wn = [(w.numpy(), b.numpy(), x.numpy()[0]) for w, b, x in ws]
+
+    def mkl() -> None:
+        with torch.inference_mode():
+            for w, b, x in ws:
+                torch.nn.functional.linear(x, w, b)
+
+    def transposed() -> None:
+        with torch.inference_mode():
+            for w, b, x in wt:
+                torch.addmm(b, x, w)
+
+    def numpy() -> None:
+        for w, b, x in wn:
+            w @ x + b
+
+    n = len(ws)
+    return {f"parts {n} linears, F.linear (MKL)": mkl,
+            f"parts {n} linears, addmm on W^T (MKL)": transposed,
+            f"parts {n} linears, numpy (OpenBLAS)": numpy}  # fmt: skip
+
+
+def measure(calls: dict[str, Call], rounds: int, n: int, threads: int) -> dict[str, np.ndarray]:
+    """Interleaved rounds: ``n`` timed calls of each entry per round (ms)."""
+    times: dict[str, list[float]] = {k: [] for k in calls}
+    for _ in range(rounds):
+        for key, fn in calls.items():
+            torch.set_num_threads(threads)  # plan() sets its own; graph and parts rows use this
+            for _ in range(20):
+                fn()
+            for _ in range(n):
+                t0 = time.perf_counter()
+                fn()
+                times[key].append((time.perf_counter() - t0) * 1e3)
+    return {k: np.asarray(v) for k, v in times.items()}
+
+
+def max_differences(paths: dict[str, Path]) -> dict[str, float]:
+    """Max |knots - today's knots| over 8 states near the data, same noise, per export."""
+    today = ExportedPolicy(paths["torchscript"])
+    stats = today.metadata["norm_stats"]
+    mean, std = np.asarray(stats["state_mean"]), np.asarray(stats["state_std"])
+    states = mean + 0.3 * std * np.random.default_rng(0).normal(size=(8, mean.size))
+    noise = torch.randn(
+        8, today.num_knots, today.action_dim, generator=torch.Generator().manual_seed(1)
+    )
+    ref, _ = today.plan_batch(states.astype(np.float32), [TEXT] * 8, noise)
+    out = {}
+    for name, path in paths.items():
+        m = ExportedPolicy(path)
+        got = np.stack([m.plan(s, TEXT, noise[i : i + 1]).knots for i, s in enumerate(states)])
+        out[name] = float(np.abs(got - ref).max())
+    return out
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--model", default="default", help="checkpoint to export (default: shipped)")
+    p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--rounds", type=int, default=8)
+    p.add_argument("--calls", type=int, default=250, help="calls per row per round")
+    p.add_argument("--quick", action="store_true", help="2 rounds x 100 calls, no pt2/MKL aoti")
+    p.add_argument("--json", default=None)
+    args = p.parse_args()
+    if args.quick:
+        args.rounds, args.calls = 2, 100
+    torch.set_num_threads(args.threads)
+    src = DEFAULT_MODEL if args.model == "default" else Path(args.model)
+    tmp = Path(tempfile.mkdtemp(prefix="ef-call-"))
+    t0 = time.perf_counter()
+    paths = export_all(src, tmp, args.quick)
+    export_s = time.perf_counter() - t0
+    state = np.linspace(-0.2, 0.2, ExportedPolicy(paths["torchscript"]).state_dim, dtype=np.float32)
+    calls = {**plan_calls(paths, state, args.threads), **graph_calls(paths, state), **part_calls()}
+    times = measure(calls, args.rounds, args.calls, args.threads)
+    today = float(np.percentile(times[f"plan  torchscript, {args.threads} thr"], 50))
+    rows: list[dict[str, Any]] = []
+    print(f"{'call (batch 1, w = 1)':52s} {'p50 ms':>8s} {'p99 ms':>8s} {'today/this':>11s}")
+    for key, ms in times.items():
+        p50, p99 = float(np.percentile(ms, 50)), float(np.percentile(ms, 99))
+        rows.append({"call": key, "p50_ms": p50, "p99_ms": p99, "calls": int(ms.size),
+                     "today_over_this": today / p50})  # fmt: skip
+        print(f"{key:52s} {p50:8.3f} {p99:8.3f} {today / p50:10.2f}x")
+    diffs = max_differences(paths)
+    print("max |knots - today's| (8 states, same noise):",
+          ", ".join(f"{k} {v:.1e}" for k, v in diffs.items()))  # fmt: skip
+    info = {"threads": args.threads, "torch": torch.__version__, "export_s": round(export_s, 1),
+            "machine": platform.processor() or platform.machine(), "rounds": args.rounds,
+            "calls_per_round": args.calls, "quick": args.quick}  # fmt: skip
+    print(info)
+    if args.json:
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.json).write_text(json.dumps({"rows": rows, "max_diff": diffs, "info": info},
+                                              indent=1))  # fmt: skip
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
