@@ -8,7 +8,8 @@ read from ``/proc/self/status``:
 1. ``interpreter``: the child's first line (Python is up);
 2. ``import torch``;
 3. ``import elasticflow`` and ``from elasticflow import RealtimeRunner, ExportedPolicy``;
-4. ``ExportedPolicy(MODEL)``: the shipped TorchScript policy (``default``) loaded;
+4. ``ExportedPolicy(MODEL)``: the shipped exported policy (``default``; its format, TorchScript
+   or AOTInductor, is recorded) loaded;
 5. the first ``plan()`` with a new instruction: **time to first action**, the headline;
 6. ``--calls`` (default 10,000) more ``plan()`` calls with the now cached instruction: the
    steady-state RSS, its growth from call 1,000 to the last, and the calls' p50 / p99 (ms).
@@ -275,10 +276,10 @@ def targets(s: dict[str, Any]) -> list[dict[str, Any]]:
     ]
 
 
-def report(s: dict[str, Any], runs: int, calls: int) -> str:
+def report(s: dict[str, Any], runs: int, calls: int, model: str) -> str:
     """The table (min / median over ``runs`` fresh processes) and the targets, as text."""
     rows = [
-        f"footprint of the deploy path, {runs} fresh processes (min / median)",
+        f"footprint of the deploy path, {runs} fresh processes (min / median); {model}",
         f"  {'step':<22} {'time since start (s)':>21} {'step time (s)':>15}"
         f" {'RSS after (MB)':>16} {'peak (MB)':>10}",
     ]
@@ -359,7 +360,8 @@ def main(argv: list[str]) -> int:
             flush=True,
         )
     s = summarise(runs)
-    print(report(s, n, args.calls))
+    model = f"model {runs[0]['policy']} ({runs[0]['format']}, torch {runs[0]['torch']})"
+    print(report(s, n, args.calls, model))
     if args.json is not None:
         import platform
         from pathlib import Path
