@@ -3,7 +3,7 @@
 import os
 from collections.abc import Mapping, Sequence
 from types import TracebackType
-from typing import Any, final
+from typing import Any, Literal, final
 
 import numpy as np
 import numpy.typing as npt
@@ -144,6 +144,14 @@ class McapLogger:
     A write that fails (a full disk) leaves the file as it was at the last good write, still
     valid MCAP, and writes nothing more: the next ``log``, ``flush`` or ``close`` raises one
     ``ValueError``, ``path: cannot write MCAP file PATH: no space left on device; ...``.
+
+    ``log`` never waits for the writer thread: it serialises the payload (GIL held, a few
+    microseconds) and queues it without a lock the writer takes. If the writer falls
+    ``queue_messages`` messages (or 64 MiB) behind, e.g. on a stalled disk, ``when_full``
+    decides: ``"drop"`` (default; a control loop must not block) drops the message and counts
+    it in ``stats()["dropped"]`` (its topic's MCAP sequence number is skipped, so the gap shows
+    in the file); ``"block"`` waits for room and keeps every message (bulk copies such as
+    ``recover-log``, never a control tick).
     """
 
     def __new__(
@@ -151,12 +159,19 @@ class McapLogger:
         path: str | os.PathLike[str],
         compression: str | None = "zstd",
         flush_every_s: float = 0.1,
+        when_full: Literal["drop", "block"] = "drop",
+        queue_messages: int = 8192,
     ) -> McapLogger: ...
-    def log(self, topic: str, t_ns: int, payload: Mapping[str, Any] | npt.NDArray[Any]) -> None: ...
-    def add_metadata(self, name: str, entries: Mapping[str, str]) -> None: ...
-    def flush(self) -> None: ...
-    def close(self) -> None: ...
-    def stats(self) -> dict[str, int]: ...
+    def log(self, topic: str, t_ns: int, payload: Mapping[str, Any] | npt.NDArray[Any]) -> None:
+        """Queues ``payload`` on ``topic`` at ``t_ns`` (ns); returns without waiting."""
+    def add_metadata(self, name: str, entries: Mapping[str, str]) -> None:
+        """Queues a metadata record; never dropped (waits for room if the queue is full)."""
+    def flush(self) -> None:
+        """Blocks (GIL released) until everything logged so far is handed to the OS."""
+    def close(self) -> None:
+        """Writes what is queued, the summary and footer, fsyncs; idempotent (GIL released)."""
+    def stats(self) -> dict[str, int]:
+        """``logged`` (queued), ``written``, ``flushes`` and ``dropped`` (queue full)."""
     @property
     def path(self) -> str: ...
     @property

@@ -521,3 +521,44 @@ def test_recover_log_onto_a_full_disk(full_disk: Path, tmp_path: Path, capsys, r
     assert code == 2 and len(err.splitlines()) == 1, err
     assert f"out: cannot write MCAP file {out}: no space left on device" in err
     assert sorted(p.name for p in full_disk.iterdir()) == ["filler"]
+
+
+def sequences(path: Path) -> list[tuple[int, int]]:
+    """(log time, MCAP sequence number) of every message, through the official reader."""
+    with open(path, "rb") as f:
+        return [(m.log_time, m.sequence) for _, _, m in make_reader(f).iter_messages()]
+
+
+def test_a_full_queue_drops_and_counts_and_block_keeps_everything(tmp_path: Path) -> None:
+    # A queue of one message, filled far faster than the writer (which looks every 2 ms)
+    # empties it: "drop" returns at once, counts what it dropped, and each dropped message
+    # leaves its gap in the topic's sequence numbers; "block" waits and keeps everything.
+    n = 3000
+    with McapLogger(tmp_path / "drop.mcap", queue_messages=1) as log:
+        for i in range(n):
+            log.log("/a", i, {"i": i})
+    s = log.stats()
+    assert s["dropped"] > 0 and s["logged"] + s["dropped"] == n
+    got = sequences(tmp_path / "drop.mcap")
+    assert len(got) == s["logged"] == s["written"]
+    assert all(t == seq for t, seq in got)
+    with McapLogger(tmp_path / "block.mcap", when_full="block", queue_messages=1) as log:
+        for i in range(n):
+            log.log("/a", i, {"i": i})
+    assert log.stats()["dropped"] == 0
+    assert sequences(tmp_path / "block.mcap") == [(i, i) for i in range(n)]
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "message"),
+    [
+        ({"when_full": "wait"}, 'when_full: unknown policy "wait"; expected "drop" or "block"'),
+        ({"queue_messages": 0}, "queue_messages: expected an int from 1 to 16777216, got 0"),
+        ({"queue_messages": 2.5}, "queue_messages: expected an int from 1 to 16777216, got 2.5"),
+        ({"queue_messages": 1 << 30}, "queue_messages: expected an int from 1 to 16777216"),
+    ],
+)
+def test_bad_queue_options_are_one_line_errors(tmp_path: Path, kwargs: dict, message: str) -> None:
+    with pytest.raises(ValueError, match=re.escape(message)):
+        McapLogger(tmp_path / "x.mcap", **kwargs)
+    assert not (tmp_path / "x.mcap").exists()

@@ -33,7 +33,7 @@ pub use error::{CoreError, Result};
 pub use horizon::{chunk_resampler, horizon_labels, num_control_steps, resample_chunk};
 pub use interpolation::{Interpolation, Resampler};
 pub use jerk::{jerk, JerkAccumulator};
-pub use logger::{infer_schema, LogCompression, LoggerOptions, LoggerStats, McapLogger};
+pub use logger::{infer_schema, LogCompression, LoggerOptions, LoggerStats, McapLogger, WhenFull};
 pub use scheduler::{ActionScheduler, PopStatus, SchedulerStats, SubmitReport};
 pub use ticker::{TickInfo, Ticker};
 pub use time_embedding::{fourier_features, fourier_features_into};

@@ -1,9 +1,9 @@
 //! MCAP logging off the control thread (docs/design.md section 6).
 //!
-//! [`McapLogger::log`] queues a JSON message and returns at once; a background writer thread
-//! serialises, compresses (zstd or lz4 chunks) and writes it. Each topic is one MCAP channel with
-//! `json` message encoding and a `jsonschema` schema inferred from the topic's first message, so
-//! the file opens in Foxglove and with the official `mcap` readers.
+//! [`McapLogger::log`] serialises a JSON message into a recycled buffer, queues it and returns;
+//! a background writer thread compresses (zstd or lz4 chunks) and writes it. Each topic is one
+//! MCAP channel with `json` message encoding and a `jsonschema` schema inferred from the topic's
+//! first message, so the file opens in Foxglove and with the official `mcap` readers.
 //!
 //! Durability: at least every `flush_every` (and on [`McapLogger::flush`]) the writer closes the
 //! current chunk and hands the bytes to the OS. Chunks are built in memory and reach the file
@@ -12,6 +12,26 @@
 //! on disk is a complete MCAP file at every moment: a process killed with SIGKILL leaves one that
 //! every reader opens, with every message logged up to the last flush, only without the index of
 //! the summary section. [`McapLogger::close`] writes the real summary and footer and `fsync`s.
+//!
+//! The caller never waits for the writer. `log` takes no lock the writer thread ever takes and
+//! frees no memory the writer allocated, nor the writer any the caller did: on a loaded machine
+//! a writer preempted while holding a lock (its own, or the allocator's arena lock when it frees
+//! a buffer another thread allocated) would otherwise hold the control tick for a scheduler time
+//! slice, 12-20 ms measured. So:
+//! - the queue is a bounded lock-free channel (`std::sync::mpsc::sync_channel`'s array; the
+//!   writer never blocks on it, so a send never takes the channel's waker lock);
+//! - a message travels as bytes in a buffer the writer hands back through a second lock-free
+//!   queue (a pool), so it is allocated and freed on the logging side only;
+//! - the writer polls the queue every 2 ms while messages come and parks after 200 ms without
+//!   any; only then does `log` wake it (one `unpark`, no lock);
+//! - a failed write is an atomic flag on the caller's side (its message is read only once set).
+//!
+//! When the writer falls behind by [`LoggerOptions::queue_messages`] messages or
+//! [`LoggerOptions::queue_bytes`] bytes (a stalled disk), memory stays bounded and
+//! [`LoggerOptions::when_full`] decides: [`WhenFull::Drop`] (the default) drops the message and
+//! counts it ([`LoggerStats::dropped`]; its channel's sequence number is skipped, so the gap
+//! shows in the file), because a control loop must never wait on the disk; [`WhenFull::Block`]
+//! waits for room, for bulk copies such as `recover-log` that must keep every message.
 
 use crate::error::{CoreError, Result};
 use serde_json::{json, Map, Value};
@@ -19,10 +39,10 @@ use std::collections::{BTreeMap, HashMap};
 use std::fs::File;
 use std::io::{Seek, SeekFrom, Write};
 use std::path::{Path, PathBuf};
-use std::sync::atomic::{AtomicU64, Ordering};
-use std::sync::mpsc::{self, Receiver, RecvTimeoutError, Sender, TryRecvError};
+use std::sync::atomic::{fence, AtomicBool, AtomicU64, AtomicUsize, Ordering};
+use std::sync::mpsc::{self, Receiver, Sender, SyncSender, TryRecvError, TrySendError};
 use std::sync::{Arc, Mutex, MutexGuard};
-use std::thread::JoinHandle;
+use std::thread::{JoinHandle, Thread};
 use std::time::{Duration, Instant};
 
 /// Chunk compression of the MCAP file.
@@ -60,6 +80,31 @@ impl LogCompression {
     }
 }
 
+/// What [`McapLogger::log`] does with a message when the writer has fallen a whole queue behind
+/// (see the module docs).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
+pub enum WhenFull {
+    /// Drop the message and count it (default): the caller never waits, whatever the disk does.
+    #[default]
+    Drop,
+    /// Wait until the writer has room: every message is kept (bulk copies, never a control tick).
+    Block,
+}
+
+impl WhenFull {
+    /// Parses `"drop"` or `"block"`.
+    pub fn from_name(name: &str) -> Result<Self> {
+        match name {
+            "drop" => Ok(WhenFull::Drop),
+            "block" => Ok(WhenFull::Block),
+            other => Err(CoreError::value(
+                "when_full",
+                format!("unknown policy {other:?}; expected \"drop\" or \"block\""),
+            )),
+        }
+    }
+}
+
 /// Options of a [`McapLogger`].
 #[derive(Clone, Debug)]
 pub struct LoggerOptions {
@@ -69,6 +114,13 @@ pub struct LoggerOptions {
     pub flush_every: Duration,
     /// Uncompressed chunk size (bytes) at which a chunk is closed even between flushes.
     pub chunk_size: u64,
+    /// Most messages queued for the writer (at least 1).
+    pub queue_messages: usize,
+    /// Most bytes of serialised messages queued for the writer (at least 1; a single larger
+    /// message is still queued when the queue is empty).
+    pub queue_bytes: usize,
+    /// What a message does when the queue is full.
+    pub when_full: WhenFull,
 }
 
 impl Default for LoggerOptions {
@@ -77,6 +129,10 @@ impl Default for LoggerOptions {
             compression: LogCompression::Zstd,
             flush_every: Duration::from_millis(100),
             chunk_size: 1 << 20,
+            // 8192 messages: 34 s of an 80 Hz loop logging 3 topics
+            queue_messages: 8192,
+            queue_bytes: 64 << 20,
+            when_full: WhenFull::Drop,
         }
     }
 }
@@ -84,12 +140,14 @@ impl Default for LoggerOptions {
 /// Counters of a [`McapLogger`].
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 pub struct LoggerStats {
-    /// Messages accepted by `log`.
+    /// Messages accepted by `log` (queued for the writer).
     pub logged: u64,
     /// Messages written by the writer thread.
     pub written: u64,
     /// Flushes to the OS so far.
     pub flushes: u64,
+    /// Messages `log` dropped because the queue was full ([`WhenFull::Drop`]).
+    pub dropped: u64,
 }
 
 enum Command {
@@ -99,8 +157,10 @@ enum Command {
     },
     Message {
         channel: usize,
+        sequence: u32,
         t_ns: u64,
-        payload: Value,
+        /// The payload as JSON, in a buffer of the pool (handed back once written).
+        data: Vec<u8>,
     },
     Metadata {
         name: String,
@@ -109,16 +169,38 @@ enum Command {
     Flush(Sender<std::result::Result<(), String>>),
 }
 
+/// Empty buffers the writer can hand back beyond one per queue slot (each logging thread holds
+/// at most one between taking it and queueing it): more than that in use at once, and the
+/// writer frees the rest itself, as a plain queue would.
+const POOL_SLACK: usize = 64;
+/// Largest capacity (bytes) of a buffer kept for reuse; a larger one is freed by the caller.
+const POOL_BUFFER_BYTES: usize = 64 << 10;
+/// Capacity (bytes) of a new buffer.
+const NEW_BUFFER_BYTES: usize = 256;
+
 #[derive(Default)]
 struct Shared {
+    /// The first failed write, one line; read only once `failed` is set.
     error: Mutex<Option<String>>,
+    failed: AtomicBool,
     logged: AtomicU64,
     written: AtomicU64,
     flushes: AtomicU64,
+    dropped: AtomicU64,
+    /// Bytes of messages queued and not yet written.
+    queued_bytes: AtomicUsize,
+    /// The writer is parked until woken (no message for a while): `log` unparks it.
+    parked: AtomicBool,
+    /// Tests stall the writer by holding this: it takes it before writing each message.
+    #[cfg(test)]
+    stall: Mutex<()>,
 }
 
 impl Shared {
     fn error(&self) -> Option<String> {
+        if !self.failed.load(Ordering::Acquire) {
+            return None; // the logging side never touches the lock while all is well
+        }
         self.error.lock().unwrap_or_else(|e| e.into_inner()).clone()
     }
     fn set_error(&self, msg: String) {
@@ -126,13 +208,33 @@ impl Shared {
         if e.is_none() {
             *e = Some(msg);
         }
+        self.failed.store(true, Ordering::Release);
+    }
+    fn is_failed(&self) -> bool {
+        self.failed.load(Ordering::Acquire)
     }
 }
 
+/// A topic's channel and the sequence number of its next message.
+struct Topic {
+    channel: usize,
+    next: u32,
+}
+
+/// The logging side's state, behind a lock that the writer thread never takes.
 struct Inner {
-    tx: Option<Sender<Command>>,
-    topics: HashMap<String, usize>,
+    tx: Option<SyncSender<Command>>,
+    topics: HashMap<String, Topic>,
+    /// Empty buffers handed back by the writer.
+    pool: Receiver<Vec<u8>>,
     worker: Option<JoinHandle<()>>,
+}
+
+/// What became of a command given to the writer.
+enum Queued {
+    Yes,
+    /// The queue was full ([`WhenFull::Drop`]): the command was dropped (freed on this side).
+    Full,
 }
 
 /// An MCAP file being written by a background thread. `Send + Sync`: any thread may log.
@@ -140,6 +242,9 @@ pub struct McapLogger {
     path: PathBuf,
     inner: Mutex<Inner>,
     shared: Arc<Shared>,
+    writer: Thread,
+    queue_bytes: usize,
+    when_full: WhenFull,
 }
 
 /// The JSON schema of a value, as inferred from one message: numbers are `number`, arrays take
@@ -171,12 +276,53 @@ fn io_err(path: &Path, e: impl std::fmt::Display) -> CoreError {
     }
 }
 
+/// A buffer for one message: one the writer handed back, else a new one. A handed-back buffer
+/// that grew past [`POOL_BUFFER_BYTES`] is freed here, by the side that allocated it.
+fn take_buffer(pool: &Receiver<Vec<u8>>) -> Vec<u8> {
+    while let Ok(buf) = pool.try_recv() {
+        if buf.capacity() <= POOL_BUFFER_BYTES {
+            return buf;
+        }
+    }
+    Vec::with_capacity(NEW_BUFFER_BYTES)
+}
+
+/// The MCAP writer of `file` with its header written and flushed (the file is a valid, empty
+/// MCAP file). Errors: what went wrong, and whether the file should be removed (empty).
+fn start_writer(
+    file: File,
+    options: &LoggerOptions,
+    closing: &Arc<AtomicBool>,
+) -> std::result::Result<FileWriter, (String, bool)> {
+    let mut writer = mcap::WriteOptions::new()
+        .compression(options.compression.to_mcap())
+        .chunk_size(Some(options.chunk_size))
+        .compression_threads(0)
+        .disable_seeking(true) // chunks are built in memory and reach the file whole
+        .library(concat!("elasticflow/", env!("CARGO_PKG_VERSION")))
+        .create(DurableFile::new(
+            file,
+            Arc::clone(closing),
+            DURABLE_HOLD_BYTES,
+        ))
+        .map_err(|e| (mcap_error_text(&e), false))?;
+    // the header alone, then the provisional trailer: a valid (empty) MCAP file from here on
+    writer.flush().map_err(|e| (mcap_error_text(&e), true))?;
+    Ok(writer)
+}
+
 impl McapLogger {
     /// Creates (truncates) the file at `path`, writes the MCAP header and starts the writer.
     pub fn create(path: impl AsRef<Path>, options: LoggerOptions) -> Result<Self> {
         let path = path.as_ref().to_path_buf();
         if options.flush_every.is_zero() {
             return Err(CoreError::value("flush_every_s", "must be > 0"));
+        }
+        if options.queue_messages == 0 {
+            return Err(CoreError::value("queue_messages", "must be >= 1"));
+        }
+        if options.queue_bytes == 0 {
+            return Err(CoreError::value("queue_bytes", "must be >= 1"));
         }
         if path.is_dir() {
             return Err(io_err(&path, "it is a directory"));
@@ -188,46 +334,55 @@ impl McapLogger {
             }
         }
         let file = File::create(&path).map_err(|e| io_err(&path, describe_io_error(&e)))?;
-        let closing = Arc::new(std::sync::atomic::AtomicBool::new(false));
-        let mut writer = mcap::WriteOptions::new()
-            .compression(options.compression.to_mcap())
-            .chunk_size(Some(options.chunk_size))
-            .compression_threads(0)
-            .disable_seeking(true) // chunks are built in memory and reach the file whole
-            .library(concat!("elasticflow/", env!("CARGO_PKG_VERSION")))
-            .create(DurableFile::new(
-                file,
-                Arc::clone(&closing),
-                DURABLE_HOLD_BYTES,
-            ))
-            .map_err(|e| io_err(&path, mcap_error_text(&e)))?;
-        // the header alone, then the provisional trailer: a valid (empty) MCAP file from here on
-        if let Err(e) = writer.flush() {
-            drop(writer);
-            let _ = std::fs::remove_file(&path); // empty: not even the header fitted
-            return Err(io_err(&path, mcap_error_text(&e)));
-        }
         let shared = Arc::new(Shared::default());
-        let (tx, rx) = mpsc::channel();
+        let (tx, rx) = mpsc::sync_channel(options.queue_messages);
+        let (pool_tx, pool) = mpsc::sync_channel(options.queue_messages.saturating_add(POOL_SLACK));
+        let (ready_tx, ready_rx) = mpsc::channel();
         let worker = {
             let shared = Arc::clone(&shared);
             let thread_path = path.clone();
-            let flush_every = options.flush_every;
+            let options = options.clone();
             std::thread::Builder::new()
                 .name("elasticflow-mcap".into())
                 .spawn(move || {
-                    writer_loop(writer, rx, flush_every, &shared, &thread_path, &closing)
+                    // built on this thread, so every buffer the writer grows or frees is its own
+                    let closing = Arc::new(AtomicBool::new(false));
+                    let writer = match start_writer(file, &options, &closing) {
+                        Ok(w) => w,
+                        Err(e) => {
+                            let _ = ready_tx.send(Err(e));
+                            return;
+                        }
+                    };
+                    let _ = ready_tx.send(Ok(()));
+                    let queues = WriterQueues { rx, pool: pool_tx };
+                    let flush_every = options.flush_every;
+                    writer_loop(writer, queues, flush_every, &shared, &thread_path, &closing)
                 })
                 .map_err(|e| io_err(&path, format!("cannot start writer thread: {e}")))?
         };
+        if let Err((msg, remove)) = ready_rx
+            .recv()
+            .unwrap_or_else(|_| Err(("the writer thread stopped".into(), false)))
+        {
+            let _ = worker.join(); // the file is closed when it returns
+            if remove {
+                let _ = std::fs::remove_file(&path); // empty: not even the header fitted
+            }
+            return Err(io_err(&path, msg));
+        }
         Ok(McapLogger {
             path,
+            writer: worker.thread().clone(),
             inner: Mutex::new(Inner {
                 tx: Some(tx),
                 topics: HashMap::new(),
+                pool,
                 worker: Some(worker),
             }),
             shared,
+            queue_bytes: options.queue_bytes,
+            when_full: options.when_full,
         })
     }
 
@@ -249,8 +404,11 @@ impl McapLogger {
         }
     }
 
-    /// Queues `payload` (a JSON object) on `topic` at log time `t_ns` (nanoseconds). Returns once
-    /// queued; never waits on the disk. Errors leave everything already logged intact.
+    /// Serialises `payload` (a JSON object) and queues it on `topic` at log time `t_ns`
+    /// (nanoseconds). Returns once queued; never waits on the writer, the disk or a lock the
+    /// writer takes. With [`WhenFull::Drop`] a message that finds the queue full is dropped and
+    /// counted ([`LoggerStats::dropped`]), not an error. Errors leave everything already logged
+    /// intact.
     pub fn log(&self, topic: &str, t_ns: u64, payload: Value) -> Result<()> {
         if topic.is_empty() {
             return Err(CoreError::value("topic", "must be a non-empty string"));
@@ -263,32 +421,105 @@ impl McapLogger {
         }
         self.check_healthy()?;
         let mut inner = self.lock();
-        let n_topics = inner.topics.len();
-        let Inner { tx, topics, .. } = &mut *inner;
-        let Some(tx) = tx.as_ref() else {
+        if inner.tx.is_none() {
             return Err(self.closed_error(&format!("log to topic {topic:?}")));
-        };
-        let channel = match topics.get(topic) {
-            Some(&c) => c,
-            None => {
-                let schema = infer_schema(&payload).to_string().into_bytes();
-                tx.send(Command::Channel {
-                    topic: topic.to_owned(),
-                    schema,
-                })
-                .map_err(|_| self.writer_gone())?;
-                topics.insert(topic.to_owned(), n_topics);
-                n_topics
+        }
+        if !inner.topics.contains_key(topic) {
+            let schema = infer_schema(&payload).to_string().into_bytes();
+            let cmd = Command::Channel {
+                topic: topic.to_owned(),
+                schema,
+            };
+            if let Queued::Full = self.queue(&inner, cmd, 0)? {
+                self.shared.dropped.fetch_add(1, Ordering::Relaxed);
+                return Ok(()); // the topic is announced with its next message
             }
+            let channel = inner.topics.len();
+            inner
+                .topics
+                .insert(topic.to_owned(), Topic { channel, next: 0 });
+        }
+        let mut data = take_buffer(&inner.pool);
+        serde_json::to_writer(&mut data, &payload)
+            .map_err(|e| CoreError::value("payload", format!("cannot serialise: {e}")))?;
+        drop(payload); // freed here, on the side that allocated it
+        let Some(t) = inner.topics.get_mut(topic) else {
+            return Err(self.closed_error("find the topic's channel"));
         };
-        tx.send(Command::Message {
+        let (channel, sequence) = (t.channel, t.next);
+        t.next = t.next.wrapping_add(1); // a dropped message leaves a gap in the sequence
+        let bytes = data.len();
+        let cmd = Command::Message {
             channel,
+            sequence,
             t_ns,
-            payload,
-        })
-        .map_err(|_| self.writer_gone())?;
-        self.shared.logged.fetch_add(1, Ordering::Relaxed);
+            data,
+        };
+        match self.queue(&inner, cmd, bytes)? {
+            Queued::Yes => self.shared.logged.fetch_add(1, Ordering::Relaxed),
+            Queued::Full => self.shared.dropped.fetch_add(1, Ordering::Relaxed),
+        };
         Ok(())
+    }
+
+    /// Gives `cmd` (holding `bytes` message bytes) to the writer: without waiting, or, with
+    /// [`WhenFull::Block`], waiting for room (the lock held, so other loggers wait too).
+    fn queue(&self, inner: &Inner, cmd: Command, bytes: usize) -> Result<Queued> {
+        let Some(tx) = inner.tx.as_ref() else {
+            return Err(self.closed_error("log"));
+        };
+        let queued = &self.shared.queued_bytes;
+        loop {
+            let now = queued.load(Ordering::Relaxed);
+            if now == 0 || now.saturating_add(bytes) <= self.queue_bytes {
+                break;
+            }
+            if self.when_full == WhenFull::Drop {
+                return Ok(Queued::Full);
+            }
+            if inner.worker.as_ref().is_none_or(|w| w.is_finished()) {
+                return Err(self.writer_gone());
+            }
+            self.writer.unpark();
+            std::thread::sleep(Duration::from_micros(200));
+        }
+        queued.fetch_add(bytes, Ordering::Relaxed);
+        let sent = match tx.try_send(cmd) {
+            Ok(()) => Ok(()),
+            Err(TrySendError::Full(_)) if self.when_full == WhenFull::Drop => {
+                queued.fetch_sub(bytes, Ordering::Relaxed);
+                return Ok(Queued::Full);
+            }
+            Err(TrySendError::Full(cmd)) => {
+                self.writer.unpark();
+                tx.send(cmd).map_err(|_| ())
+            }
+            Err(TrySendError::Disconnected(_)) => Err(()),
+        };
+        if sent.is_err() {
+            queued.fetch_sub(bytes, Ordering::Relaxed);
+            return Err(self.writer_gone());
+        }
+        self.wake_parked_writer();
+        Ok(Queued::Yes)
+    }
+
+    /// Unparks the writer if it parked for want of messages (it polls while they come).
+    fn wake_parked_writer(&self) {
+        // pairs with the writer's store of `parked` and fence before its last look at the queue:
+        // either it sees what was just queued, or this sees it parked
+        fence(Ordering::SeqCst);
+        if self.shared.parked.load(Ordering::Relaxed)
+            && self.shared.parked.swap(false, Ordering::SeqCst)
+        {
+            self.writer.unpark();
+        }
+    }
+
+    /// The queue's sender, for a call that may wait (the lock released meanwhile).
+    fn sender(&self, what: &str) -> Result<SyncSender<Command>> {
+        let inner = self.lock();
+        inner.tx.clone().ok_or_else(|| self.closed_error(what))
     }
 
     fn writer_gone(&self) -> CoreError {
@@ -302,33 +533,29 @@ impl McapLogger {
     }
 
     /// Writes an MCAP metadata record (`name` -> string map), e.g. the model card of a run.
+    /// Never dropped: if the queue is full it waits for room (not a call for a control tick).
     pub fn add_metadata(&self, name: &str, entries: BTreeMap<String, String>) -> Result<()> {
         if name.is_empty() {
             return Err(CoreError::value("name", "must be a non-empty string"));
         }
         self.check_healthy()?;
-        let inner = self.lock();
-        let Some(tx) = inner.tx.as_ref() else {
-            return Err(self.closed_error("add metadata"));
-        };
-        tx.send(Command::Metadata {
+        let tx = self.sender("add metadata")?;
+        let cmd = Command::Metadata {
             name: name.to_owned(),
             entries,
-        })
-        .map_err(|_| self.writer_gone())
+        };
+        let sent = tx.send(cmd).map_err(|_| self.writer_gone());
+        self.wake_parked_writer();
+        sent
     }
 
     /// Blocks until every message queued before the call is written and handed to the OS.
     pub fn flush(&self) -> Result<()> {
         let (ack_tx, ack_rx) = mpsc::channel();
-        {
-            let inner = self.lock();
-            let Some(tx) = inner.tx.as_ref() else {
-                return Err(self.closed_error("flush"));
-            };
-            tx.send(Command::Flush(ack_tx))
-                .map_err(|_| self.writer_gone())?;
-        }
+        let tx = self.sender("flush")?;
+        tx.send(Command::Flush(ack_tx))
+            .map_err(|_| self.writer_gone())?;
+        self.writer.unpark(); // now, not at the next poll
         match ack_rx.recv() {
             Ok(Ok(())) => Ok(()),
             Ok(Err(msg)) => Err(CoreError::Io { arg: "path", msg }),
@@ -344,6 +571,7 @@ impl McapLogger {
             inner.tx = None; // the writer drains the queue, then finishes the file
             inner.worker.take()
         };
+        self.writer.unpark();
         if let Some(w) = worker {
             if w.join().is_err() {
                 self.shared.set_error(format!(
@@ -371,6 +599,7 @@ impl McapLogger {
             logged: self.shared.logged.load(Ordering::Relaxed),
             written: self.shared.written.load(Ordering::Relaxed),
             flushes: self.shared.flushes.load(Ordering::Relaxed),
+            dropped: self.shared.dropped.load(Ordering::Relaxed),
         }
     }
 }
@@ -559,9 +788,39 @@ impl Seek for DurableFile {
 }
 
 struct WriterState {
-    channels: Vec<(u16, u32)>, // (mcap channel id, next sequence)
+    channels: Vec<u16>, // mcap channel id of each channel index
     dirty: bool,
     last_flush: Instant,
+}
+
+/// The writer's ends of the two queues: commands in, empty buffers back.
+struct WriterQueues {
+    rx: Receiver<Command>,
+    pool: SyncSender<Vec<u8>>,
+}
+
+fn write_message(
+    w: &mut FileWriter,
+    st: &mut WriterState,
+    (channel, sequence, t_ns): (usize, u32, u64),
+    data: &[u8],
+    shared: &Shared,
+) -> mcap::McapResult<()> {
+    let Some(&channel_id) = st.channels.get(channel) else {
+        return Err(mcap::McapError::UnknownChannel(sequence, channel as u16));
+    };
+    w.write_to_known_channel(
+        &mcap::records::MessageHeader {
+            channel_id,
+            sequence,
+            log_time: t_ns,
+            publish_time: t_ns,
+        },
+        data,
+    )?;
+    st.dirty = true;
+    shared.written.fetch_add(1, Ordering::Relaxed);
+    Ok(())
 }
 
 fn handle(
@@ -575,28 +834,14 @@ fn handle(
         Command::Channel { topic, schema } => {
             let schema_id = w.add_schema(&topic, "jsonschema", &schema)?;
             let id = w.add_channel(schema_id, &topic, "json", &BTreeMap::new())?;
-            st.channels.push((id, 0));
+            st.channels.push(id);
         }
         Command::Message {
             channel,
+            sequence,
             t_ns,
-            payload,
-        } => {
-            let (channel_id, seq) = &mut st.channels[channel];
-            let data = serde_json::to_vec(&payload).unwrap_or_default();
-            w.write_to_known_channel(
-                &mcap::records::MessageHeader {
-                    channel_id: *channel_id,
-                    sequence: *seq,
-                    log_time: t_ns,
-                    publish_time: t_ns,
-                },
-                &data,
-            )?;
-            *seq = seq.wrapping_add(1);
-            st.dirty = true;
-            shared.written.fetch_add(1, Ordering::Relaxed);
-        }
+            data,
+        } => write_message(w, st, (channel, sequence, t_ns), &data, shared)?,
         Command::Metadata { name, entries } => {
             w.write_metadata(&mcap::records::Metadata {
                 name,
@@ -623,8 +868,6 @@ fn handle(
     Ok(())
 }
 
-/// A write error in words: `no space left on device` for a full disk or quota, else the
-/// error's own text (an I/O error's, not the MCAP writer's generic wrapper).
 pub fn describe_io_error(e: &std::io::Error) -> String {
     use std::io::ErrorKind;
     match e.kind() {
@@ -652,13 +895,19 @@ fn write_error(path: &Path, e: &mcap::McapError) -> String {
     )
 }
 
+/// How often the writer looks at the queue while messages come: the logging side then never has
+/// to wake it (a futex syscall, and on a VM often an inter-processor interrupt) per message.
+const POLL: Duration = Duration::from_millis(2);
+/// Time without messages after which the writer parks until `log` wakes it.
+const IDLE: Duration = Duration::from_millis(200);
+
 fn writer_loop(
     mut w: FileWriter,
-    rx: Receiver<Command>,
+    queues: WriterQueues,
     flush_every: Duration,
     shared: &Shared,
     path: &Path,
-    closing: &std::sync::atomic::AtomicBool,
+    closing: &AtomicBool,
 ) {
     let mut st = WriterState {
         channels: Vec::new(),
@@ -666,44 +915,40 @@ fn writer_loop(
         last_flush: Instant::now(),
     };
     let fail = |e: &mcap::McapError| shared.set_error(write_error(path, e));
-    // While messages keep coming, the writer polls the queue every POLL instead of blocking on
-    // it: a sender then never has to wake this thread (a futex syscall, and on a VM often an
-    // inter-processor interrupt) for every message it logs from the control tick. After IDLE
-    // without messages it blocks again.
-    const POLL: Duration = Duration::from_millis(2);
-    const IDLE: Duration = Duration::from_millis(200);
-    let mut last_msg = Instant::now();
-    let process = |cmd: Command, st: &mut WriterState, w: &mut FileWriter| {
-        if let Some(msg) = shared.error() {
-            if let Command::Flush(ack) = cmd {
-                let _ = ack.send(Err(msg));
+    // after a failure the queue is still drained (nothing written), so loggers never wait and
+    // the error is reported by their next call
+    let process = |cmd: Command, st: &mut WriterState, w: &mut FileWriter| match cmd {
+        Command::Message {
+            channel,
+            sequence,
+            t_ns,
+            mut data,
+        } => {
+            #[cfg(test)]
+            let _stalled = shared.stall.lock().unwrap_or_else(|e| e.into_inner());
+            if !shared.is_failed() {
+                if let Err(e) = write_message(w, st, (channel, sequence, t_ns), &data, shared) {
+                    fail(&e);
+                }
             }
-            return; // keep draining so loggers never block; the error is reported
+            shared.queued_bytes.fetch_sub(data.len(), Ordering::Relaxed);
+            data.clear();
+            let _ = queues.pool.try_send(data); // a full pool: this one is freed here (rare)
         }
-        if let Err(e) = handle(w, st, cmd, shared, path) {
-            fail(&e);
+        cmd => {
+            if let Some(msg) = shared.error() {
+                if let Command::Flush(ack) = cmd {
+                    let _ = ack.send(Err(msg));
+                }
+            } else if let Err(e) = handle(w, st, cmd, shared, path) {
+                fail(&e);
+            }
         }
     };
+    let mut last_msg = Instant::now();
     'outer: loop {
-        if last_msg.elapsed() < IDLE {
-            std::thread::sleep(POLL);
-        } else {
-            let timeout = if st.dirty {
-                flush_every.saturating_sub(st.last_flush.elapsed())
-            } else {
-                Duration::from_secs(3600)
-            };
-            match rx.recv_timeout(timeout) {
-                Ok(cmd) => {
-                    last_msg = Instant::now();
-                    process(cmd, &mut st, &mut w);
-                }
-                Err(RecvTimeoutError::Timeout) => {}
-                Err(RecvTimeoutError::Disconnected) => break,
-            }
-        }
         loop {
-            match rx.try_recv() {
+            match queues.rx.try_recv() {
                 Ok(cmd) => {
                     last_msg = Instant::now();
                     process(cmd, &mut st, &mut w);
@@ -712,7 +957,7 @@ fn writer_loop(
                 Err(TryRecvError::Disconnected) => break 'outer,
             }
         }
-        if st.dirty && st.last_flush.elapsed() >= flush_every && shared.error().is_none() {
+        if st.dirty && st.last_flush.elapsed() >= flush_every && !shared.is_failed() {
             match w.flush() {
                 Ok(()) => {
                     shared.flushes.fetch_add(1, Ordering::Relaxed);
@@ -722,8 +967,31 @@ fn writer_loop(
             st.dirty = false;
             st.last_flush = Instant::now();
         }
+        if last_msg.elapsed() < IDLE {
+            std::thread::park_timeout(POLL); // flush and close unpark it at once
+            continue;
+        }
+        shared.parked.store(true, Ordering::SeqCst);
+        fence(Ordering::SeqCst); // pairs with McapLogger::wake_parked_writer
+        match queues.rx.try_recv() {
+            Ok(cmd) => {
+                shared.parked.store(false, Ordering::SeqCst);
+                last_msg = Instant::now();
+                process(cmd, &mut st, &mut w);
+                continue;
+            }
+            Err(TryRecvError::Empty) => {}
+            Err(TryRecvError::Disconnected) => break,
+        }
+        let timeout = if st.dirty {
+            flush_every.saturating_sub(st.last_flush.elapsed())
+        } else {
+            Duration::from_secs(3600)
+        };
+        std::thread::park_timeout(timeout);
+        shared.parked.store(false, Ordering::SeqCst);
     }
-    if shared.error().is_some() {
+    if shared.is_failed() {
         return;
     }
     // from here on the writer's own DataEnd, summary and footer end the file
@@ -946,6 +1214,133 @@ mod tests {
                 .count(),
             2
         );
+    }
+
+    /// (log time, sequence) of every message of `path`, in file order.
+    fn times_and_sequences(path: &Path) -> Vec<(u64, u32)> {
+        let data = std::fs::read(path).unwrap();
+        mcap::MessageStream::new(&data)
+            .unwrap()
+            .map(|m| {
+                let m = m.unwrap();
+                (m.log_time, m.sequence)
+            })
+            .collect()
+    }
+
+    #[test]
+    fn a_stalled_writer_never_holds_the_caller_and_drops_are_counted() {
+        // The writer is stuck (as on a hung disk) while a thread logs 500 messages through a
+        // queue of 8: every call returns, the messages beyond the queue are dropped and
+        // counted, and those queued are all written once the writer moves again.
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("stalled.mcap");
+        let opts = LoggerOptions {
+            queue_messages: 8,
+            ..Default::default()
+        };
+        let log = Arc::new(McapLogger::create(&path, opts).unwrap());
+        let stall = log.shared.stall.lock().unwrap();
+        let (done_tx, done_rx) = mpsc::channel();
+        let logging = {
+            let log = Arc::clone(&log);
+            std::thread::spawn(move || {
+                for i in 0..500u64 {
+                    log.log("/a", i, json!({"i": i})).unwrap();
+                }
+                done_tx.send(()).unwrap();
+            })
+        };
+        let returned = done_rx.recv_timeout(Duration::from_secs(60));
+        drop(stall);
+        logging.join().unwrap();
+        assert!(returned.is_ok(), "log waited for a stalled writer");
+        let s = log.stats();
+        assert_eq!(s.logged + s.dropped, 500);
+        // 8 slots (the topic's channel in one of them unless the writer took it already), and
+        // perhaps 1 more message the writer took and stalled on
+        assert!((7..=9).contains(&s.logged), "{s:?}");
+        log.close().unwrap();
+        assert_eq!(log.stats().written, s.logged);
+        let got = times_and_sequences(&path);
+        assert_eq!(got.len() as u64, s.logged);
+        // the sequence numbers are the log times: a dropped message leaves its gap
+        assert!(got.iter().all(|&(t, seq)| t == seq as u64), "{got:?}");
+        assert_eq!(got.first().map(|m| m.0), Some(0));
+    }
+
+    #[test]
+    fn a_full_byte_budget_drops_and_a_blocking_logger_keeps_everything() {
+        let dir = tempfile::tempdir().unwrap();
+        for when_full in [WhenFull::Drop, WhenFull::Block] {
+            let path = dir.path().join(format!("{when_full:?}.mcap"));
+            let opts = LoggerOptions {
+                queue_messages: 1,
+                queue_bytes: 1, // one message at a time
+                when_full,
+                ..Default::default()
+            };
+            let log = McapLogger::create(&path, opts).unwrap();
+            let stall = log.shared.stall.lock().unwrap();
+            if when_full == WhenFull::Drop {
+                for i in 0..100u64 {
+                    log.log("/a", i, json!({"i": i})).unwrap();
+                }
+            }
+            drop(stall);
+            for i in 100..2100u64 {
+                log.log("/a", i, json!({"i": i, "pad": [0.5, 0.25, 0.125]}))
+                    .unwrap();
+            }
+            log.close().unwrap();
+            let s = log.stats();
+            let got = times_and_sequences(&path);
+            assert_eq!(got.len() as u64, s.written);
+            assert_eq!(s.written, s.logged);
+            if when_full == WhenFull::Drop {
+                assert!(got.iter().all(|&(t, seq)| t == seq as u64));
+                assert_eq!(s.logged + s.dropped, 2100);
+                assert!(s.dropped >= 98, "{s:?}"); // at most 2 got past the stalled writer
+            } else {
+                assert_eq!(s.dropped, 0);
+                assert_eq!(
+                    got,
+                    (100..2100u64)
+                        .map(|t| (t, t as u32 - 100))
+                        .collect::<Vec<_>>()
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn queue_options_are_checked() {
+        let dir = tempfile::tempdir().unwrap();
+        for (opts, arg) in [
+            (
+                LoggerOptions {
+                    queue_messages: 0,
+                    ..Default::default()
+                },
+                "queue_messages",
+            ),
+            (
+                LoggerOptions {
+                    queue_bytes: 0,
+                    ..Default::default()
+                },
+                "queue_bytes",
+            ),
+        ] {
+            let e = McapLogger::create(dir.path().join("q.mcap"), opts)
+                .err()
+                .unwrap();
+            assert_eq!(e.arg(), Some(arg));
+        }
+        assert_eq!(WhenFull::from_name("block").unwrap(), WhenFull::Block);
+        let e = WhenFull::from_name("wait").unwrap_err();
+        assert_eq!(e.arg(), Some("when_full"));
+        assert!(e.to_string().contains("\"drop\" or \"block\""), "{e}");
     }
 
     #[test]

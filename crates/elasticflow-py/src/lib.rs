@@ -402,6 +402,9 @@ impl ActionScheduler {
 /// The file is valid MCAP after every flush, so a killed process loses nothing flushed; a write
 /// that fails (a full disk) leaves it as it was at the last good write, and the next call
 /// raises one `ValueError` naming the file and the cause ("no space left on device").
+/// `log` never waits for the writer: with `when_full="drop"` (default) a message that finds
+/// `queue_messages` messages (or 64 MiB) queued is dropped and counted in `stats()["dropped"]`;
+/// `"block"` waits for room instead (bulk copies, never a control tick).
 #[pyclass(module = "elasticflow._core", frozen)]
 struct McapLogger {
     inner: core::McapLogger,
@@ -410,14 +413,30 @@ struct McapLogger {
 #[pymethods]
 impl McapLogger {
     #[new]
-    #[pyo3(signature = (path, compression = Some("zstd"), flush_every_s = 0.1), text_signature = "(path, compression='zstd', flush_every_s=0.1)")]
+    #[pyo3(signature = (path, compression = Some("zstd"), flush_every_s = 0.1, when_full = "drop", queue_messages = None), text_signature = "(path, compression='zstd', flush_every_s=0.1, when_full='drop', queue_messages=8192)")]
     fn new(
         py: Python<'_>,
         path: PathBuf,
         compression: Option<&str>,
         flush_every_s: f64,
+        when_full: &str,
+        queue_messages: Option<&Bound<'_, PyAny>>,
     ) -> PyResult<Self> {
         let compression = core::LogCompression::from_name(compression).map_err(core_err)?;
+        let when_full = core::WhenFull::from_name(when_full).map_err(core_err)?;
+        let queue_messages = match queue_messages {
+            None => core::LoggerOptions::default().queue_messages,
+            Some(n) => match n.extract::<usize>() {
+                Ok(n) if (1..=1 << 24).contains(&n) => n,
+                _ => {
+                    let got = n.repr().map(|r| r.to_string()).unwrap_or_default();
+                    return Err(PyValueError::new_err(format!(
+                        "queue_messages: expected an int from 1 to {}, got {got}",
+                        1 << 24
+                    )));
+                }
+            },
+        };
         if !(flush_every_s.is_finite() && flush_every_s > 0.0 && flush_every_s < 1e6) {
             return Err(PyValueError::new_err(format!(
                 "flush_every_s: must be finite and > 0, got {flush_every_s}"
@@ -426,6 +445,8 @@ impl McapLogger {
         let opts = core::LoggerOptions {
             compression,
             flush_every: Duration::from_secs_f64(flush_every_s),
+            queue_messages,
+            when_full,
             ..Default::default()
         };
         let inner = py
@@ -437,6 +458,9 @@ impl McapLogger {
     /// Queues `payload` on `topic` at `t_ns` (int, nanoseconds). `payload` is a dict of JSON
     /// values (numpy arrays and scalars allowed inside) or a numpy array, logged as
     /// `{"shape": [...], "data": [...]}`. NaN/inf, non-str keys and unknown types are rejected.
+    /// The GIL stays held: the call is a few microseconds and takes no lock the writer holds,
+    /// while releasing the GIL would let another Python thread keep it for up to its switch
+    /// interval (5 ms) before this call could return.
     fn log(
         &self,
         topic: &str,
@@ -475,13 +499,14 @@ impl McapLogger {
         py.detach(|| self.inner.close()).map_err(core_err)
     }
 
-    /// Counters: logged, written, flushes.
+    /// Counters: logged (queued), written, flushes, dropped (the queue was full).
     fn stats<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
         let s = self.inner.stats();
         let d = PyDict::new(py);
         d.set_item("logged", s.logged)?;
         d.set_item("written", s.written)?;
         d.set_item("flushes", s.flushes)?;
+        d.set_item("dropped", s.dropped)?;
         Ok(d)
     }
 

@@ -731,7 +731,7 @@ def recover_log(
             dst.parent.mkdir(parents=True, exist_ok=True)
             tmp = temp_path(dst)
         try:
-            log = McapLogger(tmp, compression=compression)
+            log = McapLogger(tmp, compression=compression, when_full="block")  # keep all
         except ValueError as e:
             tmp.unlink(missing_ok=True)
             raise _write_error(e, tmp, dst) from None
