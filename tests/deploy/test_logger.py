@@ -17,6 +17,7 @@ from mcap.reader import NonSeekingReader, make_reader
 from elasticflow import McapLogger
 from elasticflow.cli import main as cli_main
 from elasticflow.deploy.logger import LogError, read_log
+from elasticflow.deploy.run_log import Histogram
 
 
 def official_messages(path: Path) -> list[tuple[str, int, dict]]:
@@ -562,3 +563,19 @@ def test_bad_queue_options_are_one_line_errors(tmp_path: Path, kwargs: dict, mes
     with pytest.raises(ValueError, match=re.escape(message)):
         McapLogger(tmp_path / "x.mcap", **kwargs)
     assert not (tmp_path / "x.mcap").exists()
+
+
+def test_duration_summaries_show_the_tail_beside_p99() -> None:
+    # 20,000 ticks of 2 us and 10 of 5 ms (the stalls a log call must never cause): p99 does
+    # not see them, p99.99 and max do.
+    h = Histogram()
+    for _ in range(20_000):
+        h.add(2e-6)
+    for _ in range(10):
+        h.add(5e-3)
+    s = h.summary(1e6)
+    assert list(s) == ["p50", "p99", "p99.99", "max"]
+    assert s["p99"] == pytest.approx(2.0, rel=0.02)
+    assert s["p99.99"] == pytest.approx(5000.0, rel=0.02)
+    assert s["max"] == pytest.approx(5000.0)
+    assert all(v != v for v in Histogram().summary().values())  # NaN when empty

@@ -160,11 +160,13 @@ class Histogram:
         return float(min(mid, self.max))
 
     def summary(self, scale: float = 1.0) -> dict[str, float]:
-        """``{"p50", "p99", "max"}`` times ``scale`` (e.g. 1e3 for milliseconds)."""
+        """``{"p50", "p99", "p99.99", "max"}`` times ``scale`` (e.g. 1e3 for milliseconds); all
+        NaN when empty. Under 10,000 samples ``p99.99`` is the largest sample's bin."""
         if self.n == 0:
-            return {"p50": float("nan"), "p99": float("nan"), "max": float("nan")}
+            return dict.fromkeys(("p50", "p99", "p99.99", "max"), float("nan"))
         return {
             "p50": self.percentile(50) * scale,
             "p99": self.percentile(99) * scale,
+            "p99.99": self.percentile(99.99) * scale,
             "max": self.max * scale,
         }

@@ -76,9 +76,11 @@ class RunReport:
     - ``control_hz_achieved``: ticks per second of wall time between the first and last tick.
     - ``tick_jitter_ms``: how late each tick started against its deadline (p50/p99/max).
     - ``tick_overhead_us``: the runner's own work per tick (scheduler pop, clamp, jerk, logging),
-      the robot's ``act``/``observe`` excluded (``robot_ms``); ``tick_overhead_pct_of_period`` is
-      its p50 as a share of the control period.
+      the robot's ``act``/``observe`` excluded (``robot_ms``), p50/p99/p99.99/max: the log call
+      never waits for the log's writer, so its tail is the machine's, not the disk's;
+      ``tick_overhead_pct_of_period`` is its p50 as a share of the control period.
     - ``inference_ms``: wall time of the model calls (observation in, chunk out), p50/p99/max.
+    - Every duration summary holds ``p50``, ``p99``, ``p99.99`` and ``max``.
     - ``deadline_misses``: ticks that finished after the next tick's deadline, plus ticks skipped
       after falling a whole period behind; ``underruns``: ticks with no planned action (the last
       action was held); ``dropped``: planned steps that arrived too late to execute.
@@ -526,8 +528,9 @@ def format_report(r: RunReport) -> str:
         f"  control rate      {r.control_hz_achieved:8.2f} Hz achieved / {r.control_hz_target:g}"
         f" Hz target  ({r.steps} steps in {r.seconds:.2f} s)",
         f"  tick jitter       p50 {jit['p50']:.3f} ms  p99 {jit['p99']:.3f} ms"
-        f"  max {jit['max']:.3f} ms",
+        f"  p99.99 {jit.get('p99.99', float('nan')):.3f} ms  max {jit['max']:.3f} ms",
         f"  tick overhead     p50 {oh['p50']:.1f} us  p99 {oh['p99']:.1f} us"
+        f"  p99.99 {oh.get('p99.99', float('nan')):.1f} us  max {oh['max']:.1f} us"
         f"  ({r.tick_overhead_pct_of_period:.2f} % of the period; robot step"
         f" p50 {rb['p50']:.2f} ms)",
         f"  inference         p50 {inf['p50']:.2f} ms  p99 {inf['p99']:.2f} ms"
