@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import platform
 import subprocess
 import sys
 import zipfile
@@ -124,6 +125,16 @@ def test_aoti_falls_back_to_its_torchscript_and_old_packages_load(
     assert model.backend.startswith("torchscript (fallback")
     got = model.plan_batch(states, INSTRUCTIONS, noise)
     np.testing.assert_allclose(got[0], ref[0], atol=1e-5, rtol=0)
+    with zipfile.ZipFile(exported["aoti"]) as z:
+        meta_name = next(n for n in z.namelist() if n.endswith("extra/elasticflow.json"))
+        meta = json.loads(z.read(meta_name))
+    assert meta["machine"] == platform.machine()
+    other = _copy_zip(  # compiled on another CPU architecture: not even tried
+        exported["aoti"], tmp_path / "other.pt2",
+        {meta_name: json.dumps({**meta, "machine": "aarch64-or-so"}).encode()},
+    )  # fmt: skip
+    with pytest.warns(RuntimeWarning, match="compiled for aarch64-or-so"):
+        assert ExportedPolicy(other).backend.startswith("torchscript (fallback")
     old = _copy_zip(exported["aoti"], tmp_path / "old.pt2", {export.TORCHSCRIPT_FALLBACK: None})
     model = ExportedPolicy(old)
     assert model.backend == "aoti"

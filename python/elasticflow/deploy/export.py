@@ -320,6 +320,7 @@ def export_metadata(
         "exported_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
         "torch": torch.__version__,
         "python": platform.python_version(),
+        "machine": platform.machine(),  # an aoti package's native library runs on this only
     }
 
 

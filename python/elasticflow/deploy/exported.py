@@ -279,19 +279,37 @@ def _load_fallback(path: Path) -> tuple[Any, Any, Any] | None:
     return module, module.forward, module.forward_unguided
 
 
-def _load_aoti(path: Path) -> tuple[Any, Any, Any, str]:
+def _foreign_build(meta: dict[str, Any]) -> str | None:
+    """Why the native library of an ``aoti`` package with metadata ``meta`` is not for this
+    process (another CPU architecture, another torch major.minor), or None."""
+    import platform
+
+    machine = meta.get("machine")
+    if isinstance(machine, str) and machine != platform.machine():
+        return f"compiled for {machine}, this is {platform.machine()}"
+    built = str(meta.get("torch", "")).split(".")[:2]
+    if len(built) == 2 and built != torch.__version__.split(".")[:2]:
+        return f"compiled with torch {meta['torch']}, this is {torch.__version__}"
+    return None
+
+
+def _load_aoti(path: Path, meta: dict[str, Any]) -> tuple[Any, Any, Any, str]:
     """``(loader, guided, unguided, backend)`` of an AOTInductor package.
 
     The native library is loaded with torch's C++ package loader (no ``torch._inductor``
     import: that costs 1.7 s and 175 MB at start), and a call is its ``boxed_run`` on the six
     input tensors, returning ``[knots, horizon_s]`` (no per-call parsing of the call spec and
     pytree flattening, which ``aoti_load_package``'s wrapper does: 30-60 us). Where the
-    library does not load (another CPU architecture, another torch ABI), the package's
+    library is not for this process (:func:`_foreign_build`) or does not load, the package's
     TorchScript export runs instead, with a warning."""
+    foreign = _foreign_build(meta)
+    fallback = _load_fallback(path) if foreign is not None else None
     try:
+        if fallback is not None:  # without one, the library is tried all the same
+            raise RuntimeError(foreign)
         loader = torch._C._aoti.AOTIModelPackageLoader(str(path), "model", False, 1, -1)
     except Exception as e:  # torch raises RuntimeError / OSError variants
-        fallback = _load_fallback(path)
+        fallback = fallback or _load_fallback(path)
         if fallback is None:
             raise
         why = f"{type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}"
@@ -348,7 +366,7 @@ class ExportedPolicy:
                 #: what runs the calls: the file's own format, or its TorchScript fallback
                 self.backend = self.kind
                 if self.kind == "aoti":
-                    graph = _load_aoti(self.path)
+                    graph = _load_aoti(self.path, m)
                     self._module: Any = graph[0]
                     self._guided_fn, self._unguided_fn, self.backend = graph[1:]
                 elif self.kind == "pt2":
