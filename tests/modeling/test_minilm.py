@@ -106,6 +106,7 @@ def test_tokens_equal_sentence_transformers_on_varied_instructions(
     assert err <= 1e-5
 
 
+@pytest.mark.slow  # 300 instructions through both encoders: ~5 s
 def test_tokens_equal_sentence_transformers_on_the_metaworld_instructions(
     encoder: MiniLMEncoder, reference: Any
 ) -> None:

@@ -290,7 +290,8 @@ class MiniLMEncoder(LanguageEncoder):
     agree); rows ``1..n`` the last-layer hidden state of every word-piece, ``[CLS]`` and ``[SEP]``
     included (at most 256 word-pieces, the model's ``max_seq_length``). These equal what
     sentence-transformers computes for the same folder to 1e-5 (``tests/modeling/test_minilm.py``
-    checks it; they have come out bit-identical).
+    checks it): bit-identical against its one-instruction batches, within 3e-6 against its padded
+    batches of several.
 
     Attributes:
         module: the eager :class:`~elasticflow.modeling.minilm.BertEncoder`.
