@@ -2,7 +2,7 @@
 
 Run from the repository root::
 
-    .venv/bin/python benches/bench_core.py [--quick] [--json OUT]
+    .venv/bin/python benches/bench_core.py [--quick] [--busy N] [--json OUT]
 
 Every Rust function is timed next to a plain NumPy (or pure-Python) implementation of the same
 definition on the same inputs (float32 arrays, the dtype the Rust API works in). Before timing,
@@ -619,6 +619,48 @@ def read_back(path: Path) -> list[tuple[int, dict[str, Any]]]:
         ]
 
 
+def _thread_switches() -> tuple[int, int]:
+    """(voluntary, involuntary) context switches of the calling thread so far (0, 0 where the
+    OS does not count them per thread)."""
+    try:
+        import resource
+
+        r = resource.getrusage(resource.RUSAGE_THREAD)  # type: ignore[attr-defined,unused-ignore]
+    except (ImportError, AttributeError, OSError):
+        return 0, 0
+    return r.ru_nvcsw, r.ru_nivcsw
+
+
+def log_call_tail(logger: Any, msgs: list[dict[str, Any]]) -> dict[str, float]:
+    """Each ``logger.log`` call timed on its own (``len(msgs)`` calls; ~0.1 us of timer
+    included): p50 / p99 / p99.99 / max in us, and how often the logging thread blocked
+    (voluntary context switches: it waited on something) or was preempted (involuntary: the
+    OS ran another thread). The same loop with no call between the timer reads gives the
+    machine's own tail at this load: a max near it is preemption, not the logger."""
+    pc = time.perf_counter_ns
+    lat = np.empty(len(msgs), np.int64)
+    log = logger.log
+    v0, i0 = _thread_switches()
+    for i, m in enumerate(msgs):
+        t0 = pc()
+        log("/action", i, m)
+        lat[i] = pc() - t0
+    v1, i1 = _thread_switches()
+    bare = np.empty(len(msgs), np.int64)
+    for i in range(len(msgs)):
+        t0 = pc()
+        bare[i] = pc() - t0
+    out: dict[str, float] = {}
+    for key, a in (("rust_log_us", lat), ("timer_only_us", bare)):
+        for name, q in (("p50", 50.0), ("p99", 99.0), ("p99_99", 99.99)):
+            out[f"{key}_{name}"] = float(np.percentile(a, q)) / 1e3
+        out[f"{key}_max"] = float(a.max()) / 1e3
+    out["rust_log_calls_over_1ms"] = int((lat > 1_000_000).sum())
+    out["rust_log_thread_blocked"] = v1 - v0
+    out["rust_log_thread_preempted"] = i1 - i0
+    return out
+
+
 def bench_logger(s: Settings, n: int, tmp: Path) -> tuple[list[Row], dict[str, Any]]:
     msgs = messages(n)
     res: dict[str, Any] = {"messages": n}
@@ -651,18 +693,9 @@ def bench_logger(s: Settings, n: int, tmp: Path) -> tuple[list[Row], dict[str, A
     m = msgs[0]
     counter = iter(range(1 << 62))
     rust_us = per_call_us(lambda: logger.log("/action", next(counter), m), s)
-    # Individually timed calls (includes ~0.1 us of timer overhead), for the tail.
-    lat = []
-    pc = time.perf_counter_ns
-    for i in range(min(n, 20000)):
-        t0 = pc()
-        logger.log("/action", i, msgs[i])
-        lat.append(pc() - t0)
-    logger.close()
     res["rust_log_us_median_loop"] = rust_us
-    res["rust_log_us_p50"] = float(np.percentile(lat, 50)) / 1e3
-    res["rust_log_us_p99"] = float(np.percentile(lat, 99)) / 1e3
-    res["rust_log_us_max"] = float(np.max(lat)) / 1e3
+    res.update(log_call_tail(logger, msgs[: min(n, 20000)]))
+    logger.close()
     if mcap is not None:
         with open(tmp / "latency_py.mcap", "wb") as f:
             w = Writer(f, compression=CompressionType.ZSTD)
@@ -924,10 +957,56 @@ def print_table(rows: list[Row]) -> None:
         )
 
 
+def print_log_tail(r: dict[str, Any]) -> None:
+    """The log call's latency line: median of loops, then the tail of single calls."""
+    print(
+        f"  McapLogger.log latency : median {r['rust_log_us_median_loop']:.3f} us (loop);"
+        f" {r['messages'] if r['messages'] < 20000 else 20000} calls timed one by one:"
+        f" p50 {r['rust_log_us_p50']:.2f} us, p99 {r['rust_log_us_p99']:.2f} us,"
+        f" p99.99 {r['rust_log_us_p99_99']:.1f} us, max {r['rust_log_us_max']:.1f} us"
+        f" ({r['rust_log_calls_over_1ms']} calls over 1 ms)"
+    )
+    print(
+        f"  logging thread         : blocked {r['rust_log_thread_blocked']} times (voluntary"
+        f" context switches), preempted {r['rust_log_thread_preempted']} times; the timer"
+        f" alone, same load: p99.99 {r['timer_only_us_p99_99']:.1f} us,"
+        f" max {r['timer_only_us_max']:.1f} us"
+    )
+
+
+def start_busy(n: int) -> Callable[[], None]:
+    """Starts ``n`` processes that spin (the issue measured with both cores busy); returns the
+    function that stops them."""
+    import multiprocessing as mp
+
+    procs = [mp.Process(target=_spin, daemon=True) for _ in range(n)]
+    for p in procs:
+        p.start()
+
+    def stop() -> None:
+        for p in procs:
+            p.terminate()
+            p.join()
+
+    return stop
+
+
+def _spin() -> None:
+    while True:
+        pass
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0] if __doc__ else None)
     p.add_argument("--quick", action="store_true", help="short loops (about 30 s in all)")
     p.add_argument("--json", type=Path, metavar="OUT", help="write every figure to OUT")
+    p.add_argument(
+        "--busy",
+        type=int,
+        default=0,
+        metavar="N",
+        help="spin N other processes during the logger benchmark (the issue used 1 of 2 cores)",
+    )
     args = p.parse_args(argv)
     s = (
         Settings(min_loop_s=0.004, repeat=5, slow_repeat=3)
@@ -950,7 +1029,12 @@ def main(argv: list[str] | None = None) -> int:
     rows += bench_horizon(s)
     rows += bench_scheduler(s)
     with tempfile.TemporaryDirectory() as tmp:
-        log_rows, log_res = bench_logger(s, 20000, Path(tmp))
+        stop_busy = start_busy(args.busy)
+        try:
+            log_rows, log_res = bench_logger(s, 20000, Path(tmp))
+        finally:
+            stop_busy()
+        log_res["busy_processes"] = args.busy
         loop_rows, loop_res = bench_control_loop(s, 2000 if args.quick else 8000, Path(tmp))
     rows += log_rows
     rows += loop_rows
@@ -969,11 +1053,7 @@ def main(argv: list[str] | None = None) -> int:
             f"  mcap.writer.Writer     : {log_res['python_msgs_per_s']:>12,.0f} msg/s"
             f"  ({log_res['python_bytes']:,} bytes)   ratio rust/python {log_res['ratio']:.1f}x"
         )
-    print(
-        f"  McapLogger.log latency : median {log_res['rust_log_us_median_loop']:.3f} us (loop),"
-        f" individually timed p50 {log_res['rust_log_us_p50']:.3f} us,"
-        f" p99 {log_res['rust_log_us_p99']:.3f} us, max {log_res['rust_log_us_max']:.1f} us"
-    )
+    print_log_tail(log_res)
     if "rust_us" in loop_res:
         print(
             f"\none control-loop iteration at {loop_res['control_hz']:.0f} Hz"

@@ -151,9 +151,10 @@ pub struct LoggerStats {
 }
 
 enum Command {
+    /// Shared with the topic's entry on the logging side, which frees them (not the writer).
     Channel {
-        topic: String,
-        schema: Vec<u8>,
+        topic: Arc<str>,
+        schema: Arc<[u8]>,
     },
     Message {
         channel: usize,
@@ -219,6 +220,8 @@ impl Shared {
 struct Topic {
     channel: usize,
     next: u32,
+    /// The name and schema the writer was given, kept so that the writer never frees them.
+    _announced: (Arc<str>, Arc<[u8]>),
 }
 
 /// The logging side's state, behind a lock that the writer thread never takes.
@@ -425,19 +428,23 @@ impl McapLogger {
             return Err(self.closed_error(&format!("log to topic {topic:?}")));
         }
         if !inner.topics.contains_key(topic) {
-            let schema = infer_schema(&payload).to_string().into_bytes();
+            let schema: Arc<[u8]> = infer_schema(&payload).to_string().into_bytes().into();
+            let name: Arc<str> = topic.into();
             let cmd = Command::Channel {
-                topic: topic.to_owned(),
-                schema,
+                topic: Arc::clone(&name),
+                schema: Arc::clone(&schema),
             };
             if let Queued::Full = self.queue(&inner, cmd, 0)? {
                 self.shared.dropped.fetch_add(1, Ordering::Relaxed);
                 return Ok(()); // the topic is announced with its next message
             }
             let channel = inner.topics.len();
-            inner
-                .topics
-                .insert(topic.to_owned(), Topic { channel, next: 0 });
+            let entry = Topic {
+                channel,
+                next: 0,
+                _announced: (name, schema),
+            };
+            inner.topics.insert(topic.to_owned(), entry);
         }
         let mut data = take_buffer(&inner.pool);
         serde_json::to_writer(&mut data, &payload)
