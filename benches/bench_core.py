@@ -636,7 +636,8 @@ def log_call_tail(logger: Any, msgs: list[dict[str, Any]]) -> dict[str, float]:
     included): p50 / p99 / p99.99 / max in us, and how often the logging thread blocked
     (voluntary context switches: it waited on something) or was preempted (involuntary: the
     OS ran another thread). The same loop with no call between the timer reads gives the
-    machine's own tail at this load: a max near it is preemption, not the logger."""
+    machine's own tail at this load: a spin as long as the median call, timed the same way (a
+    max near its max is preemption by the OS, not the logger)."""
     pc = time.perf_counter_ns
     lat = np.empty(len(msgs), np.int64)
     log = logger.log
@@ -646,16 +647,27 @@ def log_call_tail(logger: Any, msgs: list[dict[str, Any]]) -> dict[str, float]:
         log("/action", i, m)
         lat[i] = pc() - t0
     v1, i1 = _thread_switches()
+    # a pure-Python spin as long as the median log call: the same exposure to preemption
+    k = 200
+    for _ in range(2):  # the first pass warms up, the second calibrates
+        t0 = pc()
+        for _ in range(2000):
+            for _ in range(k):
+                pass
+        k = max(1, round(k * float(np.median(lat)) / ((pc() - t0) / 2000)))
     bare = np.empty(len(msgs), np.int64)
     for i in range(len(msgs)):
         t0 = pc()
+        for _ in range(k):
+            pass
         bare[i] = pc() - t0
     out: dict[str, float] = {}
-    for key, a in (("rust_log_us", lat), ("timer_only_us", bare)):
+    for key, a in (("rust_log_us", lat), ("same_length_spin_us", bare)):
         for name, q in (("p50", 50.0), ("p99", 99.0), ("p99_99", 99.99)):
             out[f"{key}_{name}"] = float(np.percentile(a, q)) / 1e3
         out[f"{key}_max"] = float(a.max()) / 1e3
     out["rust_log_calls_over_1ms"] = int((lat > 1_000_000).sum())
+    out["same_length_spin_calls_over_1ms"] = int((bare > 1_000_000).sum())
     out["rust_log_thread_blocked"] = v1 - v0
     out["rust_log_thread_preempted"] = i1 - i0
     return out
@@ -968,9 +980,14 @@ def print_log_tail(r: dict[str, Any]) -> None:
     )
     print(
         f"  logging thread         : blocked {r['rust_log_thread_blocked']} times (voluntary"
-        f" context switches), preempted {r['rust_log_thread_preempted']} times; the timer"
-        f" alone, same load: p99.99 {r['timer_only_us_p99_99']:.1f} us,"
-        f" max {r['timer_only_us_max']:.1f} us"
+        f" context switches), preempted {r['rust_log_thread_preempted']} times"
+    )
+    print(
+        f"  same-length Python spin: p50 {r['same_length_spin_us_p50']:.2f} us,"
+        f" p99 {r['same_length_spin_us_p99']:.2f} us,"
+        f" p99.99 {r['same_length_spin_us_p99_99']:.1f} us,"
+        f" max {r['same_length_spin_us_max']:.1f} us"
+        f" ({r['same_length_spin_calls_over_1ms']} over 1 ms): the machine's own tail at this load"
     )
 
 
