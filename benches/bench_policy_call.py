@@ -7,9 +7,9 @@ machine noise hits them alike; p50 / p99 in ms and ``today / this`` of the p50s)
 
 - ``plan``: the whole call through :class:`~elasticflow.deploy.exported.ExportedPolicy` for
   ``torchscript`` (today's), ``pt2``, ``aoti`` with MKL's matrix products (Inductor's default
-  settings; not with ``--quick``) and ``auto`` (the default of ``elasticflow export``: for an
-  MLP policy ``aoti`` with Inductor's C++ GEMM kernels), at ``--threads`` intra-op threads and,
-  for today's and the default, at 2 threads.
+  settings; not with ``--quick``) and ``auto`` (``aoti`` with Inductor's C++ GEMM kernels, the
+  fastest; opt-in, since it is not bit-exact), at ``--threads`` intra-op threads and, for
+  TorchScript and it, at 2 threads.
 - ``graph``: the exported graph alone (no state check, no cache look-up, no conversions):
   TorchScript under ``no_grad`` (today's ``plan``) and under ``inference_mode``, TorchScript
   frozen and ``optimize_for_inference``-d, the AOTInductor package through
@@ -49,7 +49,7 @@ Call = Callable[[], object]
 def export_all(src: Path, tmp: Path, quick: bool) -> dict[str, Path]:
     """The exports to compare: today's TorchScript, the new default, and the tried ones."""
     out = {"torchscript": export_model(src, tmp / "m.pt", fmt="torchscript")}
-    out["auto"] = export_model(src, tmp / "m_auto.pt2")  # the default
+    out["auto"] = export_model(src, tmp / "m_auto.pt2", fmt="aoti")  # C++ GEMM kernels
     if not quick:
         out["pt2"] = export_model(src, tmp / "m.pt2", fmt="pt2")
         import elasticflow.deploy.export as ex
@@ -70,7 +70,7 @@ def plan_calls(paths: dict[str, Path], state: np.ndarray, threads: int) -> dict[
         for t in sorted({threads, 2} if name in ("torchscript", "auto") else {threads}):
             m = ExportedPolicy(path, threads=t)
             m.warmup(TEXT, 20)
-            label = f"plan  {name if name != 'auto' else 'auto (new default)'}, {t} thr"
+            label = f"plan  {name if name != 'auto' else 'aoti (C++ GEMM)'}, {t} thr"
             calls[label] = lambda m=m: m.plan(state, TEXT)
     return calls
 

@@ -135,6 +135,14 @@ def test_aoti_falls_back_to_its_torchscript_and_old_packages_load(
     )  # fmt: skip
     with pytest.warns(RuntimeWarning, match="compiled for aarch64-or-so"):
         assert ExportedPolicy(other).backend.startswith("torchscript (fallback")
+    assert meta["cpu_capability"] == torch.backends.cpu.get_cpu_capability()
+    wider = _copy_zip(  # compiled on a CPU with wider vectors: its kernels would not run here
+        exported["aoti"], tmp_path / "wider.pt2",
+        {meta_name: json.dumps({**meta, "cpu_capability": "AVX512"}).encode()},
+    )  # fmt: skip
+    if torch.backends.cpu.get_cpu_capability() != "AVX512":
+        with pytest.warns(RuntimeWarning, match="compiled for AVX512 CPUs"):
+            assert ExportedPolicy(wider).backend.startswith("torchscript (fallback")
     old = _copy_zip(exported["aoti"], tmp_path / "old.pt2", {export.TORCHSCRIPT_FALLBACK: None})
     model = ExportedPolicy(old)
     assert model.backend == "aoti"
@@ -147,13 +155,13 @@ def test_aoti_falls_back_to_its_torchscript_and_old_packages_load(
     assert aoti_load_package(str(exported["aoti"])) is not None
 
 
-def test_the_default_format_of_an_mlp_policy_is_aoti() -> None:
-    import shutil
+def test_the_default_format_is_torchscript() -> None:
+    """aoti is the fastest call but not bit-exact (up to 3.8e-3 on some states of the shipped
+    policy): it is opt-in, and TorchScript stays the default."""
+    import inspect
 
-    has_compiler = any(shutil.which(c) for c in ("c++", "g++", "clang++"))
-    assert export.resolve_format("auto", "mlp") == ("aoti" if has_compiler else "torchscript")
-    assert export.resolve_format("auto", "dit") == "torchscript"
-    assert export.resolve_format("pt2", "mlp") == "pt2"
+    assert inspect.signature(export.export_model).parameters["fmt"].default == "torchscript"
+    assert "auto" not in export.FORMATS
 
 
 def test_guidance_changes_the_actions(exported: dict[str, Path]) -> None:

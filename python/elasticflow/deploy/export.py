@@ -2,10 +2,7 @@
 
 Formats (``--format``):
 
-- ``auto`` (default): ``aoti`` for MLP policies when a C++ compiler is found (the fastest
-  call: 0.2-0.3 ms against 0.6-1.3 ms for TorchScript at batch 1 on the 2-core development
-  machine, ``benches/bench_policy_call.py``), ``torchscript`` otherwise.
-- ``torchscript``: a TorchScript module whose ``forward`` is one complete, guided policy
+- ``torchscript`` (default): a TorchScript module whose ``forward`` is one complete, guided policy
   call (state and instruction embedding in, chunk knots in robot units and the horizon ``T`` out;
   see :class:`DeployPolicy`), with ``forward_unguided`` beside it for ``w = 1``, and the model's
   metadata (:func:`export_metadata`) inside the file as ``elasticflow.json``. It loads with
@@ -22,7 +19,9 @@ Formats (``--format``):
   TorchScript export (``elasticflow/torchscript.pt``, both entry points):
   :class:`~elasticflow.deploy.exported.ExportedPolicy` falls back to it where the native
   library does not load (another CPU architecture or torch ABI) and for a guidance scale the
-  compiled entry point was not made for.
+  compiled entry point was not made for. Opt-in, not the default: on the shipped MT50 policy
+  its actions equal TorchScript's bit for bit on most states but differ by up to 3.8e-3 on 20
+  of 300 random states (issue 21), outside the 1e-5 that every other format keeps.
 - ``checkpoint``: a policy-only checkpoint folder (or one ``.safetensors`` file when ``--out``
   ends so; :mod:`elasticflow.modeling.checkpoint`): EMA or raw weights, config, statistics, no
   optimiser state, for :class:`elasticflow.modeling.inference.ChunkPolicy` and ``elasticflow eval``.
@@ -83,7 +82,6 @@ __all__ = [
     "export_metadata",
     "export_model",
     "main",
-    "resolve_format",
     "slim_checkpoint",
 ]
 
@@ -91,7 +89,7 @@ __all__ = [
 EXPORT_FORMAT = "elasticflow-export-v1"
 #: Name of the metadata record inside an exported file.
 METADATA_FILE = "elasticflow.json"
-FORMATS = ("auto", "torchscript", "pt2", "aoti", "checkpoint")
+FORMATS = ("torchscript", "pt2", "aoti", "checkpoint")
 #: Member (under the package's root) of the TorchScript fallback inside an ``aoti`` package
 #: (not under ``extra/``: torch reads those as text).
 TORCHSCRIPT_FALLBACK = "elasticflow/torchscript.pt"
@@ -321,6 +319,8 @@ def export_metadata(
         "torch": torch.__version__,
         "python": platform.python_version(),
         "machine": platform.machine(),  # an aoti package's native library runs on this only
+        # ... and on CPUs with at least this vector ISA (its kernels use it: AVX2 here)
+        "cpu_capability": torch.backends.cpu.get_cpu_capability(),
     }
 
 
@@ -355,24 +355,10 @@ def build_deploy_policy(loaded: LoadedPolicy, nfe: int | None = None) -> DeployP
     return deploy
 
 
-def resolve_format(fmt: str, backbone: str) -> str:
-    """The format ``auto`` stands for: ``aoti`` for an MLP ``backbone`` when a C++ compiler
-    is found (``$CXX``, ``c++``, ``g++``, ``clang++``), ``torchscript`` otherwise; any other
-    ``fmt`` is itself."""
-    if fmt != "auto":
-        return fmt
-    import shutil
-
-    compilers = (os.environ.get("CXX"), "c++", "g++", "clang++")
-    if backbone == "mlp" and any(c and shutil.which(c) for c in compilers):
-        return "aoti"
-    return "torchscript"
-
-
 def export_model(
     src: str | Path,
     dst: str | Path,
-    fmt: str = "auto",
+    fmt: str = "torchscript",
     weights: str = "ema",
     guidance_scale: float | None = None,
     nfe: int | None = None,
@@ -380,7 +366,7 @@ def export_model(
     overwrite: bool = False,
 ) -> Path:
     """Exports the training (or slim) checkpoint ``src`` to ``dst`` in format ``fmt``
-    (:data:`FORMATS`; ``auto``: :func:`resolve_format`), atomically; returns ``dst``.
+    (:data:`FORMATS`), atomically; returns ``dst``.
 
     ``guidance_scale``: the default guidance scale stored in the metadata (None: the training
     config's); ``nfe``: network evaluations unrolled in the exported sampler (None: the
@@ -406,7 +392,6 @@ def export_model(
             raise ValueError("nfe: a checkpoint keeps the sampler open; --nfe is for exports")
         return slim_checkpoint(src, dst, weights, guidance_scale, overwrite=overwrite)
     loaded = load_policy(src, weights)
-    fmt = resolve_format(fmt, loaded.config.model.backbone)
     w = loaded.operating_point.guidance_scale if guidance_scale is None else guidance_scale
     w = check_guidance_scale("guidance_scale", w)
     deploy = build_deploy_policy(loaded, nfe)
@@ -504,9 +489,9 @@ def main(argv: list[str] | None = None) -> int:
         "checkpoint)",
     )  # fmt: skip
     ap.add_argument(
-        "--format", default="auto", choices=list(FORMATS),
-        help="auto (default): aoti for MLP policies when a C++ compiler is found, else "
-        "torchscript",
+        "--format", default="torchscript", choices=list(FORMATS),
+        help="torchscript (default), pt2, aoti (fastest call, opt-in: not bit-exact) or "
+        "checkpoint",
     )  # fmt: skip
     ap.add_argument("--weights", default="ema", choices=["ema", "raw"])
     add_option(ap, "--guidance-scale", None, "default guidance scale w")
@@ -526,12 +511,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"elasticflow export: {e}", file=sys.stderr)
         return 2
     mb = p.stat().st_size / 1e6
-    fmt = args.format
-    if fmt == "auto" and p.is_file():
-        from elasticflow.deploy.exported import _read_metadata
-
-        fmt = f"auto: {_read_metadata(p)[0]}"
-    print(f"wrote {p} ({fmt}, {mb:.1f} MB, {args.weights} weights)")
+    print(f"wrote {p} ({args.format}, {mb:.1f} MB, {args.weights} weights)")
     return 0
 
 

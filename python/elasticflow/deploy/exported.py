@@ -290,7 +290,14 @@ def _foreign_build(meta: dict[str, Any]) -> str | None:
     built = str(meta.get("torch", "")).split(".")[:2]
     if len(built) == 2 and built != torch.__version__.split(".")[:2]:
         return f"compiled with torch {meta['torch']}, this is {torch.__version__}"
+    isa, here = meta.get("cpu_capability"), torch.backends.cpu.get_cpu_capability()
+    if isinstance(isa, str) and _ISA_RANK.get(isa, 99) > _ISA_RANK.get(here, 0):
+        return f"compiled for {isa} CPUs, this one has {here}"  # its kernels would not run
     return None
+
+
+#: torch's CPU vector capabilities, weakest first (``torch.backends.cpu.get_cpu_capability``).
+_ISA_RANK = {"DEFAULT": 0, "VSX": 1, "ZVECTOR": 1, "SVE256": 1, "AVX2": 2, "AVX512": 3}
 
 
 def _load_aoti(path: Path, meta: dict[str, Any]) -> tuple[Any, Any, Any, str]:
