@@ -18,7 +18,8 @@ machine noise hits them alike; p50 / p99 in ms and ``today / this`` of the p50s)
   through ``addmm`` on pre-transposed weights, and through numpy (OpenBLAS): the memory-bound
   floor of 8.1 MB of float32 weights per call.
 
-Every format's actions are checked against today's (max difference, same noise, 8 states).
+Every format's actions are checked against today's (max difference and the states beyond 1e-5,
+same noise, ``--states`` states).
 
     .venv/bin/python benches/bench_policy_call.py [--quick] [--threads 1] [--json OUT]
 """
@@ -154,21 +155,26 @@ def measure(calls: dict[str, Call], rounds: int, n: int, threads: int) -> dict[s
     return {k: np.asarray(v) for k, v in times.items()}
 
 
-def max_differences(paths: dict[str, Path]) -> dict[str, float]:
-    """Max |knots - today's knots| over 8 states near the data, same noise, per export."""
+def max_differences(paths: dict[str, Path], n: int) -> dict[str, dict[str, float]]:
+    """Per export, over ``n`` states (half near the data, half uniform in robot units), same
+    noise: the largest |knots - today's knots| and how many states differ by more than 1e-5."""
     today = ExportedPolicy(paths["torchscript"])
     stats = today.metadata["norm_stats"]
     mean, std = np.asarray(stats["state_mean"]), np.asarray(stats["state_std"])
-    states = mean + 0.3 * std * np.random.default_rng(0).normal(size=(8, mean.size))
+    rng = np.random.default_rng(0)
+    near = mean + 0.3 * std * rng.normal(size=(n - n // 2, mean.size))
+    wide = rng.uniform(-0.5, 0.5, (n // 2, mean.size)) * rng.uniform(0.05, 2.0, (n // 2, 1))
+    states = np.concatenate([near, wide]).astype(np.float32)
     noise = torch.randn(
-        8, today.num_knots, today.action_dim, generator=torch.Generator().manual_seed(1)
+        n, today.num_knots, today.action_dim, generator=torch.Generator().manual_seed(1)
     )
-    ref, _ = today.plan_batch(states.astype(np.float32), [TEXT] * 8, noise)
+    ref = np.stack([today.plan(s, TEXT, noise[i : i + 1]).knots for i, s in enumerate(states)])
     out = {}
     for name, path in paths.items():
         m = ExportedPolicy(path)
         got = np.stack([m.plan(s, TEXT, noise[i : i + 1]).knots for i, s in enumerate(states)])
-        out[name] = float(np.abs(got - ref).max())
+        err = np.abs(got - ref).reshape(n, -1).max(axis=1)
+        out[name] = {"max": float(err.max()), "states_over_1e-5": int((err > 1e-5).sum())}
     return out
 
 
@@ -179,6 +185,7 @@ def main() -> int:
     p.add_argument("--rounds", type=int, default=8)
     p.add_argument("--calls", type=int, default=250, help="calls per row per round")
     p.add_argument("--quick", action="store_true", help="2 rounds x 100 calls, no pt2/MKL aoti")
+    p.add_argument("--states", type=int, default=300, help="states of the equality check")
     p.add_argument("--json", default=None)
     args = p.parse_args()
     if args.quick:
@@ -200,9 +207,10 @@ def main() -> int:
         rows.append({"call": key, "p50_ms": p50, "p99_ms": p99, "calls": int(ms.size),
                      "today_over_this": today / p50})  # fmt: skip
         print(f"{key:52s} {p50:8.3f} {p99:8.3f} {today / p50:10.2f}x")
-    diffs = max_differences(paths)
-    print("max |knots - today's| (8 states, same noise):",
-          ", ".join(f"{k} {v:.1e}" for k, v in diffs.items()))  # fmt: skip
+    diffs = max_differences(paths, args.states)
+    print(f"max |knots - today's| over {args.states} states, same noise (states > 1e-5):",
+          ", ".join(f"{k} {v['max']:.1e} ({v['states_over_1e-5']})"
+                    for k, v in diffs.items()))  # fmt: skip
     info = {"threads": args.threads, "torch": torch.__version__, "export_s": round(export_s, 1),
             "machine": platform.processor() or platform.machine(), "rounds": args.rounds,
             "calls_per_round": args.calls, "quick": args.quick}  # fmt: skip

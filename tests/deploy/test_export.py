@@ -156,7 +156,7 @@ def test_aoti_falls_back_to_its_torchscript_and_old_packages_load(
 
 
 def test_the_default_format_is_torchscript() -> None:
-    """aoti is the fastest call but not bit-exact (up to 3.8e-3 on some states of the shipped
+    """aoti is the fastest call but not bit-exact (up to 2.1e-3 on some states of the shipped
     policy): it is opt-in, and TorchScript stays the default."""
     import inspect
 

@@ -20,8 +20,8 @@ Formats (``--format``):
   :class:`~elasticflow.deploy.exported.ExportedPolicy` falls back to it where the native
   library does not load (another CPU architecture or torch ABI) and for a guidance scale the
   compiled entry point was not made for. Opt-in, not the default: on the shipped MT50 policy
-  its actions equal TorchScript's bit for bit on most states but differ by up to 3.8e-3 on 20
-  of 300 random states (issue 21), outside the 1e-5 that every other format keeps.
+  its actions equal TorchScript's bit for bit on most states but differ by up to 2.1e-3 on 4
+  of 300 states (``benches/bench_policy_call.py``), outside the 1e-5 that every other format keeps.
 - ``checkpoint``: a policy-only checkpoint folder (or one ``.safetensors`` file when ``--out``
   ends so; :mod:`elasticflow.modeling.checkpoint`): EMA or raw weights, config, statistics, no
   optimiser state, for :class:`elasticflow.modeling.inference.ChunkPolicy` and ``elasticflow eval``.
