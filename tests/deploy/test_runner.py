@@ -160,6 +160,7 @@ def test_run_reports_and_logs_every_step(
         assert r.tick_jitter_ms[key] >= 0 and r.inference_ms[key] > 0
     t = _topics(log)
     assert len(t["/action"]) == len(t["/observation"]) == len(t["/timing"]) == r.steps
+    assert r.log_dropped == 0  # at 80 Hz the writer keeps up: nothing dropped
     assert len(t["/chunk"]) == r.chunks and len(t["/instruction"]) == 1
     events = [e["event"] for e in t["/events"]]
     assert events[:2] == ["reset", "start"] and events[-1] == "stop"

@@ -45,7 +45,7 @@ class RunLog:
         on_failure: called once, with the message, when a write fails.
     """
 
-    __slots__ = ("failed", "logger", "on_failure")
+    __slots__ = ("dropped", "failed", "logger", "on_failure")
 
     def __init__(
         self,
@@ -58,6 +58,8 @@ class RunLog:
         )
         self.failed: str | None = None
         self.on_failure = on_failure
+        #: messages the writer dropped because it fell behind (``when_full="drop"``), at close
+        self.dropped = 0
 
     def log(self, topic: str, t_ns: int, payload: dict[str, Any]) -> None:
         """Logs ``payload`` on ``topic`` at wall time ``t_ns`` (ns since the epoch)."""
@@ -90,6 +92,7 @@ class RunLog:
             self.logger.close()
         except ValueError as e:
             self.write_failed(e)
+        self.dropped = int(self.logger.stats().get("dropped", 0))
         return messages
 
 

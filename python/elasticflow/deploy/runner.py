@@ -96,6 +96,8 @@ class RunReport:
       ``None``.
     - ``model["instruction_cache"]`` (an exported model): its instruction cache's ``size``,
       ``maxsize``, ``hits`` and ``misses``.
+    - ``log_messages``: messages logged; ``log_dropped``: messages the log's writer dropped
+      because it fell behind (the tick never waits for the log; the MCAP file shows the gaps).
     """
 
     instruction: str
@@ -123,6 +125,7 @@ class RunReport:
     error: str | None = None
     log_path: str | None = None
     log_messages: int = 0
+    log_dropped: int = 0
     settings: dict[str, Any] = field(default_factory=dict)
     sensor_faults: int = 0
     signal: str | None = None
@@ -427,9 +430,11 @@ class RealtimeRunner:
             messages = log.close()
             if log.failed is not None and loop.error is None:
                 loop.error = log.failed  # the report says why the log stopped the run
-        return self._build_report(
+        report = self._build_report(
             instruction, seconds, until_success, sched, planner, loop, reason, messages
         )
+        report.log_dropped = log.dropped  # the writer fell behind: dropped, never waited for
+        return report
 
     def _first_state(self, loop: TickLoop) -> npt.NDArray[np.float32]:
         """The state read at reset; a refused one is a sensor fault and the robot is read again
@@ -550,5 +555,6 @@ def format_report(r: RunReport) -> str:
         size, most, hits, misses = (cache.get(k) for k in ("size", "maxsize", "hits", "misses"))
         lines.insert(2, f"  instruction cache {size} of {most} kept, {hits} hits, {misses} encoded")
     if r.log_path:
-        lines.append(f"  log               {r.log_path} ({r.log_messages} messages)")
+        dropped = f", {r.log_dropped} dropped (the writer fell behind)" if r.log_dropped else ""
+        lines.append(f"  log               {r.log_path} ({r.log_messages} messages{dropped})")
     return "\n".join(lines)
