@@ -3,6 +3,7 @@ in-process CLI runner and file snapshots of the bad-input tests (``tests/*/test_
 
 from __future__ import annotations
 
+import os
 import subprocess
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -114,3 +115,26 @@ def full_disk(tmp_path: Path) -> Iterator[Path]:
         yield mnt
     finally:
         subprocess.run(["umount", "-l", str(mnt)], capture_output=True, timeout=30)
+
+
+def _fill_disk(folder: Path, leave: int = 0) -> Path:
+    """Fills the file system of ``folder`` (a :func:`full_disk`) with one file, then frees
+    ``leave`` bytes of it; returns the filler."""
+    filler = folder / "filler"
+    fd = os.open(filler, os.O_WRONLY | os.O_CREAT, 0o600)
+    try:
+        while True:
+            os.write(fd, bytes(1 << 16))
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+    os.truncate(filler, max(0, filler.stat().st_size - leave))
+    return filler
+
+
+@pytest.fixture
+def fill_disk() -> Callable[..., Path]:
+    """``fill_disk(folder, leave=0) -> filler``: fills the file system of ``folder`` (a
+    :func:`full_disk`) but ``leave`` bytes."""
+    return _fill_disk

@@ -461,21 +461,6 @@ def test_recover_log_never_writes_into_the_shipped_models(tmp_path: Path, capsys
 # --- a full disk ---
 
 
-def _fill(folder: Path, leave: int = 0) -> Path:
-    """Fills the file system of ``folder`` with one file, then frees ``leave`` bytes of it."""
-    filler = folder / "filler"
-    fd = os.open(filler, os.O_WRONLY | os.O_CREAT, 0o600)
-    try:
-        while True:
-            os.write(fd, bytes(1 << 16))
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
-    os.truncate(filler, max(0, filler.stat().st_size - leave))
-    return filler
-
-
 def test_a_log_written_until_the_disk_filled_is_recoverable(
     full_disk: Path, tmp_path: Path, capsys, run_cli
 ) -> None:
@@ -511,12 +496,14 @@ def test_a_log_written_until_the_disk_filled_is_recoverable(
     assert [m[2]["i"] for m in official_messages(out)] == [m.data["i"] for m in got.messages]
 
 
-def test_recover_log_onto_a_full_disk(full_disk: Path, tmp_path: Path, capsys, run_cli) -> None:
+def test_recover_log_onto_a_full_disk(
+    full_disk: Path, tmp_path: Path, capsys, run_cli, fill_disk
+) -> None:
     src = tmp_path / "src.mcap"
     with McapLogger(src, compression=None) as log:
         for i in range(3000):
             log.log("/a", i, {"i": i, "pad": "p" * 50})
-    _fill(full_disk)
+    fill_disk(full_disk)
     out = full_disk / "out.mcap"
     code, err = run_cli(["recover-log", str(src), str(out)], capsys)
     assert code == 2 and len(err.splitlines()) == 1, err

@@ -1,7 +1,6 @@
 """The main-job demo runs the Rust hot path at a real control rate and logs it."""
 
 import json
-import os
 import subprocess
 import sys
 from pathlib import Path
@@ -48,19 +47,12 @@ def test_cli_rejects_unknown_commands(argv: list[str]) -> None:
         assert "unknown command 'frobnicate'" in r.stderr
 
 
-def test_loop_demo_log_on_a_full_disk(full_disk: Path, tmp_path: Path, capsys, run_cli) -> None:
+def test_loop_demo_log_on_a_full_disk(
+    full_disk: Path, tmp_path: Path, capsys, run_cli, fill_disk
+) -> None:
     """The disk fills while the demo logs: one line naming the log and 'no space left on
     device', exit 2, no traceback; the log keeps what was flushed and recover-log completes it."""
-    filler = full_disk / "filler"
-    fd = os.open(filler, os.O_WRONLY | os.O_CREAT, 0o600)
-    try:
-        while True:
-            os.write(fd, bytes(1 << 16))
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
-    os.truncate(filler, filler.stat().st_size - 12_288)  # three pages left for the log
+    filler = fill_disk(full_disk, leave=12_288)  # three pages left for the log
     log = full_disk / "demo.mcap"
     args = ["loop-demo", "--seconds", "20", "--control-hz", "1000", "--log", str(log)]
     code, err = run_cli(args, capsys)

@@ -297,13 +297,13 @@ def test_robot_error_stops_flushes_and_reports(
 @pytest.mark.mujoco
 @pytest.mark.realtime
 def test_a_log_on_a_full_disk_stops_the_run_and_keeps_what_was_flushed(
-    model: ExportedPolicy, robot: MetaWorldRobot, full_disk: Path
+    model: ExportedPolicy, robot: MetaWorldRobot, full_disk: Path, fill_disk: Any
 ) -> None:
     """The log's disk fills mid-run: the run stops (log_error) with the file named, no
     exception reaches the caller, and the log reads up to its last flush."""
     from elasticflow.deploy.logger import read_log
 
-    (full_disk / "ballast").write_bytes(b"0" * 1_800_000)  # about 200 kB left
+    fill_disk(full_disk, leave=200_000)  # about 200 kB left for the log
     log = full_disk / "r.mcap"
     r = RealtimeRunner(model, robot, log=log).run(INSTRUCTION, seconds=60.0)
     assert r.stop_reason == "log_error"
@@ -311,7 +311,7 @@ def test_a_log_on_a_full_disk_stops_the_run_and_keeps_what_was_flushed(
     assert 0 < r.steps < 60 * 80
     contents = read_log(log)  # valid MCAP up to the last flush, without a summary
     assert len(contents.topic("/action")) > 0 and not contents.complete
-    assert sorted(p.name for p in full_disk.iterdir()) == ["ballast", "r.mcap"]
+    assert sorted(p.name for p in full_disk.iterdir()) == ["filler", "r.mcap"]
 
 
 @pytest.mark.mujoco
