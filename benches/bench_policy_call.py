@@ -7,8 +7,8 @@ machine noise hits them alike; p50 / p99 in ms and ``today / this`` of the p50s)
 
 - ``plan``: the whole call through :class:`~elasticflow.deploy.exported.ExportedPolicy` for
   ``torchscript`` (today's), ``pt2``, ``aoti`` with MKL's matrix products (Inductor's default
-  settings; not with ``--quick``) and ``auto`` (``aoti`` with Inductor's C++ GEMM kernels, the
-  fastest; opt-in, since it is not bit-exact), at ``--threads`` intra-op threads and, for
+  settings; not with ``--quick``) and ``aoti`` (with Inductor's C++ GEMM kernels, the
+  fastest, and the default format of an MLP policy), at ``--threads`` intra-op threads and, for
   TorchScript and it, at 2 threads.
 - ``graph``: the exported graph alone (no state check, no cache look-up, no conversions):
   TorchScript under ``no_grad`` (today's ``plan``) and under ``inference_mode``, TorchScript
@@ -18,8 +18,10 @@ machine noise hits them alike; p50 / p99 in ms and ``today / this`` of the p50s)
   through ``addmm`` on pre-transposed weights, and through numpy (OpenBLAS): the memory-bound
   floor of 8.1 MB of float32 weights per call.
 
-Every format's actions are checked against today's (max difference and the states beyond 1e-5,
-same noise, ``--states`` states).
+Every format's actions are checked against today's on states near the data (max difference and
+the states beyond 1e-5, same noise), and every format's, today's included, against a float64
+evaluation of the same network on those and on states far outside the data, where float32
+round-off alone moves the actions by up to ~1e-3 in any format (``--states`` states in all).
 
     .venv/bin/python benches/bench_policy_call.py [--quick] [--threads 1] [--json OUT]
 """
@@ -50,7 +52,7 @@ Call = Callable[[], object]
 def export_all(src: Path, tmp: Path, quick: bool) -> dict[str, Path]:
     """The exports to compare: today's TorchScript, the new default, and the tried ones."""
     out = {"torchscript": export_model(src, tmp / "m.pt", fmt="torchscript")}
-    out["auto"] = export_model(src, tmp / "m_auto.pt2", fmt="aoti")  # C++ GEMM kernels
+    out["aoti"] = export_model(src, tmp / "m_aoti.pt2", fmt="aoti")  # C++ GEMM kernels
     if not quick:
         out["pt2"] = export_model(src, tmp / "m.pt2", fmt="pt2")
         import elasticflow.deploy.export as ex
@@ -68,10 +70,10 @@ def plan_calls(paths: dict[str, Path], state: np.ndarray, threads: int) -> dict[
     """``plan()`` of each export at ``threads`` threads, and today's and the default's at 2."""
     calls: dict[str, Call] = {}
     for name, path in paths.items():
-        for t in sorted({threads, 2} if name in ("torchscript", "auto") else {threads}):
+        for t in sorted({threads, 2} if name in ("torchscript", "aoti") else {threads}):
             m = ExportedPolicy(path, threads=t)
             m.warmup(TEXT, 20)
-            label = f"plan  {name if name != 'auto' else 'aoti (C++ GEMM)'}, {t} thr"
+            label = f"plan  {'aoti (C++ GEMM)' if name == 'aoti' else name}, {t} thr"
             calls[label] = lambda m=m: m.plan(state, TEXT)
     return calls
 
@@ -89,8 +91,8 @@ def graph_calls(paths: dict[str, Path], state: np.ndarray) -> dict[str, Call]:
         )
     from torch._inductor import aoti_load_package
 
-    wrapped = aoti_load_package(str(paths["auto"]))
-    boxed = ExportedPolicy(paths["auto"])._unguided_fn
+    wrapped = aoti_load_package(str(paths["aoti"]))
+    boxed = ExportedPolicy(paths["aoti"])._unguided_fn
 
     def no_grad() -> object:
         with torch.no_grad():
@@ -155,26 +157,65 @@ def measure(calls: dict[str, Call], rounds: int, n: int, threads: int) -> dict[s
     return {k: np.asarray(v) for k, v in times.items()}
 
 
-def max_differences(paths: dict[str, Path], n: int) -> dict[str, dict[str, float]]:
-    """Per export, over ``n`` states (half near the data, half uniform in robot units), same
-    noise: the largest |knots - today's knots| and how many states differ by more than 1e-5."""
-    today = ExportedPolicy(paths["torchscript"])
+def _states(today: ExportedPolicy, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """``n // 2`` states near the data (mean +- 0.3 std) and ``n - n // 2`` uniform in robot
+    units (+-0.5 x a random scale up to 2; on dimensions whose data barely vary these lie
+    hundreds of thousands of standard deviations out), float32."""
     stats = today.metadata["norm_stats"]
     mean, std = np.asarray(stats["state_mean"]), np.asarray(stats["state_std"])
     rng = np.random.default_rng(0)
     near = mean + 0.3 * std * rng.normal(size=(n - n // 2, mean.size))
     wide = rng.uniform(-0.5, 0.5, (n // 2, mean.size)) * rng.uniform(0.05, 2.0, (n // 2, 1))
-    states = np.concatenate([near, wide]).astype(np.float32)
+    return near.astype(np.float32), wide.astype(np.float32)
+
+
+def _float64_knots(states: np.ndarray, noise: torch.Tensor, today: ExportedPolicy) -> np.ndarray:
+    """The same call evaluated in float64 (the eager network of the shipped checkpoint, its
+    weights widened): the reference both formats' float32 round-off is measured against."""
+    from elasticflow.deploy.export import build_deploy_policy
+
+    deploy = build_deploy_policy(load_policy(DEFAULT_MODEL)).double()
+    tokens, mask = today.embed(TEXT)
+    out = []
+    with torch.inference_mode():
+        for i, s in enumerate(states):
+            knots, _ = deploy.forward_unguided(
+                torch.from_numpy(s)[None].double(), tokens.double(), mask,
+                noise[i : i + 1].double(), torch.tensor([-1.0], dtype=torch.float64),
+                torch.tensor(1.0, dtype=torch.float64),
+            )  # fmt: skip
+            out.append(knots[0].numpy())
+    return np.stack(out)
+
+
+def max_differences(paths: dict[str, Path], n: int) -> dict[str, dict[str, float]]:
+    """Per export, over ``n`` states (:func:`_states`), same noise: on the states near the
+    data, the largest |knots - today's knots| and how many states differ by more than 1e-5;
+    on all states, the largest error against the float64 evaluation (``vs_float64``, where
+    today's format is as far off as any, from the same round-off)."""
+    today = ExportedPolicy(paths["torchscript"])
+    near, wide = _states(today, n)
+    states = np.concatenate([near, wide])
     noise = torch.randn(
         n, today.num_knots, today.action_dim, generator=torch.Generator().manual_seed(1)
     )
+    exact = _float64_knots(states, noise, today)
     ref = np.stack([today.plan(s, TEXT, noise[i : i + 1]).knots for i, s in enumerate(states)])
     out = {}
     for name, path in paths.items():
         m = ExportedPolicy(path)
         got = np.stack([m.plan(s, TEXT, noise[i : i + 1]).knots for i, s in enumerate(states)])
-        err = np.abs(got - ref).reshape(n, -1).max(axis=1)
-        out[name] = {"max": float(err.max()), "states_over_1e-5": int((err > 1e-5).sum())}
+        err = np.abs(got - ref).reshape(n, -1).max(axis=1)[: len(near)]
+        f64 = np.abs(got - exact).reshape(n, -1).max(axis=1)
+        k = len(near)
+        out[name] = {
+            "near_max": float(err.max()),
+            "near_states_over_1e-5": int((err > 1e-5).sum()),
+            "near_states": k,
+            "vs_float64_near_max": float(f64[:k].max()),
+            "vs_float64_wide_max": float(f64[k:].max()),
+            "wide_states_over_1e-5_vs_float64": int((f64[k:] > 1e-5).sum()),
+        }
     return out
 
 
@@ -208,9 +249,14 @@ def main() -> int:
                      "today_over_this": today / p50})  # fmt: skip
         print(f"{key:52s} {p50:8.3f} {p99:8.3f} {today / p50:10.2f}x")
     diffs = max_differences(paths, args.states)
-    print(f"max |knots - today's| over {args.states} states, same noise (states > 1e-5):",
-          ", ".join(f"{k} {v['max']:.1e} ({v['states_over_1e-5']})"
-                    for k, v in diffs.items()))  # fmt: skip
+    near = args.states - args.states // 2
+    print(f"equality over {args.states} states, same noise ({near} near the data: max |knots -"
+          " today's| (states > 1e-5); all: max error vs float64)")  # fmt: skip
+    for k, v in diffs.items():
+        print(f"  {k:12s} near {v['near_max']:.1e} ({v['near_states_over_1e-5']})"
+              f"  vs float64: near {v['vs_float64_near_max']:.1e},"
+              f" wide {v['vs_float64_wide_max']:.1e} ({v['wide_states_over_1e-5_vs_float64']}"
+              " states > 1e-5)")  # fmt: skip
     info = {"threads": args.threads, "torch": torch.__version__, "export_s": round(export_s, 1),
             "machine": platform.processor() or platform.machine(), "rounds": args.rounds,
             "calls_per_round": args.calls, "quick": args.quick}  # fmt: skip

@@ -161,7 +161,7 @@ def checkpoint_cases(root: Path, commands: list[str]) -> list[Case]:
                 out_dir.mkdir()
                 out = out_dir / "out"
                 if cmd == "export":
-                    args = ["export", str(folder), "--out", str(out)]
+                    args = ["export", str(folder), "--out", str(out), "--format", "torchscript"]
                 else:
                     args = ["eval", "--model", str(folder), "--tasks", "reach-v3",
                             "--episodes", "1", "--workers", "0", "--json", str(out)]  # fmt: skip

@@ -54,7 +54,7 @@ def replan3_export(tmp_path_factory: pytest.TempPathFactory) -> Path:
     meta = json.loads((ck / "config.json").read_text())
     meta["operating_point"] = {"replan_every": 3, "blend_steps": 2, "guidance_scale": 1.0}
     (ck / "config.json").write_text(json.dumps(meta, indent=1))
-    return export_model(ck, d / "replan3.pt")
+    return export_model(ck, d / "replan3.pt", fmt="torchscript")
 
 
 def test_runner_defaults_to_the_exports_operating_point(replan3_export: Path) -> None:

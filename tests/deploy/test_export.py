@@ -155,13 +155,49 @@ def test_aoti_falls_back_to_its_torchscript_and_old_packages_load(
     assert aoti_load_package(str(exported["aoti"])) is not None
 
 
-def test_the_default_format_is_torchscript() -> None:
-    """aoti is the fastest call but not bit-exact (up to 2.1e-3 on some states of the shipped
-    policy): it is opt-in, and TorchScript stays the default."""
+def test_the_default_format_is_aoti_for_mlp_policies_where_a_compiler_is_found(
+    monkeypatch: pytest.MonkeyPatch, tmp_path: Path
+) -> None:
+    """``auto`` (the default) compiles an MLP policy with AOTInductor, the fastest format that
+    passes the equality tests above; a DiT policy, or a machine without a C++ compiler, gets
+    TorchScript, and the reason says which."""
     import inspect
 
-    assert inspect.signature(export.export_model).parameters["fmt"].default == "torchscript"
-    assert "auto" not in export.FORMATS
+    assert inspect.signature(export.export_model).parameters["fmt"].default == "auto"
+    assert export.resolve_format("auto", "mlp")[0] == "aoti"
+    fmt, why = export.resolve_format("auto", "dit")
+    assert fmt == "torchscript" and "dit" in why
+    assert export.resolve_format("pt2", "mlp") == ("pt2", "asked for")
+    monkeypatch.setenv("PATH", str(tmp_path))  # a PATH without any compiler
+    monkeypatch.delenv("CXX", raising=False)
+    fmt, why = export.resolve_format("auto", "mlp")
+    assert fmt == "torchscript" and "no C++ compiler" in why
+
+
+def test_backend_torchscript_runs_the_torchscript_inside_an_aoti_package(
+    exported: dict[str, Path],
+) -> None:
+    """``backend="torchscript"``: an aoti package runs the TorchScript export it carries, whose
+    actions are the TorchScript file's bit for bit; a pt2 file (none inside) and an unknown
+    backend are refused."""
+    states, noise = _inputs()
+    ts = ExportedPolicy(exported["torchscript"], guidance_scale=2.0)
+    forced = ExportedPolicy(exported["aoti"], guidance_scale=2.0, backend="torchscript")
+    assert forced.backend == "torchscript (asked for)"
+    a, ha = ts.plan_batch(states, INSTRUCTIONS, noise)
+    b, hb = forced.plan_batch(states, INSTRUCTIONS, noise)
+    assert np.array_equal(a, b) and np.array_equal(ha, hb)
+    with pytest.raises(ModelFileError, match="no TorchScript inside"):
+        ExportedPolicy(exported["pt2"], backend="torchscript")
+    with pytest.raises(ModelFileError, match="backend: must be"):
+        ExportedPolicy(exported["torchscript"], backend="onnx")
+
+
+def test_an_aoti_package_is_rooted_at_its_own_name(exported: dict[str, Path]) -> None:
+    """The archive's root folder is the file's stem, not the temporary name it was made as."""
+    with zipfile.ZipFile(exported["aoti"]) as z:
+        roots = {n.split("/")[0] for n in z.namelist()}
+    assert roots == {"m_aoti"}, roots
 
 
 def test_guidance_changes_the_actions(exported: dict[str, Path]) -> None:

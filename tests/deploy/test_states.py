@@ -199,5 +199,7 @@ def test_the_instruction_cache_is_a_bounded_lru(export_with_metadata: Any) -> No
         p.plan(s, "press the button")
     d = p.describe()["instruction_cache"]
     assert d["hits"] == 3 + 2 and d["misses"] == 5002 and d["size"] == 64
+    # one cache, not two: the encoder this policy built keeps no embeddings of its own
+    assert p._language is not None and p._language.cache_info()["size"] == 0
     with pytest.raises(ValueError, match="cache_size"):
         ExportedPolicy(path, cache_size=0)

@@ -174,7 +174,9 @@ def test_each_field_deleted_or_out_of_range_is_refused_or_works(
             continue
         accepted += 1
         if accepted % 5 == 1 and exported < 6:  # a handful exported, and loaded again
-            code, err = run_cli(["export", str(ck), "--out", str(out)], capsys)
+            code, err = run_cli(
+                ["export", str(ck), "--out", str(out), "--format", "torchscript"], capsys
+            )
             assert code == 0, (key, value, err)
             ExportedPolicy(out).plan([0.0] * 5, "reach")
             exported += 1

@@ -134,7 +134,16 @@ def test_hash_cache_is_lru_bounded(monkeypatch: pytest.MonkeyPatch) -> None:
     assert calls == ["a", "b", "c", "b"]
     assert enc.cache_info()["size"] == 2
     with pytest.raises(ValueError, match="cache_size"):
-        HashEncoder(cache_size=0)
+        HashEncoder(cache_size=-1)
+
+
+def test_cache_size_zero_keeps_nothing(monkeypatch: pytest.MonkeyPatch) -> None:
+    """``cache_size=0`` (a caller with its own cache): every call computes, nothing is kept."""
+    enc = HashEncoder(dim=8, cache_size=0)
+    calls = count_computes(monkeypatch, enc)
+    a = enc.encode(["a"])[0]
+    torch.testing.assert_close(enc.encode(["a"])[0], a)
+    assert calls == ["a", "a"] and enc.cache_info()["size"] == 0
 
 
 def test_encode_rejects_bare_string_and_handles_empty_batch() -> None:

@@ -144,7 +144,9 @@ def test_train_and_export_each_backbone(
     res = train(cfg, progress=False)
     assert res.checkpoint is not None
     # raw weights: after 5 steps the EMA is still almost the (zero-output) initialisation
-    out = export_model(res.checkpoint, tmp_path / "m.pt", guidance_scale=2.0, weights="raw")
+    out = export_model(
+        res.checkpoint, tmp_path / "m.pt", "torchscript", guidance_scale=2.0, weights="raw"
+    )
     eager = ChunkPolicy(res.checkpoint, guidance_scale=2.0, weights="raw")
     exp = ExportedPolicy(out, guidance_scale=2.0)
     rng = np.random.default_rng(0)

@@ -2,7 +2,10 @@
 
 Formats (``--format``):
 
-- ``torchscript`` (default): a TorchScript module whose ``forward`` is one complete, guided policy
+- ``auto`` (default): ``aoti`` for an MLP policy where a C++ compiler is found (``$CXX``,
+  ``g++``, ``c++`` or ``clang++`` on the ``PATH``), ``torchscript`` otherwise (a DiT policy, or
+  no compiler). :func:`resolve_format` makes the choice and says why.
+- ``torchscript``: a TorchScript module whose ``forward`` is one complete, guided policy
   call (state and instruction embedding in, chunk knots in robot units and the horizon ``T`` out;
   see :class:`DeployPolicy`), with ``forward_unguided`` beside it for ``w = 1``, and the model's
   metadata (:func:`export_metadata`) inside the file as ``elasticflow.json``. It loads with
@@ -14,14 +17,18 @@ Formats (``--format``):
 - ``aoti``: the ``pt2`` program compiled ahead of time by AOTInductor into a package with a
   native library (C++ compiler needed at export, about a minute on 2 cores; its matrix products
   are Inductor's own C++ kernels, ``max_autotune`` with the ``CPP`` GEMM backend, not MKL's,
-  which are twice as slow at batch 1 on AMD CPUs): the fastest format on the CPU, but tied to
-  the platform and the torch version it was compiled with. So the package also carries the
-  TorchScript export (``elasticflow/torchscript.pt``, both entry points):
+  which are twice as slow at batch 1 on AMD CPUs): the fastest format on the CPU (0.2-0.3 ms
+  against TorchScript's 0.65-0.8 ms for the shipped policy, ``benches/bench_policy_call.py``),
+  but tied to the platform and the torch version it was compiled with. So the package also
+  carries the TorchScript export (``elasticflow/torchscript.pt``, both entry points):
   :class:`~elasticflow.deploy.exported.ExportedPolicy` falls back to it where the native
   library does not load (another CPU architecture or torch ABI) and for a guidance scale the
-  compiled entry point was not made for. Opt-in, not the default: on the shipped MT50 policy
-  its actions equal TorchScript's bit for bit on most states but differ by up to 2.1e-3 on 4
-  of 300 states (``benches/bench_policy_call.py``), outside the 1e-5 that every other format keeps.
+  compiled entry point was not made for. Its actions equal TorchScript's and the eager
+  model's within 1e-5 on states near the data (2e-6 at most over 150 states). They are not
+  bit-identical: Inductor sums the matrix products in another order. On states hundreds of
+  thousands of standard deviations away from the data both formats lose digits to float32
+  round-off, and by the same amount: 1.7e-3 (TorchScript) and 3.0e-3 (aoti) against a float64
+  evaluation of the same network, on the same 4 of 300 states.
 - ``checkpoint``: a policy-only checkpoint folder (or one ``.safetensors`` file when ``--out``
   ends so; :mod:`elasticflow.modeling.checkpoint`): EMA or raw weights, config, statistics, no
   optimiser state, for :class:`elasticflow.modeling.inference.ChunkPolicy` and ``elasticflow eval``.
@@ -82,6 +89,7 @@ __all__ = [
     "export_metadata",
     "export_model",
     "main",
+    "resolve_format",
     "slim_checkpoint",
 ]
 
@@ -89,7 +97,9 @@ __all__ = [
 EXPORT_FORMAT = "elasticflow-export-v1"
 #: Name of the metadata record inside an exported file.
 METADATA_FILE = "elasticflow.json"
-FORMATS = ("torchscript", "pt2", "aoti", "checkpoint")
+FORMATS = ("auto", "torchscript", "pt2", "aoti", "checkpoint")
+#: The C++ compilers :func:`resolve_format` looks for (besides ``$CXX``).
+CXX_COMPILERS = ("g++", "c++", "clang++")
 #: Member (under the package's root) of the TorchScript fallback inside an ``aoti`` package
 #: (not under ``extra/``: torch reads those as text).
 TORCHSCRIPT_FALLBACK = "elasticflow/torchscript.pt"
@@ -355,10 +365,30 @@ def build_deploy_policy(loaded: LoadedPolicy, nfe: int | None = None) -> DeployP
     return deploy
 
 
+def resolve_format(fmt: str, backbone: str) -> tuple[str, str]:
+    """The format an export of ``fmt`` (:data:`FORMATS`) writes for a policy of ``backbone``,
+    and why: ``auto`` is ``aoti`` for an MLP policy where a C++ compiler is found
+    (:data:`CXX_COMPILERS`, or ``$CXX``), ``torchscript`` otherwise; any other format is
+    itself."""
+    import shutil
+
+    if fmt != "auto":
+        return fmt, "asked for"
+    if backbone != "mlp":
+        return "torchscript", f"auto: a {backbone} policy is exported as TorchScript"
+    cxx = [c for c in (os.environ.get("CXX"), *CXX_COMPILERS) if c and shutil.which(c)]
+    if not cxx:
+        return "torchscript", (
+            "auto: no C++ compiler found ($CXX, " + ", ".join(CXX_COMPILERS) + "), so"
+            " TorchScript; install one for the faster aoti format"
+        )
+    return "aoti", f"auto: an MLP policy, compiled with {cxx[0]}"
+
+
 def export_model(
     src: str | Path,
     dst: str | Path,
-    fmt: str = "torchscript",
+    fmt: str = "auto",
     weights: str = "ema",
     guidance_scale: float | None = None,
     nfe: int | None = None,
@@ -368,8 +398,10 @@ def export_model(
     """Exports the training (or slim) checkpoint ``src`` to ``dst`` in format ``fmt``
     (:data:`FORMATS`), atomically; returns ``dst``.
 
-    ``guidance_scale``: the default guidance scale stored in the metadata (None: the training
-    config's); ``nfe``: network evaluations unrolled in the exported sampler (None: the
+    ``fmt="auto"`` writes ``aoti`` for an MLP policy where a C++ compiler is found and
+    ``torchscript`` otherwise (:func:`resolve_format`; the metadata's ``export_format`` says
+    which). ``guidance_scale``: the default guidance scale stored in the metadata (None: the
+    training config's); ``nfe``: network evaluations unrolled in the exported sampler (None: the
     objective's own, 1 for MeanFlow); ``overwrite``: replace an existing output that this
     project wrote (an exported model, a checkpoint; never anything else). The metadata
     passes the check of :class:`~elasticflow.deploy.exported.ExportedPolicy` before anything
@@ -392,6 +424,7 @@ def export_model(
             raise ValueError("nfe: a checkpoint keeps the sampler open; --nfe is for exports")
         return slim_checkpoint(src, dst, weights, guidance_scale, overwrite=overwrite)
     loaded = load_policy(src, weights)
+    fmt, _ = resolve_format(fmt, loaded.config.model.backbone)
     w = loaded.operating_point.guidance_scale if guidance_scale is None else guidance_scale
     w = check_guidance_scale("guidance_scale", w)
     deploy = build_deploy_policy(loaded, nfe)
@@ -438,20 +471,23 @@ def _exported_program(deploy: DeployPolicy, example: tuple[torch.Tensor, ...], w
 
 
 def _write_aoti(ep: Any, dst: Path, extra: dict[str, str], fallback: bytes) -> None:
-    """Compiles ``ep`` (with ``extra`` and the TorchScript ``fallback``) into a tempfile-named
-    package next to ``dst`` (through a link to its target) and renames it into place; removed
-    on any failure."""
+    """Compiles ``ep`` (with ``extra`` and the TorchScript ``fallback``) into a package of
+    ``dst``'s name inside a tempfile-named folder next to ``dst`` (through a link to its
+    target; AOTInductor names the archive's root after the file, so the package's root is
+    ``dst``'s stem) and renames it into place; the folder is removed in any case."""
+    import shutil
+
     real = Path(os.path.realpath(dst))
     with writing("out", dst):
         real.parent.mkdir(parents=True, exist_ok=True)
-        tmp = temp_path(real, suffix=".tmp.pt2")  # AOTInductor insists on a .pt2 name
+        folder = temp_path(real, folder=True)
     try:
         with writing("out", dst):
+            tmp = folder / (real.stem + ".pt2")  # AOTInductor insists on a .pt2 name
             _compile_aoti(ep, tmp, extra, fallback)
             os.replace(tmp, real)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
+    finally:
+        shutil.rmtree(folder, ignore_errors=True)
 
 
 def _compile_aoti(ep: Any, path: Path, extra: dict[str, str], fallback: bytes) -> None:
@@ -476,6 +512,20 @@ def _compile_aoti(ep: Any, path: Path, extra: dict[str, str], fallback: bytes) -
         z.writestr(f"{root}/{TORCHSCRIPT_FALLBACK}", fallback)
 
 
+def _written_format(path: Path, asked: str) -> str:
+    """The format ``path`` was written in (its metadata's ``export_format``) and, for
+    ``auto``, why."""
+    if asked != "auto":
+        return asked
+    import zipfile
+
+    with zipfile.ZipFile(path) as z:
+        name = next(n for n in z.namelist() if n.endswith(f"extra/{METADATA_FILE}"))
+        meta = json.loads(z.read(name))
+    fmt = str(meta["export_format"])
+    return f"{fmt}; {resolve_format('auto', str(meta['backbone']))[1]}"
+
+
 def main(argv: list[str] | None = None) -> int:
     """``elasticflow export CHECKPOINT --out FILE [--format FORMAT]`` (:data:`FORMATS`)."""
     ap = argparse.ArgumentParser(
@@ -489,9 +539,10 @@ def main(argv: list[str] | None = None) -> int:
         "checkpoint)",
     )  # fmt: skip
     ap.add_argument(
-        "--format", default="torchscript", choices=list(FORMATS),
-        help="torchscript (default), pt2, aoti (fastest call, opt-in: not bit-exact) or "
-        "checkpoint",
+        "--format", default="auto", choices=list(FORMATS),
+        help="auto (default: aoti for an MLP policy where a C++ compiler is found, else "
+        "torchscript), torchscript, pt2, aoti (the fastest call; TorchScript inside as its "
+        "fallback) or checkpoint",
     )  # fmt: skip
     ap.add_argument("--weights", default="ema", choices=["ema", "raw"])
     add_option(ap, "--guidance-scale", None, "default guidance scale w")
@@ -511,7 +562,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"elasticflow export: {e}", file=sys.stderr)
         return 2
     mb = p.stat().st_size / 1e6
-    print(f"wrote {p} ({args.format}, {mb:.1f} MB, {args.weights} weights)")
+    print(f"wrote {p} ({_written_format(p, args.format)}, {mb:.1f} MB, {args.weights} weights)")
     return 0
 
 

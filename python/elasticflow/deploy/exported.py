@@ -347,6 +347,9 @@ class ExportedPolicy:
         seed: seed of the sampler noise.
         cache_size: distinct instructions whose embeddings are kept (default 256; the least
             recently used is dropped first; :meth:`cache_info` counts hits and misses).
+        backend: ``"auto"`` (the file's own format; an ``aoti`` package's compiled library where
+            it loads) or ``"torchscript"`` (an ``aoti`` package's TorchScript export, whose
+            actions are the eager model's bit for bit; a ``pt2`` file has none and is refused).
 
     Raises:
         ModelFileError: missing, corrupt or foreign file, a setting the model cannot take, or a
@@ -363,18 +366,34 @@ class ExportedPolicy:
         threads: int | None = None,
         seed: int = 0,
         cache_size: int = 256,
+        backend: str = "auto",
     ) -> None:
+        if backend not in ("auto", "torchscript"):
+            raise ModelFileError(f"backend: must be 'auto' or 'torchscript', got {backend!r}")
         self.path = resolve_exported_path(path)
         self.kind, self.metadata = _read_metadata(self.path)
         m = self.metadata
+        if backend == "torchscript" and self.kind == "pt2":
+            raise ModelFileError(f"backend: {self.path} is a pt2 file, with no TorchScript inside")
         try:
             with warnings.catch_warnings():
                 warnings.filterwarnings("ignore", category=FutureWarning)
                 #: what runs the calls: the file's own format, or its TorchScript fallback
                 self.backend = self.kind
-                if self.kind == "aoti":
+                self._module: Any = None
+                ts_asked = backend == "torchscript" and self.kind == "aoti"
+                forced = _load_fallback(self.path) if ts_asked else None
+                if ts_asked:
+                    if forced is None:
+                        raise ModelFileError(
+                            f"backend: {self.path} carries no TorchScript export (made before"
+                            " it did); re-export it"
+                        )
+                    self._module, self._guided_fn, self._unguided_fn = forced
+                    self.backend = "torchscript (asked for)"
+                elif self.kind == "aoti":
                     graph = _load_aoti(self.path, m)
-                    self._module: Any = graph[0]
+                    self._module = graph[0]
                     self._guided_fn, self._unguided_fn, self.backend = graph[1:]
                 elif self.kind == "pt2":
                     ep = torch.export.load(str(self.path))
@@ -405,7 +424,9 @@ class ExportedPolicy:
             )
         except ValueError as e:
             raise ModelFileError(str(e)) from None
-        mismatch = self.kind in ("pt2", "aoti") and (w != 1.0) != bool(m.get("guided_entry"))
+        mismatch = (self.kind == "pt2" or self.backend == "aoti") and (w != 1.0) != bool(
+            m.get("guided_entry")
+        )
         fallback = _load_fallback(self.path) if mismatch and self.kind == "aoti" else None
         if fallback is not None:  # the compiled entry point is the other one: TorchScript's
             self._module, self._guided_fn, self._unguided_fn = fallback
@@ -501,7 +522,9 @@ class ExportedPolicy:
             if self._language is None:
                 from elasticflow.modeling.language import make_language_encoder
 
-                self._language = make_language_encoder(str(self.metadata["language_encoder"]))
+                # no cache of its own: this policy's cache (below) is the one
+                spec = str(self.metadata["language_encoder"])
+                self._language = make_language_encoder(spec, cache_size=0)
             tokens, mask = self._language.encode([instruction])
             want = self.metadata.get("lang_dim")
             if want is not None and tokens.shape[-1] != int(want):

@@ -78,11 +78,12 @@ class LanguageEncoder(abc.ABC):
 
         Args:
             cache_size: most distinct instructions kept (least recently used dropped first);
-                ``None`` keeps every instruction.
+                ``None`` keeps every instruction, 0 none (for a caller with its own cache, such
+                as :class:`~elasticflow.deploy.exported.ExportedPolicy`).
             device: device of the computation and of the returned tensors.
         """
-        if cache_size is not None and cache_size < 1:
-            raise ValueError(f"cache_size must be >= 1 or None, got {cache_size}")
+        if cache_size is not None and cache_size < 0:
+            raise ValueError(f"cache_size must be >= 0 or None, got {cache_size}")
         self.device = torch.device(device)
         self._cache_size = cache_size
         self._cache: OrderedDict[str, Tensor] = OrderedDict()
@@ -122,6 +123,8 @@ class LanguageEncoder(abc.ABC):
                     f"{type(self).__name__}._compute returned shape {tuple(tokens.shape)}, "
                     f"expected [L >= 1, {self.dim}]"
                 )
+            if self._cache_size == 0:
+                return tokens
             self._cache[text] = tokens
             if self._cache_size is not None and len(self._cache) > self._cache_size:
                 self._cache.popitem(last=False)
@@ -422,11 +425,14 @@ class T5Encoder(LanguageEncoder):
         return _with_pooled(states.float())
 
 
-def make_language_encoder(spec: str = "minilm") -> LanguageEncoder:
+def make_language_encoder(
+    spec: str = "minilm", *, cache_size: int | None = 4096
+) -> LanguageEncoder:
     """Build a language encoder from a spec string.
 
     Forms: ``"minilm"`` (default), ``"hash"`` / ``"hash:DIM"``, ``"t5:/local/dir"``. The
-    :attr:`LanguageEncoder.name` of the result is again a valid spec.
+    :attr:`LanguageEncoder.name` of the result is again a valid spec. ``cache_size``: as
+    :class:`LanguageEncoder` (0: no cache of its own).
 
     Raises:
         ValueError: unknown or malformed spec (the message lists the valid forms).
@@ -436,10 +442,10 @@ def make_language_encoder(spec: str = "minilm") -> LanguageEncoder:
     kind, sep, arg = s.partition(":")
     kind = kind.lower()
     if kind == "minilm" and not sep:
-        return MiniLMEncoder()
+        return MiniLMEncoder(cache_size=cache_size)
     if kind == "hash":
         if not sep:
-            return HashEncoder()
+            return HashEncoder(cache_size=cache_size)
         try:
             dim = int(arg)
         except ValueError:
@@ -449,11 +455,11 @@ def make_language_encoder(spec: str = "minilm") -> LanguageEncoder:
                 f"bad language encoder spec {spec!r}: DIM must be an integer in "
                 f"[1, {MAX_LANGUAGE_DIM}]"
             )
-        return HashEncoder(dim)
+        return HashEncoder(dim, cache_size=cache_size)
     if kind == "t5":
         if not arg.strip():
             raise ValueError(f"bad language encoder spec {spec!r}: 't5:' needs a local directory")
-        return T5Encoder(arg.strip())
+        return T5Encoder(arg.strip(), cache_size=cache_size)
     raise ValueError(f"unknown language encoder spec {spec!r}; valid forms: {valid}")
 
 
