@@ -23,7 +23,9 @@ the states beyond 1e-5, same noise), and every format's, today's included, again
 evaluation of the same network on those and on states far outside the data, where float32
 round-off alone moves the actions by up to ~1e-3 in any format (``--states`` states in all).
 
-    .venv/bin/python benches/bench_policy_call.py [--quick] [--threads 1] [--json OUT]
+``--profile`` adds where today's call spends its time, op by op (``torch.profiler``).
+
+    .venv/bin/python benches/bench_policy_call.py [--quick] [--profile] [--threads 1] [--json OUT]
 """
 
 from __future__ import annotations
@@ -142,6 +144,29 @@ def part_calls() -> dict[str, Call]:
             f"parts {n} linears, numpy (OpenBLAS)": numpy}  # fmt: skip
 
 
+def profile_torchscript(path: Path, state: np.ndarray, calls: int = 200) -> dict[str, Any]:
+    """Where the time of today's call goes: ``torch.profiler`` over ``calls`` TorchScript
+    graph calls (the profiler's own overhead inflates the absolute times, not the shares):
+    per op, calls per policy call, self time per policy call (us) and share."""
+    from torch.profiler import ProfilerActivity, profile
+
+    ts = ExportedPolicy(path, threads=1)
+    tokens, mask = ts.embed(TEXT)
+    args = (torch.from_numpy(state)[None], tokens, mask, ts.noise(), ts._horizon_in, ts._w)
+    with torch.inference_mode():
+        for _ in range(50):
+            ts._unguided_fn(*args)
+        with profile(activities=[ProfilerActivity.CPU]) as prof:
+            for _ in range(calls):
+                ts._unguided_fn(*args)
+    events = sorted(prof.key_averages(), key=lambda e: -e.self_cpu_time_total)
+    total = sum(e.self_cpu_time_total for e in events)
+    ops = [{"op": e.key, "calls": e.count / calls, "self_us": e.self_cpu_time_total / calls,
+            "share": e.self_cpu_time_total / total} for e in events]  # fmt: skip
+    return {"ops": ops, "op_calls": sum(e.count for e in events) / calls,
+            "self_us": total / calls}  # fmt: skip
+
+
 def measure(calls: dict[str, Call], rounds: int, n: int, threads: int) -> dict[str, np.ndarray]:
     """Interleaved rounds: ``n`` timed calls of each entry per round (ms)."""
     times: dict[str, list[float]] = {k: [] for k in calls}
@@ -227,6 +252,7 @@ def main() -> int:
     p.add_argument("--calls", type=int, default=250, help="calls per row per round")
     p.add_argument("--quick", action="store_true", help="2 rounds x 100 calls, no pt2/MKL aoti")
     p.add_argument("--states", type=int, default=300, help="states of the equality check")
+    p.add_argument("--profile", action="store_true", help="also profile today's call op by op")
     p.add_argument("--json", default=None)
     args = p.parse_args()
     if args.quick:
@@ -257,14 +283,21 @@ def main() -> int:
               f"  vs float64: near {v['vs_float64_near_max']:.1e},"
               f" wide {v['vs_float64_wide_max']:.1e} ({v['wide_states_over_1e-5_vs_float64']}"
               " states > 1e-5)")  # fmt: skip
+    prof = profile_torchscript(paths["torchscript"], state) if args.profile else None
+    if prof is not None:
+        print(f"today's call op by op (torch.profiler, {prof['op_calls']:.0f} op calls per"
+              f" policy call, {prof['self_us']:.0f} us under the profiler):")  # fmt: skip
+        for op in prof["ops"][:8]:
+            print(f"  {op['op']:32s} {op['calls']:5.1f} calls {op['self_us']:7.1f} us"
+                  f" {100 * op['share']:5.1f} %")  # fmt: skip
     info = {"threads": args.threads, "torch": torch.__version__, "export_s": round(export_s, 1),
             "machine": platform.processor() or platform.machine(), "rounds": args.rounds,
             "calls_per_round": args.calls, "quick": args.quick}  # fmt: skip
     print(info)
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(json.dumps({"rows": rows, "max_diff": diffs, "info": info},
-                                              indent=1))  # fmt: skip
+        out = {"rows": rows, "max_diff": diffs, "profile": prof, "info": info}
+        Path(args.json).write_text(json.dumps(out, indent=1))
     return 0
 
 

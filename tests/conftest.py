@@ -18,6 +18,22 @@ try:  # tiny models run fastest single-threaded, and parallel test processes don
 except ImportError:  # pragma: no cover - torch is part of the test extra
     pass
 
+
+@pytest.fixture(scope="session", autouse=True)
+def _native_trust_list(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Path]:
+    """The tests' own trust list of compiled native libraries
+    (:mod:`elasticflow.deploy.native_code`), so no test writes to the user's config folder;
+    subprocesses inherit it."""
+    path = tmp_path_factory.mktemp("trust") / "trusted-native-libraries.txt"
+    old = os.environ.get("ELASTICFLOW_TRUSTED_NATIVE")
+    os.environ["ELASTICFLOW_TRUSTED_NATIVE"] = str(path)
+    yield path
+    if old is None:
+        os.environ.pop("ELASTICFLOW_TRUSTED_NATIVE", None)
+    else:
+        os.environ["ELASTICFLOW_TRUSTED_NATIVE"] = old
+
+
 TASKS = {
     "reach the red button": 0.6,
     "push the block to the left": -0.4,

@@ -121,7 +121,7 @@ def test_aoti_falls_back_to_its_torchscript_and_old_packages_load(
         lib = next(n for n in z.namelist() if n.endswith(".so"))
     broken = _copy_zip(exported["aoti"], tmp_path / "broken.pt2", {lib: b"\x7fELF junk"})
     with pytest.warns(RuntimeWarning, match="compiled library did not load"):
-        model = ExportedPolicy(broken)
+        model = ExportedPolicy(broken, trust_native=True)  # another library: not made here
     assert model.backend.startswith("torchscript (fallback")
     got = model.plan_batch(states, INSTRUCTIONS, noise)
     np.testing.assert_allclose(got[0], ref[0], atol=1e-5, rtol=0)
@@ -153,6 +153,34 @@ def test_aoti_falls_back_to_its_torchscript_and_old_packages_load(
     from torch._inductor import aoti_load_package
 
     assert aoti_load_package(str(exported["aoti"])) is not None
+
+
+def test_a_package_runs_its_library_only_if_shipped_made_here_or_trusted(
+    exported: dict[str, Path], tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A package's native library is code: it runs where this machine compiled it (the export
+    recorded its digest), for the shipped package, or with ``trust_native``; any other package
+    runs the TorchScript export it carries (the same actions as the TorchScript file), and one
+    without that export is refused with a line saying how to trust it."""
+    from elasticflow.deploy import native_code
+
+    states, noise = _inputs()
+    assert ExportedPolicy(exported["aoti"]).backend == "aoti"  # compiled by the fixture
+    assert native_code.library_digest(exported["aoti"]) in native_code.trust_file().read_text()
+    monkeypatch.setenv(native_code.TRUST_ENV, str(tmp_path / "empty.txt"))  # another machine
+    with pytest.warns(RuntimeWarning, match="not its compiled library"):
+        foreign = ExportedPolicy(exported["aoti"], guidance_scale=2.0)
+    assert foreign.backend == "torchscript (fallback: the compiled library is not trusted)"
+    ts = ExportedPolicy(exported["torchscript"], guidance_scale=2.0)
+    np.testing.assert_array_equal(
+        foreign.plan_batch(states, INSTRUCTIONS, noise)[0],
+        ts.plan_batch(states, INSTRUCTIONS, noise)[0],
+    )
+    assert ExportedPolicy(exported["aoti"], trust_native=True).backend == "aoti"
+    old = _copy_zip(exported["aoti"], tmp_path / "old.pt2", {export.TORCHSCRIPT_FALLBACK: None})
+    with pytest.raises(ModelFileError, match="trust_native=True"):
+        ExportedPolicy(old)
+    assert native_code.trusted_because(DEFAULT_EXPORTED_MODEL, False) == "shipped"
 
 
 def test_the_default_format_is_aoti_for_mlp_policies_where_a_compiler_is_found(

@@ -43,12 +43,20 @@ def _write_json(path: Path, data: dict[str, Any]) -> None:
 
 def _make_runner(args: Any, robot: Robot) -> RealtimeRunner:
     """The runner of ``elasticflow run``'s arguments."""
+    model: Any = args.model
+    guidance, horizon = args.guidance_scale, args.horizon
+    if args.trust_native:  # the runner builds its model without it: build it here
+        from elasticflow.deploy.exported import ExportedPolicy
+
+        model = ExportedPolicy(args.model, guidance_scale=guidance, horizon_s=horizon, threads=1,
+                               seed=args.seed, trust_native=True)  # fmt: skip
+        guidance = horizon = None
     return RealtimeRunner(
-        args.model,
+        model,
         robot,
         control_hz=args.control_hz,
-        horizon=args.horizon,
-        guidance_scale=args.guidance_scale,
+        horizon=horizon,
+        guidance_scale=guidance,
         log=args.log,
         replan_every=args.replan_every,
         blend_steps=args.blend_steps,
@@ -103,6 +111,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--json", type=Path, default=None, help="write the report as JSON here")
     ap.add_argument("--overwrite", action="store_true",
                     help="replace an existing --log / --json written by elasticflow")  # fmt: skip
+    ap.add_argument(
+        "--trust-native", action="store_true",
+        help="run an aoti package's compiled library although it was neither shipped nor"
+        " compiled on this machine (it is code: only for a source you trust)",
+    )  # fmt: skip
     args = ap.parse_args(argv)
 
     def bad(msg: str) -> int:

@@ -67,6 +67,7 @@ from torch import nn
 from elasticflow.checks import MAX_NFE, add_option, check_count, check_guidance_scale
 from elasticflow.config import Config, OperatingPoint, config_from_dict
 from elasticflow.deploy.exported import ModelFileError, _check_metadata
+from elasticflow.deploy.native_code import record_trusted
 from elasticflow.modeling.base import Context, PolicyBase
 from elasticflow.modeling.checkpoint import save_checkpoint, select_weights
 from elasticflow.modeling.loading import (
@@ -450,6 +451,7 @@ def export_model(
         if fmt == "aoti":
             ep = _exported_program(deploy, example, w)
             _write_aoti(ep, Path(dst), extra, buf.getvalue())
+            record_trusted(dst)  # made here: its library may run on this machine
             return Path(dst)
         if fmt == "pt2":
             torch.export.save(_exported_program(deploy, example, w), buf, extra_files=extra)

@@ -29,6 +29,7 @@ import torch
 
 from elasticflow.checks import check_guidance_scale, check_language_encoder
 from elasticflow.config import RANGES, OperatingPoint, Range
+from elasticflow.deploy.native_code import trusted_because
 from elasticflow.modeling.states import check_noise, check_states
 from elasticflow.shipped import DEFAULT_EXPORTED
 
@@ -300,8 +301,12 @@ def _foreign_build(meta: dict[str, Any]) -> str | None:
 _ISA_RANK = {"DEFAULT": 0, "VSX": 1, "ZVECTOR": 1, "SVE256": 1, "AVX2": 2, "AVX512": 3}
 
 
-def _load_aoti(path: Path, meta: dict[str, Any]) -> tuple[Any, Any, Any, str]:
+def _load_aoti(path: Path, meta: dict[str, Any], trust_native: bool) -> tuple[Any, Any, Any, str]:
     """``(loader, guided, unguided, backend)`` of an AOTInductor package.
+
+    Its native library runs only where :func:`~elasticflow.deploy.native_code.trusted_because`
+    allows it (the shipped package, one compiled on this machine, or ``trust_native``);
+    otherwise the package's TorchScript export runs, with a warning.
 
     The native library is loaded with torch's C++ package loader (no ``torch._inductor``
     import: that costs 1.7 s and 175 MB at start), and a call is its ``boxed_run`` on the six
@@ -309,6 +314,23 @@ def _load_aoti(path: Path, meta: dict[str, Any]) -> tuple[Any, Any, Any, str]:
     pytree flattening, which ``aoti_load_package``'s wrapper does: 30-60 us). Where the
     library is not for this process (:func:`_foreign_build`) or does not load, the package's
     TorchScript export runs instead, with a warning."""
+    trusted = trusted_because(path, trust_native)
+    if trusted is None:
+        fallback = _load_fallback(path)
+        if fallback is None:
+            raise ModelFileError(
+                f"model: {path}: its compiled library is code from a package this machine did"
+                " not make, and it carries no TorchScript export to run instead; load it with"
+                " trust_native=True (elasticflow run --trust-native) if you trust its source"
+            )
+        warnings.warn(
+            f"model: {path}: running its TorchScript export, not its compiled library (code from"
+            " a package this machine did not make); pass trust_native=True (elasticflow run"
+            " --trust-native) to run the library if you trust its source",
+            RuntimeWarning,
+            stacklevel=3,
+        )
+        return (*fallback, "torchscript (fallback: the compiled library is not trusted)")
     foreign = _foreign_build(meta)
     fallback = _load_fallback(path) if foreign is not None else None
     try:
@@ -350,6 +372,9 @@ class ExportedPolicy:
         backend: ``"auto"`` (the file's own format; an ``aoti`` package's compiled library where
             it loads) or ``"torchscript"`` (an ``aoti`` package's TorchScript export, whose
             actions are the eager model's bit for bit; a ``pt2`` file has none and is refused).
+        trust_native: run an ``aoti`` package's compiled library even though it was neither
+            shipped nor compiled on this machine (:mod:`elasticflow.deploy.native_code`: the
+            library is code; without this such a package runs its TorchScript export).
 
     Raises:
         ModelFileError: missing, corrupt or foreign file, a setting the model cannot take, or a
@@ -367,6 +392,7 @@ class ExportedPolicy:
         seed: int = 0,
         cache_size: int = 256,
         backend: str = "auto",
+        trust_native: bool = False,
     ) -> None:
         if backend not in ("auto", "torchscript"):
             raise ModelFileError(f"backend: must be 'auto' or 'torchscript', got {backend!r}")
@@ -392,7 +418,7 @@ class ExportedPolicy:
                     self._module, self._guided_fn, self._unguided_fn = forced
                     self.backend = "torchscript (asked for)"
                 elif self.kind == "aoti":
-                    graph = _load_aoti(self.path, m)
+                    graph = _load_aoti(self.path, m, trust_native)
                     self._module = graph[0]
                     self._guided_fn, self._unguided_fn, self.backend = graph[1:]
                 elif self.kind == "pt2":
