@@ -152,6 +152,12 @@ class McapLogger:
     it in ``stats()["dropped"]`` (its topic's MCAP sequence number is skipped, so the gap shows
     in the file); ``"block"`` waits for room and keeps every message (bulk copies such as
     ``recover-log``, never a control tick).
+
+    Each flush closes a chunk, and the summary written at ``close`` indexes every chunk: the
+    writer keeps ~190 bytes per chunk until then (10 chunks/s at the default 100 ms flush, i.e.
+    ~0.1 MB/min). ``message_indexes=True`` adds per-chunk message indexes (~280 bytes more per
+    chunk, ~30 % more file at 100 ms chunks; no reader needs them). ``writer_nice`` (0..19)
+    lowers the writer thread's priority (Linux).
     """
 
     def __new__(
@@ -161,7 +167,13 @@ class McapLogger:
         flush_every_s: float = 0.1,
         when_full: Literal["drop", "block"] = "drop",
         queue_messages: int = 8192,
+        message_indexes: bool = False,
+        writer_nice: int = 0,
     ) -> McapLogger: ...
+    @staticmethod
+    def serialised_size(payload: Mapping[str, Any] | npt.NDArray[Any]) -> int:
+        """Bytes ``log`` would queue for ``payload`` (the same conversion and serialisation, no
+        queue, no writer): a baseline for timing ``log``."""
     def log(self, topic: str, t_ns: int, payload: Mapping[str, Any] | npt.NDArray[Any]) -> None:
         """Queues ``payload`` on ``topic`` at ``t_ns`` (ns); returns without waiting."""
     def add_metadata(self, name: str, entries: Mapping[str, str]) -> None:

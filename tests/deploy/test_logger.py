@@ -544,12 +544,46 @@ def test_a_full_queue_drops_and_counts_and_block_keeps_everything(tmp_path: Path
         ({"queue_messages": 0}, "queue_messages: expected an int from 1 to 16777216, got 0"),
         ({"queue_messages": 2.5}, "queue_messages: expected an int from 1 to 16777216, got 2.5"),
         ({"queue_messages": 1 << 30}, "queue_messages: expected an int from 1 to 16777216"),
+        ({"writer_nice": 20}, "writer_nice: must be from 0 to 19"),
+        ({"writer_nice": -5}, "writer_nice: must be from 0 to 19"),
     ],
 )
 def test_bad_queue_options_are_one_line_errors(tmp_path: Path, kwargs: dict, message: str) -> None:
     with pytest.raises(ValueError, match=re.escape(message)):
         McapLogger(tmp_path / "x.mcap", **kwargs)
     assert not (tmp_path / "x.mcap").exists()
+
+
+def _writer_nice() -> int | None:
+    """Niceness of this process's MCAP writer thread (from /proc), None if there is none."""
+    for stat in Path("/proc/self/task").glob("*/stat"):
+        text = stat.read_text()
+        if "(elasticflow-mca)" in text:  # the name cut to 15 bytes
+            return int(text.rsplit(")", 1)[1].split()[16])  # field 19: nice
+    return None
+
+
+@pytest.mark.parametrize(("message_indexes", "writer_nice"), [(False, 0), (True, 7)])
+def test_message_indexes_are_optional_and_the_writer_can_be_niced(
+    tmp_path: Path, message_indexes: bool, writer_nice: int
+) -> None:
+    # Without message indexes the file is ~30 % smaller at a chunk per 100 ms flush and the
+    # writer keeps ~150 bytes less per chunk until close; every reader still reads it whole.
+    path = tmp_path / "run.mcap"
+    base = os.getpriority(os.PRIO_PROCESS, 0)
+    with McapLogger(path, message_indexes=message_indexes, writer_nice=writer_nice) as log:
+        for i in range(40):
+            log.log("/a", i, {"i": i})
+            if i % 10 == 9:
+                log.flush()  # one chunk per flush
+        assert _writer_nice() == min(19, base + writer_nice)
+    with open(path, "rb") as f:
+        summary = make_reader(f).get_summary()
+    assert summary is not None and len(summary.chunk_indexes) == 4
+    assert all(bool(c.message_index_offsets) == message_indexes for c in summary.chunk_indexes)
+    assert [m[2]["i"] for m in official_messages(path)] == list(range(40))
+    assert streamed_messages(path) == [{"i": i} for i in range(40)]
+    assert [m.data["i"] for m in read_log(path).topic("/a")] == list(range(40))
 
 
 def test_duration_summaries_show_the_tail_beside_p99() -> None:

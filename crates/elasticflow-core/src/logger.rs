@@ -121,6 +121,16 @@ pub struct LoggerOptions {
     pub queue_bytes: usize,
     /// What a message does when the queue is full.
     pub when_full: WhenFull,
+    /// Write a message index per channel after each chunk. Off by default: the `mcap` writer
+    /// keeps each chunk's index (a `ChunkIndex` in memory until `close`, for the summary) and
+    /// with message indexes on, each such entry also holds a map of the chunk's message-index
+    /// offsets, ~150 bytes more per chunk; with a chunk closed at every flush (10 per second at
+    /// the default 100 ms) that was most of a long run's memory growth. Readers do not need
+    /// them (they scan a chunk's records; a chunk of one flush is small).
+    pub message_indexes: bool,
+    /// Niceness added to the writer thread (Linux; 0: as the caller's, up to 19: lowest): a
+    /// compressing writer then yields the cores to the control and inference threads.
+    pub writer_nice: i32,
 }
 
 impl Default for LoggerOptions {
@@ -133,6 +143,8 @@ impl Default for LoggerOptions {
             queue_messages: 8192,
             queue_bytes: 64 << 20,
             when_full: WhenFull::Drop,
+            message_indexes: false,
+            writer_nice: 0,
         }
     }
 }
@@ -290,6 +302,22 @@ fn take_buffer(pool: &Receiver<Vec<u8>>) -> Vec<u8> {
     Vec::with_capacity(NEW_BUFFER_BYTES)
 }
 
+/// Adds `nice` to the calling thread's niceness (Linux: `setpriority` on its own thread id; a
+/// thread may always lower its own priority). Best effort: elsewhere, or on failure, nothing.
+fn lower_thread_priority(nice: i32) {
+    #[cfg(target_os = "linux")]
+    if nice > 0 {
+        // SAFETY: plain syscalls on the calling thread's own id; no memory is passed.
+        unsafe {
+            let tid = libc::gettid();
+            let now = libc::getpriority(libc::PRIO_PROCESS, tid as libc::id_t);
+            let _ = libc::setpriority(libc::PRIO_PROCESS, tid as libc::id_t, (now + nice).min(19));
+        }
+    }
+    #[cfg(not(target_os = "linux"))]
+    let _ = nice;
+}
+
 /// The MCAP writer of `file` with its header written and flushed (the file is a valid, empty
 /// MCAP file). Errors: what went wrong, and whether the file should be removed (empty).
 fn start_writer(
@@ -301,6 +329,7 @@ fn start_writer(
         .compression(options.compression.to_mcap())
         .chunk_size(Some(options.chunk_size))
         .compression_threads(0)
+        .emit_message_indexes(options.message_indexes)
         .disable_seeking(true) // chunks are built in memory and reach the file whole
         .library(concat!("elasticflow/", env!("CARGO_PKG_VERSION")))
         .create(DurableFile::new(
@@ -327,6 +356,9 @@ impl McapLogger {
         if options.queue_bytes == 0 {
             return Err(CoreError::value("queue_bytes", "must be >= 1"));
         }
+        if !(0..=19).contains(&options.writer_nice) {
+            return Err(CoreError::value("writer_nice", "must be from 0 to 19"));
+        }
         if path.is_dir() {
             return Err(io_err(&path, "it is a directory"));
         }
@@ -348,6 +380,7 @@ impl McapLogger {
             std::thread::Builder::new()
                 .name("elasticflow-mcap".into())
                 .spawn(move || {
+                    lower_thread_priority(options.writer_nice);
                     // built on this thread, so every buffer the writer grows or frees is its own
                     let closing = Arc::new(AtomicBool::new(false));
                     let writer = match start_writer(file, &options, &closing) {
@@ -1338,6 +1371,20 @@ mod tests {
                 },
                 "queue_bytes",
             ),
+            (
+                LoggerOptions {
+                    writer_nice: 20,
+                    ..Default::default()
+                },
+                "writer_nice",
+            ),
+            (
+                LoggerOptions {
+                    writer_nice: -1,
+                    ..Default::default()
+                },
+                "writer_nice",
+            ),
         ] {
             let e = McapLogger::create(dir.path().join("q.mcap"), opts)
                 .err()
@@ -1348,6 +1395,56 @@ mod tests {
         let e = WhenFull::from_name("wait").unwrap_err();
         assert_eq!(e.arg(), Some("when_full"));
         assert!(e.to_string().contains("\"drop\" or \"block\""), "{e}");
+    }
+
+    /// Opcodes of the records in the data section of a closed file, chunks opened.
+    fn data_opcodes(data: &[u8]) -> Vec<u8> {
+        let mut ops = Vec::new();
+        let mut i = mcap::MAGIC.len();
+        loop {
+            let op = data[i];
+            let len = u64::from_le_bytes(data[i + 1..i + 9].try_into().unwrap()) as usize;
+            ops.push(op);
+            if op == 0x0F {
+                return ops; // DataEnd
+            }
+            i += 9 + len;
+        }
+    }
+
+    #[test]
+    fn message_indexes_are_optional_and_the_writer_can_be_niced() {
+        let dir = tempfile::tempdir().unwrap();
+        for (message_indexes, writer_nice) in [(false, 0), (true, 10)] {
+            let path = dir.path().join(format!("mi{message_indexes}.mcap"));
+            let opts = LoggerOptions {
+                message_indexes,
+                writer_nice,
+                ..Default::default()
+            };
+            let log = McapLogger::create(&path, opts).unwrap();
+            for i in 0..50u64 {
+                log.log("/a", i, json!({"i": i})).unwrap();
+                if i % 10 == 9 {
+                    log.flush().unwrap(); // a chunk per flush: 5 chunks
+                }
+            }
+            log.close().unwrap();
+            let data = std::fs::read(&path).unwrap();
+            let ops = data_opcodes(&data);
+            let chunks = ops.iter().filter(|&&op| op == 0x06).count();
+            let indexes = ops.iter().filter(|&&op| op == 0x07).count();
+            assert_eq!(chunks, 5);
+            assert_eq!(indexes, if message_indexes { 5 } else { 0 });
+            let summary = mcap::Summary::read(&data).unwrap().unwrap();
+            assert_eq!(summary.chunk_indexes.len(), 5);
+            assert!(summary
+                .chunk_indexes
+                .iter()
+                .all(|c| c.message_index_offsets.is_empty() != message_indexes));
+            let times: Vec<u64> = read_messages(&path).iter().map(|m| m.1).collect();
+            assert_eq!(times, (0..50).collect::<Vec<_>>());
+        }
     }
 
     #[test]

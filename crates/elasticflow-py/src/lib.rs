@@ -405,6 +405,9 @@ impl ActionScheduler {
 /// `log` never waits for the writer: with `when_full="drop"` (default) a message that finds
 /// `queue_messages` messages (or 64 MiB) queued is dropped and counted in `stats()["dropped"]`;
 /// `"block"` waits for room instead (bulk copies, never a control tick).
+/// `message_indexes=True` also writes per-chunk message indexes (more memory per chunk until
+/// close, ~150 bytes; readers do not need them); `writer_nice` (0..19) lowers the writer
+/// thread's priority (Linux).
 #[pyclass(module = "elasticflow._core", frozen)]
 struct McapLogger {
     inner: core::McapLogger,
@@ -413,7 +416,8 @@ struct McapLogger {
 #[pymethods]
 impl McapLogger {
     #[new]
-    #[pyo3(signature = (path, compression = Some("zstd"), flush_every_s = 0.1, when_full = "drop", queue_messages = None), text_signature = "(path, compression='zstd', flush_every_s=0.1, when_full='drop', queue_messages=8192)")]
+    #[pyo3(signature = (path, compression = Some("zstd"), flush_every_s = 0.1, when_full = "drop", queue_messages = None, message_indexes = false, writer_nice = 0), text_signature = "(path, compression='zstd', flush_every_s=0.1, when_full='drop', queue_messages=8192, message_indexes=False, writer_nice=0)")]
+    #[allow(clippy::too_many_arguments)]
     fn new(
         py: Python<'_>,
         path: PathBuf,
@@ -421,6 +425,8 @@ impl McapLogger {
         flush_every_s: f64,
         when_full: &str,
         queue_messages: Option<&Bound<'_, PyAny>>,
+        message_indexes: bool,
+        writer_nice: i32,
     ) -> PyResult<Self> {
         let compression = core::LogCompression::from_name(compression).map_err(core_err)?;
         let when_full = core::WhenFull::from_name(when_full).map_err(core_err)?;
@@ -447,6 +453,8 @@ impl McapLogger {
             flush_every: Duration::from_secs_f64(flush_every_s),
             queue_messages,
             when_full,
+            message_indexes,
+            writer_nice,
             ..Default::default()
         };
         let inner = py
@@ -482,6 +490,17 @@ impl McapLogger {
             }
         })?;
         self.inner.log(topic, t, value).map_err(core_err)
+    }
+
+    /// Bytes of `payload` as `log` would queue it: the same conversion and JSON serialisation,
+    /// with no queue and no writer (a baseline for timing `log`). Errors as `log`'s.
+    #[staticmethod]
+    fn serialised_size(payload: &Bound<'_, PyAny>) -> PyResult<usize> {
+        let value = payload_to_json(payload)?;
+        let mut buf = Vec::with_capacity(256);
+        serde_json::to_writer(&mut buf, &value)
+            .map_err(|e| PyValueError::new_err(format!("payload: cannot serialise: {e}")))?;
+        Ok(buf.len())
     }
 
     /// Writes a metadata record `name` with string keys and values.
