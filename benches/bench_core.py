@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import functools
+import itertools
 import json
 import math
 import os
@@ -571,9 +572,10 @@ def messages(n: int) -> list[dict[str, Any]]:
 
 
 def log_rust(path: Path, msgs: list[dict[str, Any]]) -> float:
-    """Open, log every message, close (writes summary, fsyncs). Returns the wall time (s)."""
+    """Open, log every message, close (writes summary, fsyncs). Returns the wall time (s).
+    ``when_full="block"``: a writer starved by a busy machine slows this down, never drops."""
     t0 = time.perf_counter()
-    logger = ef.McapLogger(path, compression="zstd")
+    logger = ef.McapLogger(path, compression="zstd", when_full="block")
     log = logger.log
     for i, m in enumerate(msgs):
         log("/action", i * 12_500_000, m)
@@ -631,46 +633,88 @@ def _thread_switches() -> tuple[int, int]:
     return r.ru_nvcsw, r.ru_nivcsw
 
 
-def log_call_tail(logger: Any, msgs: list[dict[str, Any]]) -> dict[str, float]:
-    """Each ``logger.log`` call timed on its own (``len(msgs)`` calls; ~0.1 us of timer
-    included): p50 / p99 / p99.99 / max in us, and how often the logging thread blocked
-    (voluntary context switches: it waited on something) or was preempted (involuntary: the
-    OS ran another thread). The same loop with no call between the timer reads gives the
-    machine's own tail at this load: a spin as long as the median call, timed the same way (a
-    max near its max is preemption by the OS, not the logger)."""
+#: The variants of one small-dict log call timed side by side (key prefix, what runs).
+TAIL_VARIANTS = (
+    ("rust_log_us", "McapLogger.log, writer thread at the caller's priority"),
+    ("rust_log_nice10_us", "McapLogger.log, writer thread at nice +10 (writer_nice=10)"),
+    ("serialise_only_us", "the same conversion + JSON serialisation, no queue, no writer"),
+    ("same_length_spin_us", "a pure-Python spin as long as the median log call"),
+)
+
+
+def _spin_calls(median_ns: float) -> Callable[[], None]:
+    """A pure-Python spin calibrated to take ``median_ns`` (the same exposure to preemption as a
+    call of that length, with no logger anywhere)."""
     pc = time.perf_counter_ns
-    lat = np.empty(len(msgs), np.int64)
-    log = logger.log
-    v0, i0 = _thread_switches()
-    for i, m in enumerate(msgs):
-        t0 = pc()
-        log("/action", i, m)
-        lat[i] = pc() - t0
-    v1, i1 = _thread_switches()
-    # a pure-Python spin as long as the median log call: the same exposure to preemption
     k = 200
     for _ in range(2):  # the first pass warms up, the second calibrates
         t0 = pc()
         for _ in range(2000):
             for _ in range(k):
                 pass
-        k = max(1, round(k * float(np.median(lat)) / ((pc() - t0) / 2000)))
-    bare = np.empty(len(msgs), np.int64)
-    for i in range(len(msgs)):
-        t0 = pc()
+        k = max(1, round(k * median_ns / ((pc() - t0) / 2000)))
+
+    def spin() -> None:
         for _ in range(k):
             pass
-        bare[i] = pc() - t0
-    out: dict[str, float] = {}
-    for key, a in (("rust_log_us", lat), ("same_length_spin_us", bare)):
+
+    return spin
+
+
+def log_call_tail(tmp: Path, msgs: list[dict[str, Any]], blocks: int = 4) -> dict[str, float]:
+    """Each call timed on its own (``len(msgs)`` calls per variant of :data:`TAIL_VARIANTS`,
+    interleaved in ``blocks`` blocks so that every variant sees the same load; ~0.1 us of timer
+    included): p50 / p99 / p99.99 / max in us, and for the log calls how often the logging thread
+    blocked (voluntary context switches: it waited on something) or was preempted (involuntary:
+    the OS ran another thread). A max that the serialisation alone and the bare spin show too is
+    the OS preempting the calling thread, not the logger."""
+    pc = time.perf_counter_ns
+    loggers = {
+        "rust_log_us": ef.McapLogger(tmp / "tail0.mcap", compression="zstd"),
+        "rust_log_nice10_us": ef.McapLogger(
+            tmp / "tail10.mcap", compression="zstd", writer_nice=10
+        ),
+    }
+    size = ef.McapLogger.serialised_size
+    calls: dict[str, Callable[[int, dict[str, Any]], object]] = {
+        k: functools.partial(lg.log, "/action") for k, lg in loggers.items()
+    }
+    calls["serialise_only_us"] = lambda i, m: size(m)
+    warm = np.empty(2000, np.int64)
+    for i, m in enumerate(msgs[:2000]):  # the median log call, for the spin's length
+        t0 = pc()
+        calls["rust_log_us"](i, m)
+        warm[i] = pc() - t0
+    spin = _spin_calls(float(np.median(warm)))
+    calls["same_length_spin_us"] = lambda i, m: spin()
+    lat = {k: np.empty(len(msgs), np.int64) for k, _ in TAIL_VARIANTS}
+    switches = {k: [0, 0] for k in loggers}
+    bounds = np.linspace(0, len(msgs), blocks + 1).astype(int)
+    for lo, hi in itertools.pairwise(bounds):
+        for key, _ in TAIL_VARIANTS:
+            fn, out = calls[key], lat[key]
+            v0, i0 = _thread_switches()
+            for i in range(lo, hi):
+                m = msgs[i]
+                t0 = pc()
+                fn(i, m)
+                out[i] = pc() - t0
+            v1, i1 = _thread_switches()
+            if key in switches:
+                switches[key][0] += v1 - v0
+                switches[key][1] += i1 - i0
+    for lg in loggers.values():
+        lg.close()
+    out_d: dict[str, float] = {}
+    for key, a in lat.items():
         for name, q in (("p50", 50.0), ("p99", 99.0), ("p99_99", 99.99)):
-            out[f"{key}_{name}"] = float(np.percentile(a, q)) / 1e3
-        out[f"{key}_max"] = float(a.max()) / 1e3
-    out["rust_log_calls_over_1ms"] = int((lat > 1_000_000).sum())
-    out["same_length_spin_calls_over_1ms"] = int((bare > 1_000_000).sum())
-    out["rust_log_thread_blocked"] = v1 - v0
-    out["rust_log_thread_preempted"] = i1 - i0
-    return out
+            out_d[f"{key}_{name}"] = float(np.percentile(a, q)) / 1e3
+        out_d[f"{key}_max"] = float(a.max()) / 1e3
+        out_d[f"{key.removesuffix('_us')}_calls_over_1ms"] = int((a > 1_000_000).sum())
+    for key, (vol, invol) in switches.items():
+        out_d[f"{key.removesuffix('_us')}_thread_blocked"] = vol
+        out_d[f"{key.removesuffix('_us')}_thread_preempted"] = invol
+    return out_d
 
 
 def bench_logger(s: Settings, n: int, tmp: Path) -> tuple[list[Row], dict[str, Any]]:
@@ -706,8 +750,8 @@ def bench_logger(s: Settings, n: int, tmp: Path) -> tuple[list[Row], dict[str, A
     counter = iter(range(1 << 62))
     rust_us = per_call_us(lambda: logger.log("/action", next(counter), m), s)
     res["rust_log_us_median_loop"] = rust_us
-    res.update(log_call_tail(logger, msgs[: min(n, 20000)]))
     logger.close()
+    res.update(log_call_tail(tmp, msgs[: min(n, 20000)]))
     if mcap is not None:
         with open(tmp / "latency_py.mcap", "wb") as f:
             w = Writer(f, compression=CompressionType.ZSTD)
@@ -970,25 +1014,25 @@ def print_table(rows: list[Row]) -> None:
 
 
 def print_log_tail(r: dict[str, Any]) -> None:
-    """The log call's latency line: median of loops, then the tail of single calls."""
+    """The log call's latency lines: median of loops, then the tail of single calls of each
+    variant of :data:`TAIL_VARIANTS`, measured side by side."""
+    n = r["messages"] if r["messages"] < 20000 else 20000
     print(
         f"  McapLogger.log latency : median {r['rust_log_us_median_loop']:.3f} us (loop);"
-        f" {r['messages'] if r['messages'] < 20000 else 20000} calls timed one by one:"
-        f" p50 {r['rust_log_us_p50']:.2f} us, p99 {r['rust_log_us_p99']:.2f} us,"
-        f" p99.99 {r['rust_log_us_p99_99']:.1f} us, max {r['rust_log_us_max']:.1f} us"
-        f" ({r['rust_log_calls_over_1ms']} calls over 1 ms)"
+        f" {n} calls of each, timed one by one, interleaved:"
     )
-    print(
-        f"  logging thread         : blocked {r['rust_log_thread_blocked']} times (voluntary"
-        f" context switches), preempted {r['rust_log_thread_preempted']} times"
-    )
-    print(
-        f"  same-length Python spin: p50 {r['same_length_spin_us_p50']:.2f} us,"
-        f" p99 {r['same_length_spin_us_p99']:.2f} us,"
-        f" p99.99 {r['same_length_spin_us_p99_99']:.1f} us,"
-        f" max {r['same_length_spin_us_max']:.1f} us"
-        f" ({r['same_length_spin_calls_over_1ms']} over 1 ms): the machine's own tail at this load"
-    )
+    for key, what in TAIL_VARIANTS:
+        k = key.removesuffix("_us")
+        print(
+            f"    p50 {r[key + '_p50']:6.2f} us, p99 {r[key + '_p99']:6.2f} us,"
+            f" p99.99 {r[key + '_p99_99']:7.1f} us, max {r[key + '_max']:8.1f} us"
+            f" ({r[k + '_calls_over_1ms']} over 1 ms)  {what}"
+        )
+        if k + "_thread_blocked" in r:
+            print(
+                f"      logging thread blocked {r[k + '_thread_blocked']} times (voluntary"
+                f" context switches), preempted {r[k + '_thread_preempted']} times"
+            )
 
 
 def start_busy(n: int) -> Callable[[], None]:

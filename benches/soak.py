@@ -10,7 +10,8 @@ standard error, beside the issue-21 target (<= 0.05 MB/min, printed as PASS / FA
 asserted; a run shorter than the warm-up has no slope). The plot shows memory, per-tick
 lateness and inference time over the run, read back from the MCAP log.
 
-    .venv/bin/python benches/soak.py [--seconds 600] [--json OUT.json] [--plot OUT.png]
+    .venv/bin/python benches/soak.py [--seconds 600] [--flush-every 0.1] [--json OUT.json]
+        [--plot OUT.png]
 """
 
 from __future__ import annotations
@@ -121,14 +122,21 @@ def main() -> int:
     p.add_argument("--warmup", type=float, default=60.0, help="seconds before the memory fit")
     p.add_argument("--rss-every", type=float, default=1.0, help="RSS sampling period (s)")
     p.add_argument("--log", type=Path, default=None, help="MCAP log (default: a temp file)")
+    p.add_argument(
+        "--flush-every",
+        type=float,
+        default=0.1,
+        help="the log's flush interval (s; the runner's default 0.1): each flush closes an MCAP"
+        " chunk, and the writer keeps one chunk index (~190 B) per chunk until the log closes",
+    )
     p.add_argument("--json", type=Path, default=None)
     p.add_argument("--plot", type=Path, default=None)
     args = p.parse_args()
-    if not (args.rss_every > 0 and args.seconds > 0):
-        p.error("--seconds and --rss-every must be > 0")
+    if not (args.rss_every > 0 and args.seconds > 0 and args.flush_every > 0):
+        p.error("--seconds, --rss-every and --flush-every must be > 0")
     log = args.log or Path(tempfile.mkdtemp(prefix="ef-soak-")) / "soak.mcap"
     robot = MetaWorldRobot(args.task, seed=0, episode_steps=10**9)
-    runner = RealtimeRunner("default", robot, log=log)
+    runner = RealtimeRunner("default", robot, log=log, flush_every_s=args.flush_every)
     t0 = time.monotonic()
     cpu0 = cpu_times()
     runner.start(canonical(args.task), seconds=args.seconds)
