@@ -19,7 +19,7 @@ import numpy as np
 import pytest
 import torch
 
-from elasticflow.deploy.exported import DEFAULT_EXPORTED_MODEL, ExportedPolicy, ModelFileError
+from elasticflow.deploy.exported import ExportedPolicy, ModelFileError
 
 FIRST_ACTION = """
 import json, sys, time
@@ -93,12 +93,13 @@ INSTRUCTIONS = [
 def test_the_shipped_export_gives_the_actions_of_the_old_encoder(
     sentence_transformers_tokens: Callable[[str], tuple[torch.Tensor, torch.Tensor]],
     guidance_scale: float,
+    shipped_torchscript_file: Path,
 ) -> None:
     policy = ExportedPolicy("default", guidance_scale=guidance_scale)
     assert policy.metadata["language_encoder"] == "minilm"
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", FutureWarning)  # torch.jit is deprecated in torch 2.14
-        graph = torch.jit.load(str(DEFAULT_EXPORTED_MODEL), map_location="cpu")  # type: ignore[no-untyped-call]
+        graph = torch.jit.load(str(shipped_torchscript_file), map_location="cpu")  # type: ignore[no-untyped-call]
     fn = graph.forward_unguided if guidance_scale == 1.0 else graph.forward
     gen = torch.Generator().manual_seed(3)
     worst = 0.0

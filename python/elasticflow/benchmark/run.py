@@ -32,6 +32,10 @@ __all__ = ["EXIT_BAD_INPUT", "EXIT_FAULT", "main"]
 #: a signal stopped it (128 + signal number, as shells report).
 EXIT_BAD_INPUT = 2
 EXIT_FAULT = 1
+TRUST_NATIVE_HELP = (
+    "run an aoti package's compiled library although it was neither shipped nor compiled on"
+    " this machine (it is code: only for a source you trust)"
+)
 
 
 def _write_json(path: Path, data: dict[str, Any]) -> None:
@@ -111,11 +115,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--json", type=Path, default=None, help="write the report as JSON here")
     ap.add_argument("--overwrite", action="store_true",
                     help="replace an existing --log / --json written by elasticflow")  # fmt: skip
-    ap.add_argument(
-        "--trust-native", action="store_true",
-        help="run an aoti package's compiled library although it was neither shipped nor"
-        " compiled on this machine (it is code: only for a source you trust)",
-    )  # fmt: skip
+    ap.add_argument("--trust-native", action="store_true", help=TRUST_NATIVE_HELP)
     args = ap.parse_args(argv)
 
     def bad(msg: str) -> int:

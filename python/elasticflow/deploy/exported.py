@@ -328,7 +328,7 @@ def _load_aoti(path: Path, meta: dict[str, Any], trust_native: bool) -> tuple[An
             " a package this machine did not make); pass trust_native=True (elasticflow run"
             " --trust-native) to run the library if you trust its source",
             RuntimeWarning,
-            stacklevel=3,
+            stacklevel=4,
         )
         return (*fallback, "torchscript (fallback: the compiled library is not trusted)")
     foreign = _foreign_build(meta)
@@ -346,7 +346,7 @@ def _load_aoti(path: Path, meta: dict[str, Any], trust_native: bool) -> tuple[An
             f"model: {path}: the compiled library did not load ({why}); running its "
             "TorchScript export instead (slower)",
             RuntimeWarning,
-            stacklevel=3,
+            stacklevel=4,
         )
         return (*fallback, "torchscript (fallback: the compiled library did not load)")
     run = loader.boxed_run
@@ -355,6 +355,37 @@ def _load_aoti(path: Path, meta: dict[str, Any], trust_native: bool) -> tuple[An
         return run(list(args))
 
     return loader, call, call, "aoti"
+
+
+def _load_graph(
+    path: Path, kind: str, meta: dict[str, Any], backend: str, trust_native: bool
+) -> tuple[Any, Any, Any, str]:
+    """``(module, guided, unguided, backend)`` of an exported file of ``kind`` (see
+    :class:`ExportedPolicy` for ``backend`` and ``trust_native``)."""
+    if backend == "torchscript" and kind == "pt2":
+        raise ModelFileError(f"backend: {path} is a pt2 file, with no TorchScript inside")
+    try:
+        with warnings.catch_warnings():
+            warnings.filterwarnings("ignore", category=FutureWarning)
+            if kind == "aoti" and backend == "torchscript":
+                forced = _load_fallback(path)
+                if forced is None:
+                    raise ModelFileError(
+                        f"backend: {path} carries no TorchScript export (made before it did);"
+                        " re-export it"
+                    )
+                return (*forced, "torchscript (asked for)")
+            if kind == "aoti":
+                return _load_aoti(path, meta, trust_native)
+            if kind == "pt2":
+                module = torch.export.load(str(path)).module()
+                return module, module, module, kind
+            module = torch.jit.load(str(path), map_location="cpu")  # type: ignore[no-untyped-call]
+            return module, module.forward, module.forward_unguided, kind
+    except ModelFileError:
+        raise
+    except Exception as e:  # torch raises RuntimeError / various on corrupt archives
+        raise ModelFileError(f"model: {path} could not be loaded ({e})") from e
 
 
 class ExportedPolicy:
@@ -399,42 +430,10 @@ class ExportedPolicy:
         self.path = resolve_exported_path(path)
         self.kind, self.metadata = _read_metadata(self.path)
         m = self.metadata
-        if backend == "torchscript" and self.kind == "pt2":
-            raise ModelFileError(f"backend: {self.path} is a pt2 file, with no TorchScript inside")
-        try:
-            with warnings.catch_warnings():
-                warnings.filterwarnings("ignore", category=FutureWarning)
-                #: what runs the calls: the file's own format, or its TorchScript fallback
-                self.backend = self.kind
-                self._module: Any = None
-                ts_asked = backend == "torchscript" and self.kind == "aoti"
-                forced = _load_fallback(self.path) if ts_asked else None
-                if ts_asked:
-                    if forced is None:
-                        raise ModelFileError(
-                            f"backend: {self.path} carries no TorchScript export (made before"
-                            " it did); re-export it"
-                        )
-                    self._module, self._guided_fn, self._unguided_fn = forced
-                    self.backend = "torchscript (asked for)"
-                elif self.kind == "aoti":
-                    graph = _load_aoti(self.path, m, trust_native)
-                    self._module = graph[0]
-                    self._guided_fn, self._unguided_fn, self.backend = graph[1:]
-                elif self.kind == "pt2":
-                    ep = torch.export.load(str(self.path))
-                    self._module = ep.module()
-                    self._guided_fn = self._unguided_fn = self._module
-                else:
-                    self._module = torch.jit.load(  # type: ignore[no-untyped-call]
-                        str(self.path), map_location="cpu"
-                    )
-                    self._guided_fn = self._module.forward
-                    self._unguided_fn = self._module.forward_unguided
-        except ModelFileError:
-            raise
-        except Exception as e:  # torch raises RuntimeError / various on corrupt archives
-            raise ModelFileError(f"model: {self.path} could not be loaded ({e})") from e
+        #: what runs the calls: the file's own format, or its TorchScript fallback
+        self._module, self._guided_fn, self._unguided_fn, self.backend = _load_graph(
+            self.path, self.kind, m, backend, trust_native
+        )
         self.action_dim = int(m["action_dim"])
         self.state_dim = int(m["state_dim"])
         self.num_knots = int(m["num_knots"])
