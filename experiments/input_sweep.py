@@ -42,7 +42,7 @@ from typing import Any
 
 REPO = Path(__file__).resolve().parents[1]
 SHIPPED = REPO / "models" / "elasticflow-mt50"
-SHIPPED_TS = REPO / "models" / "elasticflow-mt50.torchscript.pt"
+SHIPPED_EXPORT = REPO / "models" / "elasticflow-mt50.pt2"
 CASE_TIMEOUT_S = 120.0
 MISSING = object()  # "delete this key"
 #: config.json keys a checkpoint may leave out (docs/checkpoints.md)
@@ -357,7 +357,7 @@ def _run_state(case: Case) -> tuple[str, int | None, str]:
 
     from elasticflow.deploy.exported import ExportedPolicy
 
-    policy = ExportedPolicy(str(SHIPPED_TS))
+    policy = ExportedPolicy(str(SHIPPED_EXPORT))
     noise = None if case.noise_shape is None else torch.zeros(*case.noise_shape)
     try:
         plan = policy.plan(case.state, "reach the goal", noise=noise)

@@ -40,9 +40,9 @@ def wheel(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 def test_wheel_carries_the_shipped_policy(wheel: Path) -> None:
     names = zipfile.ZipFile(wheel).namelist()
-    assert "elasticflow/models/elasticflow-mt50.torchscript.pt" in names
-    info = zipfile.ZipFile(wheel).getinfo("elasticflow/models/elasticflow-mt50.torchscript.pt")
-    assert info.file_size == (ROOT / "models" / "elasticflow-mt50.torchscript.pt").stat().st_size
+    assert "elasticflow/models/elasticflow-mt50.pt2" in names
+    info = zipfile.ZipFile(wheel).getinfo("elasticflow/models/elasticflow-mt50.pt2")
+    assert info.file_size == (ROOT / "models" / "elasticflow-mt50.pt2").stat().st_size
     assert any(n.startswith("elasticflow/_core") and n.endswith(".so") for n in names)
     for package in ("modeling", "training", "deploy", "benchmark"):
         assert f"elasticflow/{package}/__init__.py" in names

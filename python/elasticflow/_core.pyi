@@ -154,8 +154,8 @@ class McapLogger:
     ``recover-log``, never a control tick).
 
     Each flush closes a chunk, and the summary written at ``close`` indexes every chunk: the
-    writer keeps ~190 bytes per chunk until then (10 chunks/s at the default 100 ms flush, i.e.
-    ~0.1 MB/min). ``message_indexes=True`` adds per-chunk message indexes (~280 bytes more per
+    writer keeps ~200 bytes per chunk until then (2 chunks/s at the default 0.5 s flush, i.e.
+    ~0.03 MB/min; ~0.13 MB/min at 0.1 s). ``message_indexes=True`` adds per-chunk message indexes (~280 bytes more per
     chunk, ~30 % more file at 100 ms chunks; no reader needs them). ``writer_nice`` (0..19)
     lowers the writer thread's priority (Linux).
     """
@@ -164,7 +164,7 @@ class McapLogger:
         cls,
         path: str | os.PathLike[str],
         compression: str | None = "zstd",
-        flush_every_s: float = 0.1,
+        flush_every_s: float = 0.5,
         when_full: Literal["drop", "block"] = "drop",
         queue_messages: int = 8192,
         message_indexes: bool = False,

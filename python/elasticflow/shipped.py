@@ -24,6 +24,7 @@ def shipped_model(name: str) -> Path:
 #: The shipped default policy as a checkpoint folder (``config.json`` + ``model.safetensors``):
 #: what ``--model default`` means for ``elasticflow eval`` and ``export``.
 DEFAULT_CHECKPOINT = shipped_model("elasticflow-mt50")
-#: The same policy exported as TorchScript: what ``default`` means for ``elasticflow run`` and
-#: :class:`elasticflow.RealtimeRunner`.
-DEFAULT_EXPORTED = shipped_model("elasticflow-mt50.torchscript.pt")
+#: The same policy exported (``elasticflow export``'s default for an MLP policy: an
+#: AOTInductor package with the TorchScript export inside): what ``default`` means for
+#: ``elasticflow run`` and :class:`elasticflow.RealtimeRunner`.
+DEFAULT_EXPORTED = shipped_model("elasticflow-mt50.pt2")

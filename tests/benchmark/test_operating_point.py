@@ -79,3 +79,26 @@ def test_run_reports_the_setting_it_used(
     code = run_main(["--model", str(replan3_export), "--task", "reach-v3", "--seconds", "0.3"])
     assert code == 0
     assert "replan every 3, blend 2)" in capsys.readouterr().out
+
+
+@pytest.mark.realtime
+def test_run_runs_a_foreign_packages_library_only_with_trust_native(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """A copy of the shipped package is a file from elsewhere: ``elasticflow run`` runs the
+    TorchScript export inside it, saying so, and its compiled library only with
+    ``--trust-native``."""
+    from elasticflow.deploy.exported import DEFAULT_EXPORTED_MODEL
+
+    copy = tmp_path / "theirs.pt2"
+    shutil.copyfile(DEFAULT_EXPORTED_MODEL, copy)
+    backends, said = [], []
+    for flags in ([], ["--trust-native"]):
+        out = tmp_path / f"run{len(flags)}.json"
+        args = ["--model", str(copy), "--task", "reach-v3", "--seconds", "0.3", "--json",
+                str(out), *flags]  # fmt: skip
+        assert run_main(args) == 0
+        backends.append(json.loads(out.read_text())["model"]["backend"])
+        said.append("warning: model:" in capsys.readouterr().err)
+    assert backends == ["torchscript (fallback: the compiled library is not trusted)", "aoti"]
+    assert said == [True, False]

@@ -330,13 +330,17 @@ def test_shipped_exported_default_matches_the_shipped_checkpoint() -> None:
     assert DEFAULT_EXPORTED_MODEL.is_file(), "models/ must ship the exported default policy"
     states, noise = _inputs()
     model = ExportedPolicy("default")
-    assert model.kind == "torchscript"
+    # the shipped package's compiled library runs here, and its TorchScript export elsewhere
+    assert (model.kind, model.backend) == ("aoti", "aoti")
     eager = ChunkPolicy("default", guidance_scale=model.guidance_scale)(
         states, INSTRUCTIONS, noise=noise
     )
     knots, horizon = model.plan_batch(states, INSTRUCTIONS, noise)
     np.testing.assert_allclose(knots, eager.knots, atol=1e-5, rtol=0)
     np.testing.assert_allclose(horizon, eager.horizon_s, atol=1e-6, rtol=0)
+    inside = ExportedPolicy("default", backend="torchscript")  # bit for bit the eager model's
+    knots, horizon = inside.plan_batch(states, INSTRUCTIONS, noise)
+    np.testing.assert_array_equal(knots, eager.knots)
 
 
 def test_pt2_with_pickled_payloads_is_refused(exported: dict[str, Path], tmp_path: Path) -> None:

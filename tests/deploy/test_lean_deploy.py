@@ -95,7 +95,8 @@ def test_the_shipped_export_gives_the_actions_of_the_old_encoder(
     guidance_scale: float,
     shipped_torchscript_file: Path,
 ) -> None:
-    policy = ExportedPolicy("default", guidance_scale=guidance_scale)
+    # the TorchScript export (the compiled library sums in another order, docs/runtime.md)
+    policy = ExportedPolicy("default", guidance_scale=guidance_scale, backend="torchscript")
     assert policy.metadata["language_encoder"] == "minilm"
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", FutureWarning)  # torch.jit is deprecated in torch 2.14

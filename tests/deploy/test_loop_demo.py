@@ -52,7 +52,7 @@ def test_loop_demo_log_on_a_full_disk(
 ) -> None:
     """The disk fills while the demo logs: one line naming the log and 'no space left on
     device', exit 2, no traceback; the log keeps what was flushed and recover-log completes it."""
-    filler = fill_disk(full_disk, leave=12_288)  # three pages left for the log
+    filler = fill_disk(full_disk, leave=131_072)  # room for the first flushes (0.5 s each)
     log = full_disk / "demo.mcap"
     args = ["loop-demo", "--seconds", "20", "--control-hz", "1000", "--log", str(log)]
     code, err = run_cli(args, capsys)

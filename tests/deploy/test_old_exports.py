@@ -31,11 +31,12 @@ def test_an_old_export_loads_with_its_guidance_scale(
 
 
 def test_the_shipped_torchscript_acts_as_it_did_under_no_grad() -> None:
-    """plan() runs under inference_mode since issue 21; today's TorchScript file gives the
-    actions its graph gave under no_grad (the call before), bit for bit."""
+    """plan() runs under inference_mode since issue 21; the shipped TorchScript export (inside
+    the shipped package) gives the actions its graph gave under no_grad (the call before), bit
+    for bit."""
     import torch
 
-    model = ExportedPolicy("default", seed=3)
+    model = ExportedPolicy("default", seed=3, backend="torchscript")
     state = np.linspace(-0.3, 0.3, 39).astype(np.float32)
     noise = torch.randn(1, 16, 4, generator=torch.Generator().manual_seed(5))
     tokens, mask = model.embed("open the drawer")
@@ -45,4 +46,4 @@ def test_the_shipped_torchscript_acts_as_it_did_under_no_grad() -> None:
         )
     p = model.plan(state, "open the drawer", noise)
     np.testing.assert_array_equal(p.knots, knots[0].numpy())
-    assert p.horizon_s == float(horizon[0]) and model.backend == "torchscript"
+    assert p.horizon_s == float(horizon[0]) and model.backend == "torchscript (asked for)"

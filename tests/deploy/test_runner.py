@@ -172,7 +172,9 @@ def test_run_reports_and_logs_every_step(
     chunk = t["/chunk"][0]
     assert np.array(chunk["knots"]).shape == (16, 4) and 0.2 <= chunk["horizon_s"] <= 1.0
     meta = read_log(log).metadata
-    assert meta["run"]["instruction"] == INSTRUCTION and meta["model"]["format"] == "torchscript"
+    assert meta["run"]["instruction"] == INSTRUCTION
+    # the shipped package, compiled for this machine: its native library runs
+    assert meta["model"]["format"] == "aoti" and meta["model"]["backend"] == "aoti"
 
 
 @pytest.mark.mujoco

@@ -125,7 +125,7 @@ pub struct LoggerOptions {
     /// keeps each chunk's index (a `ChunkIndex` in memory until `close`, for the summary) and
     /// with message indexes on, each such entry also holds a map of the chunk's message-index
     /// offsets, ~150 bytes more per chunk; with a chunk closed at every flush (10 per second at
-    /// the default 100 ms) that was most of a long run's memory growth. Readers do not need
+    /// a 100 ms flush) that was most of a long run's memory growth. Readers do not need
     /// them (they scan a chunk's records; a chunk of one flush is small).
     pub message_indexes: bool,
     /// Niceness added to the writer thread (Linux; 0: as the caller's, up to 19: lowest): a
@@ -137,7 +137,10 @@ impl Default for LoggerOptions {
     fn default() -> Self {
         LoggerOptions {
             compression: LogCompression::Zstd,
-            flush_every: Duration::from_millis(100),
+            // 0.5 s: each flush closes a chunk, and the summary's index of every chunk stays in
+            // memory until close (~200 bytes per chunk): 2 chunks/s is ~0.03 MB/min over a run,
+            // against ~0.13 MB/min at 0.1 s (benches/soak.py)
+            flush_every: Duration::from_millis(500),
             chunk_size: 1 << 20,
             // 8192 messages: 34 s of an 80 Hz loop logging 3 topics
             queue_messages: 8192,

@@ -416,7 +416,7 @@ struct McapLogger {
 #[pymethods]
 impl McapLogger {
     #[new]
-    #[pyo3(signature = (path, compression = Some("zstd"), flush_every_s = 0.1, when_full = "drop", queue_messages = None, message_indexes = false, writer_nice = 0), text_signature = "(path, compression='zstd', flush_every_s=0.1, when_full='drop', queue_messages=8192, message_indexes=False, writer_nice=0)")]
+    #[pyo3(signature = (path, compression = Some("zstd"), flush_every_s = 0.5, when_full = "drop", queue_messages = None, message_indexes = false, writer_nice = 0), text_signature = "(path, compression='zstd', flush_every_s=0.5, when_full='drop', queue_messages=8192, message_indexes=False, writer_nice=0)")]
     #[allow(clippy::too_many_arguments)]
     fn new(
         py: Python<'_>,

@@ -50,7 +50,7 @@ class RunLog:
     def __init__(
         self,
         path: str | Path | None,
-        flush_every_s: float = 0.1,
+        flush_every_s: float = 0.5,
         on_failure: Callable[[str], None] | None = None,
     ) -> None:
         self.logger: McapLogger | None = (

@@ -161,7 +161,10 @@ class RealtimeRunner:
         inference_timeout_s: a model call slower than this is discarded as a failure.
         threads: torch threads of the model (default 1: the other core stays with the tick).
         seed: seed of the sampler noise (a loaded model keeps its own).
-        flush_every_s: the log's flush interval (what a killed process can lose at most).
+        flush_every_s: the log's flush interval (s): what a killed process can lose at most
+            (default 0.5; every flush closes an MCAP chunk, whose index the writer keeps until
+            the end, ~200 bytes each: 0.1 s costs ~0.13 MB of memory per minute of run, 0.5 s
+            ~0.03).
 
     Raises:
         ModelFileError: the model file is missing/corrupt/foreign, or does not fit the robot
@@ -185,7 +188,7 @@ class RealtimeRunner:
         inference_timeout_s: float = 0.25,
         threads: int | None = 1,
         seed: int = 0,
-        flush_every_s: float = 0.1,
+        flush_every_s: float = 0.5,
     ) -> None:
         self.low, self.high = check_robot(robot)
         self.robot = robot
