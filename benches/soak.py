@@ -10,7 +10,7 @@ standard error, beside the issue-21 target (<= 0.05 MB/min, printed as PASS / FA
 asserted; a run shorter than the warm-up has no slope). The plot shows memory, per-tick
 lateness and inference time over the run, read back from the MCAP log.
 
-    .venv/bin/python benches/soak.py [--seconds 600] [--flush-every 0.1] [--json OUT.json]
+    .venv/bin/python benches/soak.py [--seconds 600] [--flush-every 0.5] [--json OUT.json]
         [--plot OUT.png]
 """
 
@@ -125,9 +125,9 @@ def main() -> int:
     p.add_argument(
         "--flush-every",
         type=float,
-        default=0.1,
-        help="the log's flush interval (s; the runner's default 0.1): each flush closes an MCAP"
-        " chunk, and the writer keeps one chunk index (~190 B) per chunk until the log closes",
+        default=0.5,
+        help="the log's flush interval (s; the runner's default 0.5): each flush closes an MCAP"
+        " chunk, and the writer keeps one chunk index (~200 B) per chunk until the log closes",
     )
     p.add_argument("--json", type=Path, default=None)
     p.add_argument("--plot", type=Path, default=None)

@@ -220,7 +220,9 @@ def _small_log(root: Path) -> bytes:
 
     log = root / "small.mcap"
     with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
-        code = main(["loop-demo", "--seconds", "0.3", "--log", str(log)])
+        # 1.2 s: two 0.5 s flushes and the close, so the log holds three chunks (a cut keeps
+        # the chunks before it)
+        code = main(["loop-demo", "--seconds", "1.2", "--log", str(log)])
     if code != 0:
         raise RuntimeError(f"loop-demo --log exited {code}")
     return log.read_bytes()

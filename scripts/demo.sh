@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # The main job: sets everything up (idempotent), then runs the shipped exported policy
-# (models/elasticflow-mt50.torchscript.pt) on a MuJoCo Meta-World task in real time at 80 Hz with
+# (models/elasticflow-mt50.pt2) on a MuJoCo Meta-World task in real time at 80 Hz with
 # the RealtimeRunner, prints its report and writes out/run.mcap (open it in Foxglove) and
 # out/run.json, replacing those of an earlier run (--overwrite). Extra arguments are passed on
 # to `elasticflow run` (e.g. --task door-open-v3).
