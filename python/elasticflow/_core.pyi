@@ -155,9 +155,9 @@ class McapLogger:
 
     Each flush closes a chunk, and the summary written at ``close`` indexes every chunk: the
     writer keeps ~200 bytes per chunk until then (2 chunks/s at the default 0.5 s flush, i.e.
-    ~0.03 MB/min; ~0.13 MB/min at 0.1 s). ``message_indexes=True`` adds per-chunk message indexes (~280 bytes more per
-    chunk, ~30 % more file at 100 ms chunks; no reader needs them). ``writer_nice`` (0..19)
-    lowers the writer thread's priority (Linux).
+    ~0.03 MB/min; ~0.13 MB/min at 0.1 s). ``message_indexes=True`` adds per-chunk message
+    indexes (~280 bytes more per chunk, ~30 % more file at 100 ms chunks; no reader needs
+    them). ``writer_nice`` (0..19) lowers the writer thread's priority (Linux).
     """
 
     def __new__(
