@@ -5,7 +5,10 @@ strategies ("modes") succeed on their own, and on the wall and dial tasks the ac
 over the two at every state (the conditional mean a regression learns) fails:
 
 - the wall tasks pass the wall low (below its top), on its left (x ~ -0.09) or its right
-  (x ~ +0.29); their average heads for the wall's centre (x ~ 0.10) and stalls in front of it;
+  (x ~ +0.29); their average heads for the wall's centre (x ~ 0.10) and stalls in front of it
+  (each route first lines up with its gap, 4 to 9 cm before the wall, and only then moves
+  forward, so the average, lined up with neither, never moves forward; its x converges to the
+  centre because the sideways action is never saturated, see ``_lateral``);
 - dial-turn pushes the pointer clockwise (from its +x side) or counter-clockwise (from its -x
   side); the average lands on the pointer itself, a centred contact that gives no torque;
 - the benign controls (``control=True``) differ in a way that does not matter: their average
@@ -22,6 +25,13 @@ of episodes and :class:`RouteExpert` / :class:`AverageExpert` have no ``reset()`
 :class:`ModeTracker` keeps per-episode state: make one per episode (or call ``reset()``).
 
 Measured by ``experiments/multimodal_experts.py`` (``docs/multimodal/experts.json``).
+
+Tried and left out: button-press-topdown-wall-v3. Its button box (x within 0.12 m of the
+button's x, up to z 0.21, its front face between 3 cm before and 7 cm behind the wall's back
+face) is the obstacle the hand must clear, not the wall: for about half of the initial states
+(button x < 0.05) it covers the left gap at any height below the wall's top, so a low left
+route stalls against it (4 of 10 in a probe); a gap wide enough (x ~ -0.27) makes the routes
+asymmetric about the wall, and their average (x ~ 0.01) no longer meets the wall's centre.
 """
 
 from __future__ import annotations
