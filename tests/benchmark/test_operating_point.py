@@ -14,7 +14,7 @@ from elasticflow.benchmark import evaluate
 from elasticflow.benchmark.metaworld import MetaWorldRobot
 from elasticflow.benchmark.run import main as run_main
 from elasticflow.deploy.export import export_model
-from elasticflow.deploy.exported import ExportedPolicy
+from elasticflow.deploy.exported import ExportedPolicy, foreign_build
 from elasticflow.deploy.runner import RealtimeRunner
 from elasticflow.modeling.loading import DEFAULT_MODEL
 
@@ -100,5 +100,8 @@ def test_run_runs_a_foreign_packages_library_only_with_trust_native(
         assert run_main(args) == 0
         backends.append(json.loads(out.read_text())["model"]["backend"])
         said.append("warning: model:" in capsys.readouterr().err)
-    assert backends == ["torchscript (fallback: the compiled library is not trusted)", "aoti"]
-    assert said == [True, False]
+    assert backends[0] == "torchscript (fallback: the compiled library is not trusted)"
+    if foreign_build(ExportedPolicy(copy, backend="torchscript").metadata) is None:
+        assert backends[1] == "aoti" and said == [True, False]
+    else:  # trusted, but compiled for another torch: the TorchScript export runs, saying why
+        assert backends[1].startswith("torchscript (fallback: the compiled library did not")

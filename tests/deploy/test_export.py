@@ -14,7 +14,12 @@ import pytest
 import torch
 
 from elasticflow.deploy import export
-from elasticflow.deploy.exported import DEFAULT_EXPORTED_MODEL, ExportedPolicy, ModelFileError
+from elasticflow.deploy.exported import (
+    DEFAULT_EXPORTED_MODEL,
+    ExportedPolicy,
+    ModelFileError,
+    foreign_build,
+)
 from elasticflow.modeling.checkpoint import load_checkpoint
 from elasticflow.modeling.inference import ChunkPolicy
 from elasticflow.modeling.loading import DEFAULT_MODEL
@@ -330,8 +335,11 @@ def test_shipped_exported_default_matches_the_shipped_checkpoint() -> None:
     assert DEFAULT_EXPORTED_MODEL.is_file(), "models/ must ship the exported default policy"
     states, noise = _inputs()
     model = ExportedPolicy("default")
-    # the shipped package's compiled library runs here, and its TorchScript export elsewhere
-    assert (model.kind, model.backend) == ("aoti", "aoti")
+    # the shipped package's compiled library runs where it was compiled for (the pinned torch
+    # of scripts/constraints.txt), and its TorchScript export elsewhere
+    foreign = foreign_build(model.metadata)
+    assert model.kind == "aoti"
+    assert model.backend == "aoti" if foreign is None else model.backend.startswith("torchscript")
     eager = ChunkPolicy("default", guidance_scale=model.guidance_scale)(
         states, INSTRUCTIONS, noise=noise
     )

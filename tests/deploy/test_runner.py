@@ -173,8 +173,12 @@ def test_run_reports_and_logs_every_step(
     assert np.array(chunk["knots"]).shape == (16, 4) and 0.2 <= chunk["horizon_s"] <= 1.0
     meta = read_log(log).metadata
     assert meta["run"]["instruction"] == INSTRUCTION
-    # the shipped package, compiled for this machine: its native library runs
-    assert meta["model"]["format"] == "aoti" and meta["model"]["backend"] == "aoti"
+    # the shipped package: its native library runs where it was compiled for
+    from elasticflow.deploy.exported import foreign_build
+
+    here = foreign_build(model.metadata) is None
+    assert meta["model"]["format"] == "aoti"
+    assert meta["model"]["backend"] == "aoti" if here else meta["model"]["backend"] != "aoti"
 
 
 @pytest.mark.mujoco

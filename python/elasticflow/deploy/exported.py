@@ -38,6 +38,7 @@ __all__ = [
     "ExportedPolicy",
     "ModelFileError",
     "Plan",
+    "foreign_build",
     "resolve_exported_path",
 ]
 
@@ -280,7 +281,7 @@ def _load_fallback(path: Path) -> tuple[Any, Any, Any] | None:
     return module, module.forward, module.forward_unguided
 
 
-def _foreign_build(meta: dict[str, Any]) -> str | None:
+def foreign_build(meta: dict[str, Any]) -> str | None:
     """Why the native library of an ``aoti`` package with metadata ``meta`` is not for this
     process (another CPU architecture, another torch major.minor), or None."""
     import platform
@@ -312,7 +313,7 @@ def _load_aoti(path: Path, meta: dict[str, Any], trust_native: bool) -> tuple[An
     import: that costs 1.7 s and 175 MB at start), and a call is its ``boxed_run`` on the six
     input tensors, returning ``[knots, horizon_s]`` (no per-call parsing of the call spec and
     pytree flattening, which ``aoti_load_package``'s wrapper does: 30-60 us). Where the
-    library is not for this process (:func:`_foreign_build`) or does not load, the package's
+    library is not for this process (:func:`foreign_build`) or does not load, the package's
     TorchScript export runs instead, with a warning."""
     trusted = trusted_because(path, trust_native)
     if trusted is None:
@@ -331,7 +332,7 @@ def _load_aoti(path: Path, meta: dict[str, Any], trust_native: bool) -> tuple[An
             stacklevel=4,
         )
         return (*fallback, "torchscript (fallback: the compiled library is not trusted)")
-    foreign = _foreign_build(meta)
+    foreign = foreign_build(meta)
     fallback = _load_fallback(path) if foreign is not None else None
     try:
         if fallback is not None:  # without one, the library is tried all the same
