@@ -14,7 +14,14 @@ Layout written (read back by :class:`elasticflow.training.demo_file.DemoDataset`
     data/demo_<i>/actions    [L, 4] float32, executed actions in [-1, 1]
     data/demo_<i>/obs/state  [L, 39] float32, the state each action was chosen from
     data/demo_<i>/obs/<camera>_image  [L, H, W, 3] uint8 (with --images)
-    data/demo_<i>            attrs: instruction, task, seed, num_samples, success_step
+    data/demo_<i>            attrs: instruction, task, seed, num_samples, success_step,
+                             mode (with --modes: the scripted strategy that made it)
+
+With ``--modes`` (docs/design.md section 8b) each task of
+:data:`elasticflow.benchmark.multimodal.MULTIMODAL_TASKS` is collected with its scripted
+strategies instead of Meta-World's expert: every initial state once per strategy, with the same
+instruction (no mode in the words), kept only if every strategy succeeded from it; the file's
+``env_args["modes"]`` lists each task's strategies.
 """
 
 from __future__ import annotations
@@ -47,7 +54,15 @@ from elasticflow.benchmark.metaworld import (
 from elasticflow.checks import add_option, check_count, check_float
 from elasticflow.outputs import WRITTEN_BY, check_free_space, check_output, write_output
 
-__all__ = ["Episode", "collect_task", "hdf5_bytes", "main", "write_hdf5"]
+__all__ = [
+    "Episode",
+    "collect_paired",
+    "collect_task",
+    "hdf5_bytes",
+    "main",
+    "resolve_modes",
+    "write_hdf5",
+]
 
 #: Per-step correlation of the injected action noise.
 NOISE_RHO = 0.9
@@ -64,6 +79,8 @@ class Episode:
     actions: npt.NDArray[np.float32]
     success: bool
     images: npt.NDArray[np.uint8] | None = None
+    #: the scripted strategy that made it (multimodal demonstrations), else None
+    mode: str | None = None
 
 
 def collect_task(
@@ -82,42 +99,101 @@ def collect_task(
     out = []
     for ep in range(episodes):
         s = task_seed(seed, task, ep)
-        rng = np.random.default_rng(s)
-        state = env.reset(s)
-        states, actions, frames = [], [], []
-        n = np.zeros(4)
-        success = False
-        for _ in range(MAX_EPISODE_STEPS):
-            a = np.clip(np.asarray(expert.get_action(state), dtype=np.float64), -1.0, 1.0)
-            if noise > 0:
-                n = NOISE_RHO * n + np.sqrt(1 - NOISE_RHO**2) * noise * rng.standard_normal(4)
-                a = np.clip(a + n, -1.0, 1.0)
-            states.append(state.astype(np.float32))
-            actions.append(a.astype(np.float32))
-            if images:
-                frames.append(env.render())
-            r = env.step(a)
-            state = r.state
-            if r.success:
-                success = True
-                break
-        out.append(
-            Episode(
-                task=task,
-                seed=s,
-                instruction=phrasings[ep % len(phrasings)],
-                states=np.stack(states),
-                actions=np.stack(actions),
-                success=success,
-                images=np.stack(frames) if images else None,
-            )
-        )
+        out.append(_episode(env, expert, s, phrasings[ep % len(phrasings)], noise, images))
     env.close()
     return out
 
 
+def collect_paired(
+    task: str,
+    states: int,
+    seed: int,
+    modes: tuple[str, ...],
+    noise: float = 0.0,
+    max_tries: int = 3,
+    images: bool = False,
+    image_size: int = 64,
+    camera: str = "corner2",
+) -> tuple[list[Episode], int]:
+    """Multimodal demonstrations (docs/design.md section 8b): each of up to
+    ``states * max_tries`` initial states of ``task`` is recorded once per strategy in
+    ``modes`` (:func:`elasticflow.benchmark.multimodal.route_expert`), with the same
+    instruction, and kept only if every strategy succeeded from it, so the kept episodes are
+    exactly balanced at identical observations. Returns the episodes of the first ``states``
+    such states (``states * len(modes)`` episodes, each with its ``mode``) and how many states
+    were discarded."""
+    from elasticflow.benchmark.multimodal import route_expert
+
+    env = MetaWorldTask(task, render=images, render_size=image_size, camera=camera)
+    experts = {m: route_expert(task, m) for m in modes}
+    phrasings = instructions(task, "train")
+    kept: list[Episode] = []
+    discarded = 0
+    for i in range(states * max(1, max_tries)):
+        if len(kept) == states * len(modes):
+            break
+        s = task_seed(seed, task, i)
+        text = phrasings[(len(kept) // len(modes)) % len(phrasings)]
+        eps = [_episode(env, experts[m], s, text, noise, images, mode=m) for m in modes]
+        if all(e.success for e in eps):
+            kept += eps
+        else:
+            discarded += 1
+    env.close()
+    return kept, discarded
+
+
+def _episode(
+    env: MetaWorldTask,
+    expert: Any,
+    seed: int,
+    instruction: str,
+    noise: float,
+    images: bool,
+    mode: str | None = None,
+) -> Episode:
+    """One expert episode from the initial state of ``seed``, until Meta-World's success flag
+    or the step limit; the executed actions (with the optional correlated noise) are recorded.
+    An expert with a ``reset()`` (a strategy with phases) is reset first."""
+    rng = np.random.default_rng(seed)
+    state = env.reset(seed)
+    if hasattr(expert, "reset"):
+        expert.reset()
+    states, actions, frames = [], [], []
+    n = np.zeros(4)
+    success = False
+    for _ in range(MAX_EPISODE_STEPS):
+        a = np.clip(np.asarray(expert.get_action(state), dtype=np.float64), -1.0, 1.0)
+        if noise > 0:
+            n = NOISE_RHO * n + np.sqrt(1 - NOISE_RHO**2) * noise * rng.standard_normal(4)
+            a = np.clip(a + n, -1.0, 1.0)
+        states.append(state.astype(np.float32))
+        actions.append(a.astype(np.float32))
+        if images:
+            frames.append(env.render())
+        r = env.step(a)
+        state = r.state
+        if r.success:
+            success = True
+            break
+    return Episode(
+        task=env.task,
+        seed=seed,
+        instruction=instruction,
+        states=np.stack(states),
+        actions=np.stack(actions),
+        success=success,
+        images=np.stack(frames) if images else None,
+        mode=mode,
+    )
+
+
 def _collect_star(args: tuple[Any, ...]) -> list[Episode]:
     return collect_task(*args)
+
+
+def _collect_paired_star(args: tuple[Any, ...]) -> tuple[list[Episode], int]:
+    return collect_paired(*args)
 
 
 def _ignore_sigint() -> None:
@@ -158,6 +234,8 @@ def hdf5_bytes(kept: list[Episode], env_args: dict[str, Any], stats: Any) -> byt
             g.attrs["seed"] = e.seed
             g.attrs["num_samples"] = len(e.actions)
             g.attrs["success_step"] = len(e.actions)
+            if e.mode is not None:
+                g.attrs["mode"] = e.mode
     return buf.getvalue()
 
 
@@ -197,9 +275,88 @@ def _parser() -> argparse.ArgumentParser:
     add_option(p, "--expert-noise", 0.0, "std of correlated action noise (actions span [-1, 1];"
                " at most 1)", check=check_float, low=0.0, high=MAX_EXPERT_NOISE)  # fmt: skip
     add_option(p, "--workers", 0, "processes (0: number of cores)")
-    add_option(p, "--max-tries", 3, "attempts per kept episode, at most", **count, low=1,
-               high=1000)  # fmt: skip
+    add_option(p, "--max-tries", 3, "attempts per kept episode (or initial state), at most",
+               **count, low=1, high=1000)  # fmt: skip
+    p.add_argument(
+        "--modes", default=None,
+        help="multimodal demonstrations: 'all' (every scripted strategy of each task) or"
+        " NAME[,NAME...] (e.g. left: a one-route control); each initial state is recorded once"
+        " per strategy, --episodes-per-task counts the demonstrations (--tasks multimodal: the"
+        " tasks that have strategies)",
+    )  # fmt: skip
     return p
+
+
+def resolve_modes(spec: str | None, tasks: list[str]) -> dict[str, tuple[str, ...]] | None:
+    """``--modes`` -> each task's strategies (None: Meta-World's own expert). ``all``: every
+    strategy of each task; ``NAME[,NAME...]``: those (a one-strategy control); every task must
+    be one of :data:`elasticflow.benchmark.multimodal.MULTIMODAL_TASKS` and have them."""
+    if spec is None:
+        return None
+    from elasticflow.benchmark.multimodal import MULTIMODAL_TASKS
+
+    out = {}
+    for t in tasks:
+        if t not in MULTIMODAL_TASKS:
+            raise ValueError(
+                f"--modes: {t} has no scripted strategies; tasks with them: "
+                + ", ".join(MULTIMODAL_TASKS)
+            )
+        have = MULTIMODAL_TASKS[t].modes
+        want = have if spec.strip() == "all" else tuple(m.strip() for m in spec.split(","))
+        bad = [m for m in want if m not in have]
+        if bad or not want or len(set(want)) != len(want):
+            raise ValueError(
+                f"--modes: {spec!r} is not a set of {t}'s strategies ({', '.join(have)}) or all"
+            )
+        out[t] = want
+    return out
+
+
+def _collect(
+    args: argparse.Namespace, tasks: list[str], modes: dict[str, tuple[str, ...]] | None
+) -> tuple[list[Episode], dict[str, dict[str, float]], list[str], int]:
+    """Runs the collection in worker processes: ``(kept, stats per task, tasks short of
+    episodes, episodes run)``."""
+    from tqdm import tqdm
+
+    workers = args.workers or os.cpu_count() or 1
+    n_want = args.episodes_per_task
+    jobs: list[tuple[Any, ...]]
+    if modes is None:  # up to max_tries x the requested episodes, the first N successes kept
+        run: Any = _collect_star
+        jobs = [(t, n_want * max(1, args.max_tries), args.seed, args.expert_noise, args.images,
+                 args.image_size, args.camera) for t in tasks]  # fmt: skip
+    else:  # whole initial states, once per strategy
+        run = _collect_paired_star
+        jobs = [(t, n_want // len(modes[t]), args.seed, modes[t], args.expert_noise,
+                 args.max_tries, args.images, args.image_size, args.camera)
+                for t in tasks]  # fmt: skip
+    results: list[Any] = []
+    ctx = mp.get_context("spawn")
+    with ctx.Pool(min(workers, len(jobs)), initializer=_ignore_sigint) as pool:
+        for r in tqdm(pool.imap(run, jobs), total=len(jobs), desc="tasks", unit="task"):
+            results.append(r)
+    kept: list[Episode] = []
+    stats: dict[str, dict[str, float]] = {}
+    short, ran = [], 0
+    for task, res in zip(tasks, results, strict=True):
+        if modes is None:
+            eps = res
+            good = [e for e in eps if e.success][:n_want]
+            used = eps.index(good[-1]) + 1 if good else len(eps)
+            failed = sum(1 for e in eps[:used] if not e.success)
+            ran += len(eps)
+        else:
+            good, failed = res  # failed: initial states where a strategy failed
+            ran += len(good) + failed * len(modes[task])
+        kept += good
+        steps = [len(e.actions) for e in good]
+        stats[task] = {"kept": len(good), "discarded": failed,
+                       "mean_steps": float(np.mean(steps)) if steps else float("nan")}  # fmt: skip
+        if len(good) < n_want:
+            short.append(task)
+    return kept, stats, short, ran
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -216,42 +373,20 @@ def main(argv: list[str] | None = None) -> int:
             choose_gl_backend()
         require_metaworld()
         tasks = resolve_tasks(args.tasks)
+        modes = resolve_modes(args.modes, tasks)
+        for t, ms in (modes or {}).items():
+            if args.episodes_per_task % len(ms):
+                raise ValueError(
+                    f"--episodes-per-task: {args.episodes_per_task} demonstrations of {t} do not"
+                    f" split into whole initial states of {len(ms)} strategies each"
+                )
         least = len(tasks) * args.episodes_per_task * MIN_EPISODE_STEPS * STEP_BYTES
         check_free_space("--out", out, least)
     except (ValueError, ImportError, RuntimeError) as e:
         print(f"elasticflow data: {e}", file=sys.stderr)
         return 2
-    from tqdm import tqdm
-
-    workers = args.workers or os.cpu_count() or 1
-    # Run up to max_tries x the requested episodes, keep the first N successes per task.
-    n_run = args.episodes_per_task * max(1, args.max_tries)
-    jobs = [
-        (t, n_run, args.seed, args.expert_noise, args.images, args.image_size, args.camera)
-        for t in tasks
-    ]
     t0 = time.perf_counter()
-    results: list[list[Episode]] = []
-    ctx = mp.get_context("spawn")
-    with ctx.Pool(min(workers, len(jobs)), initializer=_ignore_sigint) as pool:
-        for r in tqdm(pool.imap(_collect_star, jobs), total=len(jobs), desc="tasks", unit="task"):
-            results.append(r)
-    kept: list[Episode] = []
-    stats: dict[str, dict[str, float]] = {}
-    short = []
-    for task, eps in zip(tasks, results, strict=True):
-        good = [e for e in eps if e.success][: args.episodes_per_task]
-        used = eps.index(good[-1]) + 1 if good else len(eps)
-        failed = sum(1 for e in eps[:used] if not e.success)
-        kept += good
-        steps = [len(e.actions) for e in good]
-        stats[task] = {
-            "kept": len(good),
-            "discarded": failed,
-            "mean_steps": float(np.mean(steps)) if steps else float("nan"),
-        }
-        if len(good) < args.episodes_per_task:
-            short.append(task)
+    kept, stats, short, ran = _collect(args, tasks, modes)
     env_args = {
         "env_name": "metaworld",
         "env_version": "v3",
@@ -261,11 +396,13 @@ def main(argv: list[str] | None = None) -> int:
         "control_hz": CONTROL_HZ,
         "camera": args.camera,
         "images": bool(args.images),
+        # each task's scripted strategies, each initial state recorded once per strategy
+        "modes": None if modes is None else {t: list(m) for t, m in modes.items()},
     }
     if not kept:
         print(
-            f"elasticflow data: no expert episode succeeded ({sum(len(r) for r in results)} run"
-            f" with --expert-noise {args.expert_noise:g}); nothing was written to {out}",
+            f"elasticflow data: no expert episode succeeded ({ran} run with --expert-noise"
+            f" {args.expert_noise:g}); nothing was written to {out}",
             file=sys.stderr,
         )
         return 1
@@ -274,17 +411,23 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as e:  # a full disk (OutputError), or --out replaced by a folder meanwhile
         print(f"elasticflow data: {e}", file=sys.stderr)
         return 2
+    _print_stats(stats, modes is not None)
     discarded = sum(int(s["discarded"]) for s in stats.values())
-    print(f"{'task':30s} {'kept':>5s} {'discarded':>9s} {'mean steps':>10s}")
-    for task, s in stats.items():
-        print(f"{task:30s} {s['kept']:5.0f} {s['discarded']:9.0f} {s['mean_steps']:10.1f}")
+    what = "initial states where a strategy failed" if modes else "failed expert episodes"
     print(
-        f"wrote {out}: {len(kept)} demonstrations of {len(tasks)} tasks, {discarded} failed "
-        f"expert episodes discarded, {time.perf_counter() - t0:.1f} s"
+        f"wrote {out}: {len(kept)} demonstrations of {len(tasks)} tasks, {discarded} {what}"
+        f" discarded, {time.perf_counter() - t0:.1f} s"
     )
     if short:
         print(f"warning: fewer than {args.episodes_per_task} successes for: {', '.join(short)}")
     return 0
+
+
+def _print_stats(stats: dict[str, dict[str, float]], paired: bool) -> None:
+    head = "states dropped" if paired else "discarded"
+    print(f"{'task':30s} {'kept':>5s} {head:>9s} {'mean steps':>10s}")
+    for task, s in stats.items():
+        print(f"{task:30s} {s['kept']:5.0f} {s['discarded']:9.0f} {s['mean_steps']:10.1f}")
 
 
 if __name__ == "__main__":

@@ -130,18 +130,38 @@ class EvalSettings:
     max_steps: int = MAX_EPISODE_STEPS
     lockstep: int = 5  # episodes of one task run side by side (environments per task)
     noise: str = "fresh"  # "fresh" (a new z per chunk) | "episode" (one z per episode) | "zero"
+    # multimodal tasks: rollouts from one initial state with different sampler noise (0: none)
+    coverage: int = 0
 
 
 class ExpertPolicy:
     """The scripted Meta-World experts behind the policy interface (a one-step chunk per call),
-    as a reference for what the closed loop, the latency and the perturbation allow."""
+    as a reference for what the closed loop, the latency and the perturbation allow.
 
-    def __init__(self) -> None:
+    ``strategy``: None for Meta-World's own experts; a multimodal task's strategy (``"left"``,
+    ``"cw"``, ...) or ``"average"`` (the mean of its strategies' actions at each state, what
+    an averaging policy does) for :data:`~elasticflow.benchmark.multimodal.MULTIMODAL_TASKS`
+    (``--model expert:STRATEGY``)."""
+
+    def __init__(self, strategy: str | None = None) -> None:
         self._experts: dict[str, Any] = {}
         self.control_hz = CONTROL_HZ
+        self.strategy = strategy
 
     def describe(self) -> dict[str, Any]:
-        return {"model": "expert", "objective": "scripted expert", "nfe": 0, "parameters": 0}
+        name = "expert" if self.strategy is None else f"expert:{self.strategy}"
+        return {"model": name, "objective": "scripted expert", "nfe": 0, "parameters": 0}
+
+    def _expert(self, task: str) -> Any:
+        if self.strategy is None:
+            from metaworld.policies import ENV_POLICY_MAP
+
+            return ENV_POLICY_MAP[task]()
+        from elasticflow.benchmark.multimodal import average_expert, route_expert
+
+        if self.strategy == "average":
+            return average_expert(task)
+        return route_expert(task, self.strategy)
 
     def plan(
         self,
@@ -150,12 +170,10 @@ class ExpertPolicy:
         instructions: Sequence[str],
         noise: Any = None,
     ) -> list[npt.NDArray[np.float32]]:
-        from metaworld.policies import ENV_POLICY_MAP
-
         out = []
         for task, s in zip(tasks, states, strict=True):
             if task not in self._experts:
-                self._experts[task] = ENV_POLICY_MAP[task]()
+                self._experts[task] = self._expert(task)
             a = np.asarray(self._experts[task].get_action(s), dtype=np.float32)
             out.append(np.clip(a, -1, 1)[None, :])
         return out
@@ -207,6 +225,23 @@ class _LearnedPolicy:
         return [resample_chunk(k, float(h), self.control_hz) for k, h in pairs]
 
 
+def check_expert(policy: Any, tasks: list[str]) -> None:
+    """Raises ValueError when a scripted strategy (``--model expert:STRATEGY``) is not one of
+    every task's (``average`` included), naming the tasks that have strategies."""
+    if not isinstance(policy, ExpertPolicy) or policy.strategy is None:
+        return
+    from elasticflow.benchmark.multimodal import MULTIMODAL_TASKS
+
+    for t in tasks:
+        have = (*MULTIMODAL_TASKS[t].modes, "average") if t in MULTIMODAL_TASKS else ()
+        if policy.strategy not in have:
+            raise ValueError(
+                f"model: expert:{policy.strategy} is not a strategy of {t}"
+                + (f" ({', '.join(have)})" if have else
+                   f"; tasks with strategies: {', '.join(MULTIMODAL_TASKS)}")
+            )  # fmt: skip
+
+
 def check_model(policy: Any) -> None:
     """Raises ValueError when the model's action / state sizes do not fit Meta-World."""
     if isinstance(policy, ExpertPolicy):
@@ -220,7 +255,10 @@ def check_model(policy: Any) -> None:
 
 
 def make_policy(settings: EvalSettings) -> Any:
-    return ExpertPolicy() if settings.model == "expert" else _LearnedPolicy(settings)
+    if settings.model == "expert" or settings.model.startswith("expert:"):
+        strategy = settings.model.partition(":")[2] or None
+        return ExpertPolicy(strategy)
+    return _LearnedPolicy(settings)
 
 
 def operating_point(policy: Any) -> tuple[int, int, float | None]:
@@ -314,6 +352,41 @@ def _episode_noise(policy: Any, mode: str, seeds: list[int]) -> Any:
     return z.to(p.device)
 
 
+#: Control steps between the recorded hand positions of an episode's path (multimodal tasks).
+PATH_EVERY = 5
+#: Episodes per task whose hand paths are kept (for the plot of paths seen from above).
+PATHS_KEPT = 20
+
+
+class _ModeRecorder:
+    """Per-episode route labels (:class:`~elasticflow.benchmark.multimodal.ModeTracker`) and
+    hand paths (x, y every :data:`PATH_EVERY` steps, m) of one wave of a multimodal task; a
+    no-op for any other task."""
+
+    def __init__(self, task: str, states: npt.NDArray[np.float64], keep_paths: list[bool]):
+        from elasticflow.benchmark.multimodal import MULTIMODAL_TASKS, ModeTracker
+
+        self.on = task in MULTIMODAL_TASKS
+        self.trackers = [ModeTracker(task) for _ in states] if self.on else []
+        self.keep = keep_paths
+        self.paths: list[list[list[float]]] = [[] for _ in states]
+        for i, s in enumerate(states):
+            self.step(i, 0, s)
+
+    def step(self, i: int, k: int, state: npt.NDArray[np.float64]) -> None:
+        if not self.on:
+            return
+        self.trackers[i].update(state)
+        if self.keep[i] and k % PATH_EVERY == 0:
+            self.paths[i].append([round(float(state[0]), 4), round(float(state[1]), 4)])
+
+    def result(self) -> dict[str, Any]:
+        if not self.on:
+            return {}
+        paths = [p for p, keep in zip(self.paths, self.keep, strict=True) if keep]
+        return {"mode": [t.mode for t in self.trackers], "paths": paths}
+
+
 def run_task(
     task: str,
     settings: EvalSettings,
@@ -323,8 +396,12 @@ def run_task(
     """Runs ``settings.episodes`` episodes of ``task``, ``settings.lockstep`` at a time in
     lockstep (their planning requests batched), reusing that many environments; returns raw
     per-episode results: ``success`` [E] bool, ``steps`` [E], ``jerk`` [E], ``jerk_ee`` [E],
-    ``horizon_s`` (every chunk's T), ``underruns``, ``dropped``. ``progress(n)`` is called
-    as episodes finish (``n`` of them; ``settings.episodes`` in all)."""
+    ``horizon_s`` (every chunk's T), ``underruns``, ``dropped``; for a multimodal task also
+    ``mode`` [E] (the route each episode took, or ``"blocked"``), ``paths`` (the hand's x, y of
+    the first :data:`PATHS_KEPT` episodes) and, with ``settings.coverage``, ``coverage_modes``
+    (the routes of that many rollouts from one initial state, ``"failed"`` for an unsuccessful
+    one). ``progress(n)`` is called as episodes finish (``n`` of them; ``settings.episodes`` in
+    all)."""
     policy = policy if policy is not None else _WORKER["policy"]
     width = max(1, min(settings.lockstep, settings.episodes))
     own = policy is _WORKER.get("policy")
@@ -335,10 +412,21 @@ def run_task(
     for first in range(0, settings.episodes, width):
         episodes = list(range(first, min(settings.episodes, first + width)))
         wave = _run_wave(task, settings, policy, envs[: len(episodes)], episodes, progress)
-        for key in ("success", "steps", "jerk", "jerk_ee"):
-            out[key] += wave[key]
+        for key in ("success", "steps", "jerk", "jerk_ee", "mode", "paths"):
+            if key in wave:
+                out.setdefault(key, []).extend(wave[key])
         out["underruns"] += wave["underruns"]
         out["dropped"] += wave["dropped"]
+    if "mode" in out and settings.coverage > 0:
+        # conditional coverage: rollouts from episode 0's initial state, each its own noise
+        modes = []
+        for first in range(0, settings.coverage, width):
+            episodes = list(range(first, min(settings.coverage, first + width)))
+            wave = _run_wave(task, settings, policy, envs[: len(episodes)], episodes,
+                             same_state=True)  # fmt: skip
+            modes += [m if ok else "failed" for m, ok in zip(wave["mode"], wave["success"],
+                                                              strict=True)]  # fmt: skip
+        out["coverage_modes"] = modes
     if not own:
         for env in envs:
             env.close()
@@ -353,23 +441,30 @@ def _run_wave(
     envs: list[MetaWorldTask],
     episodes: list[int],
     progress: Callable[[int], object] | None = None,
+    same_state: bool = False,
 ) -> dict[str, Any]:
+    """One lockstep wave of ``episodes``; ``same_state``: every episode starts from episode
+    0's initial state (with its own noise: conditional coverage)."""
     from elasticflow._core import ActionScheduler, JerkAccumulator
 
     done = progress or (lambda n: None)
 
     n = len(episodes)
-    seeds = [task_seed(settings.seed + EVAL_SEED_OFFSET, task, e) for e in episodes]
-    rngs = [np.random.default_rng(s) for s in seeds]
+    seeds = [task_seed(settings.seed + EVAL_SEED_OFFSET, task, 0 if same_state else e)
+             for e in episodes]  # fmt: skip
+    noise_seeds = seeds  # the episode's own seed also seeds its noise, latency and shove ...
+    if same_state:  # ... except in coverage rollouts, which share one initial state
+        noise_seeds = [task_seed(settings.seed + NOISE_SEED_OFFSET + 1, task, e) for e in episodes]
+    rngs = [np.random.default_rng(s) for s in noise_seeds]
     states = np.stack([env.reset(s) for env, s in zip(envs, seeds, strict=True)])
-    instr = [_task_instruction(task, settings, e) for e in episodes]
-    z = _episode_noise(policy, settings.noise, seeds)
+    instr = [_task_instruction(task, settings, 0 if same_state else e) for e in episodes]
+    recorder = _ModeRecorder(task, states, [not same_state and e < PATHS_KEPT for e in episodes])
+    z = _episode_noise(policy, settings.noise, noise_seeds)
     if z is None and not isinstance(policy, ExpertPolicy):
         # Fresh noise comes from a generator seeded by the wave itself, so a task's result does
         # not depend on which worker runs it or on what that worker ran before.
-        policy.policy.generator.manual_seed(
-            task_seed(settings.seed + NOISE_SEED_OFFSET, task, episodes[0])
-        )
+        offset = NOISE_SEED_OFFSET + (1 if same_state else 0)
+        policy.policy.generator.manual_seed(task_seed(settings.seed + offset, task, episodes[0]))
     op_replan, op_blend, _ = operating_point(policy)
     replan = op_replan if settings.replan_every is None else settings.replan_every
     blend = op_blend if settings.blend_steps is None else settings.blend_steps
@@ -419,6 +514,7 @@ def _run_wave(
                 envs[i].perturb(rngs[i], PERTURB_M)
             r = envs[i].step(a)
             states[i] = r.state
+            recorder.step(i, k + 1, r.state)
             jerk_x[i].push(r.state[:3])
             if r.success:
                 success[i] = True
@@ -443,6 +539,7 @@ def _run_wave(
         "jerk_ee": [value(j) for j in jerk_x],
         "underruns": int(sum(s["underruns"] for s in stats)),
         "dropped": int(sum(s["dropped"] for s in stats)),
+        **recorder.result(),
     }
 
 
@@ -458,6 +555,28 @@ def _nanmean(x: Sequence[float]) -> float | None:
     a = np.asarray(x, dtype=np.float64)
     a = a[np.isfinite(a)]
     return float(a.mean()) if a.size else None
+
+
+def _mode_summary(r: dict[str, Any]) -> dict[str, Any]:
+    """A multimodal task's route figures (:func:`~elasticflow.benchmark.multimodal.mode_metrics`:
+    success, mode fractions among successes, normalised entropy, blocked rate), its
+    conditional coverage (the routes of rollouts from one initial state, the successful ones'
+    distinct routes counted) and the kept hand paths with their labels; nothing for any other
+    task."""
+    if "mode" not in r:
+        return {}
+    from elasticflow.benchmark.multimodal import MULTIMODAL_TASKS, mode_metrics
+
+    modes = MULTIMODAL_TASKS[r["task"]].modes
+    out: dict[str, Any] = {"modes": mode_metrics(list(r["mode"]), list(r["success"]), modes)}
+    if "coverage_modes" in r:
+        seen = sorted({m for m in r["coverage_modes"] if m in modes})
+        out["coverage"] = {"rollouts": len(r["coverage_modes"]), "modes_seen": len(seen),
+                           "seen": seen, "routes": list(r["coverage_modes"])}  # fmt: skip
+    # the paths are those of the first PATHS_KEPT episodes
+    kept = zip(r["mode"], r["success"], r["paths"], strict=False)
+    out["paths"] = [{"mode": m, "success": bool(ok), "xy": p} for m, ok, p in kept]
+    return out
 
 
 def summarize(raw: list[dict[str, Any]]) -> dict[str, Any]:
@@ -477,6 +596,7 @@ def summarize(raw: list[dict[str, Any]]) -> dict[str, Any]:
             "horizon_s_mean": float(np.mean(h)) if h else None,
             "underruns": r["underruns"],
             "dropped": r["dropped"],
+            **_mode_summary(r),
         }
     groups = {}
     for g in GROUPS:
@@ -534,9 +654,13 @@ def _parser() -> argparse.ArgumentParser:
         description="Closed-loop evaluation of a policy on Meta-World (simulated time).",
     )
     count = {"check": check_count}
-    p.add_argument("--model", required=True, help="checkpoint path, 'default' or 'expert'")
+    p.add_argument(
+        "--model", required=True,
+        help="checkpoint path, 'default', 'expert' or 'expert:STRATEGY' (a multimodal task's"
+        " scripted strategy, or average)",
+    )  # fmt: skip
     p.add_argument("--suite", default="metaworld", choices=["metaworld"])
-    p.add_argument("--tasks", default="mt50", help="mt10 | mt50 | NAME[,NAME...]")
+    p.add_argument("--tasks", default="mt50", help="mt10 | mt50 | multimodal | NAME[,NAME...]")
     add_option(p, "--episodes", 20, "episodes per task", **count, low=1, high=100_000)
     p.add_argument("--seed", type=int, default=1)
     p.add_argument("--instruction", default=None, help="one instruction for every episode")
@@ -574,6 +698,9 @@ def _parser() -> argparse.ArgumentParser:
     )
     add_option(p, "--lockstep", 5, "episodes of a task run side by side", **count, low=1,
                high=1000)  # fmt: skip
+    add_option(p, "--coverage", 0, "multimodal tasks: rollouts from one initial state with"
+               " different sampler noise, their routes counted (0: none)", **count, low=0,
+               high=10_000)  # fmt: skip
     add_option(p, "--workers", 0, "processes (0: number of cores)")
     p.add_argument("--json", required=True, help="output JSON")
     p.add_argument("--plot", default=None, help="output PNG (per-task bar chart)")
@@ -588,7 +715,8 @@ def _validate(args: argparse.Namespace) -> None:
     distinct_outputs([("--json", args.json), ("--plot", args.plot)])
     from elasticflow.shipped import DEFAULT_CHECKPOINT as DEFAULT_MODEL
 
-    model = {"default": DEFAULT_MODEL, "expert": None}.get(args.model, args.model)
+    expert = args.model == "expert" or args.model.startswith("expert:")
+    model = None if expert else {"default": DEFAULT_MODEL}.get(args.model, args.model)
     check_output("--json", args.json, inputs=[model], overwrite=args.overwrite)
     if args.plot is not None:
         check_output("--plot", args.plot, inputs=[model], overwrite=args.overwrite)
@@ -624,6 +752,7 @@ def _settings(args: argparse.Namespace) -> EvalSettings:
         blend_steps=args.blend_steps,
         lockstep=args.lockstep,
         noise=args.noise,
+        coverage=args.coverage,
     )
 
 
@@ -760,6 +889,22 @@ def _print_summary(result: dict[str, Any], args: argparse.Namespace, name: str, 
         f"{args.episodes} episodes ({g}); jerk {result['jerk_mean']:.4g}; {lat}; "
         f"{result['seconds']:.0f} s -> {Path(args.json)}"
     )
+    for task, v in result["tasks"].items():
+        if "modes" in v:
+            print("  " + _mode_line(task, v))
+
+
+def _mode_line(task: str, v: dict[str, Any]) -> str:
+    """One multimodal task's routes: success, mode fractions among successes, entropy,
+    blocked rate, coverage."""
+    m = v["modes"]
+    frac = ", ".join(f"{k} {f:.2f}" for k, f in m["fractions"].items())
+    line = (f"{task:24s} success {100 * m['success_rate']:5.1f}%  modes {frac}  entropy"
+            f" {m['entropy']:.2f}  blocked {100 * m['blocked_rate']:.0f}%")  # fmt: skip
+    if "coverage" in v:
+        c = v["coverage"]
+        line += f"  coverage {c['modes_seen']} of {len(m['fractions'])} in {c['rollouts']}"
+    return line
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -775,6 +920,7 @@ def main(argv: list[str] | None = None) -> int:
         torch.set_num_threads(1)
         policy = make_policy(settings)  # loads and checks the model before any episode
         check_model(policy)
+        check_expert(policy, tasks)
         resolve_operating_point(args, settings, policy)
     except (ValueError, ImportError, FileNotFoundError) as e:
         print(f"elasticflow eval: {e}", file=sys.stderr)

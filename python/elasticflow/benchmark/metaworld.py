@@ -140,8 +140,13 @@ def _check_task(task: str) -> str:
 
 
 def resolve_tasks(spec: str) -> list[str]:
-    """``"mt10"``, ``"mt50"`` or comma-separated task names -> the task list (validated)."""
+    """``"mt10"``, ``"mt50"``, ``"multimodal"`` or comma-separated task names -> the task
+    list (validated)."""
     s = spec.strip().lower()
+    if s == "multimodal":  # the tasks with scripted strategies (docs/design.md section 8b)
+        from elasticflow.benchmark.multimodal import MULTIMODAL_TASKS
+
+        return list(MULTIMODAL_TASKS)
     if s == "mt10":
         return list(MT10)
     if s == "mt50":
