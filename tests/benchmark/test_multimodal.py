@@ -9,6 +9,7 @@ import pytest
 
 from elasticflow.benchmark.multimodal import (
     MULTIMODAL_TASKS,
+    Expert,
     ModeTracker,
     average_expert,
     dial_angle,
@@ -19,7 +20,7 @@ from elasticflow.benchmark.multimodal import (
 SEEDS = (0, 1)
 
 
-def _episode(task: str, expert: object, i: int) -> tuple[bool, str]:
+def _episode(task: str, expert: Expert, i: int) -> tuple[bool, str]:
     """(success, route label) of one episode from initial state ``i`` (real MuJoCo)."""
     from elasticflow.benchmark.metaworld import MAX_EPISODE_STEPS, MetaWorldTask, task_seed
 
@@ -28,7 +29,7 @@ def _episode(task: str, expert: object, i: int) -> tuple[bool, str]:
     state = env.reset(task_seed(0, task, i))
     tracker.update(state)
     for _ in range(MAX_EPISODE_STEPS):
-        r = env.step(expert.get_action(state))  # type: ignore[attr-defined]
+        r = env.step(expert.get_action(state))
         state = r.state
         tracker.update(state)
         if r.success:
