@@ -434,6 +434,30 @@ def run_task(
     return out
 
 
+def _replan_blend(policy: Any, settings: EvalSettings) -> tuple[int, int]:
+    """The replanning interval and blend steps a wave runs at: the settings', else the
+    policy's operating point; a scripted expert acts at every step without blending."""
+    if isinstance(policy, ExpertPolicy):
+        return 1, 0
+    op_replan, op_blend, _ = operating_point(policy)
+    replan = op_replan if settings.replan_every is None else settings.replan_every
+    blend = op_blend if settings.blend_steps is None else settings.blend_steps
+    return replan, blend
+
+
+def _wave_seeds(
+    task: str, settings: EvalSettings, episodes: list[int], same_state: bool
+) -> tuple[list[int], list[int]]:
+    """``(initial-state seeds, noise seeds)`` of a wave: an episode's own seed also seeds its
+    noise, latency and shove, except in coverage rollouts (``same_state``), which share
+    episode 0's initial state and each draw their own noise."""
+    seeds = [task_seed(settings.seed + EVAL_SEED_OFFSET, task, 0 if same_state else e)
+             for e in episodes]  # fmt: skip
+    if not same_state:
+        return seeds, seeds
+    return seeds, [task_seed(settings.seed + NOISE_SEED_OFFSET + 1, task, e) for e in episodes]
+
+
 def _run_wave(
     task: str,
     settings: EvalSettings,
@@ -450,11 +474,7 @@ def _run_wave(
     done = progress or (lambda n: None)
 
     n = len(episodes)
-    seeds = [task_seed(settings.seed + EVAL_SEED_OFFSET, task, 0 if same_state else e)
-             for e in episodes]  # fmt: skip
-    noise_seeds = seeds  # the episode's own seed also seeds its noise, latency and shove ...
-    if same_state:  # ... except in coverage rollouts, which share one initial state
-        noise_seeds = [task_seed(settings.seed + NOISE_SEED_OFFSET + 1, task, e) for e in episodes]
+    seeds, noise_seeds = _wave_seeds(task, settings, episodes, same_state)
     rngs = [np.random.default_rng(s) for s in noise_seeds]
     states = np.stack([env.reset(s) for env, s in zip(envs, seeds, strict=True)])
     instr = [_task_instruction(task, settings, 0 if same_state else e) for e in episodes]
@@ -465,11 +485,7 @@ def _run_wave(
         # not depend on which worker runs it or on what that worker ran before.
         offset = NOISE_SEED_OFFSET + (1 if same_state else 0)
         policy.policy.generator.manual_seed(task_seed(settings.seed + offset, task, episodes[0]))
-    op_replan, op_blend, _ = operating_point(policy)
-    replan = op_replan if settings.replan_every is None else settings.replan_every
-    blend = op_blend if settings.blend_steps is None else settings.blend_steps
-    if isinstance(policy, ExpertPolicy):
-        replan, blend = 1, 0
+    replan, blend = _replan_blend(policy, settings)
     scheds = [ActionScheduler(ACTION_DIM, SCHEDULER_CAPACITY, CONTROL_HZ, blend) for _ in range(n)]
     for s in scheds:
         s.set_hold_action(np.zeros(ACTION_DIM, dtype=np.float32))
