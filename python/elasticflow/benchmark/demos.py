@@ -279,8 +279,8 @@ def _parser() -> argparse.ArgumentParser:
                **count, low=1, high=1000)  # fmt: skip
     p.add_argument(
         "--modes", default=None,
-        help="multimodal demonstrations: 'all' (every scripted strategy of each task) or"
-        " NAME[,NAME...] (e.g. left: a one-route control); each initial state is recorded once"
+        help="multimodal demonstrations: 'all' (every scripted strategy of each task), 'first'"
+        " (its first: a one-route control) or NAME[,NAME...]; each initial state is recorded once"
         " per strategy, --episodes-per-task counts the demonstrations (--tasks multimodal: the"
         " tasks that have strategies)",
     )  # fmt: skip
@@ -289,7 +289,8 @@ def _parser() -> argparse.ArgumentParser:
 
 def resolve_modes(spec: str | None, tasks: list[str]) -> dict[str, tuple[str, ...]] | None:
     """``--modes`` -> each task's strategies (None: Meta-World's own expert). ``all``: every
-    strategy of each task; ``NAME[,NAME...]``: those (a one-strategy control); every task must
+    strategy of each task; ``first``: its first one (the one-strategy control of every task);
+    ``NAME[,NAME...]``: those; every task must
     be one of :data:`elasticflow.benchmark.multimodal.MULTIMODAL_TASKS` and have them."""
     if spec is None:
         return None
@@ -303,7 +304,8 @@ def resolve_modes(spec: str | None, tasks: list[str]) -> dict[str, tuple[str, ..
                 + ", ".join(MULTIMODAL_TASKS)
             )
         have = MULTIMODAL_TASKS[t].modes
-        want = have if spec.strip() == "all" else tuple(m.strip() for m in spec.split(","))
+        named = tuple(m.strip() for m in spec.split(","))
+        want = {"all": have, "first": have[:1]}.get(spec.strip(), named)
         bad = [m for m in want if m not in have]
         if bad or not want or len(set(want)) != len(want):
             raise ValueError(

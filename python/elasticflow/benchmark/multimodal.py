@@ -461,7 +461,7 @@ def mode_metrics(
     won_counts = {m: sum(1 for x in won if x == m) for m in labels}
     k = sum(won_counts[m] for m in task_modes)
     fractions = {m: (won_counts[m] / k if k else 0.0) for m in task_modes}
-    h = -sum(f * math.log2(f) for f in fractions.values() if f > 0)
+    h = abs(sum(f * math.log2(f) for f in fractions.values() if f > 0))  # never -0.0
     return {
         "episodes": n,
         "success_rate": (len(won) / n) if n else 0.0,

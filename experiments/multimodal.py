@@ -1,0 +1,252 @@
+"""The multimodal experiments of issue 20 (docs/design.md section 8b; docs/multimodal.md):
+trainings on two-route scripted demonstrations and their evaluations with route labels.
+
+Every experiment is a *training* (one ``elasticflow train`` command on the shipped recipe,
+``--config metaworld``, written to ``runs/multimodal/<training>/``) and *rows* (one
+``elasticflow eval`` command each on that training's ``last`` checkpoint, all seven tasks of
+``--tasks multimodal``, written to ``docs/multimodal/<row>.json``). A row's JSON holds its own
+eval command (``config.command``) and, added here, the training command, steps and wall-clock
+(``config.train_command``, ``config.train_steps``, ``config.train_seconds``).
+
+Data (``elasticflow data metaworld --tasks multimodal --seed 0``):
+
+- ``data/multimodal_50.hdf5``: ``--modes all --episodes-per-task 50`` (25 initial states x 2
+  strategies per task, 350 demonstrations);
+- ``data/multimodal_10.hdf5``: ``--modes all --episodes-per-task 10`` (the low-data row);
+- ``data/multimodal_first_50.hdf5``: ``--modes first --episodes-per-task 50`` (one strategy per
+  task: the one-route control).
+
+Usage::
+
+    .venv/bin/python experiments/multimodal.py list
+    .venv/bin/python experiments/multimodal.py run ROW [ROW ...]   # trains any missing first
+    .venv/bin/python experiments/multimodal.py table               # docs/multimodal.md's tables
+    .venv/bin/python experiments/multimodal.py paths ROW [ROW ...]  # docs/multimodal/paths.png
+
+``run`` skips a row whose JSON exists and a training whose ``last`` checkpoint exists. Rows are
+``<training>__r<R>`` (a plan every R control steps), with ``-nfe<N>`` for a sampler of N steps.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import shlex
+import subprocess
+import sys
+from pathlib import Path
+from typing import Any
+
+ROOT = Path(__file__).resolve().parents[1]
+OUT = ROOT / "docs" / "multimodal"
+RUNS = Path("runs") / "multimodal"
+BIN = ".venv/bin/elasticflow"
+DATA = {"50": "data/multimodal_50.hdf5", "10": "data/multimodal_10.hdf5",
+        "first": "data/multimodal_first_50.hdf5"}  # fmt: skip
+
+#: MeanFlow steps of a training; the one-step baselines get EQUAL steps, the same wall-clock (a
+#: MeanFlow step costs 1.87x a flow-matching step on this network, benches/bench_train_step.py,
+#: as in experiments/recipe_ablations.py).
+STEPS = 4000
+EQUAL = round(STEPS * 1.87)
+#: The shipped recipe's objective (meanflow, x-prediction), and the baselines' changes to it.
+OBJECTIVES: dict[str, list[str]] = {
+    "ef": [f"train.steps={STEPS}"],
+    "imf": [f"train.steps={STEPS}", "objective.kind=imf", "model.guidance_input=true"],
+    "regression": [f"train.steps={EQUAL}", "objective.kind=regression",
+                   "objective.prediction=u"],
+    "cfm": [f"train.steps={EQUAL}", "objective.kind=cfm", "objective.prediction=u"],
+    "cfm-x": [f"train.steps={EQUAL}", "objective.kind=cfm"],
+    "diffusion": [f"train.steps={EQUAL}", "objective.kind=diffusion", "objective.prediction=u"],
+}  # fmt: skip
+
+
+def training_overrides(training: str) -> list[str]:
+    """``<objective>[-<data>]-s<seed>`` -> the overrides of its ``elasticflow train``."""
+    name, _, seed = training.rpartition("-s")
+    objective, _, data = name.partition("@")
+    if objective not in OBJECTIVES or data not in ("", *DATA) or not seed.isdigit():
+        raise ValueError(
+            f"training {training!r}: expected OBJECTIVE[@DATA]-sSEED with OBJECTIVE in "
+            f"{', '.join(OBJECTIVES)} and DATA in {', '.join(DATA)}"
+        )
+    return [*OBJECTIVES[objective], f"train.data=[{DATA[data or '50']}]", f"train.seed={seed}",
+            "train.ckpt_every=1000", f"train.out_dir={RUNS / training}"]  # fmt: skip
+
+
+def train_command(training: str) -> list[str]:
+    return [BIN, "train", "--config", "metaworld", "--no-progress",
+            *training_overrides(training)]  # fmt: skip
+
+
+def parse_row(row: str) -> tuple[str, int, int | None]:
+    """``<training>__r<R>[-nfe<N>]`` -> (training, replan interval, NFE or None)."""
+    training, sep, rest = row.partition("__r")
+    replan, _, nfe = rest.partition("-nfe")
+    if not sep or not replan.isdigit() or (nfe and not nfe.isdigit()):
+        raise ValueError(f"row {row!r}: expected TRAINING__rR[-nfeN]")
+    training_overrides(training)
+    return training, int(replan), int(nfe) if nfe else None
+
+
+def eval_command(row: str, episodes: int) -> list[str]:
+    training, replan, nfe = parse_row(row)
+    cmd = [BIN, "eval", "--model", str(RUNS / training / "last"), "--tasks", "multimodal",
+           "--episodes", str(episodes), "--replan-every", str(replan), "--coverage", "10",
+           "--json", str(OUT.relative_to(ROOT) / f"{row}.json"), "--name", row]  # fmt: skip
+    return cmd + (["--nfe", str(nfe)] if nfe else [])
+
+
+def _sh(cmd: list[str]) -> int:
+    print("+", shlex.join(cmd), flush=True)
+    return subprocess.run(cmd, cwd=ROOT).returncode
+
+
+def run_row(row: str, episodes: int) -> int:
+    """Trains the row's model if its checkpoint is missing, evaluates it, and records the
+    training's command and cost in the row's JSON."""
+    training, _, _ = parse_row(row)
+    out = OUT / f"{row}.json"
+    if out.exists():
+        print(f"{row}: {out} exists, skipped")
+        return 0
+    if not (ROOT / RUNS / training / "last").exists() and _sh(train_command(training)):
+        return 1
+    OUT.mkdir(parents=True, exist_ok=True)
+    if _sh(eval_command(row, episodes)):
+        return 1
+    result = json.loads(out.read_text())
+    cfg = json.loads((ROOT / RUNS / training / "last" / "config.json").read_text())
+    result["config"].update(
+        train_command=shlex.join(train_command(training)),
+        train_steps=cfg.get("step"),
+        train_seconds=cfg.get("train_seconds"),
+    )
+    from elasticflow.outputs import report_text
+
+    body = {k: v for k, v in result.items() if k != "written_by"}
+    out.write_text(report_text(body, "eval"))
+    return 0
+
+
+def _stats(result: dict[str, Any], controls: bool) -> dict[str, Any]:
+    """Mean success over the wall/dial tasks (or the controls) with its standard error
+    (binomial over the pooled episodes), and the mode figures per task."""
+    from elasticflow.benchmark.multimodal import MULTIMODAL_TASKS
+
+    tasks = {t: v for t, v in result["tasks"].items()
+             if MULTIMODAL_TASKS[t].control == controls}  # fmt: skip
+    n = sum(v["episodes"] for v in tasks.values())
+    p = sum(v["success_rate"] * v["episodes"] for v in tasks.values()) / max(n, 1)
+    balanced = sum(all(0.35 <= f <= 0.65 for f in v["modes"]["fractions"].values())
+                   for v in tasks.values())  # fmt: skip
+    return {"success": p, "se": math.sqrt(p * (1 - p) / max(n, 1)), "tasks": tasks,
+            "balanced": balanced}  # fmt: skip
+
+
+def table() -> int:
+    """Prints the markdown table of every row's JSON in docs/multimodal/."""
+    rows = sorted(p for p in OUT.glob("*__r*.json"))
+    print("| row | wall/dial success | balanced tasks | controls | per task: success, modes, "
+          "entropy, blocked, coverage | train s |")  # fmt: skip
+    print("| --- | --- | --- | --- | --- | --- |")
+    for path in rows:
+        r = json.loads(path.read_text())
+        main, ctrl = _stats(r, False), _stats(r, True)
+        cells = []
+        for t, v in main["tasks"].items():
+            m = v["modes"]
+            frac = "/".join(f"{f:.2f}" for f in m["fractions"].values())
+            cov = v.get("coverage", {}).get("modes_seen", "-")
+            name = t.removesuffix("-v3")
+            cells.append(f"{name} {100 * v['success_rate']:.0f}% {frac} H {m['entropy']:.2f}"
+                         f" b {100 * m['blocked_rate']:.0f}% c {cov}")  # fmt: skip
+        secs = r["config"].get("train_seconds")
+        print(f"| {path.stem} | {100 * main['success']:.1f} +- {100 * main['se']:.1f} % | "
+              f"{main['balanced']} of {len(main['tasks'])} | {100 * ctrl['success']:.1f} % | "
+              f"{'; '.join(cells)} | {secs:.0f} |" if secs else "| - |")  # fmt: skip
+    return 0
+
+
+#: The walls seen from above (x range, y), m: v3 XMLs (docs/design.md section 8b).
+WALLS = {"reach-wall-v3": ((-0.02, 0.22), 0.75), "push-wall-v3": ((-0.02, 0.22), 0.75),
+         "pick-place-wall-v3": ((-0.02, 0.22), 0.75),
+         "button-press-wall-v3": ((0.0, 0.2), 0.60)}  # fmt: skip
+COLOURS = {"left": "#4C72B0", "cw": "#4C72B0", "right": "#DD8452", "ccw": "#DD8452",
+           "blocked": "#999999"}  # fmt: skip
+
+
+def paths_plot(rows: list[str], out: Path) -> int:
+    """Hand paths seen from above (x, y, m), coloured by the route each episode took (grey:
+    blocked), one row of panels per method and one panel per task, the walls drawn."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    results = [json.loads((OUT / f"{r}.json").read_text()) for r in rows]
+    tasks = list(results[0]["tasks"])
+    fig, axes = plt.subplots(len(rows), len(tasks), figsize=(2.1 * len(tasks), 2.2 * len(rows)),
+                             squeeze=False)  # fmt: skip
+    for i, (row, res) in enumerate(zip(rows, results, strict=True)):
+        for j, task in enumerate(tasks):
+            ax = axes[i][j]
+            v = res["tasks"][task]
+            for path in v.get("paths", []):
+                xy = list(zip(*path["xy"], strict=True))
+                ax.plot(*xy, lw=0.8, alpha=0.7, color=COLOURS.get(path["mode"], "#55A868"),
+                        ls="-" if path["success"] else ":")  # fmt: skip
+            if task in WALLS:
+                (x0, x1), y = WALLS[task]
+                ax.plot([x0, x1], [y, y], color="black", lw=3)
+            if i == 0:
+                ax.set_title(task.removesuffix("-v3"), fontsize=8)
+            if j == 0:
+                ax.set_ylabel(row, fontsize=7)
+            ax.text(0.02, 0.02, f"{100 * v['success_rate']:.0f}%", transform=ax.transAxes,
+                    fontsize=7)  # fmt: skip
+            ax.tick_params(labelsize=5)
+            ax.set_aspect("equal", adjustable="datalim")
+    fig.suptitle("hand paths seen from above (x, y in m); colour: route (blue left / cw, orange"
+                 " right / ccw, grey blocked); dotted: failed", fontsize=8)  # fmt: skip
+    fig.tight_layout()
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+    print(f"wrote {out}")
+    return 0
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    sub = p.add_subparsers(dest="cmd", required=True)
+    sub.add_parser("list")
+    r = sub.add_parser("run")
+    r.add_argument("rows", nargs="+")
+    r.add_argument("--episodes", type=int, default=100)
+    sub.add_parser("table")
+    pp = sub.add_parser("paths")
+    pp.add_argument("rows", nargs="+")
+    pp.add_argument("--out", type=Path, default=OUT / "paths.png")
+    args = p.parse_args()
+    if args.cmd == "paths":
+        return paths_plot(args.rows, args.out)
+    if args.cmd == "list":
+        print("objectives:", ", ".join(OBJECTIVES), "| data:", ", ".join(DATA))
+        print("rows: OBJECTIVE[@DATA]-sSEED__rR[-nfeN], e.g. ef-s0__r4, cfm-s0__r4-nfe10")
+        return 0
+    if args.cmd == "table":
+        return table()
+    for row in args.rows:
+        try:
+            parse_row(row)
+        except ValueError as e:
+            print(e, file=sys.stderr)
+            return 2
+        if run_row(row, args.episodes):
+            return 1
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
