@@ -101,3 +101,10 @@ def test_a_strategy_the_task_lacks_is_refused(
         args = ["--model", model, "--tasks", tasks, "--json", str(tmp_path / "x.json")]
         assert evaluate.main(args) == 2
         assert needle in capsys.readouterr().err
+
+
+def test_modes_first_is_each_tasks_first_strategy() -> None:
+    modes = demos.resolve_modes("first", ["dial-turn-v3", "reach-wall-v3"])
+    assert modes == {"dial-turn-v3": ("cw",), "reach-wall-v3": ("left",)}
+    assert demos.resolve_modes("all", ["dial-turn-v3"]) == {"dial-turn-v3": ("cw", "ccw")}
+    assert demos.resolve_modes(None, ["reach-v3"]) is None
