@@ -53,6 +53,8 @@ EQUAL = round(STEPS * 1.87)
 #: The shipped recipe's objective (meanflow, x-prediction), and the baselines' changes to it.
 OBJECTIVES: dict[str, list[str]] = {
     "ef": [f"train.steps={STEPS}"],
+    # the undertraining check: 3x the steps (the baselines at equal cost would need 22,440)
+    "ef12k": [f"train.steps={3 * STEPS}"],
     "imf": [f"train.steps={STEPS}", "objective.kind=imf", "model.guidance_input=true"],
     "regression": [f"train.steps={EQUAL}", "objective.kind=regression",
                    "objective.prediction=u"],
