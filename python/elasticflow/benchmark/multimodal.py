@@ -207,10 +207,15 @@ def _grasp(hand: Array, puck: Array, grip: float, hover: float) -> Array | None:
     return _action(_move(hand, puck + np.array([0.0, 0.0, 0.03]), 10.0), closing)
 
 
+def _puck(s: Array, side: str) -> tuple[Array, Array, Array, float]:
+    """``(hand, puck, goal, route x)`` of a puck task's state, the puck aimed 5 mm short."""
+    xr = _WALL.left_x if side == "left" else _WALL.right_x
+    return s[0:3], s[4:7] + np.array([-0.005, 0.0, 0.0]), s[36:39], xr
+
+
 def _push_wall(s: Array, side: str) -> Array:
     """Push-wall: grasp the puck lightly, drag it past the wall on ``side``, then to the goal."""
-    hand, puck, goal = s[0:3], s[4:7] + np.array([-0.005, 0.0, 0.0]), s[36:39]
-    xr = _WALL.left_x if side == "left" else _WALL.right_x
+    hand, puck, goal, xr = _puck(s, side)
     approach = _grasp(hand, puck, 0.6, 0.1)
     if approach is not None:
         return approach
@@ -222,8 +227,7 @@ def _push_wall(s: Array, side: str) -> Array:
 
 def _pick_place_wall(s: Array, side: str) -> Array:
     """Pick-place-wall: grasp the puck, carry it low past the wall on ``side``, up to the goal."""
-    hand, puck, goal = s[0:3], s[4:7] + np.array([-0.005, 0.0, 0.0]), s[36:39]
-    xr = _WALL.left_x if side == "left" else _WALL.right_x
+    hand, puck, goal, xr = _puck(s, side)
     approach = _grasp(hand, puck, 0.9, 0.1)
     if approach is not None:
         return approach
