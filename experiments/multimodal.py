@@ -61,7 +61,17 @@ OBJECTIVES: dict[str, list[str]] = {
     "cfm": [f"train.steps={EQUAL}", "objective.kind=cfm", "objective.prediction=u"],
     "cfm-x": [f"train.steps={EQUAL}", "objective.kind=cfm"],
     "diffusion": [f"train.steps={EQUAL}", "objective.kind=diffusion", "objective.prediction=u"],
+    # the ladder: T drawn uniformly in [0.2, 1.0] s instead of the data's horizon label, which
+    # differs between the two routes from one state (docs/multimodal.md, "The horizon label")
+    "ef-uT": [f"train.steps={STEPS}", "train.horizon=uniform"],
+    "cfm-uT": [f"train.steps={EQUAL}", "objective.kind=cfm", "objective.prediction=u",
+               "train.horizon=uniform"],
 }  # fmt: skip
+#: The same objectives at the cost of ``ef12k`` (3x): ``<objective>12k``, 22,440 steps for the
+#: one-step baselines and 12,000 for the MeanFlow ones.
+for _name, _over in list(OBJECTIVES.items()):
+    if _name not in ("ef", "ef12k") and not _name.endswith("12k"):
+        OBJECTIVES[f"{_name}12k"] = [f"train.steps={3 * int(_over[0].split('=')[1])}", *_over[1:]]
 
 
 def training_overrides(training: str) -> list[str]:
@@ -219,6 +229,112 @@ def paths_plot(rows: list[str], out: Path) -> int:
     return 0
 
 
+#: Open-loop samples: chunks drawn per initial state.
+SAMPLES = 16
+#: A task whose two routes differ less than this over a chunk's steps (mean squared action,
+#: xyz) is not counted: both routes start the same way there (push-wall, pick-place-wall).
+SAME_START_MSE = 1e-3
+
+
+def _pairs(path: str) -> dict[str, list[tuple[Any, Any, Any, str]]]:
+    """Per multimodal (not control) task, its paired demonstrations: (initial state [39],
+    first-mode actions [N, 4], second-mode actions [M, 4], instruction), one per initial
+    state."""
+    import h5py
+    import numpy as np
+
+    from elasticflow.benchmark.multimodal import MULTIMODAL_TASKS
+
+    by_seed: dict[tuple[str, int], dict[str, Any]] = {}
+    with h5py.File(ROOT / path, "r") as f:
+        for d in f["data"].values():
+            task = str(d.attrs["task"])
+            if task not in MULTIMODAL_TASKS or MULTIMODAL_TASKS[task].control:
+                continue
+            entry = by_seed.setdefault((task, int(d.attrs["seed"])), {})
+            entry[str(d.attrs["mode"])] = (np.asarray(d["obs/state"][0]),
+                                           np.asarray(d["actions"]),
+                                           str(d.attrs["instruction"]))  # fmt: skip
+    out: dict[str, list[tuple[Any, Any, Any, str]]] = {}
+    for (task, _), modes in sorted(by_seed.items()):
+        a, b = (modes.get(m) for m in MULTIMODAL_TASKS[task].modes)
+        if a is not None and b is not None:
+            out.setdefault(task, []).append((a[0], a[1], b[1], a[2]))
+    return out
+
+
+def open_loop_samples(spec: str, horizon: float | None = None, data: str = "50") -> dict[str, Any]:
+    """``TRAINING[:NFE]``: at each paired initial state (where the demonstrations are exactly
+    bimodal), SAMPLES chunks with independent noise, ``T`` the policy's own (or ``horizon``).
+    Each chunk's control steps (xyz; as many as it and both demonstrations have) are labelled
+    by the nearest of the two demonstrations and their mean."""
+    import numpy as np
+    import torch
+
+    from elasticflow._core import resample_chunk
+    from elasticflow.benchmark.multimodal import MULTIMODAL_TASKS
+    from elasticflow.modeling.inference import ChunkPolicy
+
+    training, _, nfe = spec.partition(":")
+    policy = ChunkPolicy(ROOT / RUNS / training / "last", nfe=int(nfe) if nfe else None,
+                         horizon_s=horizon, seed=0)  # fmt: skip
+    result: dict[str, Any] = {}
+    for task, pairs in _pairs(DATA[data]).items():
+        states = np.repeat(np.stack([p[0] for p in pairs]), SAMPLES, axis=0)
+        instr = [p[3] for p in pairs for _ in range(SAMPLES)]
+        noise = torch.randn(len(states), policy.num_knots, policy.action_dim,
+                            generator=torch.Generator().manual_seed(0))  # fmt: skip
+        chunks = policy(states, instr, noise)
+        counts = {"first": 0, "second": 0, "mean": 0}
+        gap, window, horizons = [], [], []
+        for i, (knots, t) in enumerate(zip(chunks.knots, chunks.horizon_s, strict=True)):
+            _, a, b, _ = pairs[i // SAMPLES]
+            steps = resample_chunk(knots, float(t), policy.control_hz)[:, :3]
+            n = min(len(steps), len(a), len(b))
+            a3, b3 = a[:n, :3], b[:n, :3]
+            refs = {"first": a3, "second": b3, "mean": (a3 + b3) / 2}
+            dist = {k: float(np.mean((steps[:n] - r) ** 2)) for k, r in refs.items()}
+            counts[min(dist, key=dist.__getitem__)] += 1
+            gap.append(float(np.mean((a3 - b3) ** 2)))
+            window.append(n)
+            horizons.append(float(t))
+        names = dict(zip(("first", "second"), MULTIMODAL_TASKS[task].modes, strict=True))
+        same = float(np.mean(gap)) < SAME_START_MSE
+        result[task] = {
+            "chunks": len(window),
+            "fractions": None
+            if same
+            else {names.get(k, k): v / len(window) for k, v in counts.items()},
+            "mode_gap_mse": float(np.mean(gap)),
+            "window_steps_mean": float(np.mean(window)),
+            "horizon_s_mean": float(np.mean(horizons)),
+        }
+    return result
+
+
+def samples(specs: list[str], out: Path, horizon: float | None) -> int:
+    """Writes :func:`open_loop_samples` of every ``TRAINING[:NFE]`` to ``out`` and prints a
+    table (first mode / second mode / their mean; n/a: the routes start alike)."""
+    from elasticflow.outputs import check_output, report_text
+
+    check_output("--out", out, overwrite=True)  # a file this script wrote, never another
+    argv = ["python", "experiments/multimodal.py", "samples", *specs, "--out",
+            str(out.resolve().relative_to(ROOT))]  # fmt: skip
+    data = {"samples_per_state": SAMPLES, "horizon_s": horizon,
+            "command": shlex.join(argv + ([] if horizon is None else ["--horizon", str(horizon)])),
+            "rows": {spec: open_loop_samples(spec, horizon) for spec in specs}}  # fmt: skip
+    out.write_text(report_text(data, "eval"))
+    print("| model | " + " | ".join(t.removesuffix("-v3") for t in
+                                    next(iter(data["rows"].values()))) + " |")  # fmt: skip
+    for spec, tasks in data["rows"].items():
+        cells = ["n/a" if v["fractions"] is None
+                 else "/".join(f"{f:.2f}" for f in v["fractions"].values())
+                 for v in tasks.values()]  # fmt: skip
+        print(f"| {spec} | " + " | ".join(cells) + " |")
+    print(f"wrote {out}")
+    return 0
+
+
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     sub = p.add_subparsers(dest="cmd", required=True)
@@ -230,7 +346,13 @@ def main() -> int:
     pp = sub.add_parser("paths")
     pp.add_argument("rows", nargs="+")
     pp.add_argument("--out", type=Path, default=OUT / "paths.png")
+    sp = sub.add_parser("samples", help="open-loop chunk modes at the paired initial states")
+    sp.add_argument("specs", nargs="+", help="TRAINING[:NFE], e.g. ef12k-s0 cfm12k-s0:10")
+    sp.add_argument("--out", type=Path, default=OUT / "samples.json")
+    sp.add_argument("--horizon", type=float, default=None, help="force T (s)")
     args = p.parse_args()
+    if args.cmd == "samples":
+        return samples(args.specs, args.out, args.horizon)
     if args.cmd == "paths":
         return paths_plot(args.rows, args.out)
     if args.cmd == "list":

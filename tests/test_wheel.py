@@ -38,19 +38,21 @@ def wheel(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return whl
 
 
-def test_wheel_carries_the_shipped_policy(wheel: Path) -> None:
+def test_wheel_carries_the_shipped_policies(wheel: Path) -> None:
+    from elasticflow.shipped import SHIPPED
+
     names = zipfile.ZipFile(wheel).namelist()
-    assert "elasticflow/models/elasticflow-mt50.pt2" in names
-    info = zipfile.ZipFile(wheel).getinfo("elasticflow/models/elasticflow-mt50.pt2")
-    assert info.file_size == (ROOT / "models" / "elasticflow-mt50.pt2").stat().st_size
+    # every shipped policy, exported and as the checkpoint `--model NAME` loads in eval
+    for model in SHIPPED:
+        files = [f"{model}.pt2", f"{model}/config.json", f"{model}/model.safetensors"]
+        for name in files:
+            member = f"elasticflow/models/{name}"
+            assert member in names, member
+            size = (ROOT / "models" / name).stat().st_size
+            assert zipfile.ZipFile(wheel).getinfo(member).file_size == size
     assert any(n.startswith("elasticflow/_core") and n.endswith(".so") for n in names)
     for package in ("modeling", "training", "deploy", "benchmark"):
         assert f"elasticflow/{package}/__init__.py" in names
-    for name in ("config.json", "model.safetensors"):  # what `--model default` loads
-        member = f"elasticflow/models/elasticflow-mt50/{name}"
-        assert member in names, member
-        size = (ROOT / "models" / "elasticflow-mt50" / name).stat().st_size
-        assert zipfile.ZipFile(wheel).getinfo(member).file_size == size
     for module in (
         "deploy/runner",
         "deploy/planner",

@@ -9,7 +9,15 @@ from __future__ import annotations
 
 from pathlib import Path
 
-__all__ = ["DEFAULT_CHECKPOINT", "DEFAULT_EXPORTED", "MODELS_DIR", "shipped_model"]
+__all__ = [
+    "DEFAULT_CHECKPOINT",
+    "DEFAULT_EXPORTED",
+    "MODELS_DIR",
+    "SHIPPED",
+    "shipped_checkpoint",
+    "shipped_export",
+    "shipped_model",
+]
 
 _PACKAGE = Path(__file__).resolve().parent
 #: ``elasticflow/models/`` of the installed package (links into ``models/`` in a checkout).
@@ -28,3 +36,31 @@ DEFAULT_CHECKPOINT = shipped_model("elasticflow-mt50")
 #: AOTInductor package with the TorchScript export inside): what ``default`` means for
 #: ``elasticflow run`` and :class:`elasticflow.RealtimeRunner`.
 DEFAULT_EXPORTED = shipped_model("elasticflow-mt50.pt2")
+
+#: The shipped policies by name (what ``--model NAME`` accepts besides paths; ``default`` is
+#: ``elasticflow-mt50``): each is a checkpoint folder ``NAME/`` and its export ``NAME.pt2``
+#: (``models/README.md`` is their card). A name wins over a file of the same name in the
+#: working directory: write ``./NAME`` for that.
+SHIPPED: dict[str, str] = {
+    "elasticflow-mt50": "the default: ElasticFlow 1-NFE on Meta-World MT50 (state + instruction)",
+    "elasticflow-multimodal": "ElasticFlow 1-NFE on the two-route wall and dial tasks"
+    " (docs/multimodal.md), a plan every 4 steps",
+}
+
+
+def _shipped_name(spec: object) -> str | None:
+    name = str(spec)
+    name = "elasticflow-mt50" if name == "default" else name
+    return name if name in SHIPPED else None
+
+
+def shipped_checkpoint(spec: object) -> Path | None:
+    """``"default"`` or a :data:`SHIPPED` name -> its checkpoint folder; anything else: None."""
+    name = _shipped_name(spec)
+    return None if name is None else shipped_model(name)
+
+
+def shipped_export(spec: object) -> Path | None:
+    """``"default"`` or a :data:`SHIPPED` name -> its exported file; anything else: None."""
+    name = _shipped_name(spec)
+    return None if name is None else shipped_model(f"{name}.pt2")

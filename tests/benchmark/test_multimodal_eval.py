@@ -108,3 +108,32 @@ def test_modes_first_is_each_tasks_first_strategy() -> None:
     assert modes == {"dial-turn-v3": ("cw",), "reach-wall-v3": ("left",)}
     assert demos.resolve_modes("all", ["dial-turn-v3"]) == {"dial-turn-v3": ("cw", "ccw")}
     assert demos.resolve_modes(None, ["reach-v3"]) is None
+
+
+@pytest.mark.parametrize("mode", ["left", "right"])
+def test_the_robot_reports_the_route_its_episode_took(mode: str) -> None:
+    from elasticflow.benchmark.metaworld import MetaWorldRobot
+    from elasticflow.benchmark.multimodal import route_expert
+
+    robot = MetaWorldRobot(TASK, seed=5)
+    expert = route_expert(TASK, mode)
+    obs = robot.reset()
+    assert robot.outcome() == {"route": "blocked", "routes": ["left", "right"]}
+    while not obs.success and not obs.done:
+        robot.act(expert.get_action(obs.state.astype(float)).astype("float32"))
+        obs = robot.observe()
+    assert obs.success
+    assert robot.outcome()["route"] == mode
+    robot.reset()  # a new episode forgets the route
+    assert robot.outcome()["route"] == "blocked"
+    robot.close()
+
+
+def test_a_task_without_routes_reports_no_outcome() -> None:
+    from elasticflow.benchmark.metaworld import MetaWorldRobot
+
+    for task in ("door-open-v3", "reach-v3"):  # reach-v3: a benign control, no route either
+        robot = MetaWorldRobot(task, seed=0)
+        robot.reset()
+        assert robot.outcome() == {}
+        robot.close()

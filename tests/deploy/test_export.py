@@ -331,6 +331,42 @@ def test_export_cli(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     assert not (tmp_path / "x.pt").exists()
 
 
+def test_export_records_the_operating_point_it_is_given(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from elasticflow.modeling.checkpoint import load_checkpoint as read
+
+    slim = tmp_path / "slim"
+    assert export.main([str(DEFAULT_MODEL), "--out", str(slim), "--format", "checkpoint",
+                        "--replan-every", "4", "--blend-steps", "2"]) == 0  # fmt: skip
+    assert read(slim)["operating_point"] == {"replan_every": 4, "blend_steps": 2,
+                                             "guidance_scale": 1.0}  # fmt: skip
+    ts = tmp_path / "m.pt"  # an export keeps its checkpoint's, unless told
+    assert export.main([str(slim), "--out", str(ts), "--format", "torchscript"]) == 0
+    assert ExportedPolicy(ts).metadata["operating_point"]["replan_every"] == 4
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as bad:  # argparse refuses it, before any work
+        export.main([str(DEFAULT_MODEL), "--out", str(tmp_path / "x"), "--replan-every", "0"])
+    assert bad.value.code == 2 and "--replan-every" in capsys.readouterr().err
+
+
+def test_shipped_models_resolve_by_name(tmp_path: Path) -> None:
+    from elasticflow.deploy.exported import ModelFileError, resolve_exported_path
+    from elasticflow.modeling.loading import resolve_model_path
+    from elasticflow.shipped import SHIPPED, shipped_checkpoint, shipped_export
+
+    assert "elasticflow-multimodal" in SHIPPED
+    for name in SHIPPED:
+        assert resolve_exported_path(name) == shipped_export(name)
+        assert resolve_model_path(name) == shipped_checkpoint(name)
+        assert (shipped_checkpoint(name) / "config.json").is_file()  # type: ignore[operator]
+    assert resolve_exported_path("default") == DEFAULT_EXPORTED_MODEL
+    with pytest.raises(ModelFileError, match="the shipped models are default, elasticflow-mt50"):
+        resolve_exported_path("elasticflow-mt5")
+    with pytest.raises(FileNotFoundError, match="the shipped models are default"):
+        resolve_model_path(tmp_path / "elasticflow-mt5")
+
+
 def test_shipped_exported_default_matches_the_shipped_checkpoint() -> None:
     assert DEFAULT_EXPORTED_MODEL.is_file(), "models/ must ship the exported default policy"
     states, noise = _inputs()

@@ -407,6 +407,22 @@ def test_cli_run_writes_the_report(tmp_path: Path, capsys: pytest.CaptureFixture
     assert rep["steps"] == 80 and rep["stop_reason"] == "seconds"
 
 
+@pytest.mark.mujoco
+@pytest.mark.realtime
+def test_cli_run_of_the_multimodal_policy_reports_its_route(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    out = tmp_path / "r.json"
+    code = main(["--model", "elasticflow-multimodal", "--task", "reach-wall-v3",
+                 "--until-success", "--seed", "3", "--json", str(out)])  # fmt: skip
+    assert code == 0
+    text = capsys.readouterr().out
+    rep = json.loads(out.read_text())
+    assert rep["success"] and rep["settings"]["replan_every"] == "4"  # its operating point
+    assert rep["outcome"]["route"] in ("left", "right")  # it got past the wall
+    assert f"route             {rep['outcome']['route']} (of left, right;" in text
+
+
 @pytest.mark.slow
 @pytest.mark.mujoco
 def test_cli_bad_input_is_a_clear_error(tmp_path: Path) -> None:
@@ -506,3 +522,24 @@ def test_histogram_percentiles_are_close_and_memory_is_fixed() -> None:
         assert h.percentile(q) == pytest.approx(np.percentile(np.append(x, 0.0), q), rel=0.03)
     assert h.max == x.max() and h.n == x.size + 1 and h.counts.nbytes == size
     assert Histogram().summary()["p50"] != Histogram().summary()["p50"]  # NaN when empty
+
+
+def test_a_robots_outcome_is_checked_and_never_costs_the_report() -> None:
+    from elasticflow.deploy.robot import robot_outcome
+
+    class Good:
+        def outcome(self) -> dict[str, object]:
+            return {"route": "left"}
+
+    class Raises:
+        def outcome(self) -> dict[str, object]:
+            raise RuntimeError("encoder unplugged")
+
+    class NotADict:
+        def outcome(self) -> object:
+            return ["left"]
+
+    assert robot_outcome(object()) == {}
+    assert robot_outcome(Good()) == {"route": "left"}
+    assert robot_outcome(Raises()) == {"error": "outcome() raised RuntimeError: encoder unplugged"}
+    assert "not a dict" in robot_outcome(NotADict())["error"]

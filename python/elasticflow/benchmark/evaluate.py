@@ -672,8 +672,8 @@ def _parser() -> argparse.ArgumentParser:
     count = {"check": check_count}
     p.add_argument(
         "--model", required=True,
-        help="checkpoint path, 'default', 'expert' or 'expert:STRATEGY' (a multimodal task's"
-        " scripted strategy, or average)",
+        help="checkpoint path, 'default' or a shipped model's name (elasticflow-multimodal),"
+        " 'expert' or 'expert:STRATEGY' (a multimodal task's scripted strategy, or average)",
     )  # fmt: skip
     p.add_argument("--suite", default="metaworld", choices=["metaworld"])
     p.add_argument("--tasks", default="mt50", help="mt10 | mt50 | multimodal | NAME[,NAME...]")
@@ -729,10 +729,10 @@ def _parser() -> argparse.ArgumentParser:
 def _validate(args: argparse.Namespace) -> None:
     """Checks what argparse cannot, and the output paths, before any work."""
     distinct_outputs([("--json", args.json), ("--plot", args.plot)])
-    from elasticflow.shipped import DEFAULT_CHECKPOINT as DEFAULT_MODEL
+    from elasticflow.shipped import shipped_checkpoint
 
     expert = args.model == "expert" or args.model.startswith("expert:")
-    model = None if expert else {"default": DEFAULT_MODEL}.get(args.model, args.model)
+    model = None if expert else shipped_checkpoint(args.model) or args.model
     check_output("--json", args.json, inputs=[model], overwrite=args.overwrite)
     if args.plot is not None:
         check_output("--plot", args.plot, inputs=[model], overwrite=args.overwrite)

@@ -18,6 +18,7 @@ from typing import Any, Literal
 import numpy as np
 import numpy.typing as npt
 
+from elasticflow.benchmark.multimodal import MULTIMODAL_TASKS, ModeTracker
 from elasticflow.deploy.robot import Observation
 
 __all__ = [
@@ -370,6 +371,11 @@ class MetaWorldRobot:
 
     The simulation advances exactly one control step per ``act``: paced by the runner's clock it
     runs in real time.
+
+    On a two-route task (:data:`~elasticflow.benchmark.multimodal.MULTIMODAL_TASKS` less the
+    benign controls, e.g. reach-wall-v3) a
+    :class:`~elasticflow.benchmark.multimodal.ModeTracker` follows every state since the last
+    reset, and :meth:`outcome` reports the route taken (the runner's report shows it).
     """
 
     def __init__(
@@ -401,6 +407,10 @@ class MetaWorldRobot:
         self._obs: Observation | None = None
         self._low = -np.ones(ACTION_DIM, dtype=np.float32)
         self._high = np.ones(ACTION_DIM, dtype=np.float32)
+        # the routes of the two-route tasks; not of the benign controls (reach, drawer-close),
+        # whose "route" says nothing about an MT50 policy
+        mm = MULTIMODAL_TASKS.get(self.task)
+        self._route = ModeTracker(self.task) if mm is not None and not mm.control else None
 
     @property
     def action_dim(self) -> int:
@@ -426,6 +436,9 @@ class MetaWorldRobot:
         state = self._task.reset(self._seed + self._resets)
         self._resets += 1
         self._obs = Observation(state.astype(np.float32), False, False)
+        if self._route is not None:
+            self._route.reset()
+            self._route.update(state)
         return self._obs
 
     def observe(self) -> Observation:
@@ -439,6 +452,15 @@ class MetaWorldRobot:
         r = self._task.step(action)
         done = self._task.steps >= self.episode_steps
         self._obs = Observation(r.state.astype(np.float32), r.success, done)
+        if self._route is not None:
+            self._route.update(r.state)
+
+    def outcome(self) -> dict[str, Any]:
+        """On a two-route task (not a benign control), the route of the episode since the last
+        reset: ``{"route": MODE or "blocked", "routes": [the task's modes]}``; else ``{}``."""
+        if self._route is None:
+            return {}
+        return {"route": self._route.mode, "routes": list(self._route.modes)}
 
     def perturb(self, rng: np.random.Generator, distance_m: float = 0.04) -> str:
         """Disturbs the scene (see :meth:`MetaWorldTask.perturb`)."""

@@ -81,7 +81,8 @@ def main(argv: list[str] | None = None) -> int:
         description="Run an exported policy on a Meta-World task (MuJoCo) in real time with the"
         " RealtimeRunner, and print its report.",
     )
-    ap.add_argument("--model", default="default", help="exported model file, or 'default'")
+    ap.add_argument("--model", default="default", help="exported model file, 'default' or a"
+                    " shipped model's name (elasticflow-multimodal)")  # fmt: skip
     ap.add_argument("--task", required=True, help="Meta-World v3 task, e.g. reach-v3")
     ap.add_argument("--instruction", default=None, help="instruction (default: the task's own)")
     add_option(ap, "--seconds", None, "wall time (default: one 500-step episode)")
@@ -133,9 +134,9 @@ def main(argv: list[str] | None = None) -> int:
         from elasticflow.outputs import check_output, distinct_outputs
 
         distinct_outputs([("--log", args.log), ("--json", args.json)])
-        from elasticflow.deploy.exported import DEFAULT_EXPORTED_MODEL
+        from elasticflow.shipped import shipped_export
 
-        model_file = DEFAULT_EXPORTED_MODEL if args.model == "default" else args.model
+        model_file = shipped_export(args.model) or args.model
         for name, p in (("--log", args.log), ("--json", args.json)):
             if p is not None:
                 check_output(name, p, inputs=[model_file], overwrite=args.overwrite)

@@ -117,32 +117,53 @@ def slim_checkpoint(
     guidance_scale: float | None = None,
     *,
     overwrite: bool = False,
+    replan_every: int | None = None,
+    blend_steps: int | None = None,
 ) -> Path:
     """Writes the policy-only checkpoint of ``src`` to ``dst`` (a folder, or one
     ``.safetensors`` file; :mod:`elasticflow.modeling.checkpoint`): one set of weights, the
     config and statistics, no optimiser state. Returns ``dst``.
 
     ``guidance_scale``: the guidance scale the exported model uses by default (None: keep the
-    training config's ``objective.guidance_scale``). An existing checkpoint at ``dst`` is
-    replaced only with ``overwrite`` (anything else there never is).
+    training config's ``objective.guidance_scale``); ``replan_every``, ``blend_steps``: its
+    operating point (:class:`~elasticflow.config.OperatingPoint`; None: keep the checkpoint's).
+    An existing checkpoint at ``dst`` is replaced only with ``overwrite`` (anything else there
+    never is).
     """
     ck = read_checkpoint(src)
     chosen = select_weights(ck, weights)
     if guidance_scale is not None:
         guidance_scale = check_guidance_scale("guidance_scale", guidance_scale)
         ck["config"]["objective"]["guidance_scale"] = float(guidance_scale)
+    if (guidance_scale, replan_every, blend_steps) != (None, None, None):
         if "operating_point" in ck:
             op = OperatingPoint.from_dict(ck["operating_point"])
         else:
             op = default_operating_point(config_from_dict(ck["config"]))
-        op.guidance_scale = float(guidance_scale)
-        ck["operating_point"] = op.to_dict()
+        ck["operating_point"] = _with_operating_point(
+            op, guidance_scale, replan_every, blend_steps
+        ).to_dict()
     out: dict[str, Any] = {k: v for k, v in ck.items() if k not in _DROP}
     out["model"] = chosen
     out["ema"] = chosen  # the one set of weights
     out["weights"] = weights
     out["source"] = ck.get("source") or str(src)
     return save_checkpoint(Path(dst), out, overwrite=overwrite)
+
+
+def _with_operating_point(
+    op: OperatingPoint,
+    guidance_scale: float | None = None,
+    replan_every: int | None = None,
+    blend_steps: int | None = None,
+) -> OperatingPoint:
+    """``op`` with the given fields replaced, checked (:meth:`OperatingPoint.from_dict`)."""
+    d = op.to_dict()
+    for key, value in (("guidance_scale", guidance_scale), ("replan_every", replan_every),
+                       ("blend_steps", blend_steps)):  # fmt: skip
+        if value is not None:
+            d[key] = value
+    return OperatingPoint.from_dict(d)
 
 
 class DeployPolicy(nn.Module):
@@ -395,6 +416,8 @@ def export_model(
     nfe: int | None = None,
     *,
     overwrite: bool = False,
+    replan_every: int | None = None,
+    blend_steps: int | None = None,
 ) -> Path:
     """Exports the training (or slim) checkpoint ``src`` to ``dst`` in format ``fmt``
     (:data:`FORMATS`), atomically; returns ``dst``.
@@ -403,7 +426,8 @@ def export_model(
     ``torchscript`` otherwise (:func:`resolve_format`; the metadata's ``export_format`` says
     which). ``guidance_scale``: the default guidance scale stored in the metadata (None: the
     training config's); ``nfe``: network evaluations unrolled in the exported sampler (None: the
-    objective's own, 1 for MeanFlow); ``overwrite``: replace an existing output that this
+    objective's own, 1 for MeanFlow); ``replan_every``, ``blend_steps``: the operating point
+    recorded with it (None: the checkpoint's); ``overwrite``: replace an existing output that this
     project wrote (an exported model, a checkpoint; never anything else). The metadata
     passes the check of :class:`~elasticflow.deploy.exported.ExportedPolicy` before anything
     is written, so no export is written that its own loader refuses. The file is made in
@@ -423,8 +447,12 @@ def export_model(
     if fmt == "checkpoint":
         if nfe is not None:
             raise ValueError("nfe: a checkpoint keeps the sampler open; --nfe is for exports")
-        return slim_checkpoint(src, dst, weights, guidance_scale, overwrite=overwrite)
+        return slim_checkpoint(src, dst, weights, guidance_scale, overwrite=overwrite,
+                               replan_every=replan_every, blend_steps=blend_steps)  # fmt: skip
     loaded = load_policy(src, weights)
+    loaded.operating_point = _with_operating_point(
+        loaded.operating_point, None, replan_every, blend_steps
+    )
     fmt, _ = resolve_format(fmt, loaded.config.model.backbone)
     w = loaded.operating_point.guidance_scale if guidance_scale is None else guidance_scale
     w = check_guidance_scale("guidance_scale", w)
@@ -549,6 +577,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--weights", default="ema", choices=["ema", "raw"])
     add_option(ap, "--guidance-scale", None, "default guidance scale w")
     add_option(ap, "--nfe", None, "network evaluations per call (default: objective's)")
+    add_option(ap, "--replan-every", None, "operating point: control steps between calls"
+               " (default: the checkpoint's)", check=check_count, low=1, high=10_000)  # fmt: skip
+    add_option(ap, "--blend-steps", None, "operating point: cross-fade steps (default: the"
+               " checkpoint's)", check=check_count, low=0, high=10_000)  # fmt: skip
     ap.add_argument(
         "--overwrite", action="store_true",
         help="replace an existing --out that this project wrote (a checkpoint folder with its "
@@ -558,12 +590,14 @@ def main(argv: list[str] | None = None) -> int:
     try:
         p = export_model(
             args.checkpoint, args.out, args.format, args.weights, args.guidance_scale, args.nfe,
-            overwrite=args.overwrite,
+            overwrite=args.overwrite, replan_every=args.replan_every,
+            blend_steps=args.blend_steps,
         )  # fmt: skip
     except (ValueError, OSError) as e:
         print(f"elasticflow export: {e}", file=sys.stderr)
         return 2
-    mb = p.stat().st_size / 1e6
+    files = [f for f in p.rglob("*") if f.is_file()] if p.is_dir() else [p]
+    mb = sum(f.stat().st_size for f in files) / 1e6
     print(f"wrote {p} ({_written_format(p, args.format)}, {mb:.1f} MB, {args.weights} weights)")
     return 0
 

@@ -31,7 +31,7 @@ from elasticflow.checks import check_guidance_scale, check_language_encoder
 from elasticflow.config import RANGES, OperatingPoint, Range
 from elasticflow.deploy.native_code import trusted_because
 from elasticflow.modeling.states import check_noise, check_states
-from elasticflow.shipped import DEFAULT_EXPORTED
+from elasticflow.shipped import DEFAULT_EXPORTED, SHIPPED, shipped_export
 
 __all__ = [
     "DEFAULT_EXPORTED_MODEL",
@@ -53,29 +53,25 @@ class ModelFileError(ValueError):
     """The model file is missing, corrupt, foreign, or does not fit what it is used for."""
 
 
-def resolve_model_file(
-    spec: str | Path, default: Path, error: type[Exception] = ModelFileError
-) -> Path:
-    """``"default"`` -> ``default`` (a shipped model); anything else must be an existing file.
-    Raises ``error`` naming the missing file."""
-    if str(spec) == "default":
-        if not default.is_file():
-            raise error(f"model: the shipped default policy {default} is missing from this install")
-        return default
+def resolve_exported_path(spec: str | Path) -> Path:
+    """``"default"`` or a shipped name (:data:`elasticflow.shipped.SHIPPED`) -> that shipped
+    exported model; anything else must be an existing file. Raises :class:`ModelFileError`
+    naming the missing file."""
+    shipped = shipped_export(spec)
+    if shipped is not None:
+        if not shipped.is_file():
+            raise ModelFileError(f"model: the shipped policy {shipped} is not in this install")
+        return shipped
     p = Path(spec)
     if p.is_dir():
-        raise error(
+        raise ModelFileError(
             f"model: {p} is a folder (a checkpoint?), not an exported model file; export it "
             f"with `elasticflow export {p} --out FILE.pt`"
         )
     if not p.is_file():
-        raise error(f"model: no file {p}")
+        names = ", ".join(["default", *SHIPPED])
+        raise ModelFileError(f"model: no file {p} (the shipped models are {names})")
     return p
-
-
-def resolve_exported_path(spec: str | Path) -> Path:
-    """``"default"`` -> the shipped exported policy; anything else must be an existing file."""
-    return resolve_model_file(spec, DEFAULT_EXPORTED_MODEL)
 
 
 def _require_language_packages(path: Path, spec: str) -> None:

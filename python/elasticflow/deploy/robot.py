@@ -10,7 +10,11 @@ backend :class:`elasticflow.benchmark.metaworld.MetaWorldRobot`, the tested defa
 - ``reset() -> Observation``, ``observe() -> Observation``, ``act(action)``: one control step
   applies ``action`` (float32 ``[action_dim]``, robot units); ``observe`` reads the state that
   results;
-- ``close()``.
+- ``close()``;
+- optionally ``outcome() -> dict``: what the robot can tell about the run beyond success, as
+  JSON-able values (the runner puts it in :attr:`RunReport.outcome
+  <elasticflow.deploy.runner.RunReport>` when the run ends; the Meta-World backend reports the
+  route a multimodal episode took).
 
 The runner calls ``act`` and ``observe`` on its control tick, so they must return within a small
 part of the control period (a real driver sends a command and reads the latest state; it should
@@ -20,12 +24,12 @@ not block on motion).
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Protocol, runtime_checkable
+from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 import numpy.typing as npt
 
-__all__ = ["Observation", "Robot", "check_robot"]
+__all__ = ["Observation", "Robot", "check_robot", "robot_outcome"]
 
 
 @dataclass
@@ -103,3 +107,19 @@ def check_robot(robot: object) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.
     if not (np.all(np.isfinite(low)) and np.all(np.isfinite(high)) and np.all(low <= high)):
         raise ValueError(f"robot: bad action bounds low={low.tolist()} high={high.tolist()}")
     return low, high
+
+
+def robot_outcome(robot: object) -> dict[str, Any]:
+    """``robot.outcome()`` when the robot has one, checked to be a dict with string keys; ``{}``
+    when it has none. A robot whose ``outcome()`` fails or returns something else gets
+    ``{"error": ...}`` naming what it did: the run's report is never lost to it."""
+    fn = getattr(robot, "outcome", None)
+    if fn is None:
+        return {}
+    try:
+        out = fn()
+    except Exception as e:  # a driver's bug must not cost the report of the run
+        return {"error": f"outcome() raised {type(e).__name__}: {e}"}
+    if not isinstance(out, dict) or not all(isinstance(k, str) for k in out):
+        return {"error": f"outcome() returned {type(out).__name__}, not a dict with str keys"}
+    return dict(out)

@@ -61,7 +61,7 @@ from elasticflow.checks import MAX_CONTROL_HZ, MAX_SECONDS, check_float
 from elasticflow.config import OperatingPoint
 from elasticflow.deploy.exported import ExportedPolicy, ModelFileError
 from elasticflow.deploy.planner import ChunkModel, Planner
-from elasticflow.deploy.robot import Robot, check_robot
+from elasticflow.deploy.robot import Robot, check_robot, robot_outcome
 from elasticflow.deploy.run_log import Histogram as Histogram
 from elasticflow.deploy.run_log import RunLog, StopFlag
 from elasticflow.deploy.tick_loop import TickLoop
@@ -98,6 +98,10 @@ class RunReport:
       ``maxsize``, ``hits`` and ``misses``.
     - ``log_messages``: messages logged; ``log_dropped``: messages the log's writer dropped
       because it fell behind (the tick never waits for the log; the MCAP file shows the gaps).
+    - ``outcome``: what the robot reports about the run beyond success, from its optional
+      ``outcome()`` (:mod:`elasticflow.deploy.robot`); for
+      :class:`~elasticflow.benchmark.metaworld.MetaWorldRobot` on a multimodal task, the route
+      the episode took (``route``, ``routes``); empty when the robot has none.
     """
 
     instruction: str
@@ -129,6 +133,7 @@ class RunReport:
     settings: dict[str, Any] = field(default_factory=dict)
     sensor_faults: int = 0
     signal: str | None = None
+    outcome: dict[str, Any] = field(default_factory=dict)
 
     def to_dict(self) -> dict[str, Any]:
         """The report as JSON-able values."""
@@ -497,6 +502,7 @@ class RealtimeRunner:
             settings=self._settings(instruction, seconds, until_success),
             sensor_faults=loop.sensor_faults,
             signal=self._signal,
+            outcome=robot_outcome(self.robot),
         )
 
     def _settings(self, instruction: str, seconds: float | None, until: bool) -> dict[str, str]:
@@ -557,6 +563,11 @@ def format_report(r: RunReport) -> str:
     if isinstance(cache, dict):
         size, most, hits, misses = (cache.get(k) for k in ("size", "maxsize", "hits", "misses"))
         lines.insert(2, f"  instruction cache {size} of {most} kept, {hits} hits, {misses} encoded")
+    route = r.outcome.get("route")
+    if route is not None:
+        routes = ", ".join(r.outcome.get("routes", []))
+        lines.insert(-1, f"  route             {route} (of {routes}; 'blocked': never got past"
+                     " the obstacle)")  # fmt: skip
     if r.log_path:
         dropped = f", {r.log_dropped} dropped (the writer fell behind)" if r.log_dropped else ""
         lines.append(f"  log               {r.log_path} ({r.log_messages} messages{dropped})")

@@ -30,7 +30,7 @@ from elasticflow.modeling.checkpoint import (
 )
 from elasticflow.modeling.language import LanguageEncoder, language_dim, make_language_encoder
 from elasticflow.modeling.vision import make_vision_encoder
-from elasticflow.shipped import DEFAULT_CHECKPOINT
+from elasticflow.shipped import DEFAULT_CHECKPOINT, SHIPPED, shipped_checkpoint
 
 if TYPE_CHECKING:  # type names only: the backbones import this module, not the reverse
     from elasticflow.modeling.base import PolicyBase
@@ -63,18 +63,22 @@ def register_backbone(name: str, cls: type[PolicyBase]) -> None:
 
 
 def resolve_model_path(spec: str | Path) -> Path:
-    """``"default"`` -> the shipped policy folder; anything else is a checkpoint folder or file
-    that must exist."""
-    if str(spec) == "default":
-        if not DEFAULT_MODEL.is_dir():
+    """``"default"`` or a shipped name (:data:`elasticflow.shipped.SHIPPED`) -> that shipped
+    policy folder; anything else is a checkpoint folder or file that must exist."""
+    shipped = DEFAULT_MODEL if str(spec) == "default" else shipped_checkpoint(spec)
+    if shipped is not None:
+        if not shipped.is_dir():
             raise FileNotFoundError(
-                f"model: the shipped default policy {DEFAULT_MODEL} is missing from this "
-                "install; reinstall the elasticflow wheel, or pass a checkpoint folder"
+                f"model: the shipped policy {shipped} is missing from this install; reinstall "
+                "the elasticflow wheel, or pass a checkpoint folder"
             )
-        return DEFAULT_MODEL
+        return shipped
     p = Path(spec)
     if not p.exists():
-        raise FileNotFoundError(f"model: no checkpoint file or folder {p}")
+        names = ", ".join(["default", *SHIPPED])
+        raise FileNotFoundError(
+            f"model: no checkpoint file or folder {p} (the shipped models are {names})"
+        )
     return p
 
 

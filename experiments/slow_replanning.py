@@ -1,0 +1,202 @@
+"""Slow replanning (issue 20): the plan arrives 0, 2, 4 or 8 control steps late, and the next
+request goes out when it arrives, so the policy replans every max(1, L) steps.
+
+8 steps = 100 ms, a large model's latency. Time is simulated: ``elasticflow eval --latency MS``
+(docs/design.md section 7), 12.5 ms per step. While a chunk is on its way, the robot executes
+what was scheduled, and the rows of the late chunk that are already past are dropped, as on a
+robot. Rows, per model:
+
+- ``head``: the policy's own horizon head picks ``T`` per call;
+- ``T0.2``, ``T1.0``: ``T`` forced to 0.2 s or 1.0 s (``--horizon``);
+- ``head-hard``: the head, with the runner switching to a late chunk at once instead of the
+  scheduler's 4-step cross-fade (``--blend-steps 0``).
+
+Models:
+
+- ``mt50``: the shipped MT50 policy (``--model default``), all 50 tasks, 10 episodes per task.
+  The no-horizon and fixed-short models of docs/metaworld/recipe/ are not here: their
+  checkpoints were not kept, and retraining both costs about 44 minutes on the 2-core machine.
+- ``mm``: the shipped multimodal policy (``--model elasticflow-multimodal``), the seven tasks of
+  docs/multimodal.md, 50 episodes per task.
+
+Usage::
+
+    .venv/bin/python experiments/slow_replanning.py list
+    .venv/bin/python experiments/slow_replanning.py run ROW [ROW ...]  # e.g. mt50-head-d8
+    .venv/bin/python experiments/slow_replanning.py run all
+    .venv/bin/python experiments/slow_replanning.py table              # docs/slow-replanning.md
+    .venv/bin/python experiments/slow_replanning.py plot               # docs/slow_replanning/
+
+Each row writes ``docs/slow_replanning/<row>.json``, whose ``config.command`` is its command.
+``run`` skips a row whose JSON exists.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import shlex
+import subprocess
+import sys
+from pathlib import Path
+from typing import Any
+
+ROOT = Path(__file__).resolve().parents[1]
+OUT = ROOT / "docs" / "slow_replanning"
+BIN = ".venv/bin/elasticflow"
+STEP_MS = 12.5
+DELAYS = (0, 2, 4, 8)
+#: model -> (--model, --tasks, episodes per task, the delays it is measured at)
+MODELS: dict[str, tuple[str, str, int, tuple[int, ...]]] = {
+    "mt50": ("default", "mt50", 10, DELAYS),
+    "mm": ("elasticflow-multimodal", "multimodal", 50, (0, 4, 8)),
+}
+#: variant -> extra eval flags
+VARIANTS: dict[str, list[str]] = {
+    "head": [],
+    "T0.2": ["--horizon", "0.2"],
+    "T1.0": ["--horizon", "1.0"],
+    "head-hard": ["--blend-steps", "0"],
+}
+
+
+def rows() -> list[str]:
+    return [f"{m}-{v}-d{d}" for m, (_, _, _, ds) in MODELS.items() for v in VARIANTS for d in ds]
+
+
+def parse_row(row: str) -> tuple[str, str, int]:
+    """``<model>-<variant>-d<L>`` -> (model, variant, L)."""
+    model, _, rest = row.partition("-")
+    variant, sep, delay = rest.rpartition("-d")
+    if model not in MODELS or variant not in VARIANTS or not sep or not delay.isdigit():
+        raise ValueError(
+            f"row {row!r}: expected MODEL-VARIANT-dL with MODEL in {', '.join(MODELS)}, "
+            f"VARIANT in {', '.join(VARIANTS)}"
+        )
+    if int(delay) not in MODELS[model][3]:
+        raise ValueError(f"row {row!r}: {model} is measured at delays {MODELS[model][3]}")
+    return model, variant, int(delay)
+
+
+def eval_command(row: str) -> list[str]:
+    model, variant, delay = parse_row(row)
+    spec, tasks, episodes, _ = MODELS[model]
+    latency = "none" if delay == 0 else f"{delay * STEP_MS:g}"
+    return [BIN, "eval", "--model", spec, "--tasks", tasks, "--episodes", str(episodes),
+            "--latency", latency, "--replan-every", str(max(1, delay)), *VARIANTS[variant],
+            "--json", str((OUT / f"{row}.json").relative_to(ROOT)), "--name", row]  # fmt: skip
+
+
+def run(row: str) -> int:
+    out = OUT / f"{row}.json"
+    if out.exists():
+        print(f"{row}: {out} exists, skipped")
+        return 0
+    OUT.mkdir(parents=True, exist_ok=True)
+    cmd = eval_command(row)
+    print("+", shlex.join(cmd), flush=True)
+    return subprocess.run(cmd, cwd=ROOT).returncode
+
+
+def success(result: dict[str, Any]) -> tuple[float, float, int]:
+    """(success, binomial standard error, episodes) pooled over the tasks that count: every
+    task on MT50; the five wall and dial tasks (not the controls) on the multimodal set."""
+    from elasticflow.benchmark.multimodal import MULTIMODAL_TASKS
+
+    tasks = [v for t, v in result["tasks"].items()
+             if t not in MULTIMODAL_TASKS or not MULTIMODAL_TASKS[t].control]  # fmt: skip
+    n = sum(v["episodes"] for v in tasks)
+    p = sum(v["success_rate"] * v["episodes"] for v in tasks) / max(n, 1)
+    return p, math.sqrt(p * (1 - p) / max(n, 1)), n
+
+
+def _load(row: str) -> dict[str, Any] | None:
+    p = OUT / f"{row}.json"
+    return json.loads(p.read_text()) if p.exists() else None
+
+
+def table() -> int:
+    """One markdown table per model: success +- standard error by variant and delay, and the
+    late rows dropped per episode."""
+    for model, (spec, tasks, episodes, delays) in MODELS.items():
+        print(f"\n{model} (`--model {spec} --tasks {tasks} --episodes {episodes}`):\n")
+        print("| variant | " + " | ".join(f"{d} steps late ({d * STEP_MS:g} ms)" for d in delays)
+              + " |")  # fmt: skip
+        print("| --- |" + " --- |" * len(delays))
+        for v in VARIANTS:
+            cells = []
+            for d in delays:
+                r = _load(f"{model}-{v}-d{d}")
+                if r is None:
+                    cells.append("-")
+                    continue
+                p, se, _ = success(r)
+                cells.append(f"{100 * p:.1f} +- {100 * se:.1f} %, jerk {r['jerk_mean']:.3g}")
+            print(f"| {v} | " + " | ".join(cells) + " |")
+    return 0
+
+
+def plot(out: Path) -> int:
+    """Success against delay, one line per variant, one panel per model."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, len(MODELS), figsize=(4.2 * len(MODELS), 3.2), squeeze=False)
+    for ax, (model, (spec, tasks, _, delays)) in zip(axes[0], MODELS.items(), strict=True):
+        for v in VARIANTS:
+            pts = [(d, success(r)) for d in delays if (r := _load(f"{model}-{v}-d{d}"))]
+            if not pts:
+                continue
+            xs = [d for d, _ in pts]
+            ys = [100 * s[0] for _, s in pts]
+            es = [100 * 1.96 * s[1] for _, s in pts]
+            ax.errorbar(xs, ys, yerr=es, marker="o", capsize=3, label=v,
+                        ls="--" if "hard" in v else "-")  # fmt: skip
+        ax.set_xticks(list(delays))
+        ax.set_xlabel("plan arrives L control steps late (12.5 ms each); replan every max(1, L)")
+        ax.set_ylabel("success, % (95 % interval)")
+        title = "MT50" if tasks == "mt50" else "wall and dial tasks"
+        ax.set_title(f"{title}: --model {spec}", fontsize=9)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
+        ax.xaxis.label.set_size(7)
+    fig.tight_layout()
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+    print(f"wrote {out}")
+    return 0
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    sub = p.add_subparsers(dest="cmd", required=True)
+    sub.add_parser("list")
+    r = sub.add_parser("run")
+    r.add_argument("rows", nargs="+")
+    sub.add_parser("table")
+    pp = sub.add_parser("plot")
+    pp.add_argument("--out", type=Path, default=OUT / "success_vs_delay.png")
+    args = p.parse_args()
+    if args.cmd == "list":
+        print("\n".join(rows()))
+        return 0
+    if args.cmd == "table":
+        return table()
+    if args.cmd == "plot":
+        OUT.mkdir(parents=True, exist_ok=True)
+        return plot(args.out)
+    todo = rows() if args.rows == ["all"] else args.rows
+    for row in todo:
+        try:
+            parse_row(row)
+        except ValueError as e:
+            print(e, file=sys.stderr)
+            return 2
+    return max((run(row) for row in todo), default=0)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
