@@ -66,6 +66,13 @@ OBJECTIVES: dict[str, list[str]] = {
     "ef-uT": [f"train.steps={STEPS}", "train.horizon=uniform"],
     "cfm-uT": [f"train.steps={EQUAL}", "objective.kind=cfm", "objective.prediction=u",
                "train.horizon=uniform"],
+    # ... and on top of it, one change each (docs/multimodal.md, "The ladder")
+    "ef-uT-rt75": [f"train.steps={STEPS}", "train.horizon=uniform",
+                   "objective.r_neq_t_fraction=0.75"],
+    "ef-uT-end25": [f"train.steps={STEPS}", "train.horizon=uniform",
+                    "objective.endpoint_fraction=0.25"],
+    "ef-uT-u": [f"train.steps={STEPS}", "train.horizon=uniform", "objective.prediction=u"],
+    "ef-uT-tu": [f"train.steps={STEPS}", "train.horizon=uniform", "objective.time_dist=uniform"],
 }  # fmt: skip
 #: The same objectives at the cost of ``ef12k`` (3x): ``<objective>12k``, 22,440 steps for the
 #: one-step baselines and 12,000 for the MeanFlow ones.
@@ -312,6 +319,38 @@ def open_loop_samples(spec: str, horizon: float | None = None, data: str = "50")
     return result
 
 
+def route_labels(data: str = "50") -> dict[str, dict[str, float]]:
+    """The training data's elastic-horizon label ``T*`` (s) at each demonstration's first step,
+    averaged per task and route: what the horizon head learns to predict, and what the chunk
+    is conditioned on in training (docs/design.md section 4; the statistics and settings of the
+    shipped recipe, ``ef12k-s0``'s)."""
+    import numpy as np
+
+    from elasticflow import _core
+    from elasticflow.modeling.inference import ChunkPolicy
+    from elasticflow.training.chunks import ChunkSampler
+
+    policy = ChunkPolicy(ROOT / RUNS / "ef12k-s0" / "last")
+    m, tr = policy.config.model, policy.config.train
+    grid = ChunkSampler._default_grid(m.t_min, m.t_max, policy.control_hz)
+    out: dict[str, dict[str, list[float]]] = {}
+    for task, pairs in _pairs(DATA[data]).items():
+        labels = out.setdefault(task, {})
+        for _, a, b, _ in pairs:
+            for name, actions in zip(_mode_names(task), (a, b), strict=True):
+                norm = policy.stats.normalize_actions(actions.astype(np.float32))
+                label = _core.horizon_labels(norm, 1.0 / policy.control_hz, m.num_knots, grid,
+                                             tr.label_tol, "cubic")[0]  # fmt: skip
+                labels.setdefault(name, []).append(float(label))
+    return {t: {k: float(np.mean(v)) for k, v in ms.items()} for t, ms in out.items()}
+
+
+def _mode_names(task: str) -> tuple[str, ...]:
+    from elasticflow.benchmark.multimodal import MULTIMODAL_TASKS
+
+    return MULTIMODAL_TASKS[task].modes
+
+
 def samples(specs: list[str], out: Path, horizon: float | None) -> int:
     """Writes :func:`open_loop_samples` of every ``TRAINING[:NFE]`` to ``out`` and prints a
     table (first mode / second mode / their mean; n/a: the routes start alike)."""
@@ -322,7 +361,9 @@ def samples(specs: list[str], out: Path, horizon: float | None) -> int:
             str(out.resolve().relative_to(ROOT))]  # fmt: skip
     data = {"samples_per_state": SAMPLES, "horizon_s": horizon,
             "command": shlex.join(argv + ([] if horizon is None else ["--horizon", str(horizon)])),
+            "route_labels_s": route_labels(),
             "rows": {spec: open_loop_samples(spec, horizon) for spec in specs}}  # fmt: skip
+    print("horizon label T* at the first step, s:", json.dumps(data["route_labels_s"]))
     out.write_text(report_text(data, "eval"))
     print("| model | " + " | ".join(t.removesuffix("-v3") for t in
                                     next(iter(data["rows"].values()))) + " |")  # fmt: skip

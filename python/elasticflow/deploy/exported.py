@@ -389,7 +389,8 @@ class ExportedPolicy:
     """An exported policy, ready to call from a control loop's inference thread.
 
     Args:
-        path: an exported file (``.pt`` TorchScript or ``.pt2``), or ``"default"``.
+        path: an exported file (``.pt`` TorchScript or ``.pt2``), ``"default"`` or a shipped
+            model's name (:data:`elasticflow.shipped.SHIPPED`).
         guidance_scale: guidance scale ``w`` (default: the export's); ``w = 1`` runs unguided.
         horizon_s: fixed control horizon ``T`` (s) within the model's range; ``None``: the
             model's own choice (elastic horizon head).

@@ -56,7 +56,8 @@ class ChunkPolicy:
 
     Args:
         path: a checkpoint folder or ``.safetensors`` file (``elasticflow train`` writes
-            ``runs/NAME/last``), or ``"default"`` (the shipped policy).
+            ``runs/NAME/last``), ``"default"`` (the shipped policy) or another shipped model's
+            name.
         nfe: network evaluations per chunk (default: the objective's; MeanFlow: 1).
         guidance_scale: guidance scale ``w`` (1 = no guidance; default: the checkpoint's
             operating point).
