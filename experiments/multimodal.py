@@ -24,7 +24,8 @@ Usage::
     .venv/bin/python experiments/multimodal.py paths ROW [ROW ...]  # docs/multimodal/paths.png
 
 ``run`` skips a row whose JSON exists and a training whose ``last`` checkpoint exists. Rows are
-``<training>__r<R>`` (a plan every R control steps), with ``-nfe<N>`` for a sampler of N steps.
+``<training>__r<R>`` (a plan every R control steps), with ``-nfe<N>`` for a sampler of N steps
+and ``-T<seconds>`` for a forced horizon.
 """
 
 from __future__ import annotations
@@ -99,22 +100,29 @@ def train_command(training: str) -> list[str]:
             *training_overrides(training)]  # fmt: skip
 
 
-def parse_row(row: str) -> tuple[str, int, int | None]:
-    """``<training>__r<R>[-nfe<N>]`` -> (training, replan interval, NFE or None)."""
+def parse_row(row: str) -> tuple[str, int, int | None, float | None]:
+    """``<training>__r<R>[-nfe<N>][-T<seconds>]`` -> (training, replan interval, NFE or None,
+    forced horizon or None)."""
     training, sep, rest = row.partition("__r")
+    rest, _, horizon = rest.partition("-T")
     replan, _, nfe = rest.partition("-nfe")
-    if not sep or not replan.isdigit() or (nfe and not nfe.isdigit()):
-        raise ValueError(f"row {row!r}: expected TRAINING__rR[-nfeN]")
+    try:
+        t = float(horizon) if horizon else None
+    except ValueError:
+        t = -1.0
+    if not sep or not replan.isdigit() or (nfe and not nfe.isdigit()) or (t is not None and t <= 0):
+        raise ValueError(f"row {row!r}: expected TRAINING__rR[-nfeN][-TSECONDS]")
     training_overrides(training)
-    return training, int(replan), int(nfe) if nfe else None
+    return training, int(replan), int(nfe) if nfe else None, t
 
 
 def eval_command(row: str, episodes: int) -> list[str]:
-    training, replan, nfe = parse_row(row)
+    training, replan, nfe, horizon = parse_row(row)
     cmd = [BIN, "eval", "--model", str(RUNS / training / "last"), "--tasks", "multimodal",
            "--episodes", str(episodes), "--replan-every", str(replan), "--coverage", "10",
            "--json", str(OUT.relative_to(ROOT) / f"{row}.json"), "--name", row]  # fmt: skip
-    return cmd + (["--nfe", str(nfe)] if nfe else [])
+    return (cmd + (["--nfe", str(nfe)] if nfe else [])
+            + (["--horizon", f"{horizon:g}"] if horizon else []))  # fmt: skip
 
 
 def _sh(cmd: list[str]) -> int:
@@ -125,7 +133,7 @@ def _sh(cmd: list[str]) -> int:
 def run_row(row: str, episodes: int) -> int:
     """Trains the row's model if its checkpoint is missing, evaluates it, and records the
     training's command and cost in the row's JSON."""
-    training, _, _ = parse_row(row)
+    training = parse_row(row)[0]
     out = OUT / f"{row}.json"
     if out.exists():
         print(f"{row}: {out} exists, skipped")
@@ -236,8 +244,10 @@ def paths_plot(rows: list[str], out: Path) -> int:
     return 0
 
 
-#: Open-loop samples: chunks drawn per initial state.
-SAMPLES = 16
+#: Open-loop samples: chunks drawn per initial state, and the control steps compared (the first
+#: 0.2 s, the shortest horizon: which way a chunk sets off; the two routes of reach-wall,
+#: button-press-wall and the dial differ from the first step).
+SAMPLES, WINDOW = 16, 16
 #: A task whose two routes differ less than this over a chunk's steps (mean squared action,
 #: xyz) is not counted: both routes start the same way there (push-wall, pick-place-wall).
 SAME_START_MSE = 1e-3
@@ -273,8 +283,8 @@ def _pairs(path: str) -> dict[str, list[tuple[Any, Any, Any, str]]]:
 def open_loop_samples(spec: str, horizon: float | None = None, data: str = "50") -> dict[str, Any]:
     """``TRAINING[:NFE]``: at each paired initial state (where the demonstrations are exactly
     bimodal), SAMPLES chunks with independent noise, ``T`` the policy's own (or ``horizon``).
-    Each chunk's control steps (xyz; as many as it and both demonstrations have) are labelled
-    by the nearest of the two demonstrations and their mean."""
+    Each chunk's first WINDOW control steps (xyz) are labelled by the nearest of the two
+    demonstrations and their mean."""
     import numpy as np
     import torch
 
@@ -297,7 +307,7 @@ def open_loop_samples(spec: str, horizon: float | None = None, data: str = "50")
         for i, (knots, t) in enumerate(zip(chunks.knots, chunks.horizon_s, strict=True)):
             _, a, b, _ = pairs[i // SAMPLES]
             steps = resample_chunk(knots, float(t), policy.control_hz)[:, :3]
-            n = min(len(steps), len(a), len(b))
+            n = min(WINDOW, len(steps), len(a), len(b))
             a3, b3 = a[:n, :3], b[:n, :3]
             refs = {"first": a3, "second": b3, "mean": (a3 + b3) / 2}
             dist = {k: float(np.mean((steps[:n] - r) ** 2)) for k, r in refs.items()}
@@ -359,7 +369,7 @@ def samples(specs: list[str], out: Path, horizon: float | None) -> int:
     check_output("--out", out, overwrite=True)  # a file this script wrote, never another
     argv = ["python", "experiments/multimodal.py", "samples", *specs, "--out",
             str(out.resolve().relative_to(ROOT))]  # fmt: skip
-    data = {"samples_per_state": SAMPLES, "horizon_s": horizon,
+    data = {"samples_per_state": SAMPLES, "window_steps": WINDOW, "horizon_s": horizon,
             "command": shlex.join(argv + ([] if horizon is None else ["--horizon", str(horizon)])),
             "route_labels_s": route_labels(),
             "rows": {spec: open_loop_samples(spec, horizon) for spec in specs}}  # fmt: skip
