@@ -99,13 +99,13 @@ def run(row: str) -> int:
     return subprocess.run(cmd, cwd=ROOT).returncode
 
 
-def success(result: dict[str, Any]) -> tuple[float, float, int]:
+def success(result: dict[str, Any], model: str) -> tuple[float, float, int]:
     """(success, binomial standard error, episodes) pooled over the tasks that count: every
     task on MT50; the five wall and dial tasks (not the controls) on the multimodal set."""
     from elasticflow.benchmark.multimodal import MULTIMODAL_TASKS
 
     tasks = [v for t, v in result["tasks"].items()
-             if t not in MULTIMODAL_TASKS or not MULTIMODAL_TASKS[t].control]  # fmt: skip
+             if model == "mt50" or not MULTIMODAL_TASKS[t].control]  # fmt: skip
     n = sum(v["episodes"] for v in tasks)
     p = sum(v["success_rate"] * v["episodes"] for v in tasks) / max(n, 1)
     return p, math.sqrt(p * (1 - p) / max(n, 1)), n
@@ -131,7 +131,7 @@ def table() -> int:
                 if r is None:
                     cells.append("-")
                     continue
-                p, se, _ = success(r)
+                p, se, _ = success(r, model)
                 cells.append(f"{100 * p:.1f} +- {100 * se:.1f} %, jerk {r['jerk_mean']:.3g}")
             print(f"| {v} | " + " | ".join(cells) + " |")
     return 0
@@ -147,7 +147,7 @@ def plot(out: Path) -> int:
     fig, axes = plt.subplots(1, len(MODELS), figsize=(4.2 * len(MODELS), 3.2), squeeze=False)
     for ax, (model, (spec, tasks, _, delays)) in zip(axes[0], MODELS.items(), strict=True):
         for v in VARIANTS:
-            pts = [(d, success(r)) for d in delays if (r := _load(f"{model}-{v}-d{d}"))]
+            pts = [(d, success(r, model)) for d in delays if (r := _load(f"{model}-{v}-d{d}"))]
             if not pts:
                 continue
             xs = [d for d, _ in pts]

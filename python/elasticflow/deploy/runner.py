@@ -145,7 +145,8 @@ class RealtimeRunner:
 
     Args:
         model: an exported model file (``elasticflow export``), ``"default"`` (the shipped
-            policy) or another shipped model's name (``"elasticflow-multimodal"``), or a loaded :class:`~elasticflow.deploy.exported.ExportedPolicy` (or any
+            policy) or another shipped model's name (``"elasticflow-multimodal"``), or a
+            loaded :class:`~elasticflow.deploy.exported.ExportedPolicy` (or any
             :class:`ChunkModel`).
         robot: a :class:`~elasticflow.deploy.robot.Robot`.
         control_hz: tick rate (Hz); default: the robot's rate, else the model's training rate.
