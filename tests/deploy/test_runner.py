@@ -543,3 +543,9 @@ def test_a_robots_outcome_is_checked_and_never_costs_the_report() -> None:
     assert robot_outcome(Good()) == {"route": "left"}
     assert robot_outcome(Raises()) == {"error": "outcome() raised RuntimeError: encoder unplugged"}
     assert "not a dict" in robot_outcome(NotADict())["error"]
+
+    class NotJson:
+        def outcome(self) -> dict[str, object]:
+            return {"route": object()}
+
+    assert "not JSON" in robot_outcome(NotJson())["error"]

@@ -23,6 +23,7 @@ not block on motion).
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass
 from typing import Any, Protocol, runtime_checkable
 
@@ -122,4 +123,8 @@ def robot_outcome(robot: object) -> dict[str, Any]:
         return {"error": f"outcome() raised {type(e).__name__}: {e}"}
     if not isinstance(out, dict) or not all(isinstance(k, str) for k in out):
         return {"error": f"outcome() returned {type(out).__name__}, not a dict with str keys"}
+    try:  # the report is written as JSON: a value that is not would cost it at the end
+        json.dumps(out, allow_nan=True)
+    except (TypeError, ValueError) as e:
+        return {"error": f"outcome() returned a value that is not JSON: {e}"}
     return dict(out)

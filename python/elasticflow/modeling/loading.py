@@ -65,7 +65,7 @@ def register_backbone(name: str, cls: type[PolicyBase]) -> None:
 def resolve_model_path(spec: str | Path) -> Path:
     """``"default"`` or a shipped name (:data:`elasticflow.shipped.SHIPPED`) -> that shipped
     policy folder; anything else is a checkpoint folder or file that must exist."""
-    shipped = DEFAULT_MODEL if str(spec) == "default" else shipped_checkpoint(spec)
+    shipped = shipped_checkpoint(spec)
     if shipped is not None:
         if not shipped.is_dir():
             raise FileNotFoundError(
