@@ -95,9 +95,12 @@ def training_overrides(training: str) -> list[str]:
             "train.ckpt_every=1000", f"train.out_dir={RUNS / training}"]  # fmt: skip
 
 
-def train_command(training: str) -> list[str]:
+def train_command(training: str, threads: int = 0) -> list[str]:
+    """The training's command; ``threads`` > 0 pins torch to that many CPU threads (two
+    single-thread trainings side by side train about 1.35x faster than one on both cores)."""
     return [BIN, "train", "--config", "metaworld", "--no-progress",
-            *training_overrides(training)]  # fmt: skip
+            *training_overrides(training),
+            *([f"train.threads={threads}"] if threads > 0 else [])]  # fmt: skip
 
 
 def parse_row(row: str) -> tuple[str, int, int | None, float | None]:
@@ -130,7 +133,7 @@ def _sh(cmd: list[str]) -> int:
     return subprocess.run(cmd, cwd=ROOT).returncode
 
 
-def run_row(row: str, episodes: int) -> int:
+def run_row(row: str, episodes: int, threads: int = 0) -> int:
     """Trains the row's model if its checkpoint is missing, evaluates it, and records the
     training's command and cost in the row's JSON."""
     training = parse_row(row)[0]
@@ -138,7 +141,7 @@ def run_row(row: str, episodes: int) -> int:
     if out.exists():
         print(f"{row}: {out} exists, skipped")
         return 0
-    if not (ROOT / RUNS / training / "last").exists() and _sh(train_command(training)):
+    if not (ROOT / RUNS / training / "last").exists() and _sh(train_command(training, threads)):
         return 1
     OUT.mkdir(parents=True, exist_ok=True)
     if _sh(eval_command(row, episodes)):
@@ -146,7 +149,7 @@ def run_row(row: str, episodes: int) -> int:
     result = json.loads(out.read_text())
     cfg = json.loads((ROOT / RUNS / training / "last" / "config.json").read_text())
     result["config"].update(
-        train_command=shlex.join(train_command(training)),
+        train_command=shlex.join(train_command(training, cfg["config"]["train"].get("threads", 0))),
         train_steps=cfg.get("step"),
         train_seconds=cfg.get("train_seconds"),
     )
@@ -193,6 +196,63 @@ def table() -> int:
         print(f"| {path.stem} | {100 * main['success']:.1f} +- {100 * main['se']:.1f} % | "
               f"{main['balanced']} of {len(main['tasks'])} | {100 * ctrl['success']:.1f} % | "
               f"{'; '.join(cells)} | {secs:.0f} |" if secs else "| - |")  # fmt: skip
+    return 0
+
+
+def _seed_rows(template: str) -> dict[int, dict[str, Any]]:
+    """``<objective>-s*__r<R>...`` -> {seed: that row's wall/dial statistics} for every seed
+    whose row JSON exists."""
+    if template.count("-s*__r") != 1:
+        raise ValueError(f"{template!r}: expected OBJECTIVE[@DATA]-s*__rR[-nfeN][-TSECONDS]")
+    found = {}
+    for path in OUT.glob(template.replace("*", "[0-9]*") + ".json"):
+        seed = path.stem[len(template.split("*")[0]) :].split("__r")[0]
+        if seed.isdigit() and path.stem == template.replace("*", seed):
+            found[int(seed)] = _stats(json.loads(path.read_text()), False)
+    return dict(sorted(found.items()))
+
+
+def seeds(templates: list[str], out: Path) -> int:
+    """Mean success over training seeds with the standard error of the seed means, and each
+    row's difference to the first one with a 95 % Welch interval (t quantile). Prints the
+    markdown table and writes ``out``."""
+    from scipy import stats
+
+    rows: dict[str, dict[str, Any]] = {}
+    for tpl in templates:
+        per_seed = _seed_rows(tpl)
+        if len(per_seed) < 2:
+            print(f"{tpl}: {len(per_seed)} seed rows in {OUT}; need at least 2", file=sys.stderr)
+            return 2
+        xs = [v["success"] for v in per_seed.values()]
+        n, mean = len(xs), sum(xs) / len(xs)
+        sd = math.sqrt(sum((x - mean) ** 2 for x in xs) / (n - 1))
+        tasks = {t: sum(v["tasks"][t]["success_rate"] for v in per_seed.values()) / n
+                 for t in next(iter(per_seed.values()))["tasks"]}  # fmt: skip
+        rows[tpl] = {"seeds": list(per_seed), "success": xs, "mean": mean, "sd": sd,
+                     "se": sd / math.sqrt(n), "n": n, "tasks": tasks,
+                     "balanced": [v["balanced"] for v in per_seed.values()]}  # fmt: skip
+    first = rows[templates[0]]
+    print(f"| row | seeds | per seed | mean +- se | difference to {templates[0]} (95 % Welch) |")
+    print("| --- | --- | --- | --- | --- |")
+    for tpl, r in rows.items():
+        diff = ""
+        if tpl != templates[0]:
+            d = first["mean"] - r["mean"]
+            se = math.hypot(first["se"], r["se"])
+            df = se**4 / (first["se"] ** 4 / (first["n"] - 1) + r["se"] ** 4 / (r["n"] - 1))
+            half = float(stats.t.ppf(0.975, df)) * se
+            r["difference"] = {"first_minus_row": d, "se": se, "df": df,
+                               "ci95": [d - half, d + half]}  # fmt: skip
+            diff = f"{100 * d:+.1f} ({100 * (d - half):+.1f} to {100 * (d + half):+.1f})"
+        per = ", ".join(f"{100 * x:.1f}" for x in r["success"])
+        print(f"| {tpl} | {r['n']} | {per} | {100 * r['mean']:.1f} +- {100 * r['se']:.1f} % "
+              f"| {diff} |")  # fmt: skip
+    from elasticflow.outputs import report_text
+
+    cmd = shlex.join(["python", "experiments/multimodal.py", "seeds", *templates])
+    out.write_text(report_text({"command": cmd, "rows": rows}, "multimodal seeds"))
+    print(f"wrote {out}")
     return 0
 
 
@@ -393,15 +453,30 @@ def main() -> int:
     r = sub.add_parser("run")
     r.add_argument("rows", nargs="+")
     r.add_argument("--episodes", type=int, default=100)
+    r.add_argument(
+        "--train-threads",
+        type=int,
+        default=0,
+        help="torch threads of a training this run starts (0: every core)",
+    )
     sub.add_parser("table")
     pp = sub.add_parser("paths")
     pp.add_argument("rows", nargs="+")
     pp.add_argument("--out", type=Path, default=OUT / "paths.png")
+    se = sub.add_parser("seeds", help="mean over training seeds and 95 % Welch differences")
+    se.add_argument("templates", nargs="+", help="rows with the seed as *, e.g. ef12k-s*__r4")
+    se.add_argument("--out", type=Path, default=OUT / "seeds.json")
     sp = sub.add_parser("samples", help="open-loop chunk modes at the paired initial states")
     sp.add_argument("specs", nargs="+", help="TRAINING[:NFE], e.g. ef12k-s0 cfm12k-s0:10")
     sp.add_argument("--out", type=Path, default=OUT / "samples.json")
     sp.add_argument("--horizon", type=float, default=None, help="force T (s)")
     args = p.parse_args()
+    if args.cmd == "seeds":
+        try:
+            return seeds(args.templates, args.out)
+        except ValueError as e:
+            print(e, file=sys.stderr)
+            return 2
     if args.cmd == "samples":
         return samples(args.specs, args.out, args.horizon)
     if args.cmd == "paths":
@@ -418,7 +493,7 @@ def main() -> int:
         except ValueError as e:
             print(e, file=sys.stderr)
             return 2
-        if run_row(row, args.episodes):
+        if run_row(row, args.episodes, args.train_threads):
             return 1
     return 0
 
