@@ -6,6 +6,7 @@ The real-time hot path is Rust (``elasticflow._core``), re-exported here:
 - :func:`resample_chunk`, :class:`ChunkResampler` -- a chunk of ``K`` knots over a horizon ``T``
   turned into ``round(T * control_hz)`` control steps (natural cubic spline or linear).
 - :func:`interpolate` -- the same interpolation evaluated at arbitrary times.
+- :func:`interpolate_windows` -- a batch of windows of different lengths in one call.
 - :func:`horizon_labels` -- the elastic-horizon label of every demonstration step.
 - :func:`jerk`, :class:`JerkAccumulator` -- the jerk metric, batch and streaming.
 - :class:`ActionScheduler` -- the ring buffer between inference and the control tick.
@@ -45,6 +46,7 @@ from elasticflow._core import (
     fourier_features,
     horizon_labels,
     interpolate,
+    interpolate_windows,
     jerk,
     resample_chunk,
 )
@@ -65,6 +67,7 @@ __all__ = [
     "fourier_features",
     "horizon_labels",
     "interpolate",
+    "interpolate_windows",
     "jerk",
     "resample_chunk",
 ]

@@ -19,6 +19,7 @@ __all__ = [
     "fourier_features",
     "horizon_labels",
     "interpolate",
+    "interpolate_windows",
     "jerk",
     "resample_chunk",
 ]
@@ -44,6 +45,16 @@ def interpolate(
     knots: _FloatArray, span_s: float, times_s: _FloatArray, method: str = "cubic"
 ) -> _F32:
     """``knots`` ``[K, D]`` uniform over ``[0, span_s]``, evaluated at ``times_s`` -> ``[N, D]``."""
+
+def interpolate_windows(
+    windows: _FloatArray,
+    rows: npt.ArrayLike,
+    span_s: _FloatArray,
+    times_s: _FloatArray,
+    method: str = "cubic",
+) -> npt.NDArray[np.float32]:
+    """Window ``b``: the first ``rows[b]`` rows of ``windows`` ``[B, W, D]``, uniform over
+    ``[0, span_s[b]]``, evaluated at ``times_s[b]`` (``[B, N]`` s) -> float32 ``[B, N, D]``."""
 
 def horizon_labels(
     actions: _FloatArray,

@@ -327,6 +327,69 @@ def test_uniform_horizons_stay_in_range_and_vary(demo_file: Path) -> None:
         ChunkSampler(ds, NormStats.from_dataset(ds), 8, (0.2, 0.8), t_max=0.6)
 
 
+def test_knots_batch_equals_the_per_sample_chunks(
+    demo_file: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The batched Rust resampling (what uniform-horizon training runs) gives every sample's
+    ``chunk_knots`` bit for bit: on and off the control grid, near a demo's end, across demos."""
+    ds = loaded(demo_file, image_keys=[])
+    sampler = ChunkSampler(ds, NormStats.from_dataset(ds), 8, (0.2, 0.8), seed=3)
+    rng = np.random.default_rng(0)
+    idx = np.array([0, 1, 29, 30, 54, 69, len(sampler) - 1, 12])
+    hs = sampler.draw_horizons(rng, len(idx))
+    hs[-1] = np.float32(0.5)  # a whole number of 20 Hz steps
+    assert hs.dtype == np.float32 and hs.min() >= 0.2 and hs.max() <= 0.8
+    got = sampler.knots_batch(idx, hs)
+    assert got.shape == (len(idx), 8, 3) and got.dtype == np.float32
+    for row, (i, h) in enumerate(zip(idx, hs, strict=True)):
+        j, step = sampler._locate(int(i))
+        want = chunk_knots(sampler._actions[j], step, float(h), HZ, 8)
+        np.testing.assert_array_equal(got[row], want)
+    monkeypatch.setattr(chunks, "_rust_interpolate_windows", None)  # the NumPy mirror
+    np.testing.assert_allclose(sampler.knots_batch(idx, hs), got, atol=1e-5)
+    monkeypatch.undo()
+    with pytest.raises(ValueError, match=r"need B >= 1 indices and B horizons, got 2 and 1"):
+        sampler.knots_batch([0, 1], [0.3])
+    with pytest.raises(IndexError, match=r"out of range for 95 samples"):
+        sampler.knots_batch([95], [0.3])
+    with pytest.raises(ValueError, match=r"at least one control step"):
+        sampler.knots_batch([0], [0.01])
+    with pytest.raises(ValueError, match=r"at least one control step"):
+        sampler.knots_batch([0], [float("nan")])
+    label = ChunkSampler(ds, NormStats.from_dataset(ds), 6, "label", t_min=0.2, t_max=1.0)
+    with pytest.raises(ValueError, match=r"label mode"):
+        label.draw_horizons(rng, 3)
+
+
+def test_states_and_instructions_follow_the_sample_order(demo_file: Path) -> None:
+    ds = loaded(demo_file, image_keys=[])
+    sampler = ChunkSampler(ds, NormStats.from_dataset(ds), 8, (0.2, 0.8))
+    states, texts = sampler.states(), sampler.instructions()
+    assert states.shape == (len(sampler), 9) and len(texts) == len(sampler)
+    for i in (0, 24, 25, 60, len(sampler) - 1):
+        s = sampler[i]
+        np.testing.assert_array_equal(states[i], s["state"])
+        assert texts[i] == s["instruction"]
+
+
+def test_interpolate_windows_binding_names_bad_arguments() -> None:
+    w = np.zeros((2, 4, 1), np.float32)
+    t = np.zeros((2, 3))
+    assert _core.interpolate_windows(w, [4, 2], [1.0, 0.5], t).shape == (2, 3, 1)
+    with pytest.raises(TypeError, match=r"rows: expected an integer array"):
+        _core.interpolate_windows(w, [4.0, 2.0], [1.0, 0.5], t)
+    with pytest.raises(ValueError, match=r"rows: entry 1 is negative"):
+        _core.interpolate_windows(w, [4, -2], [1.0, 0.5], t)
+    with pytest.raises(ValueError, match=r"rows: row 1: need 2..=4 knots, got 5"):
+        _core.interpolate_windows(w, [4, 5], [1.0, 0.5], t)
+    with pytest.raises(ValueError, match=r"expected 2 entries \(the windows' batch\)"):
+        _core.interpolate_windows(w, [4, 2], [1.0], t)
+    with pytest.raises(ValueError, match=r"windows: expected a 3-D array"):
+        _core.interpolate_windows(w[0], [4], [1.0], t[:1])
+    with pytest.raises(ValueError, match=r"span_s: must be > 0"):
+        _core.interpolate_windows(w, [4, 2], [1.0, 0.0], t)
+
+
 def test_label_horizons_come_from_horizon_labels(demo_file: Path) -> None:
     ds = loaded(demo_file, image_keys=[])
     stats = NormStats.from_dataset(ds)
@@ -463,3 +526,4 @@ def test_inconsistent_shapes_are_errors(tmp_path: Path) -> None:
 
 def test_module_uses_the_rust_interpolation() -> None:
     assert chunks._rust_interpolate is _core.interpolate
+    assert chunks._rust_interpolate_windows is _core.interpolate_windows

@@ -171,3 +171,33 @@ def test_compiled_training_follows_the_eager_run(demo_file: Path, tmp_path: Path
         losses[flag] = [float(r["loss"]) for r in rows(out / "log.csv")]
     assert len(losses[True]) == 6
     assert losses[True] == pytest.approx(losses[False], rel=1e-3, abs=1e-5)
+
+
+def test_uniform_horizon_batches_are_resampled_per_batch(demo_file: Path, tmp_path: Path) -> None:
+    """Uniform-horizon training takes the precomputed path: each batch draws its horizons and
+    its knots are those horizons' chunks (:meth:`ChunkSampler.knots_batch`), the same batches
+    again for the same seed and epoch (what a resumed run sees)."""
+    from elasticflow.modeling.language import make_language_encoder
+    from elasticflow.training.chunks import chunk_knots
+    from elasticflow.training.train import PrecomputedBatches, make_dataset
+
+    over = [*DIMS, f"train.data=[{demo_file}]", f"train.out_dir={tmp_path}"]
+    cfg = load_config("tiny", [*over, "train.horizon=uniform"])
+    _, _, sampler = make_dataset(cfg)
+    assert sampler.mode == "uniform"
+    language = make_language_encoder(cfg.model.language_encoder)
+    first = next(iter(PrecomputedBatches(sampler, language, 8, seed=5, start_epoch=2)))
+    again = next(iter(PrecomputedBatches(sampler, language, 8, seed=5, start_epoch=2)))
+    torch.testing.assert_close(first["actions"], again["actions"], rtol=0, atol=0)
+    h = first["horizon"]
+    assert h.shape == (8,) and len(set(h.tolist())) == 8
+    assert cfg.model.t_min <= float(h.min()) and float(h.max()) <= cfg.model.t_max
+    states = torch.from_numpy(sampler.states())
+    for row in range(8):
+        i = int(torch.nonzero((states == first["state"][row]).all(dim=1))[0, 0])
+        j, step = sampler._locate(i)
+        want = chunk_knots(sampler._actions[j], step, float(h[row]), sampler.control_hz,
+                           cfg.model.num_knots)  # fmt: skip
+        torch.testing.assert_close(first["actions"][row], torch.from_numpy(want), rtol=0, atol=0)
+    result = train(cfg, progress=False)
+    assert result.steps == 30 and torch.isfinite(torch.tensor(result.final_loss))

@@ -116,56 +116,143 @@ fn natural_spline_curvature(k: usize) -> DMatrix<f64> {
     c
 }
 
+/// The checks of [`Resampler::new`]: `2 <= knots <= MAX_KNOTS`, the output size, a finite
+/// positive span and finite times.
+fn check_resampler_args(knots: usize, span_s: f64, times_s: &[f64]) -> Result<()> {
+    if knots < 2 {
+        return Err(CoreError::value(
+            "knots",
+            format!("need at least 2 knots, got {knots}"),
+        ));
+    }
+    if knots > MAX_KNOTS {
+        return Err(CoreError::value(
+            "knots",
+            format!("at most {MAX_KNOTS} knots are supported, got {knots}"),
+        ));
+    }
+    crate::error::check_size("knots", knots, times_s.len().max(1), 2)?;
+    crate::error::check_positive("horizon_s", span_s)?;
+    if let Some(i) = times_s.iter().position(|t| !t.is_finite()) {
+        return Err(CoreError::NonFinite {
+            arg: "times_s",
+            index: i,
+        });
+    }
+    Ok(())
+}
+
+/// The `K x N` weights (column `n`: the weight of each knot in sample `n`) of `knots` knots
+/// over `[0, span_s]` at `times_s`; `ct` is the transposed curvature map of the cubic method
+/// ([`natural_spline_curvature`]), `None` for linear. Arguments checked by the caller.
+fn weights_t(
+    knots: usize,
+    span_s: f64,
+    times_s: &[f64],
+    ct: Option<&DMatrix<f64>>,
+) -> DMatrix<f32> {
+    let h = span_s / (knots - 1) as f64;
+    let mut weights_t = DMatrix::<f32>::zeros(knots, times_s.len());
+    for (n, &t) in times_s.iter().enumerate() {
+        let x = (t.clamp(0.0, span_s) / h).clamp(0.0, (knots - 1) as f64);
+        let seg = (x.floor() as usize).min(knots - 2);
+        let u = x - seg as f64;
+        let mut col = weights_t.column_mut(n);
+        if let Some(ct) = ct {
+            let a = (1.0 - u).powi(3) - (1.0 - u);
+            let b = u.powi(3) - u;
+            let (c0, c1) = (ct.column(seg), ct.column(seg + 1));
+            for ((w, &p), &q) in col.iter_mut().zip(c0.iter()).zip(c1.iter()) {
+                *w = (a * p + b * q) as f32;
+            }
+        }
+        col[seg] += (1.0 - u) as f32;
+        col[seg + 1] += u as f32;
+    }
+    weights_t
+}
+
+/// Evaluates a batch of windows in one call, each exactly as [`Resampler::new`] +
+/// [`Resampler::apply`] would: window `b` is the first `rows[b]` rows of `windows[b]`
+/// (`windows` row-major `[B, width, dim]`, rows past `rows[b]` are padding and not read),
+/// uniformly spaced over `[0, spans[b]]` seconds, evaluated at the `N` times of row `b` of
+/// `times` (row-major `[B, N]`, seconds). Returns row-major `[B, N, dim]`. The spline system of
+/// each distinct knot count is solved once per call, which is what makes this cheaper than `B`
+/// resamplers (training draws a horizon, and so a window length, per sample).
+///
+/// Errors on an empty batch, mismatched lengths, `rows[b]` outside `2..=width`, a span that is
+/// not finite and > 0, or a non-finite window value or time.
+pub fn interpolate_windows(
+    windows: &[f32],
+    width: usize,
+    dim: usize,
+    rows: &[usize],
+    spans: &[f64],
+    times: &[f64],
+    method: Interpolation,
+) -> Result<Vec<f32>> {
+    let batch = rows.len();
+    if batch == 0 || dim == 0 {
+        return Err(CoreError::value(
+            "windows",
+            format!("need a batch of at least one window with dim >= 1, got {batch} x {dim}"),
+        ));
+    }
+    crate::error::check_size("windows", batch, width, dim)?;
+    check_matrix("windows", windows, batch * width, dim)?;
+    check_finite("windows", windows)?;
+    if spans.len() != batch || times.len() % batch != 0 {
+        return Err(CoreError::Shape {
+            arg: "span_s / times_s",
+            expected: format!("({batch},) spans and ({batch}, N) times"),
+            got: format!("{} spans and {} times", spans.len(), times.len()),
+        });
+    }
+    let n = times.len() / batch;
+    crate::error::check_size("times_s", batch, n.max(1), dim)?;
+    let mut curvature: std::collections::BTreeMap<usize, DMatrix<f64>> = Default::default();
+    let mut out = vec![0.0f32; batch * n * dim];
+    for b in 0..batch {
+        let k = rows[b];
+        if !(2..=width).contains(&k) {
+            return Err(CoreError::value(
+                "rows",
+                format!("row {b}: need 2..={width} knots, got {k}"),
+            ));
+        }
+        let t = &times[b * n..(b + 1) * n];
+        crate::error::check_positive("span_s", spans[b])?;
+        check_resampler_args(k, spans[b], t)?;
+        let ct = match method {
+            Interpolation::Cubic => Some(
+                &*curvature
+                    .entry(k)
+                    .or_insert_with(|| natural_spline_curvature(k).transpose()),
+            ),
+            Interpolation::Linear => None,
+        };
+        let w = weights_t(k, spans[b], t, ct);
+        let start = b * width * dim;
+        let knots = DMatrixView::from_slice(&windows[start..start + k * dim], dim, k);
+        let mut o = DMatrixViewMut::from_slice(&mut out[b * n * dim..(b + 1) * n * dim], dim, n);
+        o.gemm(1.0, &knots, &w, 0.0);
+    }
+    Ok(out)
+}
+
 impl Resampler {
     /// Builds the map from `knots` uniformly spaced knots over `[0, span_s]` (knot `k` at
     /// `k * span_s / (knots - 1)`) to the values at `times_s` (seconds, clamped to the span).
     ///
     /// Errors if `knots < 2`, `span_s` is not finite and > 0, or a time is not finite.
     pub fn new(knots: usize, span_s: f64, times_s: &[f64], method: Interpolation) -> Result<Self> {
-        if knots < 2 {
-            return Err(CoreError::value(
-                "knots",
-                format!("need at least 2 knots, got {knots}"),
-            ));
-        }
-        if knots > MAX_KNOTS {
-            return Err(CoreError::value(
-                "knots",
-                format!("at most {MAX_KNOTS} knots are supported, got {knots}"),
-            ));
-        }
-        crate::error::check_size("knots", knots, times_s.len().max(1), 2)?;
-        crate::error::check_positive("horizon_s", span_s)?;
-        if let Some(i) = times_s.iter().position(|t| !t.is_finite()) {
-            return Err(CoreError::NonFinite {
-                arg: "times_s",
-                index: i,
-            });
-        }
-        let h = span_s / (knots - 1) as f64;
-        let curvature = match method {
-            Interpolation::Cubic => Some(natural_spline_curvature(knots)),
+        check_resampler_args(knots, span_s, times_s)?;
+        // Rows of C transposed into contiguous columns: ct[(j, i)] = C[(i, j)].
+        let ct = match method {
+            Interpolation::Cubic => Some(natural_spline_curvature(knots).transpose()),
             Interpolation::Linear => None,
         };
-        // Rows of C transposed into contiguous columns: ct[(j, i)] = C[(i, j)].
-        let ct = curvature.map(|c| c.transpose());
-        let mut weights_t = DMatrix::<f32>::zeros(knots, times_s.len());
-        for (n, &t) in times_s.iter().enumerate() {
-            let x = (t.clamp(0.0, span_s) / h).clamp(0.0, (knots - 1) as f64);
-            let seg = (x.floor() as usize).min(knots - 2);
-            let u = x - seg as f64;
-            let mut col = weights_t.column_mut(n);
-            if let Some(ct) = &ct {
-                let a = (1.0 - u).powi(3) - (1.0 - u);
-                let b = u.powi(3) - u;
-                let (c0, c1) = (ct.column(seg), ct.column(seg + 1));
-                for ((w, &p), &q) in col.iter_mut().zip(c0.iter()).zip(c1.iter()) {
-                    *w = (a * p + b * q) as f32;
-                }
-            }
-            col[seg] += (1.0 - u) as f32;
-            col[seg + 1] += u as f32;
-        }
+        let weights_t = weights_t(knots, span_s, times_s, ct.as_ref());
         let weights = weights_t.transpose();
         Ok(Resampler {
             knots,
@@ -232,6 +319,117 @@ mod tests {
 
     fn knot_times(k: usize, span: f64) -> Vec<f64> {
         (0..k).map(|i| i as f64 * span / (k - 1) as f64).collect()
+    }
+
+    #[test]
+    fn windows_batch_equals_one_resampler_per_window() {
+        // Three windows of different lengths in a [3, 9, 2] buffer (padding 99), N = 5 times.
+        let (width, dim, n) = (9usize, 2usize, 5usize);
+        let rows = [9usize, 4, 2];
+        let spans = [0.4, 0.15, 0.0125];
+        let mut windows = vec![99.0f32; 3 * width * dim];
+        for (b, &k) in rows.iter().enumerate() {
+            for i in 0..k * dim {
+                windows[b * width * dim + i] = ((b * 31 + i * 7) % 11) as f32 * 0.3 - 1.0;
+            }
+        }
+        let times: Vec<f64> = (0..3)
+            .flat_map(|b| (0..n).map(move |j| j as f64 * spans[b] * 1.1 / (n - 1) as f64))
+            .collect();
+        for method in [Interpolation::Cubic, Interpolation::Linear] {
+            let out =
+                interpolate_windows(&windows, width, dim, &rows, &spans, &times, method).unwrap();
+            for (b, &k) in rows.iter().enumerate() {
+                let r = Resampler::new(k, spans[b], &times[b * n..(b + 1) * n], method).unwrap();
+                let start = b * width * dim;
+                let one = r.apply(&windows[start..start + k * dim], dim).unwrap();
+                assert_eq!(
+                    &out[b * n * dim..(b + 1) * n * dim],
+                    &one[..],
+                    "{method} row {b}"
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn windows_batch_names_what_is_wrong() {
+        let w = vec![0.0f32; 2 * 4];
+        let m = Interpolation::Cubic;
+        let err = |r: Result<Vec<f32>>| r.unwrap_err().to_string();
+        assert!(err(interpolate_windows(&w, 4, 1, &[], &[], &[], m)).starts_with("windows"));
+        assert!(err(interpolate_windows(
+            &w,
+            4,
+            1,
+            &[4, 5],
+            &[1.0, 1.0],
+            &[0.0, 0.0],
+            m
+        ))
+        .contains("row 1: need 2..=4 knots, got 5"));
+        assert!(err(interpolate_windows(
+            &w,
+            4,
+            1,
+            &[4, 1],
+            &[1.0, 1.0],
+            &[0.0, 0.0],
+            m
+        ))
+        .contains("got 1"));
+        assert!(err(interpolate_windows(
+            &w,
+            4,
+            1,
+            &[4, 4],
+            &[1.0, 0.0],
+            &[0.0, 0.0],
+            m
+        ))
+        .starts_with("span_s"));
+        assert!(err(interpolate_windows(
+            &w,
+            4,
+            1,
+            &[4, 4],
+            &[1.0],
+            &[0.0, 0.0],
+            m
+        ))
+        .starts_with("span_s / times_s"));
+        assert!(err(interpolate_windows(
+            &w,
+            3,
+            1,
+            &[3, 3],
+            &[1.0, 1.0],
+            &[0.0, 0.0],
+            m
+        ))
+        .starts_with("windows: expected shape"));
+        let mut nan = w.clone();
+        nan[5] = f32::NAN;
+        assert!(err(interpolate_windows(
+            &nan,
+            4,
+            1,
+            &[4, 4],
+            &[1.0, 1.0],
+            &[0.0, 0.0],
+            m
+        ))
+        .contains("flat index 5"));
+        assert!(err(interpolate_windows(
+            &w,
+            4,
+            1,
+            &[4, 4],
+            &[1.0, 1.0],
+            &[0.0, f64::NAN],
+            m
+        ))
+        .starts_with("times_s"));
     }
 
     #[test]

@@ -31,7 +31,7 @@ pub mod time_embedding;
 pub use control_tick::ControlTick;
 pub use error::{CoreError, Result};
 pub use horizon::{chunk_resampler, horizon_labels, num_control_steps, resample_chunk};
-pub use interpolation::{Interpolation, Resampler};
+pub use interpolation::{interpolate_windows, Interpolation, Resampler};
 pub use jerk::{jerk, JerkAccumulator};
 pub use logger::{infer_schema, LogCompression, LoggerOptions, LoggerStats, McapLogger, WhenFull};
 pub use scheduler::{ActionScheduler, PopStatus, SchedulerStats, SubmitReport};

@@ -83,17 +83,54 @@ pub fn read_floats(obj: &Bound<'_, PyAny>, arg: &str, ndims: &[usize]) -> PyResu
     Ok(arr)
 }
 
-/// Reads a 1-D array of times (or any float/int sequence) as `f64`, without rounding to f32.
-pub fn read_f64_vector(obj: &Bound<'_, PyAny>, arg: &str) -> PyResult<Vec<f64>> {
+/// Reads an `ndim`-D array of times (or any float/int sequence) as `f64`, without rounding to
+/// f32: the row-major values and the shape.
+pub fn read_f64_array(
+    obj: &Bound<'_, PyAny>,
+    arg: &str,
+    ndim: usize,
+) -> PyResult<(Vec<f64>, Vec<usize>)> {
     let np = obj.py().import("numpy")?;
     let arr = np.call_method1("asarray", (obj, "float64")).map_err(|e| {
         PyTypeError::new_err(format!(
-            "{arg}: expected a 1-D float array or sequence: {e}"
+            "{arg}: expected a {ndim}-D float array or sequence: {e}"
         ))
     })?;
     let arr = arr
         .cast::<PyArrayDyn<f64>>()
         .map_err(|_| PyTypeError::new_err(format!("{arg}: could not read as float64")))?;
+    let ro = arr.readonly();
+    let view = ro.as_array();
+    if view.ndim() != ndim {
+        return Err(PyValueError::new_err(format!(
+            "{arg}: expected a {ndim}-D array, got shape {:?}",
+            view.shape()
+        )));
+    }
+    Ok((view.iter().copied().collect(), view.shape().to_vec()))
+}
+
+/// Reads a 1-D array of times (or any float/int sequence) as `f64`, without rounding to f32.
+pub fn read_f64_vector(obj: &Bound<'_, PyAny>, arg: &str) -> PyResult<Vec<f64>> {
+    Ok(read_f64_array(obj, arg, 1)?.0)
+}
+
+/// Reads a 1-D array (or sequence) of non-negative integers; floats, bools and negative values
+/// are a `TypeError` / `ValueError` naming `arg`.
+pub fn read_counts(obj: &Bound<'_, PyAny>, arg: &str) -> PyResult<Vec<usize>> {
+    let np = obj.py().import("numpy")?;
+    let arr = np.call_method1("asarray", (obj,))?;
+    let kind: String = arr.getattr("dtype")?.getattr("kind")?.extract()?;
+    if kind != "i" && kind != "u" {
+        return Err(PyTypeError::new_err(format!(
+            "{arg}: expected an integer array, got dtype {}",
+            arr.getattr("dtype")?
+        )));
+    }
+    let arr = np.call_method1("asarray", (arr, "int64"))?;
+    let arr = arr
+        .cast::<PyArrayDyn<i64>>()
+        .map_err(|_| PyTypeError::new_err(format!("{arg}: could not read as int64")))?;
     let ro = arr.readonly();
     let view = ro.as_array();
     if view.ndim() != 1 {
@@ -102,7 +139,13 @@ pub fn read_f64_vector(obj: &Bound<'_, PyAny>, arg: &str) -> PyResult<Vec<f64>> 
             view.shape()
         )));
     }
-    Ok(view.iter().copied().collect())
+    view.iter()
+        .enumerate()
+        .map(|(i, &v)| {
+            usize::try_from(v)
+                .map_err(|_| PyValueError::new_err(format!("{arg}: entry {i} is negative ({v})")))
+        })
+        .collect()
 }
 
 /// Reads a 2-D array `[rows, cols]`; a 1-D array is taken as one column when `allow_1d`.

@@ -5,8 +5,8 @@
 mod convert;
 
 use convert::{
-    core_err, payload_to_json, read_f64_vector, read_matrix, read_vector, to_matrix, to_vector,
-    DETACH_ABOVE,
+    core_err, payload_to_json, read_counts, read_f64_array, read_f64_vector, read_floats,
+    read_matrix, read_vector, to_matrix, to_vector, DETACH_ABOVE,
 };
 use elasticflow_core as core;
 use numpy::{PyArray1, PyArray2, PyReadwriteArray1};
@@ -93,6 +93,48 @@ fn interpolate<'py>(
     })
     .map_err(core_err)?;
     to_matrix(py, out, times.len(), dim)
+}
+
+/// Evaluates a batch of windows in one call, each as `interpolate` would: window `b` is the
+/// first `rows[b]` rows of `windows[b]` (`[B, W, D]`; later rows are padding, not read),
+/// uniformly spaced over `[0, span_s[b]]` seconds, evaluated at `times_s[b]` (`[B, N]`,
+/// seconds). float32 `[B, N, D]`. Training uses it to resample a batch whose horizons, and so
+/// window lengths, differ per sample.
+#[pyfunction]
+#[pyo3(signature = (windows, rows, span_s, times_s, method = "cubic"))]
+fn interpolate_windows<'py>(
+    py: Python<'py>,
+    windows: &Bound<'py, PyAny>,
+    rows: &Bound<'py, PyAny>,
+    span_s: &Bound<'py, PyAny>,
+    times_s: &Bound<'py, PyAny>,
+    method: &str,
+) -> PyResult<Bound<'py, numpy::PyArray3<f32>>> {
+    let m = self::method(method)?;
+    let w = read_floats(windows, "windows", &[3])?;
+    let (batch, width, dim) = (w.shape[0], w.shape[1], w.shape[2]);
+    let rows = read_counts(rows, "rows")?;
+    let spans = read_f64_vector(span_s, "span_s")?;
+    let (times, tshape) = read_f64_array(times_s, "times_s", 2)?;
+    if rows.len() != batch || spans.len() != batch || tshape[0] != batch {
+        return Err(PyValueError::new_err(format!(
+            "rows / span_s / times_s: expected {batch} entries (the windows' batch), got {}, {} \
+             and {}",
+            rows.len(),
+            spans.len(),
+            tshape[0]
+        )));
+    }
+    let n = tshape[1];
+    let big = batch * n * dim > DETACH_ABOVE;
+    let data = w.data;
+    let out = run(py, big, || {
+        core::interpolate_windows(&data, width, dim, &rows, &spans, &times, m)
+    })
+    .map_err(core_err)?;
+    let arr = numpy::ndarray::Array3::from_shape_vec((batch, n, dim), out)
+        .map_err(|e| PyValueError::new_err(format!("internal shape error: {e}")))?;
+    Ok(numpy::IntoPyArray::into_pyarray(arr, py))
 }
 
 /// Elastic-horizon label of every step of a demonstration `actions` (`[L, D]`, one row every
@@ -785,6 +827,7 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(resample_chunk, m)?)?;
     m.add_function(wrap_pyfunction!(horizon_labels, m)?)?;
     m.add_function(wrap_pyfunction!(interpolate, m)?)?;
+    m.add_function(wrap_pyfunction!(interpolate_windows, m)?)?;
     m.add_function(wrap_pyfunction!(jerk, m)?)?;
     m.add_class::<ChunkResampler>()?;
     m.add_class::<JerkAccumulator>()?;

@@ -53,6 +53,7 @@ METHODS = ("cubic", "linear")
 # The Rust evaluation at arbitrary times (``elasticflow._core.interpolate``); older builds of the
 # extension lack it, and the NumPy mirror below (tested equal) is used instead.
 _rust_interpolate = getattr(_core, "interpolate", None)
+_rust_interpolate_windows = getattr(_core, "interpolate_windows", None)
 
 
 # --------------------------------------------------------------------------------------------
@@ -265,6 +266,7 @@ class ChunkSampler(Dataset[dict[str, Any]]):
         self._images = bool(ds.image_keys) and ds.load_images
         self._rng: np.random.Generator | None = None
         self._rng_key: int | None = None
+        self._concat: F32 | None = None
 
     @staticmethod
     def _check_arguments(
@@ -432,6 +434,64 @@ class ChunkSampler(Dataset[dict[str, Any]]):
             return float(np.float32(self._generator().uniform(self._lo, self._hi)))
         return float(np.float32(self._lo))
 
+    def draw_horizons(self, rng: np.random.Generator, size: int) -> F32:
+        """``size`` horizons (float32 seconds) uniform in the sampler's range, from ``rng``: the
+        draws of uniform mode for :meth:`knots_batch` (fixed mode: the fixed horizon)."""
+        if self.mode == "label":
+            raise ValueError("draw_horizons: label mode takes each step's label, not a draw")
+        return rng.uniform(self._lo, self._hi, size).astype(np.float32)
+
+    def knots_batch(self, indices: npt.ArrayLike, horizons: npt.ArrayLike) -> F32:
+        """The normalised knots ``[B, K, D]`` of samples ``indices`` (``[B]``) over ``horizons``
+        (``[B]`` seconds, each at least one control step), resampled in one call of the Rust core
+        (``interpolate_windows``): the values :func:`chunk_knots` gives per sample, so
+        ``knots_batch([i], [T])[0]`` is ``__getitem__(i)["actions"]`` when it draws ``T``."""
+        idx = np.asarray(indices, dtype=np.int64).reshape(-1)
+        t = np.asarray(horizons, dtype=np.float64).reshape(-1)
+        if idx.size == 0 or idx.shape != t.shape:
+            raise ValueError(f"knots_batch: need B >= 1 indices and B horizons, got "
+                             f"{idx.size} and {t.size}")  # fmt: skip
+        n = len(self)
+        if np.any((idx < 0) | (idx >= n)):
+            raise IndexError(f"knots_batch: an index is out of range for {n} samples")
+        hz, k = self.control_hz, self.num_knots
+        x = t * hz
+        if not np.all(np.isfinite(t) & (t > 0)) or np.any(np.floor(x + 0.5) < 1):
+            raise ValueError(f"horizons: each must be finite and at least one control step "
+                             f"(1 / {hz} s), got min {t.min()}")  # fmt: skip
+        steps = np.maximum(1, np.ceil(x - STEP_SLACK)).astype(np.int64)
+        span = steps * (1.0 / hz)  # as chunk_knots computes it, bit for bit
+        t_end = np.where(np.abs(x - steps) <= STEP_SLACK, span, t)
+        times = np.arange(k, dtype=np.float64)[None, :] * (t_end / (k - 1))[:, None]
+        j = np.searchsorted(self._offsets, idx, side="right") - 1
+        start, length = self._offsets[j], self._offsets[j + 1] - self._offsets[j]
+        step = idx - start
+        reach = np.minimum(step[:, None] + np.arange(int(steps.max()) + 1), length[:, None] - 1)
+        windows = self._all_actions()[start[:, None] + reach]
+        if _rust_interpolate_windows is None:
+            rows = zip(windows, steps, span, times, strict=True)
+            return np.stack(
+                [interpolate_numpy(w[: s + 1], p, q, self.method) for w, s, p, q in rows]
+            )
+        out = _rust_interpolate_windows(windows, steps + 1, span, times, self.method)
+        return np.asarray(out, dtype=np.float32)
+
+    def _all_actions(self) -> F32:
+        """The kept demos' normalised actions end to end, ``[len(self), D]`` (row ``i``: sample
+        ``i``'s first action), built once."""
+        if self._concat is None:
+            self._concat = np.concatenate(self._actions)
+        return self._concat
+
+    def states(self) -> F32:
+        """Every sample's normalised state, ``[len(self), S]`` float32 (row ``i``: sample ``i``)."""
+        return np.concatenate(self._states)
+
+    def instructions(self) -> list[str]:
+        """Every sample's instruction (entry ``i``: sample ``i``)."""
+        return [self.ds.demos[d].instruction for d, a in zip(self._kept, self._actions, strict=True)
+                for _ in range(a.shape[0])]  # fmt: skip
+
     def __getitem__(self, index: int) -> dict[str, Any]:
         """Sample ``index`` (see the class docstring for the keys, shapes and units)."""
         j, step = self._locate(int(index))
@@ -458,6 +518,7 @@ class ChunkSampler(Dataset[dict[str, Any]]):
     def __getstate__(self) -> dict[str, Any]:
         state = self.__dict__.copy()
         state["_rng"], state["_rng_key"] = None, None  # each process seeds its own generator
+        state["_concat"] = None  # rebuilt on demand
         return state
 
 

@@ -216,10 +216,14 @@ def make_dataset(cfg: Config) -> tuple[DemoDataset, NormStats, ChunkSampler]:
 
 
 class PrecomputedBatches:
-    """Training batches drawn from tensors built once: every sample of a deterministic
-    :class:`ChunkSampler` (fixed horizon or elastic labels, no images) is resampled to its
-    knots up front, and every instruction embedded once, so a training step indexes tensors
-    instead of running the per-sample spline, the collate and the language encoder.
+    """Training batches drawn from tensors built once, for a :class:`ChunkSampler` without
+    images: every instruction is embedded once and the states are stacked up front, so a
+    training step indexes tensors instead of running the per-sample path, the collate and the
+    language encoder.
+
+    - Fixed horizon or elastic labels: every sample's knots are computed up front.
+    - Uniform horizons: each batch draws its horizons (a generator seeded with ``(seed,
+      epoch)``) and resamples its knots in one Rust call (:meth:`ChunkSampler.knots_batch`).
 
     Each epoch is a fresh permutation of all samples (seeded with ``seed + epoch``); the last
     partial batch is dropped when there is at least one full batch. Yields the dict of
@@ -235,15 +239,20 @@ class PrecomputedBatches:
         seed: int,
         start_epoch: int = 0,
     ) -> None:
-        n = len(sampler)
-        samples = [sampler[i] for i in range(n)]
-        batch = collate(samples)
-        self.state: torch.Tensor = batch["state"]
-        self.actions: torch.Tensor = batch["actions"]
-        self.horizon: torch.Tensor = batch["horizon"]
-        texts = sorted(set(batch["instruction"]))
+        self.sampler = sampler
+        self.uniform = sampler.mode == "uniform"
+        self.actions: torch.Tensor | None = None
+        self.horizon: torch.Tensor | None = None
+        if self.uniform:
+            self.state = torch.from_numpy(sampler.states())
+            self.instructions: list[str] = sampler.instructions()
+        else:
+            batch = collate([sampler[i] for i in range(len(sampler))])
+            self.state = batch["state"]
+            self.actions, self.horizon = batch["actions"], batch["horizon"]
+            self.instructions = list(batch["instruction"])
+        texts = sorted(set(self.instructions))
         index = {text: i for i, text in enumerate(texts)}
-        self.instructions: list[str] = list(batch["instruction"])
         self.instruction_id = torch.tensor([index[s] for s in self.instructions])
         self.tokens, self.mask = language.encode(texts)
         self.batch_size = batch_size
@@ -253,19 +262,29 @@ class PrecomputedBatches:
     def __len__(self) -> int:
         return int(self.state.shape[0])
 
+    def _chunks(self, idx: torch.Tensor, rng: np.random.Generator) -> tuple[torch.Tensor, ...]:
+        """The knots ``[B, K, D]`` and horizons ``[B]`` (s) of samples ``idx``."""
+        if self.actions is not None and self.horizon is not None:
+            return self.actions[idx], self.horizon[idx]
+        horizons = self.sampler.draw_horizons(rng, int(idx.numel()))
+        knots = self.sampler.knots_batch(idx.numpy(), horizons)
+        return torch.from_numpy(knots), torch.from_numpy(horizons)
+
     def __iter__(self) -> Iterator[dict[str, Any]]:
         n = len(self)
         bs = min(self.batch_size, n)
         while True:
             g = torch.Generator().manual_seed(self.seed + self.epoch)
             perm = torch.randperm(n, generator=g)
+            rng = np.random.default_rng([self.seed, self.epoch])
             for lo in range(0, n - bs + 1, bs):
                 idx = perm[lo : lo + bs]
                 ids = self.instruction_id[idx]
+                actions, horizon = self._chunks(idx, rng)
                 yield {
                     "state": self.state[idx],
-                    "actions": self.actions[idx],
-                    "horizon": self.horizon[idx],
+                    "actions": actions,
+                    "horizon": horizon,
                     "instruction": [self.instructions[int(i)] for i in idx],
                     "tokens": self.tokens[ids],
                     "mask": self.mask[ids],
@@ -280,7 +299,7 @@ def _batches(
     start_epoch: int,
     language: LanguageEncoder | None = None,
 ) -> Iterator[dict[str, Any]]:
-    precomputable = sampler.mode in ("label", "fixed") and not cfg.train.image_keys
+    precomputable = not cfg.train.image_keys
     if language is not None and env.world == 1 and cfg.train.num_workers == 0 and precomputable:
         yield from PrecomputedBatches(
             sampler, language, cfg.train.batch_size, cfg.train.seed, start_epoch
