@@ -195,7 +195,7 @@ def table() -> int:
         secs = r["config"].get("train_seconds")
         print(f"| {path.stem} | {100 * main['success']:.1f} +- {100 * main['se']:.1f} % | "
               f"{main['balanced']} of {len(main['tasks'])} | {100 * ctrl['success']:.1f} % | "
-              f"{'; '.join(cells)} | {secs:.0f} |" if secs else "| - |")  # fmt: skip
+              f"{'; '.join(cells)} | {f'{secs:.0f}' if secs else '-'} |")  # fmt: skip
     return 0
 
 
