@@ -245,10 +245,13 @@ ROWS["fixed-short-r1"] = Row(
 )
 
 
-def train_command(training: str) -> list[str]:
+def train_command(training: str, threads: int = 0) -> list[str]:
+    """The training's command; ``threads`` > 0 pins torch to that many CPU threads (for two
+    single-thread trainings side by side)."""
     out = RUNS / training
     return [BIN, "train", "--config", "metaworld-dit", "--no-progress", *TRAININGS[training],
-            f"train.out_dir={out}"]  # fmt: skip
+            f"train.out_dir={out}",
+            *([f"train.threads={threads}"] if threads > 0 else [])]  # fmt: skip
 
 
 #: The evaluation protocol of a row whose flags do not set it: a plan every 8 control steps, 4
@@ -273,14 +276,14 @@ def _sh(cmd: list[str]) -> int:
     return subprocess.run(cmd, cwd=ROOT, env=env).returncode
 
 
-def ensure_trained(training: str) -> int:
+def ensure_trained(training: str, threads: int = 0) -> int:
     if training not in TRAININGS:
         print(f"unknown training {training!r}; known: {', '.join(TRAININGS)}", file=sys.stderr)
         return 2
     if (ROOT / RUNS / training / "last" / "config.json").exists():
         return 0
     t0 = time.monotonic()
-    rc = _sh(train_command(training))
+    rc = _sh(train_command(training, threads))
     print(f"trained {training} in {time.monotonic() - t0:.0f} s (rc {rc})", flush=True)
     return rc
 
@@ -302,7 +305,9 @@ def run_row(name: str, episodes: int) -> int:
     if rc:
         return rc
     result = json.loads(path.read_text())
-    result["config"]["train_command"] = shlex.join(train_command(row.training))
+    cfg = json.loads((ROOT / RUNS / row.training / "last" / "config.json").read_text())
+    threads = cfg["config"]["train"].get("threads", 0)
+    result["config"]["train_command"] = shlex.join(train_command(row.training, threads))
     result["config"]["change"] = row.change
     path.write_text(json.dumps(result, indent=1))
     return 0
@@ -542,6 +547,7 @@ def main() -> int:
     r.add_argument("--episodes", type=int, default=20)
     t = sub.add_parser("train")
     t.add_argument("trainings", nargs="+")
+    t.add_argument("--threads", type=int, default=0, help="torch threads (0: every core)")
     sub.add_parser("table")
     args = ap.parse_args()
     if args.cmd == "list":
@@ -549,7 +555,7 @@ def main() -> int:
             print(f"{n:16s} {row.training:16s} {row.change}")
         return 0
     if args.cmd == "train":
-        return max(ensure_trained(t) for t in args.trainings)
+        return max(ensure_trained(t, args.threads) for t in args.trainings)
     if args.cmd == "run":
         return max(run_row(n, args.episodes) for n in args.rows)
     return table(args)

@@ -14,8 +14,12 @@ robot. Rows, per model:
 Models:
 
 - ``mt50``: the shipped MT50 policy (``--model default``), all 50 tasks, 10 episodes per task.
-  The no-horizon and fixed-short models of docs/metaworld/recipe/ are not here: their
-  checkpoints were not kept, and retraining both costs about 44 minutes on the 2-core machine.
+- ``new``, ``nohz``, ``short``: the shipped recipe at 6,000 steps (the shipped policy had
+  24,000), and the no-horizon and fixed-short models of docs/metaworld/recipe/, trained alike:
+  trainings ``new``, ``no-horizon`` and ``fixed-short`` of ``experiments/recipe_ablations.py``,
+  which ``run`` trains first when ``runs/recipe/<training>/last`` is missing (needs
+  ``data/metaworld_mt50.hdf5``). On MT50 as ``mt50``. ``nohz`` and ``short`` have only ``head``
+  and ``head-hard``: the first has no horizon input to force, the second was trained at 0.2 s.
 - ``mm``: the shipped multimodal policy (``--model elasticflow-multimodal``), the seven tasks of
   docs/multimodal.md, 50 episodes per task.
 
@@ -24,6 +28,7 @@ Usage::
     .venv/bin/python experiments/slow_replanning.py list
     .venv/bin/python experiments/slow_replanning.py run ROW [ROW ...]  # e.g. mt50-head-d8
     .venv/bin/python experiments/slow_replanning.py run all
+    .venv/bin/python experiments/slow_replanning.py run --train-threads 1 nohz-head-d8
     .venv/bin/python experiments/slow_replanning.py table              # docs/slow-replanning.md
     .venv/bin/python experiments/slow_replanning.py plot               # docs/slow_replanning/
 
@@ -40,18 +45,13 @@ import shlex
 import subprocess
 import sys
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 ROOT = Path(__file__).resolve().parents[1]
 OUT = ROOT / "docs" / "slow_replanning"
 BIN = ".venv/bin/elasticflow"
 STEP_MS = 12.5
 DELAYS = (0, 2, 4, 8)
-#: model -> (--model, --tasks, episodes per task, the delays it is measured at)
-MODELS: dict[str, tuple[str, str, int, tuple[int, ...]]] = {
-    "mt50": ("default", "mt50", 10, DELAYS),
-    "mm": ("elasticflow-multimodal", "multimodal", 50, (0, 4, 8)),
-}
 #: variant -> extra eval flags
 VARIANTS: dict[str, list[str]] = {
     "head": [],
@@ -61,8 +61,31 @@ VARIANTS: dict[str, list[str]] = {
 }
 
 
+class Model(NamedTuple):
+    spec: str  # --model
+    tasks: str  # --tasks
+    episodes: int  # per task
+    delays: tuple[int, ...]  # control steps late
+    variants: tuple[str, ...] = tuple(VARIANTS)
+    training: str | None = None  # an experiments/recipe_ablations.py training, trained if missing
+
+
+RECIPE_RUNS = Path("runs") / "recipe"
+MODELS: dict[str, Model] = {
+    "mt50": Model("default", "mt50", 10, DELAYS),
+    "mm": Model("elasticflow-multimodal", "multimodal", 50, (0, 4, 8)),
+    # the shipped policy's recipe at the ablations' 6,000 steps (the shipped one had 24,000)
+    "new": Model(str(RECIPE_RUNS / "new" / "last"), "mt50", 10, DELAYS, training="new"),
+    "nohz": Model(str(RECIPE_RUNS / "no-horizon" / "last"), "mt50", 10, DELAYS,
+                  ("head", "head-hard"), "no-horizon"),
+    "short": Model(str(RECIPE_RUNS / "fixed-short" / "last"), "mt50", 10, DELAYS,
+                   ("head", "head-hard"), "fixed-short"),
+}  # fmt: skip
+
+
 def rows() -> list[str]:
-    return [f"{m}-{v}-d{d}" for m, (_, _, _, ds) in MODELS.items() for v in VARIANTS for d in ds]
+    return [f"{m}-{v}-d{d}" for m, spec in MODELS.items() for v in spec.variants
+            for d in spec.delays]  # fmt: skip
 
 
 def parse_row(row: str) -> tuple[str, str, int]:
@@ -74,25 +97,35 @@ def parse_row(row: str) -> tuple[str, str, int]:
             f"row {row!r}: expected MODEL-VARIANT-dL with MODEL in {', '.join(MODELS)}, "
             f"VARIANT in {', '.join(VARIANTS)}"
         )
-    if int(delay) not in MODELS[model][3]:
-        raise ValueError(f"row {row!r}: {model} is measured at delays {MODELS[model][3]}")
+    if int(delay) not in MODELS[model].delays:
+        raise ValueError(f"row {row!r}: {model} is measured at delays {MODELS[model].delays}")
+    if variant not in MODELS[model].variants:
+        raise ValueError(f"row {row!r}: {model} has the variants {MODELS[model].variants}")
     return model, variant, int(delay)
 
 
 def eval_command(row: str) -> list[str]:
     model, variant, delay = parse_row(row)
-    spec, tasks, episodes, _ = MODELS[model]
+    spec, tasks, episodes = MODELS[model][:3]
     latency = "none" if delay == 0 else f"{delay * STEP_MS:g}"
     return [BIN, "eval", "--model", spec, "--tasks", tasks, "--episodes", str(episodes),
             "--latency", latency, "--replan-every", str(max(1, delay)), *VARIANTS[variant],
             "--json", str((OUT / f"{row}.json").relative_to(ROOT)), "--name", row]  # fmt: skip
 
 
-def run(row: str) -> int:
+def run(row: str, threads: int = 0) -> int:
+    """Evaluates the row (training its model first when it is a missing recipe training)."""
     out = OUT / f"{row}.json"
     if out.exists():
         print(f"{row}: {out} exists, skipped")
         return 0
+    model = MODELS[parse_row(row)[0]]
+    if model.training is not None and not (ROOT / model.spec).exists():
+        cmd = [sys.executable, "experiments/recipe_ablations.py", "train", model.training,
+               "--threads", str(threads)]  # fmt: skip
+        print("+", shlex.join(cmd), flush=True)
+        if subprocess.run(cmd, cwd=ROOT).returncode:
+            return 1
     OUT.mkdir(parents=True, exist_ok=True)
     cmd = eval_command(row)
     print("+", shlex.join(cmd), flush=True)
@@ -119,12 +152,12 @@ def _load(row: str) -> dict[str, Any] | None:
 def table() -> int:
     """One markdown table per model: success +- standard error by variant and delay, and the
     late rows dropped per episode."""
-    for model, (spec, tasks, episodes, delays) in MODELS.items():
+    for model, (spec, tasks, episodes, delays, variants, _) in MODELS.items():
         print(f"\n{model} (`--model {spec} --tasks {tasks} --episodes {episodes}`):\n")
         print("| variant | " + " | ".join(f"{d} steps late ({d * STEP_MS:g} ms)" for d in delays)
               + " |")  # fmt: skip
         print("| --- |" + " --- |" * len(delays))
-        for v in VARIANTS:
+        for v in variants:
             cells = []
             for d in delays:
                 r = _load(f"{model}-{v}-d{d}")
@@ -138,15 +171,19 @@ def table() -> int:
 
 
 def plot(out: Path) -> int:
-    """Success against delay, one line per variant, one panel per model."""
+    """Success against delay, one line per variant, one panel per model with a measured row."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, len(MODELS), figsize=(4.2 * len(MODELS), 3.2), squeeze=False)
-    for ax, (model, (spec, tasks, _, delays)) in zip(axes[0], MODELS.items(), strict=True):
-        for v in VARIANTS:
+    shown = {m: spec for m, spec in MODELS.items() if any(_load(r) for r in rows()
+                                                          if r.startswith(f"{m}-"))}  # fmt: skip
+    fig, axes = plt.subplots(1, len(shown), figsize=(4.2 * len(shown), 3.2), squeeze=False)
+    for ax, (model, (spec, tasks, _, delays, variants, _)) in zip(
+        axes[0], shown.items(), strict=True
+    ):
+        for v in variants:
             pts = [(d, success(r, model)) for d in delays if (r := _load(f"{model}-{v}-d{d}"))]
             if not pts:
                 continue
@@ -176,6 +213,8 @@ def main() -> int:
     sub.add_parser("list")
     r = sub.add_parser("run")
     r.add_argument("rows", nargs="+")
+    r.add_argument("--train-threads", type=int, default=0,
+                   help="torch threads of a training this run starts (0: every core)")  # fmt: skip
     sub.add_parser("table")
     pp = sub.add_parser("plot")
     pp.add_argument("--out", type=Path, default=OUT / "success_vs_delay.png")
@@ -195,7 +234,7 @@ def main() -> int:
         except ValueError as e:
             print(e, file=sys.stderr)
             return 2
-    return max((run(row) for row in todo), default=0)
+    return max((run(row, args.train_threads) for row in todo), default=0)
 
 
 if __name__ == "__main__":
