@@ -172,7 +172,7 @@ def _stats(result: dict[str, Any], controls: bool) -> dict[str, Any]:
     balanced = sum(all(0.35 <= f <= 0.65 for f in v["modes"]["fractions"].values())
                    for v in tasks.values())  # fmt: skip
     return {"success": p, "se": math.sqrt(p * (1 - p) / max(n, 1)), "tasks": tasks,
-            "balanced": balanced}  # fmt: skip
+            "balanced": balanced, "episodes": n}  # fmt: skip
 
 
 def table() -> int:
@@ -213,9 +213,13 @@ def _seed_rows(template: str) -> dict[int, dict[str, Any]]:
 
 
 def seeds(templates: list[str], out: Path) -> int:
-    """Mean success over training seeds with the standard error of the seed means, and each
-    row's difference to the first one with a 95 % Welch interval (t quantile). Prints the
-    markdown table and writes ``out``."""
+    """Mean success over training seeds with its standard error, and each row's difference to
+    the first one with a 95 % Welch interval (t quantile, the seeds' degrees of freedom).
+
+    The standard error is that of the seed means (sd / sqrt(n)), floored at the binomial
+    standard error of all the seeds' episodes pooled: with 2-3 seeds the spread of the seed
+    means can come out below the episode noise it contains (two seeds at the same success give
+    0). Prints the markdown table and writes ``out``."""
     from scipy import stats
 
     rows: dict[str, dict[str, Any]] = {}
@@ -227,10 +231,13 @@ def seeds(templates: list[str], out: Path) -> int:
         xs = [v["success"] for v in per_seed.values()]
         n, mean = len(xs), sum(xs) / len(xs)
         sd = math.sqrt(sum((x - mean) ** 2 for x in xs) / (n - 1))
+        episodes = sum(v["episodes"] for v in per_seed.values())
+        se_episodes = math.sqrt(mean * (1 - mean) / max(episodes, 1))
         tasks = {t: sum(v["tasks"][t]["success_rate"] for v in per_seed.values()) / n
                  for t in next(iter(per_seed.values()))["tasks"]}  # fmt: skip
         rows[tpl] = {"seeds": list(per_seed), "success": xs, "mean": mean, "sd": sd,
-                     "se": sd / math.sqrt(n), "n": n, "tasks": tasks,
+                     "se_seeds": sd / math.sqrt(n), "se_episodes": se_episodes,
+                     "se": max(sd / math.sqrt(n), se_episodes), "n": n, "tasks": tasks,
                      "balanced": [v["balanced"] for v in per_seed.values()]}  # fmt: skip
     first = rows[templates[0]]
     print(f"| row | seeds | per seed | mean +- se | difference to {templates[0]} (95 % Welch) |")
