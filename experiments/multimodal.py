@@ -400,14 +400,15 @@ def route_labels(data: str = "50") -> dict[str, dict[str, float]]:
     """The training data's elastic-horizon label ``T*`` (s) at each demonstration's first step,
     averaged per task and route: what the horizon head learns to predict, and what the chunk
     is conditioned on in training (docs/design.md section 4; the statistics and settings of the
-    shipped recipe, ``ef12k-s0``'s)."""
+    shipped recipe, from ``ef12k-s0``'s checkpoint as shipped:
+    ``models/elasticflow-multimodal``)."""
     import numpy as np
 
     from elasticflow import _core
     from elasticflow.modeling.inference import ChunkPolicy
     from elasticflow.training.chunks import ChunkSampler
 
-    policy = ChunkPolicy(ROOT / RUNS / "ef12k-s0" / "last")
+    policy = ChunkPolicy(ROOT / "models" / "elasticflow-multimodal")
     m, tr = policy.config.model, policy.config.train
     grid = ChunkSampler._default_grid(m.t_min, m.t_max, policy.control_hz)
     out: dict[str, dict[str, list[float]]] = {}
