@@ -7,7 +7,7 @@
 use crate::error::{
     check_finite, check_finite_scalar, check_matrix, check_positive, CoreError, Result,
 };
-use crate::interpolation::{Interpolation, Resampler, MAX_KNOTS};
+use crate::interpolation::{check_knots, Interpolation, Resampler};
 use nalgebra::DMatrix;
 
 /// Elements per block of windows in [`horizon_labels`] (bounds its memory to a few MB).
@@ -106,19 +106,8 @@ pub fn horizon_labels(
     }
     check_finite("actions", actions)?;
     check_positive("dt", dt)?;
-    if num_knots < 2 {
-        return Err(CoreError::value(
-            "knots",
-            format!("need at least 2 knots, got {num_knots}"),
-        ));
-    }
-    if num_knots > MAX_KNOTS {
-        // checked before the knot times below are allocated
-        return Err(CoreError::value(
-            "knots",
-            format!("at most {MAX_KNOTS} knots are supported, got {num_knots}"),
-        ));
-    }
+    // checked before the knot times below are allocated
+    check_knots(num_knots)?;
     check_finite_scalar("tol", tol)?;
     if tol < 0.0 {
         return Err(CoreError::value("tol", format!("must be >= 0, got {tol}")));

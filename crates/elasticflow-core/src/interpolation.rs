@@ -116,9 +116,9 @@ fn natural_spline_curvature(k: usize) -> DMatrix<f64> {
     c
 }
 
-/// The checks of [`Resampler::new`]: `2 <= knots <= MAX_KNOTS`, the output size, a finite
-/// positive span and finite times.
-fn check_resampler_args(knots: usize, span_s: f64, times_s: &[f64]) -> Result<()> {
+/// `2 <= knots <= MAX_KNOTS`, or an error naming `knots` (checked before anything per knot is
+/// allocated).
+pub(crate) fn check_knots(knots: usize) -> Result<()> {
     if knots < 2 {
         return Err(CoreError::value(
             "knots",
@@ -131,6 +131,13 @@ fn check_resampler_args(knots: usize, span_s: f64, times_s: &[f64]) -> Result<()
             format!("at most {MAX_KNOTS} knots are supported, got {knots}"),
         ));
     }
+    Ok(())
+}
+
+/// The checks of [`Resampler::new`]: [`check_knots`], the output size, a finite positive span
+/// and finite times.
+fn check_resampler_args(knots: usize, span_s: f64, times_s: &[f64]) -> Result<()> {
+    check_knots(knots)?;
     crate::error::check_size("knots", knots, times_s.len().max(1), 2)?;
     crate::error::check_positive("horizon_s", span_s)?;
     if let Some(i) = times_s.iter().position(|t| !t.is_finite()) {
