@@ -25,7 +25,7 @@ Usage::
 
 ``run`` skips a row whose JSON exists and a training whose ``last`` checkpoint exists. Rows are
 ``<training>__r<R>`` (a plan every R control steps), with ``-nfe<N>`` for a sampler of N steps
-and ``-T<seconds>`` for a forced horizon.
+``-T<seconds>`` for a forced horizon and ``-w<scale>`` for a guidance scale.
 """
 
 from __future__ import annotations
@@ -37,7 +37,7 @@ import shlex
 import subprocess
 import sys
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 ROOT = Path(__file__).resolve().parents[1]
 OUT = ROOT / "docs" / "multimodal"
@@ -67,6 +67,9 @@ OBJECTIVES: dict[str, list[str]] = {
     "ef-uT": [f"train.steps={STEPS}", "train.horizon=uniform"],
     "cfm-uT": [f"train.steps={EQUAL}", "objective.kind=cfm", "objective.prediction=u",
                "train.horizon=uniform"],
+    # regression with the same change: the mean given (state, T) is still the mean of the routes
+    "regression-uT": [f"train.steps={EQUAL}", "objective.kind=regression",
+                      "objective.prediction=u", "train.horizon=uniform"],
     # ... and on top of it, one change each (docs/multimodal.md, "The ladder")
     "ef-uT-rt75": [f"train.steps={STEPS}", "train.horizon=uniform",
                    "objective.r_neq_t_fraction=0.75"],
@@ -103,29 +106,53 @@ def train_command(training: str, threads: int = 0) -> list[str]:
             *([f"train.threads={threads}"] if threads > 0 else [])]  # fmt: skip
 
 
-def parse_row(row: str) -> tuple[str, int, int | None, float | None]:
-    """``<training>__r<R>[-nfe<N>][-T<seconds>]`` -> (training, replan interval, NFE or None,
-    forced horizon or None)."""
+class Row(NamedTuple):
+    training: str
+    replan: int  # control steps between plans
+    nfe: int | None  # sampler steps (None: the model's)
+    horizon: float | None  # forced T, seconds (None: the model's horizon head)
+    guidance: float | None  # guidance scale w (None: the model's)
+
+
+def _number(text: str, kind: type[int] | type[float]) -> float | None:
+    """``text`` as a positive ``kind``; None when empty; -1 when it is not one."""
+    if not text:
+        return None
+    try:
+        value = kind(text)
+    except ValueError:
+        return -1
+    return value if value > 0 else -1
+
+
+def parse_row(row: str) -> Row:
+    """``<training>__r<R>[-nfe<N>][-T<seconds>][-w<scale>]`` -> its :class:`Row`."""
     training, sep, rest = row.partition("__r")
+    rest, _, scale = rest.partition("-w")
     rest, _, horizon = rest.partition("-T")
     replan, _, nfe = rest.partition("-nfe")
-    try:
-        t = float(horizon) if horizon else None
-    except ValueError:
-        t = -1.0
-    if not sep or not replan.isdigit() or (nfe and not nfe.isdigit()) or (t is not None and t <= 0):
-        raise ValueError(f"row {row!r}: expected TRAINING__rR[-nfeN][-TSECONDS]")
+    steps = _number(nfe, int)
+    parsed = Row(
+        training,
+        int(replan) if replan.isdigit() else -1,
+        None if steps is None else int(steps),
+        _number(horizon, float),
+        _number(scale, float),
+    )
+    if not sep or -1 in parsed[1:]:
+        raise ValueError(f"row {row!r}: expected TRAINING__rR[-nfeN][-TSECONDS][-wSCALE]")
     training_overrides(training)
-    return training, int(replan), int(nfe) if nfe else None, t
+    return parsed
 
 
 def eval_command(row: str, episodes: int) -> list[str]:
-    training, replan, nfe, horizon = parse_row(row)
+    training, replan, nfe, horizon, guidance = parse_row(row)
     cmd = [BIN, "eval", "--model", str(RUNS / training / "last"), "--tasks", "multimodal",
            "--episodes", str(episodes), "--replan-every", str(replan), "--coverage", "10",
            "--json", str(OUT.relative_to(ROOT) / f"{row}.json"), "--name", row]  # fmt: skip
     return (cmd + (["--nfe", str(nfe)] if nfe else [])
-            + (["--horizon", f"{horizon:g}"] if horizon else []))  # fmt: skip
+            + (["--horizon", f"{horizon:g}"] if horizon else [])
+            + (["--guidance-scale", f"{guidance:g}"] if guidance else []))  # fmt: skip
 
 
 def _sh(cmd: list[str]) -> int:
@@ -257,7 +284,9 @@ def seeds(templates: list[str], out: Path) -> int:
               f"| {diff} |")  # fmt: skip
     from elasticflow.outputs import report_text
 
-    cmd = shlex.join(["python", "experiments/multimodal.py", "seeds", *templates])
+    shown = out.resolve().relative_to(ROOT) if out.resolve().is_relative_to(ROOT) else out
+    cmd = shlex.join(["python", "experiments/multimodal.py", "seeds", *templates,
+                      "--out", str(shown)])  # fmt: skip
     out.write_text(report_text({"command": cmd, "rows": rows}, "multimodal seeds"))
     print(f"wrote {out}")
     return 0
@@ -491,7 +520,10 @@ def main() -> int:
         return paths_plot(args.rows, args.out)
     if args.cmd == "list":
         print("objectives:", ", ".join(OBJECTIVES), "| data:", ", ".join(DATA))
-        print("rows: OBJECTIVE[@DATA]-sSEED__rR[-nfeN], e.g. ef-s0__r4, cfm-s0__r4-nfe10")
+        print(
+            "rows: OBJECTIVE[@DATA]-sSEED__rR[-nfeN][-TSECONDS][-wSCALE], e.g. ef-s0__r4, "
+            "cfm-s0__r4-nfe10, ef12k-s0__r4-w2"
+        )
         return 0
     if args.cmd == "table":
         return table()

@@ -95,6 +95,9 @@ TRAININGS: dict[str, list[str]] = {
     # horizon ablation: no horizon input; every chunk 0.2 s long (no elastic labels)
     "no-horizon": _with(NEW, "model.horizon_input=false"),
     "fixed-short": _with(NEW, "train.horizon=0.2"),
+    # T drawn uniformly in [0.2, 1.0] s instead of the elastic label (the multimodal fix,
+    # docs/multimodal.md "The ladder"), measured on MT50 by experiments/slow_replanning.py
+    "uniform-horizon": _with(NEW, "train.horizon=uniform"),
     # the shipped default: the new recipe trained 4x longer
     "shipped": _with(NEW, "train.steps=24000", "train.ckpt_every=2000"),
 }

@@ -20,6 +20,10 @@ Models:
   which ``run`` trains first when ``runs/recipe/<training>/last`` is missing (needs
   ``data/metaworld_mt50.hdf5``). On MT50 as ``mt50``. ``nohz`` and ``short`` have only ``head``
   and ``head-hard``: the first has no horizon input to force, the second was trained at 0.2 s.
+- ``unif``: the shipped recipe at 6,000 steps with ``T`` drawn uniformly in [0.2, 1.0] s in
+  training instead of the elastic label (``train.horizon=uniform``, the multimodal fix of
+  docs/multimodal.md); it has no trained horizon head, so ``head`` runs at the middle of the
+  range, 0.6 s. Training ``uniform-horizon`` of ``experiments/recipe_ablations.py``.
 - ``mm``: the shipped multimodal policy (``--model elasticflow-multimodal``), the seven tasks of
   docs/multimodal.md, 50 episodes per task.
 
@@ -80,6 +84,9 @@ MODELS: dict[str, Model] = {
                   ("head", "head-hard"), "no-horizon"),
     "short": Model(str(RECIPE_RUNS / "fixed-short" / "last"), "mt50", 10, DELAYS,
                    ("head", "head-hard"), "fixed-short"),
+    # T uniform in training: "head" runs at the middle of the range, 0.6 s (no head is trained)
+    "unif": Model(str(RECIPE_RUNS / "uniform-horizon" / "last"), "mt50", 10, DELAYS,
+                  ("head", "T0.2", "T1.0"), "uniform-horizon"),
 }  # fmt: skip
 
 
