@@ -72,12 +72,23 @@ class Model(NamedTuple):
     delays: tuple[int, ...]  # control steps late
     variants: tuple[str, ...] = tuple(VARIANTS)
     training: str | None = None  # an experiments/recipe_ablations.py training, trained if missing
+    #: trained with T uniform (no horizon head): its "head" rows run at 0.6 s, the range's middle
+    no_head: bool = False
+
+
+def variant_label(model: Model, variant: str) -> str:
+    """The variant as tables and plots show it: ``head`` is ``T0.6`` for a model without a
+    trained horizon head."""
+    return variant.replace("head", "T0.6") if model.no_head else variant
 
 
 RECIPE_RUNS = Path("runs") / "recipe"
 MODELS: dict[str, Model] = {
     "mt50": Model("default", "mt50", 10, DELAYS),
-    "mm": Model("elasticflow-multimodal", "multimodal", 50, (0, 4, 8)),
+    "mm": Model("elasticflow-multimodal", "multimodal", 50, (0, 4, 8), no_head=True),
+    # the label-conditioned ef12k-s0, shipped as elasticflow-multimodal before the uniform-T one
+    # (its rows ran as --model elasticflow-multimodal then; this checkpoint is the same policy)
+    "mmlabel": Model("runs/multimodal/ef12k-s0/last", "multimodal", 50, (0, 4, 8)),
     # the shipped policy's recipe at the ablations' 6,000 steps (the shipped one had 24,000)
     "new": Model(str(RECIPE_RUNS / "new" / "last"), "mt50", 10, DELAYS, training="new"),
     "nohz": Model(str(RECIPE_RUNS / "no-horizon" / "last"), "mt50", 10, DELAYS,
@@ -86,7 +97,7 @@ MODELS: dict[str, Model] = {
                    ("head", "head-hard"), "fixed-short"),
     # T uniform in training: "head" runs at the middle of the range, 0.6 s (no head is trained)
     "unif": Model(str(RECIPE_RUNS / "uniform-horizon" / "last"), "mt50", 10, DELAYS,
-                  ("head", "T0.2", "T1.0"), "uniform-horizon"),
+                  ("head", "T0.2", "T1.0"), "uniform-horizon", no_head=True),
 }  # fmt: skip
 
 
@@ -145,7 +156,7 @@ def success(result: dict[str, Any], model: str) -> tuple[float, float, int]:
     from elasticflow.benchmark.multimodal import MULTIMODAL_TASKS
 
     tasks = [v for t, v in result["tasks"].items()
-             if model == "mt50" or not MULTIMODAL_TASKS[t].control]  # fmt: skip
+             if MODELS[model].tasks == "mt50" or not MULTIMODAL_TASKS[t].control]  # fmt: skip
     n = sum(v["episodes"] for v in tasks)
     p = sum(v["success_rate"] * v["episodes"] for v in tasks) / max(n, 1)
     return p, math.sqrt(p * (1 - p) / max(n, 1)), n
@@ -159,7 +170,8 @@ def _load(row: str) -> dict[str, Any] | None:
 def table() -> int:
     """One markdown table per model: success +- standard error by variant and delay, and the
     late rows dropped per episode."""
-    for model, (spec, tasks, episodes, delays, variants, _) in MODELS.items():
+    for model, m in MODELS.items():
+        spec, tasks, episodes, delays, variants = m[:5]
         print(f"\n{model} (`--model {spec} --tasks {tasks} --episodes {episodes}`):\n")
         print("| variant | " + " | ".join(f"{d} steps late ({d * STEP_MS:g} ms)" for d in delays)
               + " |")  # fmt: skip
@@ -173,7 +185,7 @@ def table() -> int:
                     continue
                 p, se, _ = success(r, model)
                 cells.append(f"{100 * p:.1f} +- {100 * se:.1f} %, jerk {r['jerk_mean']:.3g}")
-            print(f"| {v} | " + " | ".join(cells) + " |")
+            print(f"| {variant_label(m, v)} | " + " | ".join(cells) + " |")
     return 0
 
 
@@ -187,9 +199,8 @@ def plot(out: Path) -> int:
     shown = {m: spec for m, spec in MODELS.items() if any(_load(r) for r in rows()
                                                           if r.startswith(f"{m}-"))}  # fmt: skip
     fig, axes = plt.subplots(1, len(shown), figsize=(4.2 * len(shown), 3.2), squeeze=False)
-    for ax, (model, (spec, tasks, _, delays, variants, _)) in zip(
-        axes[0], shown.items(), strict=True
-    ):
+    for ax, (model, m) in zip(axes[0], shown.items(), strict=True):
+        spec, tasks, _, delays, variants = m[:5]
         for v in variants:
             pts = [(d, success(r, model)) for d in delays if (r := _load(f"{model}-{v}-d{d}"))]
             if not pts:
@@ -197,7 +208,7 @@ def plot(out: Path) -> int:
             xs = [d for d, _ in pts]
             ys = [100 * s[0] for _, s in pts]
             es = [100 * 1.96 * s[1] for _, s in pts]
-            ax.errorbar(xs, ys, yerr=es, marker="o", capsize=3, label=v,
+            ax.errorbar(xs, ys, yerr=es, marker="o", capsize=3, label=variant_label(m, v),
                         ls="--" if "hard" in v else "-")  # fmt: skip
         ax.set_xticks(list(delays))
         ax.set_xlabel("plan arrives L control steps late (12.5 ms each); replan every max(1, L)")
