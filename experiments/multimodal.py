@@ -249,6 +249,9 @@ def seeds(templates: list[str], out: Path) -> int:
     0). Prints the markdown table and writes ``out``."""
     from scipy import stats
 
+    from elasticflow.outputs import check_output
+
+    check_output("--out", out, overwrite=True)  # a file this script wrote, never another
     rows: dict[str, dict[str, Any]] = {}
     for tpl in templates:
         per_seed = _seed_rows(tpl)
