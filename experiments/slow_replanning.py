@@ -10,6 +10,8 @@ robot. Rows, per model:
 - ``T0.2``, ``T1.0``: ``T`` forced to 0.2 s or 1.0 s (``--horizon``);
 - ``head-hard``: the head, with the runner switching to a late chunk at once instead of the
   scheduler's 4-step cross-fade (``--blend-steps 0``).
+- ``head-ep``: the head, with one sampler-noise draw per episode instead of one per chunk
+  (``--noise episode``), so that successive chunks of a sampling policy follow one route.
 
 Models:
 
@@ -62,6 +64,8 @@ VARIANTS: dict[str, list[str]] = {
     "T0.2": ["--horizon", "0.2"],
     "T1.0": ["--horizon", "1.0"],
     "head-hard": ["--blend-steps", "0"],
+    # one sampler-noise draw per episode instead of per chunk: successive chunks keep one route
+    "head-ep": ["--noise", "episode"],
 }
 
 
