@@ -202,8 +202,13 @@ def plot(out: Path) -> int:
 
     shown = {m: spec for m, spec in MODELS.items() if any(_load(r) for r in rows()
                                                           if r.startswith(f"{m}-"))}  # fmt: skip
-    fig, axes = plt.subplots(1, len(shown), figsize=(4.2 * len(shown), 3.2), squeeze=False)
-    for ax, (model, m) in zip(axes[0], shown.items(), strict=True):
+    cols = min(4, len(shown))
+    rows_ = math.ceil(len(shown) / cols)
+    fig, axes = plt.subplots(rows_, cols, figsize=(4.2 * cols, 3.2 * rows_), squeeze=False,
+                             sharey=True)  # fmt: skip
+    for ax in axes.flat[len(shown) :]:
+        ax.set_visible(False)
+    for ax, (model, m) in zip(axes.flat, shown.items(), strict=False):
         spec, tasks, _, delays, variants = m[:5]
         for v in variants:
             pts = [(d, success(r, model)) for d in delays if (r := _load(f"{model}-{v}-d{d}"))]
