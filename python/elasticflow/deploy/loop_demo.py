@@ -84,7 +84,8 @@ class LoopDemoReport:
 def _reference(t: np.ndarray, dim: int) -> np.ndarray:
     """Smooth synthetic reference trajectory ``[len(t), dim]`` (a few slow sines)."""
     freqs = 0.2 + 0.15 * np.arange(dim)
-    return (0.5 * np.sin(2 * math.pi * np.outer(t, freqs) + np.arange(dim))).astype(np.float32)
+    wave: np.ndarray = 0.5 * np.sin(2 * math.pi * np.outer(t, freqs) + np.arange(dim))
+    return wave.astype(np.float32)
 
 
 def run_loop_demo(
