@@ -230,7 +230,9 @@ def _seed_rows(template: str) -> dict[int, dict[str, Any]]:
     """``<objective>-s*__r<R>...`` -> {seed: that row's wall/dial statistics} for every seed
     whose row JSON exists."""
     if template.count("-s*__r") != 1:
-        raise ValueError(f"{template!r}: expected OBJECTIVE[@DATA]-s*__rR[-nfeN][-TSECONDS][-wSCALE]")
+        raise ValueError(
+            f"{template!r}: expected OBJECTIVE[@DATA]-s*__rR[-nfeN][-TSECONDS][-wSCALE]"
+        )
     found = {}
     for path in OUT.glob(template.replace("*", "[0-9]*") + ".json"):
         seed = path.stem[len(template.split("*")[0]) :].split("__r")[0]
