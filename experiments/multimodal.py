@@ -270,7 +270,10 @@ def seeds(templates: list[str], out: Path) -> int:
         rows[tpl] = {"seeds": list(per_seed), "success": xs, "mean": mean, "sd": sd,
                      "se_seeds": sd / math.sqrt(n), "se_episodes": se_episodes,
                      "se": max(sd / math.sqrt(n), se_episodes), "n": n, "tasks": tasks,
-                     "balanced": [v["balanced"] for v in per_seed.values()]}  # fmt: skip
+                     "balanced": [v["balanced"] for v in per_seed.values()],
+                     # per task, per seed: the mode fractions among the successes
+                     "fractions": {t: [v["tasks"][t]["modes"]["fractions"]
+                                       for v in per_seed.values()] for t in tasks}}  # fmt: skip
     first = rows[templates[0]]
     print(f"| row | seeds | per seed | mean +- se | difference to {templates[0]} (95 % Welch) |")
     print("| --- | --- | --- | --- | --- |")
@@ -287,6 +290,11 @@ def seeds(templates: list[str], out: Path) -> int:
         per = ", ".join(f"{100 * x:.1f}" for x in r["success"])
         print(f"| {tpl} | {r['n']} | {per} | {100 * r['mean']:.1f} +- {100 * r['se']:.1f} % "
               f"| {diff} |")  # fmt: skip
+    for tpl, r in rows.items():
+        cells = [f"{t.removesuffix('-v3')} " + ", ".join(
+            "/".join(f"{f:.2f}" for f in fr.values()) for fr in per) for t, per in
+            r["fractions"].items()]  # fmt: skip
+        print(f"{tpl} route fractions per seed: " + "; ".join(cells))
     from elasticflow.outputs import report_text
 
     shown = out.resolve().relative_to(ROOT) if out.resolve().is_relative_to(ROOT) else out

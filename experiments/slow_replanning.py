@@ -26,8 +26,11 @@ Models:
   training instead of the elastic label (``train.horizon=uniform``, the multimodal fix of
   docs/multimodal.md); it has no trained horizon head, so ``head`` runs at the middle of the
   range, 0.6 s. Training ``uniform-horizon`` of ``experiments/recipe_ablations.py``.
-- ``mm``: the shipped multimodal policy (``--model elasticflow-multimodal``), the seven tasks of
-  docs/multimodal.md, 50 episodes per task.
+- ``mm``: the shipped multimodal policy (``--model elasticflow-multimodal``: ElasticFlow trained
+  with ``T`` uniform, so its ``head`` rows run at 0.6 s), the seven tasks of docs/multimodal.md,
+  50 episodes per task.
+- ``mmlabel``: the label-conditioned multimodal policy shipped before it (``ef12k-s0``; its rows
+  ran as ``--model elasticflow-multimodal`` then, each JSON's ``config.model_note`` says so).
 
 Usage::
 
