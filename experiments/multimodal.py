@@ -14,7 +14,9 @@ Data (``elasticflow data metaworld --tasks multimodal --seed 0``):
   strategies per task, 350 demonstrations);
 - ``data/multimodal_10.hdf5``: ``--modes all --episodes-per-task 10`` (the low-data row);
 - ``data/multimodal_first_50.hdf5``: ``--modes first --episodes-per-task 50`` (one strategy per
-  task: the one-route control).
+  task: the one-route control);
+- ``data/multimodal_first_10.hdf5``: ``--modes first --episodes-per-task 10`` (the one-route
+  control of the low-data row).
 
 Usage::
 
@@ -44,7 +46,8 @@ OUT = ROOT / "docs" / "multimodal"
 RUNS = Path("runs") / "multimodal"
 BIN = ".venv/bin/elasticflow"
 DATA = {"50": "data/multimodal_50.hdf5", "10": "data/multimodal_10.hdf5",
-        "first": "data/multimodal_first_50.hdf5"}  # fmt: skip
+        "first": "data/multimodal_first_50.hdf5",
+        "first10": "data/multimodal_first_10.hdf5"}  # fmt: skip
 
 #: MeanFlow steps of a training; the one-step baselines get EQUAL steps, the same wall-clock (a
 #: MeanFlow step costs 1.87x a flow-matching step on this network, benches/bench_train_step.py,
@@ -77,6 +80,9 @@ OBJECTIVES: dict[str, list[str]] = {
                     "objective.endpoint_fraction=0.25"],
     "ef-uT-u": [f"train.steps={STEPS}", "train.horizon=uniform", "objective.prediction=u"],
     "ef-uT-tu": [f"train.steps={STEPS}", "train.horizon=uniform", "objective.time_dist=uniform"],
+    # both horizon uses: chunks at uniform T (the route stays with the sampler) and a horizon
+    # head trained on the elastic label (the policy still chooses its T at run time)
+    "ef-uTh": [f"train.steps={STEPS}", "train.horizon=uniform", "train.head_labels=true"],
 }  # fmt: skip
 #: The same objectives at the cost of ``ef12k`` (3x): ``<objective>12k``, 22,440 steps for the
 #: one-step baselines and 12,000 for the MeanFlow ones.

@@ -96,6 +96,10 @@ MODELS: dict[str, Model] = {
     # the label-conditioned ef12k-s0, shipped as elasticflow-multimodal before the uniform-T one
     # (its rows ran as --model elasticflow-multimodal then; this checkpoint is the same policy)
     "mmlabel": Model("runs/multimodal/ef12k-s0/last", "multimodal", 50, (0, 4, 8)),
+    # both horizon uses (experiments/multimodal.py's ef-uTh12k): chunks at uniform T, seed 1 as
+    # the shipped one, and a horizon head trained on the elastic labels
+    "mmboth": Model("runs/multimodal/ef-uTh12k-s1/last", "multimodal", 50, (0, 4, 8),
+                    ("head", "T0.2", "T1.0", "head-hard")),
     # the shipped policy's recipe at the ablations' 6,000 steps (the shipped one had 24,000)
     "new": Model(str(RECIPE_RUNS / "new" / "last"), "mt50", 10, DELAYS, training="new"),
     "nohz": Model(str(RECIPE_RUNS / "no-horizon" / "last"), "mt50", 10, DELAYS,

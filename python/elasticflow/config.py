@@ -219,6 +219,9 @@ class TrainConfig:
     image_keys: list[str] = field(default_factory=list)
     filter_key: str | None = None
     horizon: str = "label"  # "label" (elastic labels) | "uniform" | a number of seconds
+    # with horizon "uniform": also train the horizon head on each step's elastic label, so the
+    # chunks are learnt at every T of the range and the policy still chooses its own T
+    head_labels: bool = False
     label_tol: float = 0.02
     out_dir: str = "runs/default"
     steps: int = 24000
@@ -260,6 +263,11 @@ class TrainConfig:
                 ) from None
             if not (math.isfinite(h) and h > 0):
                 raise ValueError(f"train.horizon: must be > 0 seconds, got {self.horizon!r}")
+        if self.head_labels and self.horizon != "uniform":
+            raise ValueError(
+                "train.head_labels: applies to train.horizon 'uniform' (label mode trains the "
+                f"head already; a fixed T gives it nothing to choose), got {self.horizon!r}"
+            )
         if not 0 < self.lr <= 10:
             raise ValueError(f"train.lr: must be in (0, 10], got {self.lr}")
         for name in ("weight_decay", "grad_clip", "horizon_loss_weight", "label_tol"):
@@ -272,6 +280,12 @@ class TrainConfig:
         if not self.out_dir.strip():
             raise ValueError("train.out_dir: empty path")
         check_ranges("train", self)
+
+    @property
+    def elastic_horizon(self) -> bool:
+        """Whether the policy chooses its horizon ``T`` with its head at run time: trained on the
+        elastic labels (``horizon: label``, or ``uniform`` with ``head_labels``)."""
+        return self.horizon == "label" or self.head_labels
 
 
 @dataclass
@@ -443,8 +457,12 @@ def language_spec_dim(spec: str) -> int | None:
 
 #: Fields added to the config after checkpoints of this format were first written, with the
 #: value an older ``config.json`` that lacks them means: ``(section, field) -> value``. Every
-#: other field must be in the file (:func:`complete_config`); none of these changes the network.
-ADDED_FIELDS: dict[tuple[str, str], Any] = {("train", "compile"): False}
+#: other field must be in the file (:func:`complete_config`); none of these changes the network,
+#: and each value is what an older training did (it had no such option).
+ADDED_FIELDS: dict[tuple[str, str], Any] = {
+    ("train", "compile"): False,
+    ("train", "head_labels"): False,
+}
 
 _SECTIONS = {"model": ModelConfig, "objective": ObjectiveConfig, "train": TrainConfig}
 

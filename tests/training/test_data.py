@@ -327,6 +327,27 @@ def test_uniform_horizons_stay_in_range_and_vary(demo_file: Path) -> None:
         ChunkSampler(ds, NormStats.from_dataset(ds), 8, (0.2, 0.8), t_max=0.6)
 
 
+def test_head_labels_give_uniform_chunks_the_label_mode_targets(demo_file: Path) -> None:
+    """``head_labels``: the chunk's ``T`` stays a uniform draw, and every sample also carries
+    the elastic label that label mode would train on (the horizon head's target)."""
+    ds = loaded(demo_file, image_keys=[])
+    stats = NormStats.from_dataset(ds)
+    both = ChunkSampler(ds, stats, 8, (0.2, 0.8), seed=3, head_labels=True)
+    label = ChunkSampler(ds, stats, 8, "label", t_min=0.2, t_max=0.8)
+    assert both.mode == "uniform" and len(both) == len(label)
+    np.testing.assert_array_equal(both.horizon_labels(), label.horizon_labels())
+    hs = [both[i]["horizon"] for i in range(40)]
+    assert len(np.unique(hs)) > 30  # still drawn, not the label
+    for i in (0, 17, len(both) - 1):
+        assert both[i]["horizon_label"] == label[i]["horizon"]
+        assert both[i]["horizon_label"].dtype == np.float32
+    assert "horizon_label" not in ChunkSampler(ds, stats, 8, (0.2, 0.8))[0]
+    with pytest.raises(ValueError, match="head_labels: applies to uniform"):
+        ChunkSampler(ds, stats, 8, 0.5, head_labels=True)
+    with pytest.raises(ValueError, match="computed no labels"):
+        ChunkSampler(ds, stats, 8, (0.2, 0.8)).horizon_labels()
+
+
 def test_knots_batch_equals_the_per_sample_chunks(
     demo_file: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:

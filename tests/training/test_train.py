@@ -201,3 +201,35 @@ def test_uniform_horizon_batches_are_resampled_per_batch(demo_file: Path, tmp_pa
         torch.testing.assert_close(first["actions"][row], torch.from_numpy(want), rtol=0, atol=0)
     result = train(cfg, progress=False)
     assert result.steps == 30 and torch.isfinite(torch.tensor(result.final_loss))
+
+
+def test_head_labels_train_the_head_on_labels_beside_uniform_chunks(
+    demo_file: Path, tmp_path: Path
+) -> None:
+    """``train.head_labels``: batches carry the label-mode targets, the head's loss is logged
+    (0 without it), and the trained policy chooses its horizon at run time."""
+    from elasticflow.modeling.inference import ChunkPolicy
+    from elasticflow.modeling.language import make_language_encoder
+    from elasticflow.training.train import PrecomputedBatches, make_dataset
+
+    over = [*DIMS, f"train.data=[{demo_file}]", "train.horizon=uniform"]
+    with pytest.raises(ValueError, match=r"head_labels: applies to train\.horizon 'uniform'"):
+        load_config("tiny", [*DIMS, "train.head_labels=true"]).validate()
+    cfg = load_config("tiny", [*over, "train.head_labels=true", f"train.out_dir={tmp_path / 'h'}"])
+    assert cfg.train.elastic_horizon
+    _, _, sampler = make_dataset(cfg)
+    language = make_language_encoder(cfg.model.language_encoder)
+    batch = next(iter(PrecomputedBatches(sampler, language, 8, seed=5)))
+    states = torch.from_numpy(sampler.states())
+    labels = sampler.horizon_labels()
+    for row in range(8):
+        i = int(torch.nonzero((states == batch["state"][row]).all(dim=1))[0, 0])
+        assert float(batch["horizon_label"][row]) == float(labels[i])
+    train(cfg, progress=False)
+    logged = [float(r["horizon_loss"]) for r in rows(tmp_path / "h" / "log.csv")]
+    assert logged and min(logged) > 0
+    plain = load_config("tiny", [*over, f"train.out_dir={tmp_path / 'u'}"])
+    train(plain, progress=False)
+    assert all(float(r["horizon_loss"]) == 0 for r in rows(tmp_path / "u" / "log.csv"))
+    assert ChunkPolicy(tmp_path / "h" / "last").elastic
+    assert not ChunkPolicy(tmp_path / "u" / "last").elastic

@@ -329,7 +329,7 @@ def export_metadata(
         "num_knots": m.num_knots,
         "t_min_s": m.t_min,
         "t_max_s": m.t_max,
-        "elastic_horizon": cfg.train.horizon == "label",
+        "elastic_horizon": cfg.train.elastic_horizon,
         "control_hz": float(ck["control_hz"]),
         "norm_stats": ck["norm_stats"],
         "fourier": {
@@ -379,7 +379,7 @@ def build_deploy_policy(loaded: LoadedPolicy, nfe: int | None = None) -> DeployP
     k = check_count("nfe", cfg.objective.nfe if nfe is None else nfe, low=1, high=MAX_NFE)
     deploy = DeployPolicy(
         loaded.network, Objective(cfg.objective), NormStats.from_dict(loaded.info["norm_stats"]),
-        k, cfg.train.horizon == "label",
+        k, cfg.train.elastic_horizon,
     )  # fmt: skip
     deploy.eval()
     for p in deploy.parameters():

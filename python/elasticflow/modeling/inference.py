@@ -97,7 +97,7 @@ class ChunkPolicy:
         self.guidance_scale = check_guidance_scale("guidance_scale", w)
         if horizon_s is not None:
             horizon_s = check_float("horizon", horizon_s, low=0.0, low_open=True)
-        self.elastic = self.config.train.horizon == "label"
+        self.elastic = self.config.train.elastic_horizon
         if horizon_s is not None and not m.t_min <= horizon_s <= m.t_max:
             raise ValueError(
                 f"horizon: {horizon_s} s is outside the model's range [{m.t_min}, {m.t_max}] s"

@@ -224,6 +224,11 @@ class ChunkSampler(Dataset[dict[str, Any]]):
     (seconds) are the model's horizon range (:attr:`t_max` is what the policy divides ``T`` by):
     they default to the horizons this sampler draws and must contain them.
 
+    ``head_labels`` (uniform mode only): also compute each step's elastic label as in label
+    mode (on ``label_grid``, by default the grid above on ``t_min..t_max``); samples then carry
+    ``"horizon_label"`` float32 scalar (seconds), the target of the horizon head, while
+    ``"horizon"`` stays the drawn ``T`` of the chunk.
+
     Short demos: a demo with fewer than ``window_steps(T_min) + 1`` steps (shorter than one
     chunk of the shortest horizon) is skipped with a ``UserWarning`` giving the count
     (``short_demos="skip"``, the default; see :attr:`skipped`), or is an error
@@ -243,6 +248,7 @@ class ChunkSampler(Dataset[dict[str, Any]]):
         method: str = "cubic",
         seed: int = 0,
         short_demos: Literal["skip", "error"] = "skip",
+        head_labels: bool = False,
     ) -> None:
         self._check_arguments(ds, stats, num_knots, method, short_demos)
         self.ds = ds
@@ -254,6 +260,17 @@ class ChunkSampler(Dataset[dict[str, Any]]):
         self.mode: Literal["fixed", "uniform", "label"]
         self.grid: F32 | None = None
         self._resolve_horizons(horizon, t_min, t_max, label_grid)
+        self.head_labels = bool(head_labels)
+        if self.head_labels:
+            if self.mode != "uniform":
+                raise ValueError(
+                    f"head_labels: applies to uniform horizons (lo, hi), not {self.mode} mode"
+                )
+            self.grid = (
+                self._default_grid(self.t_min, self.t_max, ds.control_hz)
+                if label_grid is None
+                else self._checked_grid(label_grid)
+            )
         # Demos kept, their normalised arrays, and (label mode) their labels.
         self.skipped: list[tuple[Path, str]] = []
         self._kept: list[int] = []
@@ -303,9 +320,7 @@ class ChunkSampler(Dataset[dict[str, Any]]):
                     raise ValueError("horizon='label' needs label_grid or both t_min and t_max")
                 self.grid = self._default_grid(t_min, t_max, self.ds.control_hz)
             else:
-                self.grid = np.unique(np.asarray(label_grid, dtype=np.float32).reshape(-1))
-                if self.grid.size == 0 or not np.all(np.isfinite(self.grid)):
-                    raise ValueError(f"label_grid: need finite horizons, got {label_grid}")
+                self.grid = self._checked_grid(label_grid)
             return float(self.grid[0]), float(self.grid[-1])
         if isinstance(horizon, (tuple, list)):  # a list from a YAML config is fine too
             if len(horizon) != 2:
@@ -358,7 +373,7 @@ class ChunkSampler(Dataset[dict[str, Any]]):
             self._kept.append(i)
             self._actions.append(a)
             self._states.append(stats.normalize_state(ds.state(i)).astype(np.float32))
-            if self.mode == "label":
+            if self.mode == "label" or self.head_labels:
                 assert self.grid is not None
                 labels = _core.horizon_labels(
                     a, 1.0 / hz, self.num_knots, self.grid, label_tol, self.method
@@ -378,6 +393,13 @@ class ChunkSampler(Dataset[dict[str, Any]]):
                 f"every demo is shorter than one chunk of the shortest horizon {lo} s "
                 f"({self.min_steps} steps at {hz} Hz)"
             )
+
+    @staticmethod
+    def _checked_grid(label_grid: Sequence[float]) -> F32:
+        grid = np.unique(np.asarray(label_grid, dtype=np.float32).reshape(-1))
+        if grid.size == 0 or not np.all(np.isfinite(grid)):
+            raise ValueError(f"label_grid: need finite horizons, got {label_grid}")
+        return grid
 
     @staticmethod
     def _default_grid(t_min: float, t_max: float, hz: float) -> F32:
@@ -487,6 +509,14 @@ class ChunkSampler(Dataset[dict[str, Any]]):
         """Every sample's normalised state, ``[len(self), S]`` float32 (row ``i``: sample ``i``)."""
         return np.concatenate(self._states)
 
+    def horizon_labels(self) -> F32:
+        """Every sample's elastic label, ``[len(self)]`` float32 seconds (row ``i``: sample
+        ``i``); label mode and ``head_labels`` only."""
+        if not self.labels:
+            raise ValueError("horizon_labels: this sampler computed no labels (label mode or "
+                             "head_labels)")  # fmt: skip
+        return np.concatenate([self.labels[d] for d in self._kept])
+
     def instructions(self) -> list[str]:
         """Every sample's instruction (entry ``i``: sample ``i``)."""
         return [self.ds.demos[d].instruction for d, a in zip(self._kept, self._actions, strict=True)
@@ -509,6 +539,8 @@ class ChunkSampler(Dataset[dict[str, Any]]):
             "demo": d,
             "step": step,
         }
+        if self.head_labels:
+            sample["horizon_label"] = np.float32(self.labels[d][step])
         if self._images:
             sample["images"] = np.stack(
                 [demo.obs[k][step].transpose(2, 0, 1) for k in self.ds.image_keys]

@@ -211,6 +211,7 @@ def make_dataset(cfg: Config) -> tuple[DemoDataset, NormStats, ChunkSampler]:
         t_max=cfg.model.t_max,
         label_tol=cfg.train.label_tol,
         seed=cfg.train.seed,
+        head_labels=cfg.train.head_labels,
     )
     return ds, stats, sampler
 
@@ -228,7 +229,7 @@ class PrecomputedBatches:
     Each epoch is a fresh permutation of all samples (seeded with ``seed + epoch``); the last
     partial batch is dropped when there is at least one full batch. Yields the dict of
     :func:`elasticflow.training.chunks.collate` plus ``"tokens"`` ``[B, L, dim]`` and ``"mask"``
-    ``[B, L]``.
+    ``[B, L]`` (and ``"horizon_label"`` ``[B]`` seconds with ``head_labels``).
     """
 
     def __init__(
@@ -243,6 +244,9 @@ class PrecomputedBatches:
         self.uniform = sampler.mode == "uniform"
         self.actions: torch.Tensor | None = None
         self.horizon: torch.Tensor | None = None
+        self.labels: torch.Tensor | None = None  # the head's targets, with head_labels
+        if sampler.head_labels:
+            self.labels = torch.from_numpy(sampler.horizon_labels())
         if self.uniform:
             self.state = torch.from_numpy(sampler.states())
             self.instructions: list[str] = sampler.instructions()
@@ -281,7 +285,7 @@ class PrecomputedBatches:
                 idx = perm[lo : lo + bs]
                 ids = self.instruction_id[idx]
                 actions, horizon = self._chunks(idx, rng)
-                yield {
+                batch = {
                     "state": self.state[idx],
                     "actions": actions,
                     "horizon": horizon,
@@ -289,6 +293,9 @@ class PrecomputedBatches:
                     "tokens": self.tokens[ids],
                     "mask": self.mask[ids],
                 }
+                if self.labels is not None:
+                    batch["horizon_label"] = self.labels[idx]
+                yield batch
             self.epoch += 1
 
 
@@ -852,9 +859,12 @@ def _train_step(
         g["lr"] = lr_at(run.step, cfg)
     loss, metrics = run.objective.loss(run.net, x, horizon, ctx, guidance, generator=run.gen)
     h_loss = torch.zeros((), device=run.device)
-    if t.horizon == "label" and t.horizon_loss_weight > 0:
+    if t.elastic_horizon and t.horizon_loss_weight > 0:
+        # the head learns the elastic label: the chunk's T in label mode, its own target with
+        # head_labels (where the chunk's T is a uniform draw)
+        target = batch["horizon_label"].to(run.device) if t.head_labels else horizon
         pred = run.model.predict_horizon(ctx)
-        h_loss = (((pred - horizon) / cfg.model.t_max) ** 2).mean()
+        h_loss = (((pred - target) / cfg.model.t_max) ** 2).mean()
     total = loss + t.horizon_loss_weight * h_loss
     if not torch.isfinite(total):
         raise FloatingPointError(
