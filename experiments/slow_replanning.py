@@ -40,6 +40,7 @@ Usage::
     .venv/bin/python experiments/slow_replanning.py run --train-threads 1 nohz-head-d8
     .venv/bin/python experiments/slow_replanning.py table              # docs/slow-replanning.md
     .venv/bin/python experiments/slow_replanning.py plot               # docs/slow_replanning/
+    .venv/bin/python experiments/slow_replanning.py trace mm --task push-wall-v3  # the grasp
 
 Each row writes ``docs/slow_replanning/<row>.json``, whose ``config.command`` is its command.
 ``run`` skips a row whose JSON exists.
@@ -241,6 +242,109 @@ def plot(out: Path) -> int:
     return 0
 
 
+class _Tracer:
+    """A learned evaluation policy that keeps, for every planning call of a one-episode wave,
+    the state it planned from ``[39]`` and the chunk's rows ``[N, 4]``."""
+
+    def __init__(self, inner: Any) -> None:
+        self.inner = inner
+        self.calls: list[tuple[Any, Any]] = []
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self.inner, name)
+
+    def plan(self, tasks: Any, states: Any, instructions: Any, noise: Any = None) -> Any:
+        rows = self.inner.plan(tasks, states, instructions, noise)
+        self.calls.append((states[0].copy(), rows[0]))
+        return rows
+
+
+def _held(state: Any) -> bool:
+    """The scripted puck experts' rule: the hand within 4 cm of the puck in xy and in z."""
+    import numpy as np
+
+    hand, puck = state[0:3], state[4:7]
+    return bool(np.linalg.norm(hand[:2] - puck[:2]) <= 0.04 and abs(hand[2] - puck[2]) <= 0.04)
+
+
+#: "High above the puck" in a trace (m): the scripted expert keeps its gripper open there (it
+#: closes within 10 cm of the puck, as the hand comes down to 3 cm above it).
+HIGH_M = 0.1
+
+
+def _trace_episode(calls: list[tuple[Any, Any]], delay: int, success: bool) -> dict[str, Any]:
+    """One episode's outcome from its planning calls: ``success``, ``lost`` (held at a call,
+    then more than 6 cm away in xy at a later one), ``never_held`` or ``held_failed``; the call
+    of the first grasp and the gripper command executed from each call (its rows ``delay``
+    onwards, mean of column 3; ``grip_high`` its mean over the calls made more than
+    :data:`HIGH_M` above the puck), ``turn_height_m`` (the hand's height above the puck at the
+    last call before it moved more than 2.5 cm away in xy, having come within 1.5 cm: a turn to
+    the carry without the puck; None if it never did), and the hand's distance to the puck at
+    each call (xy, and height above it; m)."""
+    import numpy as np
+
+    held = [_held(st) for st, _ in calls]
+    first = held.index(True) if any(held) else None
+    lost = first is not None and any(
+        float(np.linalg.norm(st[0:2] - st[4:6])) > 0.06 for st, _ in calls[first:]
+    )
+    outcome = ("success" if success else "lost" if lost else "never_held" if first is None
+               else "held_failed")  # fmt: skip
+    grip = [round(float(np.mean(r[delay : delay + max(1, delay), 3])), 2) if len(r) > delay
+            else None for _, r in calls]  # fmt: skip
+    d_xy = [round(float(np.linalg.norm(st[0:2] - st[4:6])), 3) for st, _ in calls]
+    d_z = [round(float(st[2] - st[6]), 3) for st, _ in calls]
+    high = [g for g, z in zip(grip, d_z, strict=True) if g is not None and z > HIGH_M]
+    turn = None  # the height the hand turned away at, after it came over the puck
+    near = next((i for i, v in enumerate(d_xy) if v < 0.015), None)
+    if near is not None:
+        turn = next((d_z[i - 1] for i in range(near + 1, len(d_xy)) if d_xy[i] > 0.025), None)
+    return {"outcome": outcome, "first_held_call": first, "calls": len(calls),
+            "grip_high": round(float(np.mean(high)), 3) if high else None,
+            "turn_height_m": turn, "grip": grip,
+            "hand_puck_xy_m": d_xy, "hand_above_puck_m": d_z}  # fmt: skip
+
+
+def trace(model: str, task: str, delays: list[int], episodes: int) -> int:
+    """Runs ``episodes`` one-episode waves of a puck task per delay (initial-state seeds 1..E,
+    the default variant) and prints how each ended: the question is whether late plans lose
+    the puck before or after the grasp."""
+    from collections import Counter
+    from dataclasses import replace
+
+    from elasticflow.benchmark.evaluate import EvalSettings, make_policy, run_task
+
+    spec = MODELS[model].spec
+    base = EvalSettings(model=spec, episodes=1, lockstep=1)
+    policy = _Tracer(make_policy(base))
+    out: dict[str, Any] = {"model": model, "spec": spec, "task": task, "delays": {}}
+    for delay in delays:
+        latency = "none" if delay == 0 else f"{delay * STEP_MS:g}"
+        settings = replace(base, latency=latency, replan_every=max(1, delay))
+        policy.inner.settings = settings
+        eps = []
+        for e in range(episodes):
+            policy.calls = []
+            r = run_task(task, replace(settings, seed=1 + e), policy)
+            eps.append(_trace_episode(policy.calls, delay, bool(r["success"][0])))
+        count = Counter(ep["outcome"] for ep in eps)
+        high = [ep["grip_high"] for ep in eps if ep["grip_high"] is not None]
+        mean_high = round(sum(high) / len(high), 3) if high else None
+        turns = sorted(ep["turn_height_m"] for ep in eps if ep["turn_height_m"] is not None)
+        print(f"{model} {task} {delay} steps late: {dict(count)}; gripper command while the "
+              f"hand is over {HIGH_M * 100:g} cm above the puck: {mean_high}; turned away "
+              f"over the puck at heights (m) {turns}", flush=True)  # fmt: skip
+        out["delays"][str(delay)] = {"outcomes": dict(count), "grip_high": mean_high,
+                                     "turn_heights_m": turns, "episodes": eps}  # fmt: skip
+    path = OUT / f"trace_{model}_{task}.json"
+    cmd = ["python", "experiments/slow_replanning.py", "trace", model, "--task", task,
+           "--delays", *map(str, delays), "--episodes", str(episodes)]  # fmt: skip
+    out["command"] = shlex.join(cmd)
+    path.write_text(json.dumps(out, indent=1))
+    print(f"wrote {path.relative_to(ROOT)}")
+    return 0
+
+
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     sub = p.add_subparsers(dest="cmd", required=True)
@@ -252,7 +356,18 @@ def main() -> int:
     sub.add_parser("table")
     pp = sub.add_parser("plot")
     pp.add_argument("--out", type=Path, default=OUT / "success_vs_delay.png")
+    t = sub.add_parser("trace", help="how late plans fail on a puck task: grasp or carry")
+    t.add_argument("model", choices=list(MODELS))
+    t.add_argument("--task", default="push-wall-v3",
+                   choices=["push-wall-v3", "pick-place-wall-v3"])  # fmt: skip
+    t.add_argument("--delays", type=int, nargs="+", default=[0, 8])
+    t.add_argument("--episodes", type=int, default=10)
     args = p.parse_args()
+    if args.cmd == "trace":
+        if args.episodes < 1 or any(d < 0 or d > 64 for d in args.delays):
+            print("trace: --episodes must be >= 1 and each delay in 0..64", file=sys.stderr)
+            return 2
+        return trace(args.model, args.task, args.delays, args.episodes)
     if args.cmd == "list":
         print("\n".join(rows()))
         return 0
