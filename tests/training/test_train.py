@@ -208,8 +208,10 @@ def test_head_labels_train_the_head_on_labels_beside_uniform_chunks(
 ) -> None:
     """``train.head_labels``: batches carry the label-mode targets, the head's loss is logged
     (0 without it), and the trained policy chooses its horizon at run time."""
+    from elasticflow.deploy.export import export_metadata
     from elasticflow.modeling.inference import ChunkPolicy
     from elasticflow.modeling.language import make_language_encoder
+    from elasticflow.modeling.loading import load_policy
     from elasticflow.training.train import PrecomputedBatches, make_dataset
 
     over = [*DIMS, f"train.data=[{demo_file}]", "train.horizon=uniform"]
@@ -233,3 +235,6 @@ def test_head_labels_train_the_head_on_labels_beside_uniform_chunks(
     assert all(float(r["horizon_loss"]) == 0 for r in rows(tmp_path / "u" / "log.csv"))
     assert ChunkPolicy(tmp_path / "h" / "last").elastic
     assert not ChunkPolicy(tmp_path / "u" / "last").elastic
+    for name, elastic in (("h", True), ("u", False)):
+        meta = export_metadata(load_policy(tmp_path / name / "last"), "torchscript", 1.0, 1)
+        assert meta["elastic_horizon"] is elastic  # what the exported model tells the runner
