@@ -16,7 +16,10 @@ Data (``elasticflow data metaworld --tasks multimodal --seed 0``):
 - ``data/multimodal_first_50.hdf5``: ``--modes first --episodes-per-task 50`` (one strategy per
   task: the one-route control);
 - ``data/multimodal_first_10.hdf5``: ``--modes first --episodes-per-task 10`` (the one-route
-  control of the low-data row).
+  control of the low-data row);
+- ``data/multimodal_20.hdf5``, ``data/multimodal_first_20.hdf5``: the same at 20 per task (10
+  initial states x 2 strategies; 20 initial states x 1), where the low-data row's control fell
+  short of 90 % at 10.
 
 Usage::
 
@@ -47,7 +50,8 @@ RUNS = Path("runs") / "multimodal"
 BIN = ".venv/bin/elasticflow"
 DATA = {"50": "data/multimodal_50.hdf5", "10": "data/multimodal_10.hdf5",
         "first": "data/multimodal_first_50.hdf5",
-        "first10": "data/multimodal_first_10.hdf5"}  # fmt: skip
+        "first10": "data/multimodal_first_10.hdf5", "20": "data/multimodal_20.hdf5",
+        "first20": "data/multimodal_first_20.hdf5"}  # fmt: skip
 
 #: MeanFlow steps of a training; the one-step baselines get EQUAL steps, the same wall-clock (a
 #: MeanFlow step costs 1.87x a flow-matching step on this network, benches/bench_train_step.py,
