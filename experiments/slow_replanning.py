@@ -31,6 +31,8 @@ Models:
   50 episodes per task.
 - ``mmlabel``: the label-conditioned multimodal policy shipped before it (``ef12k-s0``; its rows
   ran as ``--model elasticflow-multimodal`` then, each JSON's ``config.model_note`` says so).
+- ``mmboth``: uniform-``T`` chunks with a horizon head trained on the label beside them
+  (``ef-uTh12k-s1`` of experiments/multimodal.py, trained by its ``run``), at the head's ``T``.
 
 Usage::
 
