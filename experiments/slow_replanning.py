@@ -95,13 +95,13 @@ def variant_label(model: Model, variant: str) -> str:
 RECIPE_RUNS = Path("runs") / "recipe"
 MODELS: dict[str, Model] = {
     "mt50": Model("default", "mt50", 10, DELAYS),
-    "mm": Model("elasticflow-multimodal", "multimodal", 50, (0, 4, 8), no_head=True),
+    "mm": Model("elasticflow-multimodal", "multimodal", 50, DELAYS, no_head=True),
     # the label-conditioned ef12k-s0, shipped as elasticflow-multimodal before the uniform-T one
     # (its rows ran as --model elasticflow-multimodal then; this checkpoint is the same policy)
-    "mmlabel": Model("runs/multimodal/ef12k-s0/last", "multimodal", 50, (0, 4, 8)),
+    "mmlabel": Model("runs/multimodal/ef12k-s0/last", "multimodal", 50, DELAYS),
     # both horizon uses (experiments/multimodal.py's ef-uTh12k): chunks at uniform T, seed 1 as
     # the shipped one, and a horizon head trained on the elastic labels
-    "mmboth": Model("runs/multimodal/ef-uTh12k-s1/last", "multimodal", 50, (0, 4, 8),
+    "mmboth": Model("runs/multimodal/ef-uTh12k-s1/last", "multimodal", 50, DELAYS,
                     ("head", "T0.2", "T1.0", "head-hard")),
     # the shipped policy's recipe at the ablations' 6,000 steps (the shipped one had 24,000)
     "new": Model(str(RECIPE_RUNS / "new" / "last"), "mt50", 10, DELAYS, training="new"),
