@@ -307,7 +307,7 @@ def _trace_episode(calls: list[tuple[Any, Any]], delay: int, success: bool) -> d
             "hand_puck_xy_m": d_xy, "hand_above_puck_m": d_z}  # fmt: skip
 
 
-def trace(model: str, task: str, delays: list[int], episodes: int) -> int:
+def trace(model: str, task: str, delays: list[int], episodes: int, overwrite: bool = False) -> int:
     """Runs ``episodes`` one-episode waves of a puck task per delay (initial-state seeds 1..E,
     the default variant) and prints how each ended: the question is whether late plans lose
     the puck before or after the grasp."""
@@ -316,6 +316,10 @@ def trace(model: str, task: str, delays: list[int], episodes: int) -> int:
 
     from elasticflow.benchmark.evaluate import EvalSettings, make_policy, run_task
 
+    path = OUT / f"trace_{model}_{task}.json"
+    if path.exists() and not overwrite:
+        print(f"trace: {path.relative_to(ROOT)} exists; --overwrite replaces it", file=sys.stderr)
+        return 2
     spec = MODELS[model].spec
     base = EvalSettings(model=spec, episodes=1, lockstep=1)
     policy = _Tracer(make_policy(base))
@@ -323,7 +327,6 @@ def trace(model: str, task: str, delays: list[int], episodes: int) -> int:
     for delay in delays:
         latency = "none" if delay == 0 else f"{delay * STEP_MS:g}"
         settings = replace(base, latency=latency, replan_every=max(1, delay))
-        policy.inner.settings = settings
         eps = []
         for e in range(episodes):
             policy.calls = []
@@ -338,7 +341,6 @@ def trace(model: str, task: str, delays: list[int], episodes: int) -> int:
               f"over the puck at heights (m) {turns}", flush=True)  # fmt: skip
         out["delays"][str(delay)] = {"outcomes": dict(count), "grip_high": mean_high,
                                      "turn_heights_m": turns, "episodes": eps}  # fmt: skip
-    path = OUT / f"trace_{model}_{task}.json"
     cmd = ["python", "experiments/slow_replanning.py", "trace", model, "--task", task,
            "--delays", *map(str, delays), "--episodes", str(episodes)]  # fmt: skip
     out["command"] = shlex.join(cmd)
@@ -364,12 +366,13 @@ def main() -> int:
                    choices=["push-wall-v3", "pick-place-wall-v3"])  # fmt: skip
     t.add_argument("--delays", type=int, nargs="+", default=[0, 8])
     t.add_argument("--episodes", type=int, default=10)
+    t.add_argument("--overwrite", action="store_true", help="replace an existing trace JSON")
     args = p.parse_args()
     if args.cmd == "trace":
         if args.episodes < 1 or any(d < 0 or d > 64 for d in args.delays):
             print("trace: --episodes must be >= 1 and each delay in 0..64", file=sys.stderr)
             return 2
-        return trace(args.model, args.task, args.delays, args.episodes)
+        return trace(args.model, args.task, args.delays, args.episodes, args.overwrite)
     if args.cmd == "list":
         print("\n".join(rows()))
         return 0
