@@ -255,8 +255,10 @@ class _Tracer:
     def __getattr__(self, name: str) -> Any:
         return getattr(self.inner, name)
 
-    def plan(self, tasks: Any, states: Any, instructions: Any, noise: Any = None) -> Any:
-        rows = self.inner.plan(tasks, states, instructions, noise)
+    def plan(
+        self, tasks: Any, states: Any, instructions: Any, noise: Any = None, images: Any = None
+    ) -> Any:
+        rows = self.inner.plan(tasks, states, instructions, noise, images)
         self.calls.append((states[0].copy(), rows[0]))
         return rows
 

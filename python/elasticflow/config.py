@@ -70,8 +70,9 @@ class ModelConfig:
     # kind "imf", whose one unguided call gives guided actions at any w chosen at inference.
     guidance_input: bool = False
     language_encoder: str = "minilm"  # "minilm" | "hash[:DIM]" | "t5:/local/dir"
-    vision_encoder: str | None = None  # None | "cnn" | "siglip:/local/dir"
-    image_dim: int = 128  # token size of the small CNN
+    # None | "cnn" | "keypoints" | "siglip:/local/dir" | "mobilenet:/file.safetensors"
+    vision_encoder: str | None = None
+    image_dim: int = 128  # token size of the small CNNs
     seed: int = 0  # Fourier frequencies
 
     def validate(self) -> None:
@@ -110,11 +111,13 @@ class ModelConfig:
             kind, sep, arg = self.vision_encoder.strip().partition(":")
             kind = kind.lower()
             if not (
-                (kind in ("", "none", "cnn") and not sep) or (kind == "siglip" and arg.strip())
+                (kind in ("", "none", "cnn", "keypoints") and not sep)
+                or (kind in ("siglip", "mobilenet") and arg.strip())
             ):
                 raise ValueError(
                     f"model.vision_encoder: unknown encoder {self.vision_encoder!r}; valid forms: "
-                    "null, 'none', 'cnn', 'siglip:/local/dir'"
+                    "null, 'none', 'cnn', 'keypoints', 'siglip:/local/dir', "
+                    "'mobilenet:/file.safetensors'"
                 )
         check_ranges("model", self)
         check_language_encoder("model.language_encoder", self.language_encoder)
@@ -208,6 +211,83 @@ class ObjectiveConfig:
                 f"objective.prediction: 'x' applies to meanflow, imf and cfm, not {self.kind!r}"
             )
         check_ranges("objective", self)
+
+
+@dataclass(frozen=True)
+class Camera:
+    """How a simulated camera renders a pixel policy's frames (docs/design.md section 8: the
+    fast settings by default); recorded in demonstration files, checkpoints and exports, so
+    evaluation and the runtime render what the policy saw
+    (:class:`elasticflow.benchmark.metaworld.MetaWorldTask` applies them).
+
+    Attributes:
+        name: a camera of the Meta-World scene (``corner3`` looks down the table at the arm).
+        size: image side (pixels, square).
+        fovy_deg: vertical field of view (degrees); 35 (the scene's own is 45) fills the frame
+            with the table, so the objects cover more pixels. ``None``: the scene's own.
+        goal_marker_m: radius (m) at which the task's goal site is drawn. Meta-World draws it
+            as a 5-20 mm dot, one pixel or none at 64 px; a goal a camera cannot see is one a
+            pixel policy cannot reach. 0: the scene's own size.
+        scene_effects: keep the scene's shadows, reflections and skybox (about 10x slower
+            under Mesa's software EGL: 130-240 ms a frame instead of 12-30 ms).
+    """
+
+    name: str = "corner3"
+    size: int = 64
+    fovy_deg: float | None = 35.0
+    goal_marker_m: float = 0.025
+    scene_effects: bool = False
+
+    def __post_init__(self) -> None:
+        if not 8 <= self.size <= 1024:
+            raise ValueError(f"camera size: must be in [8, 1024] pixels, got {self.size}")
+        if self.fovy_deg is not None and not 1.0 <= self.fovy_deg <= 170.0:
+            raise ValueError(f"camera fovy_deg: must be in [1, 170], got {self.fovy_deg}")
+        if not 0.0 <= self.goal_marker_m <= 0.2:
+            raise ValueError(f"camera goal_marker_m: must be in [0, 0.2], got {self.goal_marker_m}")
+
+    @property
+    def image_key(self) -> str:
+        """The observation key its frames are stored under (robomimic's ``<camera>_image``)."""
+        return f"{self.name}_image"
+
+    def describe(self) -> dict[str, Any]:
+        """The settings as JSON (recorded in demonstration files and model cards)."""
+        return {
+            "name": self.name,
+            "size": self.size,
+            "fovy_deg": self.fovy_deg,
+            "goal_marker_m": self.goal_marker_m,
+            "scene_effects": self.scene_effects,
+        }
+
+    @classmethod
+    def from_dict(cls, d: Any, what: str) -> Camera:
+        """The settings :meth:`describe` wrote, every field checked (``what`` names the file)."""
+        if not isinstance(d, dict) or set(d) != set(cls().describe()):
+            raise ValueError(
+                f"{what}: camera settings must have the keys {sorted(cls().describe())}"
+            )
+        if not isinstance(d["name"], str) or not isinstance(d["scene_effects"], bool):
+            raise ValueError(f"{what}: camera name must be a string and scene_effects a bool")
+        num = (int, float)
+        if isinstance(d["size"], bool) or not isinstance(d["size"], int):
+            raise ValueError(f"{what}: camera size must be an integer, got {d['size']!r}")
+        fovy = d["fovy_deg"]
+        if (fovy is not None and not isinstance(fovy, num)) or not isinstance(
+            d["goal_marker_m"], num
+        ):
+            raise ValueError(f"{what}: camera fovy_deg / goal_marker_m must be numbers")
+        try:
+            return cls(
+                d["name"],
+                d["size"],
+                None if fovy is None else float(fovy),
+                float(d["goal_marker_m"]),
+                d["scene_effects"],
+            )
+        except ValueError as e:
+            raise ValueError(f"{what}: {e}") from e
 
 
 @dataclass
@@ -724,6 +804,7 @@ def replace(cfg: Config, **sections: dict[str, Any]) -> Config:
 __all__ = [
     "ADDED_FIELDS",
     "RANGES",
+    "Camera",
     "Config",
     "ModelConfig",
     "ObjectiveConfig",

@@ -194,7 +194,7 @@ def test_data_images_choose_an_offscreen_backend(tmp_path: Path) -> None:
     import h5py  # type: ignore[import-untyped]
 
     with h5py.File(out) as f:
-        assert f["data/demo_0/obs/corner2_image"].shape[1:] == (16, 16, 3)
+        assert f["data/demo_0/obs/corner3_image"].shape[1:] == (16, 16, 3)
     bad = dict(env, MUJOCO_GL="no-such-backend")
     r = subprocess.run(
         [sys.executable, "-m", "elasticflow.cli", "data", "metaworld", "--tasks", "reach-v3",

@@ -28,7 +28,13 @@ from elasticflow.modeling.language import (  # noqa: E402
     T5Encoder,
     make_language_encoder,
 )
-from elasticflow.modeling.vision import SigLIPEncoder, SmallCNN, make_vision_encoder  # noqa: E402
+from elasticflow.modeling.vision import (  # noqa: E402
+    KeypointCNN,
+    RandomShift,
+    SigLIPEncoder,
+    SmallCNN,
+    make_vision_encoder,
+)
 
 
 @contextlib.contextmanager
@@ -457,6 +463,65 @@ def test_cnn_exports_to_torchscript() -> None:
 
 
 # --------------------------------------------------------------------------------------------------
+# KeypointCNN and RandomShift
+# --------------------------------------------------------------------------------------------------
+
+
+def test_keypoint_cnn_shapes_inputs_and_where_things_are() -> None:
+    torch.manual_seed(0)
+    cnn = KeypointCNN(dim=24, width=8, keypoints=6).eval()
+    assert cnn.num_tokens == 1 and cnn.name == "keypoints"
+    images = uint8_images(3, 32, 32)
+    tokens = cnn(images)
+    assert tokens.shape == (3, 1, 24) and tokens.dtype == torch.float32
+    torch.testing.assert_close(cnn(images.float() / 255.0), tokens)
+    assert cnn(uint8_images(2, 48, 40)).shape == (2, 1, 24)
+    # a bright square moved across the image moves the keypoints: the spatial softmax says
+    # where, not only whether
+    left = torch.zeros(1, 3, 32, 32, dtype=torch.uint8)
+    right = left.clone()
+    left[..., 10:16, 2:8] = 255
+    right[..., 10:16, 24:30] = 255
+    assert (cnn(left) - cnn(right)).abs().max() > 1e-3
+    with pytest.raises(ValueError, match=">= 1"):
+        KeypointCNN(keypoints=0)
+
+
+def test_keypoint_cnn_gradients_reach_every_parameter() -> None:
+    cnn = KeypointCNN(dim=16, width=8, keypoints=4)
+    cnn(uint8_images(2, 32, 32)).square().mean().backward()
+    for name, p in cnn.named_parameters():
+        assert p.grad is not None and bool(p.grad.abs().sum() > 0), name
+
+
+def test_random_shift_only_in_training_and_by_at_most_pad_pixels() -> None:
+    torch.manual_seed(0)
+    shift = RandomShift(2)
+    x = torch.arange(2 * 1 * 8 * 8, dtype=torch.float32).reshape(2, 1, 8, 8)
+    shift.eval()
+    assert torch.equal(shift(x), x)
+    shift.train()
+    outs = [shift(x) for _ in range(20)]
+    assert any(not torch.equal(o, x) for o in outs)
+    for o in outs:  # each image is a crop of its padded self: its centre pixel moved <= 2
+        for b in range(2):
+            centre = o[b, 0, 4, 4]
+            rows, cols = torch.nonzero(x[b, 0] == centre, as_tuple=True)
+            assert rows.numel() == 1 and abs(int(rows) - 4) <= 2 and abs(int(cols) - 4) <= 2
+    with pytest.raises(ValueError, match="pad must be >= 0"):
+        RandomShift(-1)
+
+
+def test_keypoint_cnn_scripts_in_eval_mode() -> None:
+    cnn = KeypointCNN(dim=16, width=8, keypoints=4).eval()
+    images = uint8_images(2, 32, 32)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        scripted = torch.jit.script(cnn)
+    torch.testing.assert_close(scripted(images), cnn(images))
+
+
+# --------------------------------------------------------------------------------------------------
 # Specs
 # --------------------------------------------------------------------------------------------------
 
@@ -490,9 +555,52 @@ def test_make_vision_encoder_specs() -> None:
     assert make_vision_encoder(" None ") is None
     cnn = make_vision_encoder("cnn", dim=48)
     assert isinstance(cnn, SmallCNN) and cnn.dim == 48
+    kp = make_vision_encoder("keypoints", dim=40)
+    assert isinstance(kp, KeypointCNN) and kp.dim == 40
     with pytest.raises(ValueError, match="needs a local directory"):
         make_vision_encoder("siglip")
     for unknown in ["resnet", "cnn:64", "clip:/x"]:
         with pytest.raises(ValueError, match="valid forms") as info:
             make_vision_encoder(unknown)
         assert "'cnn'" in str(info.value) and "'siglip:/local/dir'" in str(info.value)
+        assert "'keypoints'" in str(info.value)
+
+
+# --------------------------------------------------------------------------------------------------
+# MobileNetEncoder (frozen torchvision MobileNetV2 from a safetensors file)
+# --------------------------------------------------------------------------------------------------
+
+
+def test_mobilenet_encoder_loads_safetensors_and_stays_frozen(tmp_path: Path) -> None:
+    tv = pytest.importorskip("torchvision")
+    from safetensors.torch import save_file
+
+    from elasticflow.modeling.vision import MobileNetEncoder
+
+    torch.manual_seed(0)
+    net = tv.models.mobilenet_v2(weights=None)
+    path = tmp_path / "mobilenet.safetensors"
+    save_file({k: v.contiguous() for k, v in net.state_dict().items()}, str(path))
+    enc = make_vision_encoder(f"mobilenet:{path}")
+    assert isinstance(enc, MobileNetEncoder) and enc.dim == 96 and enc.num_tokens == 16
+    assert not any(p.requires_grad for p in enc.parameters())
+    enc.train()
+    assert not enc.tower.training and enc.shift.training  # BatchNorm keeps ImageNet statistics
+    enc.eval()
+    images = uint8_images(2, 64, 64)
+    tokens = enc(images)
+    assert tokens.shape == (2, 16, 96)
+    # the file's weights are the ones used: the same tower, run by hand
+    x = (images.float() / 255.0 - enc.mean) / enc.std
+    with torch.no_grad():
+        want = net.eval().features[:14](x).flatten(2).transpose(1, 2)
+    torch.testing.assert_close(tokens, want)
+    bad = tmp_path / "bad.safetensors"
+    save_file({"features.0.0.weight": torch.zeros(1)}, str(bad))
+    with pytest.raises(ValueError, match="not a torchvision mobilenet_v2 state dict"):
+        MobileNetEncoder(bad)
+    with pytest.raises(FileNotFoundError, match="no file"):
+        MobileNetEncoder(tmp_path / "missing.safetensors")
+    (tmp_path / "junk.safetensors").write_bytes(b"not a safetensors file")
+    with pytest.raises(ValueError, match="is not a safetensors file"):
+        MobileNetEncoder(tmp_path / "junk.safetensors")

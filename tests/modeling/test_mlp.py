@@ -161,3 +161,38 @@ def test_train_and_export_each_backbone(
         states, texts, noise=noise
     )
     assert np.abs(unguided.knots - a.knots).max() > 1e-6  # the scale reaches the network
+
+
+class _Tokens(torch.nn.Module):
+    """A stand-in image encoder: each image's pixels as ``n`` tokens of ``dim``."""
+
+    def __init__(self, n: int, dim: int = 3) -> None:
+        super().__init__()
+        self.num_tokens, self.dim, self.name = n, dim, "tokens"
+
+    def forward(self, images: torch.Tensor) -> torch.Tensor:
+        x = images.float().flatten(1)[:, : self.num_tokens * self.dim]
+        return x.reshape(images.shape[0], self.num_tokens, self.dim)
+
+
+def test_image_tokens_flattened_when_few_pooled_when_many() -> None:
+    """Where a token is in the image is information for a CNN grid (flattened, so a swap of two
+    tokens changes the context); hundreds of patch tokens are averaged (a swap does not)."""
+    torch.manual_seed(0)
+    cfg = ModelConfig(backbone="mlp", action_dim=D, state_dim=S, num_knots=K, hidden=32, depth=2)
+    state, lang = torch.randn(2, S), torch.randn(2, 1, LANG)
+    mask = torch.ones(2, 1, dtype=torch.bool)
+    for n, flat in ((4, True), (20, False)):
+        model = MLPPolicy(cfg, LANG, _Tokens(n))  # type: ignore[arg-type]
+        assert model.flat_image is flat
+        images = torch.rand(2, 1, 3, 8, 8)
+        swapped = images.clone().flatten(2)
+        swapped[..., :3], swapped[..., 3:6] = (
+            images.flatten(2)[..., 3:6],
+            images.flatten(2)[..., :3],
+        )
+        a = model.encode_context(state, lang, mask, images).pooled
+        b = model.encode_context(state, lang, mask, swapped.reshape(images.shape)).pooled
+        assert (not torch.allclose(a, b)) is flat
+    with pytest.raises(ValueError, match="built with a vision encoder"):
+        model.encode_context(state, lang, mask)

@@ -13,7 +13,10 @@ Layout written (read back by :class:`elasticflow.training.demo_file.DemoDataset`
     data/                    attrs: env_args (JSON), control_hz = 80, total, expert_stats (JSON)
     data/demo_<i>/actions    [L, 4] float32, executed actions in [-1, 1]
     data/demo_<i>/obs/state  [L, 39] float32, the state each action was chosen from
-    data/demo_<i>/obs/<camera>_image  [L, H, W, 3] uint8 (with --images)
+    data/demo_<i>/obs/proprio [L, 8] float32 (with --images): hand xyz, gripper, and the same
+                             one step earlier (metaworld.PROPRIO_INDEX): what a real arm measures
+    data/demo_<i>/obs/<camera>_image  [L, H, W, 3] uint8 (with --images), upright, chunked one
+                             frame per chunk, gzip; env_args["camera"] holds the render settings
     data/demo_<i>            attrs: instruction, task, seed, num_samples, success_step,
                              mode (with --modes: the scripted strategy that made it)
 
@@ -47,11 +50,13 @@ from elasticflow.benchmark.metaworld import (
     MAX_EPISODE_STEPS,
     MetaWorldTask,
     choose_gl_backend,
+    proprio,
     require_metaworld,
     resolve_tasks,
     task_seed,
 )
 from elasticflow.checks import add_option, check_count, check_float
+from elasticflow.config import Camera
 from elasticflow.outputs import WRITTEN_BY, check_free_space, check_output, write_output
 
 __all__ = [
@@ -88,18 +93,26 @@ def collect_task(
     episodes: int,
     seed: int,
     noise: float = 0.0,
-    images: bool = False,
-    image_size: int = 64,
-    camera: str = "corner2",
+    camera: Camera | None = None,
+    keep: int | None = None,
 ) -> list[Episode]:
-    """Runs ``episodes`` expert episodes of ``task``; returns all of them (failed ones too)."""
-    env = MetaWorldTask(task, render=images, render_size=image_size, camera=camera)
+    """Runs up to ``episodes`` expert episodes of ``task``; returns all of them (failed ones
+    too), stopping early once ``keep`` of them succeeded (None: run all). With a ``camera``,
+    each step's frame is recorded too. Episode ``i`` always starts from the state of seed
+    ``task_seed(seed, task, i)``, so stopping early changes which episodes run, never what they
+    are."""
+    env = MetaWorldTask(task, camera=camera)
+    images = camera is not None
     expert = env.expert()
     phrasings = instructions(task, "train")
     out = []
+    succeeded = 0
     for ep in range(episodes):
         s = task_seed(seed, task, ep)
         out.append(_episode(env, expert, s, phrasings[ep % len(phrasings)], noise, images))
+        succeeded += out[-1].success
+        if keep is not None and succeeded >= keep:
+            break
     env.close()
     return out
 
@@ -111,9 +124,7 @@ def collect_paired(
     modes: tuple[str, ...],
     noise: float = 0.0,
     max_tries: int = 3,
-    images: bool = False,
-    image_size: int = 64,
-    camera: str = "corner2",
+    camera: Camera | None = None,
 ) -> tuple[list[Episode], int]:
     """Multimodal demonstrations (docs/design.md section 8b): each of up to
     ``states * max_tries`` initial states of ``task`` is recorded once per strategy in
@@ -124,7 +135,8 @@ def collect_paired(
     were discarded."""
     from elasticflow.benchmark.multimodal import route_expert
 
-    env = MetaWorldTask(task, render=images, render_size=image_size, camera=camera)
+    env = MetaWorldTask(task, camera=camera)
+    images = camera is not None
     experts = {m: route_expert(task, m) for m in modes}
     phrasings = instructions(task, "train")
     kept: list[Episode] = []
@@ -226,9 +238,12 @@ def hdf5_bytes(kept: list[Episode], env_args: dict[str, Any], stats: Any) -> byt
             g.create_dataset("actions", data=e.actions)
             g.create_dataset("obs/state", data=e.states)
             if e.images is not None:
+                key = f"obs/{env_args['camera']['name']}_image"
+                chunk = (1, *e.images.shape[1:])  # one frame per chunk: a sampler reads frames
                 g.create_dataset(
-                    f"obs/{env_args['camera']}_image", data=e.images, compression="gzip"
+                    key, data=e.images, chunks=chunk, compression="gzip", compression_opts=4
                 )
+                g.create_dataset("obs/proprio", data=proprio(e.states))
             g.attrs["instruction"] = e.instruction
             g.attrs["task"] = e.task
             g.attrs["seed"] = e.seed
@@ -269,9 +284,37 @@ def _parser() -> argparse.ArgumentParser:
         action="store_true",
         help="replace an existing --out file written by elasticflow",
     )
-    p.add_argument("--images", action="store_true", help="also store rendered camera images")
-    add_option(p, "--image-size", 64, "image side in pixels", **count, low=8, high=1024)
-    p.add_argument("--camera", default="corner2", help="Meta-World camera name")
+    p.add_argument(
+        "--images",
+        action="store_true",
+        help="also store camera frames and the proprioceptive state obs/proprio",
+    )
+    cam = Camera()
+    add_option(p, "--image-size", cam.size, "image side in pixels", **count, low=8, high=1024)
+    p.add_argument("--camera", default=cam.name, help=f"Meta-World camera (default {cam.name})")
+    add_option(
+        p,
+        "--fovy",
+        cam.fovy_deg,
+        "the camera's vertical field of view (degrees; the scene's own is 45)",
+        check=check_float,
+        low=1.0,
+        high=170.0,
+    )
+    add_option(
+        p,
+        "--goal-marker",
+        cam.goal_marker_m,
+        "radius (m) the goal site is drawn at (0: the scene's own 5-20 mm dot)",
+        check=check_float,
+        low=0.0,
+        high=0.2,
+    )
+    p.add_argument(
+        "--scene-effects",
+        action="store_true",
+        help="keep shadows, reflections and skybox (about 10x slower a frame)",
+    )
     add_option(p, "--expert-noise", 0.0, "std of correlated action noise (actions span [-1, 1];"
                " at most 1)", check=check_float, low=0.0, high=MAX_EXPERT_NOISE)  # fmt: skip
     add_option(p, "--workers", 0, "processes (0: number of cores)")
@@ -323,17 +366,29 @@ def _collect(
     from tqdm import tqdm
 
     workers = args.workers or os.cpu_count() or 1
+    camera = _camera(args)
     n_want = args.episodes_per_task
     jobs: list[tuple[Any, ...]]
     if modes is None:  # up to max_tries x the requested episodes, the first N successes kept
         run: Any = _collect_star
-        jobs = [(t, n_want * max(1, args.max_tries), args.seed, args.expert_noise, args.images,
-                 args.image_size, args.camera) for t in tasks]  # fmt: skip
+        jobs = [
+            (t, n_want * max(1, args.max_tries), args.seed, args.expert_noise, camera, n_want)
+            for t in tasks
+        ]
     else:  # whole initial states, once per strategy
         run = _collect_paired_star
-        jobs = [(t, n_want // len(modes[t]), args.seed, modes[t], args.expert_noise,
-                 args.max_tries, args.images, args.image_size, args.camera)
-                for t in tasks]  # fmt: skip
+        jobs = [
+            (
+                t,
+                n_want // len(modes[t]),
+                args.seed,
+                modes[t],
+                args.expert_noise,
+                args.max_tries,
+                camera,
+            )
+            for t in tasks
+        ]
     results: list[Any] = []
     ctx = mp.get_context("spawn")
     with ctx.Pool(min(workers, len(jobs)), initializer=_ignore_sigint) as pool:
@@ -371,6 +426,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         out = check_output("--out", args.out, overwrite=args.overwrite)
         if args.images:
+            _camera(args)  # the settings checked before any work
             # before anything imports mujoco, which reads MUJOCO_GL once
             choose_gl_backend()
         require_metaworld()
@@ -389,6 +445,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     t0 = time.perf_counter()
     kept, stats, short, ran = _collect(args, tasks, modes)
+    camera = _camera(args)
     env_args = {
         "env_name": "metaworld",
         "env_version": "v3",
@@ -396,7 +453,7 @@ def main(argv: list[str] | None = None) -> int:
         "seed": args.seed,
         "expert_noise": args.expert_noise,
         "control_hz": CONTROL_HZ,
-        "camera": args.camera,
+        "camera": camera.describe() if camera is not None else None,
         "images": bool(args.images),
         # each task's scripted strategies, each initial state recorded once per strategy
         "modes": None if modes is None else {t: list(m) for t, m in modes.items()},
@@ -423,6 +480,13 @@ def main(argv: list[str] | None = None) -> int:
     if short:
         print(f"warning: fewer than {args.episodes_per_task} successes for: {', '.join(short)}")
     return 0
+
+
+def _camera(args: argparse.Namespace) -> Camera | None:
+    """The render settings of ``--images`` (``None`` without it)."""
+    if not args.images:
+        return None
+    return Camera(args.camera, args.image_size, args.fovy, args.goal_marker, args.scene_effects)
 
 
 def _print_stats(stats: dict[str, dict[str, float]], paired: bool) -> None:

@@ -69,9 +69,11 @@ from elasticflow.benchmark.metaworld import (
     EXPERT_MEAN_STEPS,
     GROUPS,
     MAX_EPISODE_STEPS,
+    PROPRIO_DIM,
     STATE_DIM,
     MetaWorldTask,
     group_of,
+    proprio,
     require_metaworld,
     resolve_tasks,
     task_seed,
@@ -83,6 +85,7 @@ from elasticflow.checks import (
     check_count,
     check_float,
 )
+from elasticflow.config import Camera
 from elasticflow.outputs import (
     WRITTEN_BY,
     check_output,
@@ -132,6 +135,8 @@ class EvalSettings:
     noise: str = "fresh"  # "fresh" (a new z per chunk) | "episode" (one z per episode) | "zero"
     # multimodal tasks: rollouts from one initial state with different sampler noise (0: none)
     coverage: int = 0
+    # condition on the learned null instruction instead of the task's (does language matter?)
+    null_language: bool = False
 
 
 class ExpertPolicy:
@@ -169,6 +174,7 @@ class ExpertPolicy:
         states: npt.NDArray[np.float64],
         instructions: Sequence[str],
         noise: Any = None,
+        images: Any = None,
     ) -> list[npt.NDArray[np.float32]]:
         out = []
         for task, s in zip(tasks, states, strict=True):
@@ -191,10 +197,24 @@ class _LearnedPolicy:
             guidance_scale=settings.guidance_scale,
             horizon_s=settings.horizon_s,
             seed=settings.seed,
+            null_language=settings.null_language,
         )
         self.settings = settings
         self.control_hz = CONTROL_HZ
         self.horizons: list[float] = []
+        p = self.policy
+        #: The camera a pixel policy sees (its training frames' settings), else None.
+        self.camera: Camera | None = None
+        if p.image_keys:
+            if p.camera is None or list(p.image_keys) != [Camera.from_dict(p.camera, "").image_key]:
+                raise ValueError(
+                    f"model: {p.path} sees {list(p.image_keys)} without the render settings of "
+                    "a Meta-World camera (train it on `elasticflow data metaworld --images`)"
+                )
+            self.camera = Camera.from_dict(p.camera, f"{p.path}: camera")
+        keys = p.config.train.state_keys
+        #: The policy's state is the proprioceptive part of the 39-D state (pixel policies).
+        self.proprio = keys == ["proprio"]
 
     def describe(self) -> dict[str, Any]:
         d = self.policy.describe()
@@ -208,9 +228,10 @@ class _LearnedPolicy:
         states: npt.NDArray[np.float64],
         instructions: Sequence[str],
         noise: Any = None,
+        images: npt.NDArray[np.uint8] | None = None,
     ) -> list[npt.NDArray[np.float32]]:
         """One chunk per row, resampled to control steps; ``noise`` [B, K, D] is the sampler's
-        ``z_1`` (None: fresh draws)."""
+        ``z_1`` (None: fresh draws); ``images`` [B, 1, H, W, 3] the frames of a pixel policy."""
         from elasticflow._core import resample_chunk
 
         if self.settings.horizon_mismatch:
@@ -219,7 +240,8 @@ class _LearnedPolicy:
             if len(group) != 1:
                 raise ValueError("horizon mismatch: one planning batch spans several groups")
             self.policy.horizon_s = {"long": m.t_min, "short": m.t_max}.get(group.pop())
-        c = self.policy(states, instructions, noise=noise)
+        inputs = proprio(states) if self.proprio else states
+        c = self.policy(inputs, instructions, noise=noise, images=images)
         self.horizons.extend(c.horizon_s.tolist())
         pairs = zip(c.knots, c.horizon_s, strict=True)
         return [resample_chunk(k, float(h), self.control_hz) for k, h in pairs]
@@ -247,10 +269,12 @@ def check_model(policy: Any) -> None:
     if isinstance(policy, ExpertPolicy):
         return
     p = policy.policy
-    if p.action_dim != ACTION_DIM or p.state_dim != STATE_DIM:
+    want = PROPRIO_DIM if policy.proprio else STATE_DIM
+    if p.action_dim != ACTION_DIM or p.state_dim != want:
+        what = "its proprioceptive state (obs/proprio)" if policy.proprio else "the state"
         raise ValueError(
             f"model: {p.path} has action size {p.action_dim} and state size {p.state_dim}; "
-            f"Meta-World needs action size {ACTION_DIM} and state size {STATE_DIM}"
+            f"Meta-World needs action size {ACTION_DIM} and {want} for {what}"
         )
 
 
@@ -310,11 +334,11 @@ def _setup_worker(settings: EvalSettings, progress: Any = None) -> None:
     _WORKER["envs"] = {}
 
 
-def _envs(task: str, n: int) -> list[MetaWorldTask]:
+def _envs(task: str, n: int, camera: Camera | None) -> list[MetaWorldTask]:
     pool: dict[str, list[MetaWorldTask]] = _WORKER.setdefault("envs", {})
     envs = pool.setdefault(task, [])
     while len(envs) < n:
-        envs.append(MetaWorldTask(task))
+        envs.append(MetaWorldTask(task, camera=camera))
     return envs[:n]
 
 
@@ -405,7 +429,10 @@ def run_task(
     policy = policy if policy is not None else _WORKER["policy"]
     width = max(1, min(settings.lockstep, settings.episodes))
     own = policy is _WORKER.get("policy")
-    envs = _envs(task, width) if own else [MetaWorldTask(task) for _ in range(width)]
+    cam = getattr(policy, "camera", None)
+    envs = (
+        _envs(task, width, cam) if own else [MetaWorldTask(task, camera=cam) for _ in range(width)]
+    )
     horizon_count = len(getattr(policy, "horizons", []))
     out: dict[str, Any] = {"task": task, "success": [], "steps": [], "jerk": [], "jerk_ee": [],
                            "underruns": 0, "dropped": 0}  # fmt: skip
@@ -456,6 +483,26 @@ def _wave_seeds(
     if not same_state:
         return seeds, seeds
     return seeds, [task_seed(settings.seed + NOISE_SEED_OFFSET + 1, task, e) for e in episodes]
+
+
+def _plan(
+    policy: Any,
+    task: str,
+    envs: list[MetaWorldTask],
+    req: list[int],
+    states: npt.NDArray[np.float64],
+    instr: list[str],
+    noise: Any,
+) -> list[npt.NDArray[np.float32]]:
+    """The chunks of the requesting episodes ``req``; a pixel policy also sees each one's
+    frame, rendered now."""
+    frames = None
+    if getattr(policy, "camera", None) is not None:
+        frames = np.stack([envs[i].render() for i in req])[:, None]
+    rows: list[npt.NDArray[np.float32]] = policy.plan(
+        [task] * len(req), states[req], [instr[i] for i in req], noise, frames
+    )
+    return rows
 
 
 def _run_wave(
@@ -512,7 +559,7 @@ def _run_wave(
         req = [i for i in active if not busy[i] and k >= next_request[i]]
         if req:
             noise = z[req] if z is not None else None
-            plans = policy.plan([task] * len(req), states[req], [instr[i] for i in req], noise)
+            plans = _plan(policy, task, envs, req, states, instr, noise)
             for i, rows in zip(req, plans, strict=True):
                 lat = _latency_steps(settings, rngs[i])
                 next_request[i] = k + replan
@@ -718,6 +765,11 @@ def _parser() -> argparse.ArgumentParser:
                " different sampler noise, their routes counted (0: none)", **count, low=0,
                high=10_000)  # fmt: skip
     add_option(p, "--workers", 0, "processes (0: number of cores)")
+    p.add_argument(
+        "--null-language",
+        action="store_true",
+        help="condition on the learned null instruction instead of the task's",
+    )
     p.add_argument("--json", required=True, help="output JSON")
     p.add_argument("--plot", default=None, help="output PNG (per-task bar chart)")
     p.add_argument("--overwrite", action="store_true",
@@ -769,6 +821,7 @@ def _settings(args: argparse.Namespace) -> EvalSettings:
         lockstep=args.lockstep,
         noise=args.noise,
         coverage=args.coverage,
+        null_language=args.null_language,
     )
 
 
@@ -776,14 +829,17 @@ def _measure_latency(
     policy: Any, tasks: list[str], settings: EvalSettings, calls: int
 ) -> dict[str, Any]:
     """The learned policy's batch-1 latency (ms: p50, p99, mean over ``calls`` calls) on the
-    first task's first state; stores the samples in ``settings.latency_samples_ms``. The
-    expert has none (every figure ``None``)."""
+    first task's first state (and, for a pixel policy, its rendered frame: the render itself
+    is not timed); stores the samples in ``settings.latency_samples_ms``. The expert has none
+    (every figure ``None``)."""
     if isinstance(policy, ExpertPolicy):
         return {"p50": None, "p99": None, "mean": None, "calls": 0}
-    env = MetaWorldTask(tasks[0])
+    env = MetaWorldTask(tasks[0], camera=policy.camera)
     state = env.reset(task_seed(settings.seed + EVAL_SEED_OFFSET, tasks[0], 0))
+    frames = env.render()[None, None] if policy.camera is not None else None
     text = _task_instruction(tasks[0], settings, 0)
-    ms = policy.policy.measure_latency(state, text, calls=calls)
+    inputs = proprio(state) if policy.proprio else state
+    ms = policy.policy.measure_latency(inputs, text, calls=calls, images=frames)
     env.close()
     settings.latency_samples_ms = ms.tolist()
     return {

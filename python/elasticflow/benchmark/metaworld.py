@@ -10,8 +10,13 @@ Install with ``pip install 'elasticflow[sim]'``; images render off-screen with `
 
 from __future__ import annotations
 
+import atexit
+import contextlib
 import os
+import threading
+import time
 import warnings
+import weakref
 from dataclasses import dataclass
 from typing import Any, Literal
 
@@ -19,20 +24,34 @@ import numpy as np
 import numpy.typing as npt
 
 from elasticflow.benchmark.multimodal import MULTIMODAL_TASKS, ModeTracker
+from elasticflow.config import Camera
 from elasticflow.deploy.robot import Observation
+
+#: Whether this module set ``MUJOCO_GL`` itself (then :func:`choose_gl_backend` still probes).
+_GL_DEFAULTED = "MUJOCO_GL" not in os.environ and not os.environ.get("DISPLAY")
+if _GL_DEFAULTED:
+    # headless: MuJoCo would pick GLFW, which needs a display; set before mujoco is imported
+    # (our imports of it are inside functions). choose_gl_backend() probes EGL and OSMesa.
+    os.environ["MUJOCO_GL"] = "egl"
 
 __all__ = [
     "ACTION_DIM",
+    "CAMERA_HZ",
     "CONTROL_HZ",
     "EXPERT_MEAN_STEPS",
     "GROUPS",
     "MAX_EPISODE_STEPS",
     "MT10",
     "MT50",
+    "PROPRIO_DIM",
+    "PROPRIO_INDEX",
     "STATE_DIM",
+    "CameraThread",
     "MetaWorldRobot",
     "MetaWorldTask",
     "group_of",
+    "make_renderer",
+    "proprio",
     "require_metaworld",
     "resolve_tasks",
     "task_seed",
@@ -42,6 +61,11 @@ __all__ = [
 CONTROL_HZ = 80.0
 ACTION_DIM = 4
 STATE_DIM = 39
+#: The entries of the 39-D state a real arm measures itself (docs/vision.md): the hand position
+#: (m, 3) and the gripper opening (1) now, and the same four one control step earlier. The rest
+#: of the state (object poses, goal position) is what a camera has to show instead.
+PROPRIO_INDEX: tuple[int, ...] = (0, 1, 2, 3, 18, 19, 20, 21)
+PROPRIO_DIM = len(PROPRIO_INDEX)
 #: Meta-World's own episode limit (``max_path_length``).
 MAX_EPISODE_STEPS = 500
 
@@ -183,7 +207,7 @@ def choose_gl_backend() -> str:
     import subprocess
     import sys
 
-    given = os.environ.get("MUJOCO_GL")
+    given = None if _GL_DEFAULTED else os.environ.get("MUJOCO_GL")
     tried = [given] if given else list(GL_BACKENDS)
     errors = []
     for backend in tried:
@@ -223,6 +247,49 @@ def require_metaworld() -> Any:
     return metaworld
 
 
+def proprio(state: npt.ArrayLike) -> npt.NDArray[np.float32]:
+    """The proprioceptive part (:data:`PROPRIO_INDEX`) of states ``[..., 39]`` -> ``[..., 8]``."""
+    s = np.asarray(state)
+    if s.shape[-1:] != (STATE_DIM,):
+        raise ValueError(f"proprio: expected states [..., {STATE_DIM}], got {s.shape}")
+    out: npt.NDArray[np.float32] = s[..., list(PROPRIO_INDEX)].astype(np.float32)
+    return out
+
+
+#: Renderers not closed yet: closed at exit, while EGL is still loaded (MuJoCo's own __del__
+#: would run after the EGL module is torn down and print a traceback).
+_OPEN_RENDERERS: weakref.WeakSet[Any] = weakref.WeakSet()
+
+
+def _close_renderers() -> None:
+    for renderer in list(_OPEN_RENDERERS):
+        with contextlib.suppress(Exception):
+            renderer.close()
+
+
+def make_renderer(model: Any, camera: Camera) -> Any:
+    """A ``mujoco.Renderer`` of ``camera``'s size, with shadows, reflections and skybox off
+    unless ``camera.scene_effects`` (its GL context belongs to the calling thread)."""
+    import importlib.util
+
+    import mujoco
+
+    if importlib.util.find_spec("triton") is not None:
+        # Triton (which torch.compile and the optimisers' dynamo guards import on first use)
+        # brings its own LLVM; imported after Mesa's software EGL has loaded its LLVM it
+        # crashes the process (SIGSEGV). Imported first, both live side by side.
+        import triton  # type: ignore[import-untyped]  # noqa: F401
+
+    renderer = mujoco.Renderer(model, camera.size, camera.size)
+    if not _OPEN_RENDERERS:
+        atexit.register(_close_renderers)
+    _OPEN_RENDERERS.add(renderer)
+    if not camera.scene_effects:
+        for flag in ("mjRND_SHADOW", "mjRND_REFLECTION", "mjRND_SKYBOX"):
+            renderer.scene.flags[getattr(mujoco.mjtRndFlag, flag)] = 0
+    return renderer
+
+
 def task_seed(seed: int, task: str, episode: int) -> int:
     """Deterministic per-episode seed (independent of the order tasks are run in)."""
     index = MT50.index(_check_task(task))
@@ -243,38 +310,53 @@ class MetaWorldTask:
 
     Args:
         task: a v3 task name (``"reach-v3"``).
-        render: create the renderer (``render_size`` pixels square, camera ``camera``).
+        camera: render frames with these settings (one ``mujoco.Renderer``, reused); ``None``:
+            no renderer.
     """
 
-    def __init__(
-        self,
-        task: str,
-        *,
-        render: bool = False,
-        render_size: int = 64,
-        camera: str = "corner2",
-    ) -> None:
+    def __init__(self, task: str, *, camera: Camera | None = None) -> None:
         require_metaworld()
         from metaworld.env_dict import ALL_V3_ENVIRONMENTS_GOAL_OBSERVABLE as envs
 
         self.task = _check_task(task)
-        if render:
+        if camera is not None:
             os.environ.setdefault("MUJOCO_GL", "egl")
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             self.env = envs[f"{self.task}-goal-observable"](seed=0)
         self._renderer: Any = None
         self.camera = camera
-        if render:
-            import mujoco
-
-            self._renderer = mujoco.Renderer(self.env.model, render_size, render_size)
+        if camera is not None:
+            self._renderer = self._make_renderer(camera)
         self.env._freeze_rand_vec = False  # new object / goal positions at every reset
         self.env.seeded_rand_vec = True  # ... drawn from the env's seeded generator
         self.env.max_path_length = MAX_EPISODE_STEPS
         self.max_steps = MAX_EPISODE_STEPS  #: steps per episode before step() refuses
         self.steps = 0
         self._free_joints = self._object_free_joints()
+
+    def _make_renderer(self, camera: Camera) -> Any:
+        """One renderer for every frame, with the scene changed as ``camera`` says."""
+        self.apply_camera(camera)
+        return make_renderer(self.env.model, camera)
+
+    def apply_camera(self, camera: Camera) -> None:
+        """Changes the scene as ``camera`` says (field of view, goal marker, shadow maps);
+        checks that the camera exists."""
+        import mujoco
+
+        m = self.env.model
+        cam = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_CAMERA, camera.name)
+        if cam < 0:
+            names = [mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_CAMERA, i) for i in range(m.ncam)]
+            raise ValueError(f"camera: {self.task} has no camera {camera.name!r}; it has {names}")
+        if camera.fovy_deg is not None:
+            m.cam_fovy[cam] = camera.fovy_deg
+        goal = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, "goal")
+        if goal >= 0 and camera.goal_marker_m > 0:
+            m.site_size[goal] = camera.goal_marker_m
+        if not camera.scene_effects:
+            m.vis.quality.shadowsize = 0
 
     def _object_free_joints(self) -> list[int]:
         import mujoco
@@ -305,11 +387,13 @@ class MetaWorldTask:
         return StepResult(np.asarray(obs, dtype=np.float64), bool(info["success"]), float(reward))
 
     def render(self) -> npt.NDArray[np.uint8]:
-        """RGB image [H, W, 3] uint8 of the current state (needs ``render=True``)."""
-        if self._renderer is None:
-            raise RuntimeError("render: the task was created without render=True")
-        self._renderer.update_scene(self.env.data, camera=self.camera)
-        img: npt.NDArray[np.uint8] = np.array(self._renderer.render(), dtype=np.uint8)
+        """RGB image ``[H, W, 3]`` uint8 of the current state, upright (needs a ``camera``)."""
+        if self._renderer is None or self.camera is None:
+            raise RuntimeError("render: the task was created without a camera")
+        self._renderer.update_scene(self.env.data, camera=self.camera.name)
+        # MuJoCo's frame has its first row at the bottom; Meta-World's corner cameras also
+        # look upside down without the flip
+        img: npt.NDArray[np.uint8] = np.ascontiguousarray(self._renderer.render()[::-1])
         return img
 
     def expert(self) -> Any:
@@ -353,6 +437,101 @@ class MetaWorldTask:
 
 #: MuJoCo step of every Meta-World task (s); a control step is ``frame_skip`` of them.
 PHYSICS_DT_S = 0.0025
+#: Default frame rate of :class:`MetaWorldRobot`'s camera (Hz): a frame every 4 control steps.
+CAMERA_HZ = 20.0
+
+
+class CameraThread:
+    """A camera slower than the control: renders the newest simulator state at ``hz`` in its
+    own thread, so the control tick never waits for a frame.
+
+    The thread owns its renderer (a GL context is its thread's) and its own ``MjData``: at each
+    frame it copies the simulator's positions under ``lock`` (a few microseconds; the tick holds
+    the same lock while it steps the physics), computes the kinematics and renders without it.
+    :attr:`latest` is the newest frame and the control step it shows; a frame that takes longer
+    than the period delays the next one (frames are dropped, never queued).
+    """
+
+    def __init__(
+        self,
+        task: MetaWorldTask,
+        camera: Camera,
+        hz: float,
+        lock: threading.Lock,
+    ) -> None:
+        if not 0.0 < hz <= 1000.0:
+            raise ValueError(f"camera_hz: must be in (0, 1000] Hz, got {hz}")
+        self.task, self.camera, self.hz, self.lock = task, camera, float(hz), lock
+        self.latest: tuple[npt.NDArray[np.uint8], int] | None = None
+        self.frames = 0
+        self.render_s: list[float] = []  # seconds per frame (copy + kinematics + render)
+        self.error: str | None = None
+        self._stop = threading.Event()
+        self._ready = threading.Event()
+        self._thread: threading.Thread | None = None
+
+    def start(self, timeout_s: float = 30.0) -> None:
+        """Starts the thread and waits for its first frame (the GL context is made then)."""
+        self._thread = threading.Thread(target=self._run, name="elasticflow-camera", daemon=True)
+        self._thread.start()
+        if not self._ready.wait(timeout_s) or self.latest is None:
+            self.stop()
+            raise RuntimeError(f"camera: no first frame in {timeout_s:g} s ({self.error})")
+
+    def refresh(self) -> None:
+        """Renders a frame of the current state now (after a reset, before the clock starts)
+        and waits for it."""
+        self._ready.clear()
+        self._refresh = True
+        if not self._ready.wait(30.0):
+            raise RuntimeError(f"camera: no frame after the reset in 30 s ({self.error})")
+
+    _refresh = False
+
+    def _run(self) -> None:
+        import mujoco
+
+        m, src = self.task.env.model, self.task.env.data
+        try:
+            renderer = make_renderer(m, self.camera)
+        except Exception as e:  # no GL: start() reports it
+            self.error = f"{type(e).__name__}: {e}"
+            self._ready.set()
+            return
+        data = mujoco.MjData(m)
+        period = 1.0 / self.hz
+        due = time.perf_counter()
+        try:
+            while not self._stop.is_set():
+                t0 = time.perf_counter()
+                with self.lock:
+                    data.qpos[:], data.qvel[:] = src.qpos, src.qvel
+                    data.mocap_pos[:], data.mocap_quat[:] = src.mocap_pos, src.mocap_quat
+                    step = self.task.steps
+                    self._refresh = False
+                mujoco.mj_kinematics(m, data)
+                renderer.update_scene(data, camera=self.camera.name)
+                frame = np.ascontiguousarray(renderer.render()[::-1])
+                self.latest = (frame, step)
+                self.frames += 1
+                self.render_s.append(time.perf_counter() - t0)
+                self._ready.set()
+                due = max(due + period, time.perf_counter())
+                while not self._stop.is_set() and not self._refresh:
+                    left = due - time.perf_counter()
+                    if left <= 0:
+                        break
+                    self._stop.wait(min(left, 0.002))
+        except Exception as e:  # reported by observe() as a robot error
+            self.error = f"{type(e).__name__}: {e}"
+        finally:
+            renderer.close()
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=5.0)
+            self._thread = None
 
 
 class MetaWorldRobot:
@@ -372,6 +551,12 @@ class MetaWorldRobot:
     The simulation advances exactly one control step per ``act``: paced by the runner's clock it
     runs in real time.
 
+    With a ``camera`` the robot is what a pixel policy sees (docs/vision.md): the state is the
+    proprioceptive part of the 39-D state (:func:`proprio`, ``state_dim`` 8), and every
+    observation carries the newest frame of a :class:`CameraThread` rendering at
+    ``camera_hz`` (default :data:`CAMERA_HZ`), under the key ``camera.image_key``; the tick
+    never waits for a render.
+
     On a two-route task (:data:`~elasticflow.benchmark.multimodal.MULTIMODAL_TASKS` less the
     benign controls, e.g. reach-wall-v3) a
     :class:`~elasticflow.benchmark.multimodal.ModeTracker` follows every state since the last
@@ -385,7 +570,8 @@ class MetaWorldRobot:
         seed: int = 0,
         control_hz: float = CONTROL_HZ,
         episode_steps: int = MAX_EPISODE_STEPS,
-        render: bool = False,
+        camera: Camera | None = None,
+        camera_hz: float = CAMERA_HZ,
     ) -> None:
         frames = round(1.0 / (control_hz * PHYSICS_DT_S)) if control_hz > 0 else 0
         if frames < 1 or abs(frames * PHYSICS_DT_S * control_hz - 1.0) > 1e-9:
@@ -395,7 +581,16 @@ class MetaWorldRobot:
             )
         if episode_steps < 1:
             raise ValueError(f"episode_steps: must be >= 1, got {episode_steps}")
-        self._task = MetaWorldTask(task, render=render)
+        if camera is not None and not 0.0 < camera_hz <= 1000.0:
+            raise ValueError(f"camera_hz: must be in (0, 1000] Hz, got {camera_hz}")
+        self._task = MetaWorldTask(task)
+        self.camera = camera
+        self._lock = threading.Lock()  # the physics step against the camera's copy of it
+        self._camera: CameraThread | None = None
+        if camera is not None:
+            os.environ.setdefault("MUJOCO_GL", "egl")
+            self._task.apply_camera(camera)
+            self._camera = CameraThread(self._task, camera, camera_hz, self._lock)
         self._task.env.frame_skip = frames
         self._task.env.max_path_length = max(episode_steps, MAX_EPISODE_STEPS)
         self._task.max_steps = max(episode_steps, MAX_EPISODE_STEPS)
@@ -405,6 +600,7 @@ class MetaWorldRobot:
         self._seed = int(seed)
         self._resets = 0
         self._obs: Observation | None = None
+        self._state: npt.NDArray[np.float64] = np.zeros(STATE_DIM)  # the last full state
         self._low = -np.ones(ACTION_DIM, dtype=np.float32)
         self._high = np.ones(ACTION_DIM, dtype=np.float32)
         # the routes of the two-route tasks; not of the benign controls (reach, drawer-close),
@@ -418,11 +614,26 @@ class MetaWorldRobot:
 
     @property
     def state_dim(self) -> int:
-        return STATE_DIM
+        return PROPRIO_DIM if self.camera is not None else STATE_DIM
 
     @property
     def control_hz(self) -> float:
         return self._hz
+
+    def camera_stats(self) -> dict[str, Any]:
+        """The camera's rate and render times (``{}`` without a camera): ``camera_hz``,
+        ``frames`` rendered, ``render_ms`` p50 / p99 (copy, kinematics and render)."""
+        cam = self._camera
+        if cam is None:
+            return {}
+        ms = np.asarray(cam.render_s[1:] or cam.render_s or [float("nan")]) * 1e3
+        return {
+            "camera": self.camera.describe() if self.camera else None,
+            "camera_hz": cam.hz,
+            "frames": cam.frames,
+            "render_ms_p50": float(np.percentile(ms, 50)),
+            "render_ms_p99": float(np.percentile(ms, 99)),
+        }
 
     @property
     def steps(self) -> int:
@@ -432,10 +643,30 @@ class MetaWorldRobot:
     def action_bounds(self) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.float32]]:
         return self._low, self._high
 
+    def _observation(
+        self, state: npt.NDArray[np.float64], success: bool, done: bool
+    ) -> Observation:
+        cam = self._camera
+        if cam is None:
+            return Observation(state.astype(np.float32), success, done)
+        if cam.error is not None:
+            raise RuntimeError(f"camera: {cam.error}")
+        latest = cam.latest
+        assert latest is not None and self.camera is not None  # started before any observation
+        frame, step = latest
+        return Observation(proprio(state), success, done, {self.camera.image_key: frame}, step)
+
     def reset(self) -> Observation:
-        state = self._task.reset(self._seed + self._resets)
+        with self._lock:
+            state = self._task.reset(self._seed + self._resets)
         self._resets += 1
-        self._obs = Observation(state.astype(np.float32), False, False)
+        if self._camera is not None:  # the first frame of the episode before its first step
+            if self._camera.latest is None:
+                self._camera.start()
+            else:
+                self._camera.refresh()
+        self._state = state
+        self._obs = self._observation(state, False, False)
         if self._route is not None:
             self._route.reset()
             self._route.update(state)
@@ -444,29 +675,39 @@ class MetaWorldRobot:
     def observe(self) -> Observation:
         if self._obs is None:
             raise RuntimeError(f"{self.task}: observe() before reset()")
+        if self._camera is not None:  # the newest frame, whichever step it shows
+            return self._observation(self._state, bool(self._obs.success), self._obs.done)
         return self._obs
 
     def act(self, action: npt.NDArray[np.float32]) -> None:
         if self._obs is None:
             raise RuntimeError(f"{self.task}: act() before reset()")
-        r = self._task.step(action)
+        with self._lock:
+            r = self._task.step(action)
         done = self._task.steps >= self.episode_steps
+        self._state = r.state
         self._obs = Observation(r.state.astype(np.float32), r.success, done)
         if self._route is not None:
             self._route.update(r.state)
 
     def outcome(self) -> dict[str, Any]:
         """On a two-route task (not a benign control), the route of the episode since the last
-        reset: ``{"route": MODE or "blocked", "routes": [the task's modes]}``; else ``{}``."""
-        if self._route is None:
-            return {}
-        return {"route": self._route.mode, "routes": list(self._route.modes)}
+        reset: ``{"route": MODE or "blocked", "routes": [the task's modes]}``; with a camera,
+        ``"camera"``: :meth:`camera_stats`; else ``{}``."""
+        out: dict[str, Any] = {}
+        if self._route is not None:
+            out = {"route": self._route.mode, "routes": list(self._route.modes)}
+        if self._camera is not None:  # the camera's rate and render times
+            out["camera"] = self.camera_stats()
+        return out
 
     def perturb(self, rng: np.random.Generator, distance_m: float = 0.04) -> str:
         """Disturbs the scene (see :meth:`MetaWorldTask.perturb`)."""
         return self._task.perturb(rng, distance_m)
 
     def close(self) -> None:
+        if self._camera is not None:
+            self._camera.stop()
         self._task.close()
 
     def __repr__(self) -> str:

@@ -70,8 +70,42 @@ def _make_runner(args: Any, robot: Robot) -> RealtimeRunner:
     )
 
 
-def main(argv: list[str] | None = None) -> int:
-    """``elasticflow run``: the shipped (or any exported) policy on a MuJoCo task, in real time."""
+def _model_camera(model_file: str | Path) -> Any:
+    """The :class:`~elasticflow.benchmark.metaworld.Camera` a pixel policy's export was trained
+    with (its metadata), ``None`` for a state policy; a missing or unreadable file is left to
+    the runner's own error."""
+    from elasticflow.config import Camera
+    from elasticflow.deploy.exported import ModelFileError, _read_metadata, resolve_exported_path
+
+    try:
+        path = resolve_exported_path(model_file)
+        _, meta = _read_metadata(path)
+    except (ModelFileError, OSError):
+        return None
+    cam = meta.get("camera")
+    return Camera.from_dict(cam, f"{path}: camera") if cam is not None else None
+
+
+def _make_robot(args: Any, task: str, model_file: str | Path) -> Robot:
+    """The MuJoCo robot of ``elasticflow run``: with a camera thread when the model is a pixel
+    policy (its training camera, at ``--camera-hz``). Raises ValueError for bad settings."""
+    from elasticflow.benchmark.metaworld import CAMERA_HZ, CONTROL_HZ, MetaWorldRobot
+
+    camera = _model_camera(model_file)
+    if camera is None and args.camera_hz is not None:
+        raise ValueError("--camera-hz: the model is a state policy; it takes no camera frames")
+    return MetaWorldRobot(
+        task,
+        seed=args.seed,
+        control_hz=CONTROL_HZ if args.control_hz is None else args.control_hz,
+        episode_steps=args.episode_steps,
+        camera=camera,
+        camera_hz=CAMERA_HZ if args.camera_hz is None else args.camera_hz,
+    )
+
+
+def _parser() -> Any:
+    """The arguments of ``elasticflow run``."""
     import argparse
 
     from elasticflow.checks import MAX_LATENCY_MS, add_option, check_count
@@ -117,7 +151,23 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--overwrite", action="store_true",
                     help="replace an existing --log / --json written by elasticflow")  # fmt: skip
     ap.add_argument("--trust-native", action="store_true", help=TRUST_NATIVE_HELP)
-    args = ap.parse_args(argv)
+    add_option(
+        ap,
+        "--camera-hz",
+        None,
+        "a pixel policy's camera rate (Hz; default 20: a frame"
+        " every 4 control steps, rendered in its own thread)",
+        check=check_float,
+        low=0.0,
+        low_open=True,
+        high=1000.0,
+    )
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``elasticflow run``: the shipped (or any exported) policy on a MuJoCo task, in real time."""
+    args = _parser().parse_args(argv)
 
     def bad(msg: str) -> int:
         print(f"elasticflow run: error: {msg}", file=sys.stderr)
@@ -125,7 +175,7 @@ def main(argv: list[str] | None = None) -> int:
 
     try:
         from elasticflow.benchmark.instructions import canonical
-        from elasticflow.benchmark.metaworld import CONTROL_HZ, MetaWorldRobot, _check_task
+        from elasticflow.benchmark.metaworld import _check_task
 
         task = _check_task(args.task)
         instruction = canonical(task) if args.instruction is None else args.instruction
@@ -140,12 +190,7 @@ def main(argv: list[str] | None = None) -> int:
         for name, p in (("--log", args.log), ("--json", args.json)):
             if p is not None:
                 check_output(name, p, inputs=[model_file], overwrite=args.overwrite)
-        robot = MetaWorldRobot(
-            task,
-            seed=args.seed,
-            control_hz=CONTROL_HZ if args.control_hz is None else args.control_hz,
-            episode_steps=args.episode_steps,
-        )
+        robot = _make_robot(args, task, model_file)
     except (ValueError, ImportError, ModuleNotFoundError) as e:
         return bad(str(e))
     try:

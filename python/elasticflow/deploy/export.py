@@ -39,7 +39,11 @@ language encoder's width, ``K`` knots, ``D`` action size)::
     knots [B, K, D], horizon_s [B] = model(state [B, S], lang_tokens [B, L, E],
                                           lang_mask [B, L] bool, noise [B, K, D],
                                           horizon_s [B] (<= 0: the model's own choice),
-                                          guidance_scale [] )
+                                          guidance_scale [],
+                                          images [B, V, H, W, 3] uint8 (pixel policies only))
+
+A pixel policy's call takes the camera frames last, as cameras give them (uint8, channels
+last); the conversion to ``[0, 1]`` floats and the encoder's own normalisation are inside.
 
 ``state`` is in robot units (normalised inside), ``knots`` are denormalised and clamped to the
 training range, ``noise`` is the sampler's ``z_1`` (standard normal), so the same inputs give the
@@ -184,10 +188,6 @@ class DeployPolicy(nn.Module):
         elastic: bool,
     ) -> None:
         super().__init__()
-        if policy.vision is not None:
-            raise ValueError(
-                "export: image-conditioned policies cannot be exported yet (state + language only)"
-            )
         self.policy = policy
         self.objective = objective
         self.nfe = int(nfe)
@@ -215,9 +215,13 @@ class DeployPolicy(nn.Module):
         horizon_s: torch.Tensor,
         guidance_scale: torch.Tensor,
         guided: bool,
+        images: torch.Tensor | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor]:
         s = (state - self.state_mean) / self.state_std
-        ctx = self.policy.encode_context(s, lang_tokens, lang_mask)
+        pixels: torch.Tensor | None = None
+        if images is not None:  # [B, V, H, W, C] uint8 -> [B, V, C, H, W]
+            pixels = images.permute(0, 1, 4, 2, 3)
+        ctx = self.policy.encode_context(s, lang_tokens, lang_mask, pixels)
         if self.elastic:
             auto = self.policy.predict_horizon(ctx)
         else:
@@ -233,7 +237,7 @@ class DeployPolicy(nn.Module):
 
         elif guided:
             drop = torch.ones_like(horizon_s, dtype=torch.bool)
-            both = Context.cat(ctx, policy.encode_context(s, lang_tokens, lang_mask, None, drop))
+            both = Context.cat(ctx, policy.encode_context(s, lang_tokens, lang_mask, pixels, drop))
             h2 = h.repeat(2)
 
             def fn(z: torch.Tensor, r: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
@@ -260,9 +264,12 @@ class DeployPolicy(nn.Module):
         noise: torch.Tensor,
         horizon_s: torch.Tensor,
         guidance_scale: torch.Tensor,
+        images: torch.Tensor | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """Guided call; shapes in the module docstring."""
-        return self._plan(state, lang_tokens, lang_mask, noise, horizon_s, guidance_scale, True)
+        return self._plan(
+            state, lang_tokens, lang_mask, noise, horizon_s, guidance_scale, True, images
+        )
 
     def forward_unguided(
         self,
@@ -272,9 +279,12 @@ class DeployPolicy(nn.Module):
         noise: torch.Tensor,
         horizon_s: torch.Tensor,
         guidance_scale: torch.Tensor,
+        images: torch.Tensor | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """Unguided call (``guidance_scale`` is ignored); shapes in the module docstring."""
-        return self._plan(state, lang_tokens, lang_mask, noise, horizon_s, guidance_scale, False)
+        return self._plan(
+            state, lang_tokens, lang_mask, noise, horizon_s, guidance_scale, False, images
+        )
 
 
 class _Entry(nn.Module):
@@ -293,9 +303,10 @@ class _Entry(nn.Module):
         noise: torch.Tensor,
         horizon_s: torch.Tensor,
         guidance_scale: torch.Tensor,
+        images: torch.Tensor | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor]:
         return self.deploy._plan(
-            state, lang_tokens, lang_mask, noise, horizon_s, guidance_scale, self.guided
+            state, lang_tokens, lang_mask, noise, horizon_s, guidance_scale, self.guided, images
         )
 
 
@@ -340,6 +351,12 @@ def export_metadata(
             "b_horizon": sd["horizon_emb.ff.freqs"].tolist(),
         },
         "language_encoder": str(ck["language_encoder"]),
+        # a pixel policy's camera views (the call's images, in this order) and their settings
+        **(
+            {"image_keys": list(cfg.train.image_keys), "camera": ck["camera"]}
+            if cfg.train.image_keys and ck.get("camera") is not None
+            else {}
+        ),
         "instructions": list(ck.get("instructions") or []),
         "parameters": int(ck.get("parameters") or 0),
         "train_steps": ck.get("step"),
@@ -357,13 +374,13 @@ def export_metadata(
 
 
 def _example_inputs(
-    policy: PolicyBase, lang_dim: int, batch: int, length: int
+    policy: PolicyBase, lang_dim: int, batch: int, length: int, meta: dict[str, Any]
 ) -> tuple[torch.Tensor, ...]:
     m = policy.cfg
     g = torch.Generator().manual_seed(0)
     mask = torch.ones(batch, length, dtype=torch.bool)
     mask[0, length - 1] = False  # a padded row, so masking is part of the traced graph
-    return (
+    inputs = (
         torch.randn(batch, m.state_dim, generator=g),
         torch.randn(batch, length, lang_dim, generator=g),
         mask,
@@ -371,6 +388,16 @@ def _example_inputs(
         torch.full((batch,), -1.0),
         torch.tensor(2.0),
     )
+    if policy.vision is None:
+        return inputs
+    if "image_keys" not in meta:
+        raise ValueError(
+            "export: a pixel policy needs the render settings of its frames (the checkpoint's "
+            "'camera', recorded by training on `elasticflow data metaworld --images` files)"
+        )
+    size = int(meta["camera"]["size"])
+    shape = (batch, len(meta["image_keys"]), size, size, 3)
+    return (*inputs, torch.randint(0, 256, shape, generator=g, dtype=torch.uint8))
 
 
 def build_deploy_policy(loaded: LoadedPolicy, nfe: int | None = None) -> DeployPolicy:
@@ -464,7 +491,7 @@ def export_model(
     except ModelFileError as e:
         raise ValueError(f"export: not written, ExportedPolicy would refuse it: {e}") from None
     extra = {METADATA_FILE: json.dumps(meta)}
-    example = _example_inputs(deploy.policy, int(meta["lang_dim"]), batch=2, length=5)
+    example = _example_inputs(deploy.policy, int(meta["lang_dim"]), 2, 5, meta)
     with torch.no_grad(), warnings.catch_warnings():
         # torch >= 2.9 marks torch.jit deprecated (FutureWarning); it still works on < 2.15.
         warnings.filterwarnings("ignore", category=FutureWarning, module=r"torch\.jit")
@@ -495,8 +522,16 @@ def _exported_program(deploy: DeployPolicy, example: tuple[torch.Tensor, ...], w
     entry = _Entry(deploy, guided=w != 1.0)
     batch = torch.export.Dim("batch", min=1, max=4096)
     length = torch.export.Dim("length", min=1, max=4096)
-    shapes = ({0: batch}, {0: batch, 1: length}, {0: batch, 1: length}, {0: batch}, {0: batch},
-              None)  # fmt: skip
+    shapes: tuple[Any, ...] = (
+        {0: batch},
+        {0: batch, 1: length},
+        {0: batch, 1: length},
+        {0: batch},
+        {0: batch},
+        None,
+    )
+    if len(example) == 7:  # a pixel policy's frames
+        shapes = (*shapes, {0: batch})
     return torch.export.export(entry, example, dynamic_shapes=shapes, strict=False)
 
 

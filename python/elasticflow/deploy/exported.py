@@ -228,6 +228,25 @@ def _check_metadata(path: Path, meta: dict[str, Any]) -> None:
     except ValueError:
         raise bad("language_encoder", f"must be a language encoder spec, got {enc!r}") from None
     _check_norm_stats(meta["norm_stats"], meta["action_dim"], meta["state_dim"], bad)
+    _check_images_meta(meta, bad)
+
+
+def _check_images_meta(meta: dict[str, Any], bad: Any) -> None:
+    """A pixel policy's ``image_keys`` (a non-empty list of names) and ``camera`` (the render
+    settings, :class:`elasticflow.benchmark.metaworld.Camera`): both or neither."""
+    if ("image_keys" in meta) != ("camera" in meta):
+        raise bad("image_keys", "and camera must come together (a pixel policy has both)")
+    if "image_keys" not in meta:
+        return
+    keys = meta["image_keys"]
+    if not isinstance(keys, list) or not keys or not all(isinstance(k, str) for k in keys):
+        raise bad("image_keys", f"must be a non-empty list of names, got {keys!r}")
+    from elasticflow.config import Camera
+
+    try:
+        Camera.from_dict(meta["camera"], "camera")
+    except ValueError as e:
+        raise bad("camera", f"is invalid ({e})") from None
 
 
 def _check_norm_stats(stats: Any, action_dim: int, state_dim: int, bad: Any) -> None:
@@ -441,6 +460,11 @@ class ExportedPolicy:
         stats = m["norm_stats"]
         self.action_min = np.asarray(stats["action_min"], dtype=np.float32)
         self.action_max = np.asarray(stats["action_max"], dtype=np.float32)
+        #: A pixel policy's camera views (``images`` of :meth:`plan`, in this order; empty for
+        #: a state policy) and the render settings of its training frames (``None``).
+        self.image_keys: tuple[str, ...] = tuple(m.get("image_keys", ()))
+        self.camera: dict[str, Any] | None = m.get("camera")
+        self.image_size = int(self.camera["size"]) if self.camera else 0
         try:
             w = check_guidance_scale(
                 "guidance_scale", m["guidance_scale"] if guidance_scale is None else guidance_scale
@@ -514,6 +538,11 @@ class ExportedPolicy:
             "t_range_s": [self.t_min_s, self.t_max_s],
             "control_hz": self.control_hz,
             "language_encoder": m.get("language_encoder"),
+            **(
+                {"image_keys": list(self.image_keys), "camera": self.camera}
+                if self.image_keys
+                else {}
+            ),
             "train_steps": m.get("train_steps"),
             "train_commit": m.get("train_commit"),
             "instruction_cache": self.cache_info(),
@@ -570,9 +599,40 @@ class ExportedPolicy:
         (those take tens of ms to seconds), so a control loop warms up before its clock starts.
         The sampler's generator is restored afterwards."""
         g = self._generator.get_state()
+        frames = None
+        if self.image_keys:
+            n, size = len(self.image_keys), self.image_size
+            frames = np.full((n, size, size, 3), 128, dtype=np.uint8)
         for _ in range(calls):
-            self.plan(np.zeros(self.state_dim, np.float32), instruction)
+            self.plan(np.zeros(self.state_dim, np.float32), instruction, images=frames)
         self._generator.set_state(g)
+
+    def check_images(self, images: Any, batch: int | None) -> list[torch.Tensor]:
+        """A pixel policy's frames as the call's last input: ``[V, H, W, 3]`` uint8 (one
+        observation; ``batch`` None) or ``[B, V, H, W, 3]``; ``[]`` for a state policy.
+
+        Raises:
+            ValueError: frames missing (or given to a state policy), not uint8, or of another
+                view count or size than the policy was trained on.
+        """
+        if not self.image_keys:
+            if images is not None:
+                raise ValueError("images: this policy takes no camera frames (a state policy)")
+            return []
+        n, size = len(self.image_keys), self.image_size
+        want = (n, size, size, 3) if batch is None else (batch, n, size, size, 3)
+        if images is None:
+            raise ValueError(
+                f"images: this policy sees {list(self.image_keys)}; pass frames {list(want)} uint8"
+            )
+        a = np.asarray(images)
+        if a.dtype != np.uint8 or a.shape != want:
+            raise ValueError(
+                f"images: expected {list(want)} uint8 (views "
+                f"{list(self.image_keys)}), got {list(a.shape)} {a.dtype}"
+            )
+        t = torch.from_numpy(np.ascontiguousarray(a))
+        return [t[None] if batch is None else t]
 
     @torch.inference_mode()
     def plan(
@@ -580,19 +640,22 @@ class ExportedPolicy:
         state: npt.ArrayLike,
         instruction: str,
         noise: torch.Tensor | None = None,
+        images: npt.ArrayLike | None = None,
     ) -> Plan:
         """One policy call: ``state`` ``[S]`` (robot units) and an instruction -> :class:`Plan`.
 
         ``noise`` ``[1, K, D]`` (or ``[K, D]``): the sampler's ``z_1`` (fresh from the seeded
-        generator when None).
+        generator when None). ``images``: a pixel policy's camera frames ``[V, H, W, 3]``
+        uint8 (views in :attr:`image_keys` order, as the camera gives them).
 
         Raises:
             ValueError: before the network call, a state that is not ``[S]`` finite real
                 numbers within :data:`~elasticflow.modeling.states.MAX_STATE_ABS` (the message
-                names the entry and its value), noise of another shape or with NaN/inf, or an
-                empty instruction.
+                names the entry and its value), noise of another shape or with NaN/inf, an
+                empty instruction, or frames that do not fit (:meth:`check_images`).
         """
         s = check_states(state, self.state_dim)
+        frames = self.check_images(images, None)
         tokens, mask = self.embed(instruction)
         k, d = self.num_knots, self.action_dim
         if noise is None:
@@ -603,7 +666,9 @@ class ExportedPolicy:
         if self.threads is not None and torch.get_num_threads() != self.threads:
             torch.set_num_threads(self.threads)
         fn = self._unguided_fn if self.guidance_scale == 1.0 else self._guided_fn
-        knots, horizon = fn(torch.from_numpy(s)[None], tokens, mask, z, self._horizon_in, self._w)
+        knots, horizon = fn(
+            torch.from_numpy(s)[None], tokens, mask, z, self._horizon_in, self._w, *frames
+        )
         return Plan(knots[0].numpy().astype(np.float32, copy=False), float(horizon[0]))
 
     @torch.inference_mode()
@@ -613,9 +678,11 @@ class ExportedPolicy:
         instructions: list[str],
         noise: torch.Tensor,
         horizon_s: float | None = None,
+        images: npt.ArrayLike | None = None,
     ) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.float64]]:
-        """Batched call (tests, benchmarks): ``states`` ``[B, S]``, ``noise`` ``[B, K, D]`` ->
-        ``(knots [B, K, D], horizon_s [B])``; instructions are padded to one length.
+        """Batched call (tests, benchmarks): ``states`` ``[B, S]``, ``noise`` ``[B, K, D]``
+        (and a pixel policy's ``images`` ``[B, V, H, W, 3]`` uint8) -> ``(knots [B, K, D],
+        horizon_s [B])``; instructions are padded to one length.
 
         Raises:
             ValueError: before the network call, states, noise, instructions or a horizon
@@ -628,6 +695,7 @@ class ExportedPolicy:
             got = "a single str" if isinstance(instructions, str) else len(instructions)
             raise ValueError(f"instructions: one per state needed ({b}), got {got}")
         noise = check_noise(noise, (b, self.num_knots, self.action_dim))
+        frames = self.check_images(images, b)
         if horizon_s is not None and not (
             isinstance(horizon_s, int | float) and self.t_min_s <= horizon_s <= self.t_max_s
         ):
@@ -646,7 +714,7 @@ class ExportedPolicy:
         h = self.horizon_s if horizon_s is None else horizon_s
         hin = torch.full((s.shape[0],), -1.0 if h is None else float(h))
         fn = self._unguided_fn if self.guidance_scale == 1.0 else self._guided_fn
-        knots, horizon = fn(s, tokens, mask, noise, hin, self._w)
+        knots, horizon = fn(s, tokens, mask, noise, hin, self._w, *frames)
         return knots.numpy().astype(np.float32), horizon.double().numpy()
 
     def __repr__(self) -> str:

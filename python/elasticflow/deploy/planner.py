@@ -17,6 +17,7 @@ from __future__ import annotations
 import math
 import threading
 import time
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any, Protocol
 
@@ -28,6 +29,9 @@ from elasticflow.deploy.run_log import Histogram, RunLog, StopFlag
 
 if TYPE_CHECKING:
     from elasticflow.deploy.exported import Plan
+
+#: A robot's newest camera frames: image key -> uint8 ``[H, W, 3]``.
+Images = Mapping[str, npt.NDArray[np.uint8]]
 
 __all__ = ["ChunkModel", "Planner"]
 
@@ -46,6 +50,9 @@ class ChunkModel(Protocol):
     action_max: npt.NDArray[np.float32]
 
     def plan(self, state: npt.ArrayLike, instruction: str) -> Plan: ...
+
+    # a pixel policy also has ``image_keys`` (its camera views) and takes
+    # ``plan(state, instruction, images=[V, H, W, 3] uint8)``
 
     def embed(self, instruction: str) -> Any: ...
 
@@ -113,7 +120,10 @@ class Planner:
         self.max_failures = int(max_failures)
         self.log = log
         self.stop_flag = stop_flag
-        self.latest: tuple[npt.NDArray[np.float32], int] | None = None  # (state, its step)
+        # (state, its step, the newest camera frames or None)
+        self.latest: tuple[npt.NDArray[np.float32], int, Images | None] | None = None
+        #: a pixel policy's camera views, in the order its call takes them (empty: a state one)
+        self.image_keys: tuple[str, ...] = tuple(getattr(model, "image_keys", ()))
         self.wake = threading.Event()
         self.in_flight_since: float | None = None  # perf_counter (s) at the running call's start
         self.timed_out_call: float | None = None  # the call the tick counted as timed out
@@ -124,18 +134,23 @@ class Planner:
         self.failures = _Failures()
         self._thread: threading.Thread | None = None
 
-    def plan(self, state: npt.NDArray[np.float32], step: int) -> bool:
-        """One model call from the state at ``step``; submits its chunk (starting at ``step``).
+    def plan(self, state: npt.NDArray[np.float32], step: int, images: Images | None = None) -> bool:
+        """One model call from the state at ``step`` (and, for a pixel policy, the newest
+        camera ``images``); submits its chunk (starting at ``step``).
 
-        Returns False (the call counted as a failure, nothing submitted) if it raised, returned
-        NaN/inf, took longer than ``inference_timeout_s`` or was already counted as timed out
-        by the tick.
+        Returns False (the call counted as a failure, nothing submitted) if it raised (frames
+        missing for a pixel policy included), returned NaN/inf, took longer than
+        ``inference_timeout_s`` or was already counted as timed out by the tick.
         """
         model, hz = self.model, self.control_hz
         t_call = time.perf_counter()
         self.in_flight_since = t_call
         try:
-            p = model.plan(state, self.instruction)
+            if self.image_keys:
+                pixel_model: Any = model  # a pixel policy's plan also takes the frames
+                p = pixel_model.plan(state, self.instruction, images=self._frames(images))
+            else:
+                p = model.plan(state, self.instruction)
             ok = bool(np.all(np.isfinite(p.knots))) and math.isfinite(p.horizon_s)
             why = "" if ok else "NaN/inf in the model's output"
         except Exception as e:
@@ -173,6 +188,16 @@ class Planner:
         )
         return True
 
+    def _frames(self, images: Images | None) -> npt.NDArray[np.uint8]:
+        """The pixel policy's views ``[V, H, W, 3]`` from a robot's frames (ValueError naming
+        the missing camera)."""
+        missing = [k for k in self.image_keys if images is None or k not in images]
+        if missing:
+            have = sorted(images) if images else []
+            raise ValueError(f"the robot gave no frame for {missing} (it gave {have})")
+        assert images is not None
+        return np.stack([np.asarray(images[k]) for k in self.image_keys])
+
     def fail(self, kind: str, step: int, detail: str) -> None:
         """Counts a failed call of ``kind`` (``error``, ``nonfinite``, ``timeout``) at control
         step ``step``, logs ``model_<kind>`` on ``/events`` and, at ``max_failures`` in a row,
@@ -186,10 +211,12 @@ class Planner:
         if n >= self.max_failures:
             self.stop_flag.request("model_failures")
 
-    def offer(self, state: npt.NDArray[np.float32], step: int) -> None:
-        """The tick's newest observation (the state at control step ``step``); wakes the thread
-        only when a plan is due."""
-        self.latest = (state, step)
+    def offer(
+        self, state: npt.NDArray[np.float32], step: int, images: Images | None = None
+    ) -> None:
+        """The tick's newest observation (the state at control step ``step`` and the robot's
+        newest camera frames); wakes the thread only when a plan is due."""
+        self.latest = (state, step, images)
         if step >= self.next_plan:
             self.wake.set()
 
@@ -240,8 +267,8 @@ class Planner:
             latest = self.latest
             if latest is None:
                 continue
-            state, step = latest
+            state, step, images = latest
             if step < self.next_plan:
                 continue
             self.next_plan = step + self.replan_every
-            self.plan(state, step)
+            self.plan(state, step, images)

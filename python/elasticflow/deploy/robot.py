@@ -9,7 +9,8 @@ backend :class:`elasticflow.benchmark.metaworld.MetaWorldRobot`, the tested defa
   clamped to them first;
 - ``reset() -> Observation``, ``observe() -> Observation``, ``act(action)``: one control step
   applies ``action`` (float32 ``[action_dim]``, robot units); ``observe`` reads the state that
-  results;
+  results and, for a pixel policy, the newest frame of each camera (:attr:`Observation.images`);
+  a camera slower than the control rate hands the frame it has, never one the tick waits for;
 - ``close()``;
 - optionally ``outcome() -> dict``: what the robot can tell about the run beyond success, as
   JSON-able values (the runner puts it in :attr:`RunReport.outcome
@@ -24,6 +25,7 @@ not block on motion).
 from __future__ import annotations
 
 import json
+from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any, Protocol, runtime_checkable
 
@@ -39,12 +41,17 @@ class Observation:
 
     ``state``: float ``[state_dim]`` in robot units (the policy's state input); ``success``: the
     task's own success flag, ``None`` when the robot cannot tell; ``done``: the episode is over
-    (e.g. a time limit), the runner stops.
+    (e.g. a time limit), the runner stops. ``images``: the newest frame of each camera, uint8
+    ``[H, W, 3]`` (as the camera gives it), keyed by the policy's image key
+    (``<camera>_image``); ``None`` for a robot without cameras. ``frame_step``: the control
+    step the frames show (older than ``state`` when the camera runs slower than the control).
     """
 
     state: npt.NDArray[np.floating]
     success: bool | None = None
     done: bool = False
+    images: Mapping[str, npt.NDArray[np.uint8]] | None = None
+    frame_step: int | None = None
 
 
 @runtime_checkable

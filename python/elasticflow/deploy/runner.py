@@ -411,15 +411,15 @@ class RealtimeRunner:
                     )
                 except ValueError as e:
                     log.write_failed(e)
-            state = self._first_state(loop)
+            state, images = self._first_state(loop)
             log.event("reset")
             log.log("/instruction", time.time_ns(), {"instruction": instruction, "step": 0})
             # The first plan before the clock starts: the run opens on a planned action, and
             # nothing is sent to the robot unless the model works (up to max_failures tries).
-            while not planner.plan(state, 0):
+            while not planner.plan(state, 0, images):
                 if stop.is_set():
                     raise _Abort
-            planner.offer(state, 0)
+            planner.offer(state, 0, images)
             sys.setswitchinterval(min(old_switch, 0.0005))
             gc.freeze()  # everything allocated so far: out of the collector's way on the tick
             planner.start()
@@ -445,13 +445,14 @@ class RealtimeRunner:
         report.log_dropped = log.dropped  # the writer fell behind: dropped, never waited for
         return report
 
-    def _first_state(self, loop: TickLoop) -> npt.NDArray[np.float32]:
-        """The state read at reset; a refused one is a sensor fault and the robot is read again
-        (``observe``), until ``max_failures`` in a row stop the run (:class:`_Abort`)."""
+    def _first_state(self, loop: TickLoop) -> tuple[npt.NDArray[np.float32], Any]:
+        """The state (and camera frames) read at reset; a refused state is a sensor fault and
+        the robot is read again (``observe``), until ``max_failures`` in a row stop the run
+        (:class:`_Abort`)."""
         obs = self.robot.reset()
         while True:
             try:
-                return loop.state(obs)
+                return loop.state(obs), obs.images
             except ValueError as e:
                 loop.sensor_fault(0, str(e))
                 if self._stop.is_set():
@@ -569,6 +570,14 @@ def format_report(r: RunReport) -> str:
         routes = ", ".join(r.outcome.get("routes", []))
         lines.insert(-1, f"  route             {route} (of {routes}; 'blocked': never got past"
                      " the obstacle)")  # fmt: skip
+    cam = r.outcome.get("camera")
+    if isinstance(cam, dict) and "frames" in cam:
+        lines.insert(
+            -1,
+            f"  camera            {cam.get('camera_hz')} Hz, {cam.get('frames')} frames,"
+            f" render p50 {cam.get('render_ms_p50', float('nan')):.1f} ms p99"
+            f" {cam.get('render_ms_p99', float('nan')):.1f} ms (its own thread)",
+        )
     if r.log_path:
         dropped = f", {r.log_dropped} dropped (the writer fell behind)" if r.log_dropped else ""
         lines.append(f"  log               {r.log_path} ({r.log_messages} messages{dropped})")

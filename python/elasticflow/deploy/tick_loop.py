@@ -208,7 +208,7 @@ class TickLoop:
                 if planner.in_flight_since is not None:
                     check_timeout(k)  # a call past its timeout counts once per timeout interval
                 if state is not None:
-                    offer(state, step)  # wakes the inference thread only when a plan is due
+                    offer(state, step, obs.images)  # wakes the inference thread when a plan is due
                 work = perf_counter() - t_tick
                 prev_overhead = work - (t_back - t_robot)
                 overhead_add(prev_overhead)

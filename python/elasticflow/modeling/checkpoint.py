@@ -16,8 +16,10 @@ objective / train config of :mod:`elasticflow.config`; the model section sets th
 ``weights`` (``"ema"`` or ``"raw"``: which set ``model.safetensors`` holds), ``step`` and
 ``train_seconds`` (training progress), ``commit`` (the git commit that trained it),
 ``parameters`` and ``source``, and optionally ``operating_point`` (how the policy is deployed
-and was measured: :class:`elasticflow.config.OperatingPoint`). Every key is checked on load:
-an unknown key, a missing one or a value of the wrong type is an error naming the file and the key.
+and was measured: :class:`elasticflow.config.OperatingPoint`) and ``camera`` (the render
+settings of the frames a pixel policy was trained on:
+:class:`elasticflow.benchmark.metaworld.Camera`). Every key is checked on load: an unknown key,
+a missing one or a value of the wrong type is an error naming the file and the key.
 
 The same policy also fits in one file, ``NAME.safetensors``: the weights, with ``config.json``'s
 text in the safetensors header (``__metadata__["elasticflow"]``). It carries no training state.
@@ -106,6 +108,7 @@ _FIELDS: dict[str, tuple[tuple[type, ...], bool]] = {
     "parameters": ((int,), True),
     "source": ((str, type(None)), False),
     "operating_point": ((dict,), False),
+    "camera": ((dict,), False),
 }
 _TENSOR_KEYS = ("model", "ema", "optimizer", "rng")
 #: What the loaders expect of a weights file, from the config alone (no data read): the name
@@ -333,6 +336,10 @@ def _check_fields(meta: dict[str, Any]) -> None:
     check_norm_stats(meta["norm_stats"], cfg.model.action_dim, cfg.model.state_dim)
     if "operating_point" in meta:
         OperatingPoint.from_dict(meta["operating_point"])
+    if "camera" in meta:
+        from elasticflow.config import Camera
+
+        Camera.from_dict(meta["camera"], "camera")
 
 
 def _read_training_state(

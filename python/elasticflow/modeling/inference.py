@@ -64,6 +64,8 @@ class ChunkPolicy:
         horizon_s: fixed control horizon ``T`` in seconds; ``None``: the model's own (its
             horizon head when trained on elastic labels, else the middle of its range).
         weights: ``"ema"`` (default) or ``"raw"`` parameters of a training checkpoint.
+        null_language: condition on the learned null instruction (the guidance's unconditioned
+            branch) instead of the given one: what the policy does without language.
     """
 
     def __init__(
@@ -76,8 +78,10 @@ class ChunkPolicy:
         weights: str = "ema",
         device: str = "cpu",
         seed: int = 0,
+        null_language: bool = False,
     ) -> None:
         loaded = load_policy(path, weights)
+        self.null_language = bool(null_language)
         self.path = loaded.path
         self.config: Config = loaded.config
         self.meta: dict[str, Any] = loaded.info
@@ -104,6 +108,10 @@ class ChunkPolicy:
             )
         self.horizon_s = horizon_s
         self.generator = torch.Generator(device=self.device).manual_seed(seed)
+        #: The camera views a pixel policy takes (``obs/<key>`` of its training files; empty
+        #: for a state policy) and the render settings of its training frames (or ``None``).
+        self.image_keys: tuple[str, ...] = tuple(self.config.train.image_keys)
+        self.camera: dict[str, Any] | None = self.meta.get("camera")
 
     # ---------------------------------------------------------------------------------------
     @property
@@ -135,32 +143,76 @@ class ChunkPolicy:
             "train_steps": self.meta.get("step"),
             "train_seconds": self.meta.get("train_seconds"),
             "language_encoder": self.meta.get("language_encoder"),
+            **({"null_language": True} if self.null_language else {}),
+            **(
+                {"image_keys": list(self.image_keys), "camera": self.camera}
+                if self.image_keys
+                else {}
+            ),
         }
 
     def _context(
-        self, state: torch.Tensor, instructions: Sequence[str]
+        self, state: torch.Tensor, instructions: Sequence[str], images: torch.Tensor | None
     ) -> tuple[Context, Context | None]:
         tokens, mask = self.language.encode(list(instructions))
         tokens, mask = tokens.to(self.device), mask.to(self.device)
-        ctx = self.model.encode_context(state, tokens, mask)
+        drop = torch.ones(state.shape[0], dtype=torch.bool, device=self.device)
+        ctx = self.model.encode_context(
+            state, tokens, mask, images, drop_language=drop if self.null_language else None
+        )
         null = None
         if self.guidance_scale != 1.0 and not self.config.model.guidance_input:
-            drop = torch.ones(state.shape[0], dtype=torch.bool, device=self.device)
-            null = self.model.encode_context(state, tokens, mask, drop_language=drop)
+            null = self.model.encode_context(state, tokens, mask, images, drop_language=drop)
         return ctx, null
+
+    def check_images(self, images: Any, batch: int) -> torch.Tensor | None:
+        """Camera frames ``[B, V, H, W, C]`` uint8 (as cameras give them; views in
+        :attr:`image_keys` order) -> the network's ``[B, V, C, H, W]``; ``None`` for a state
+        policy. Raises ValueError naming what is wrong (missing, extra, dtype, shape, size)."""
+        if not self.image_keys:
+            if images is not None:
+                raise ValueError("images: this policy takes no camera frames (a state policy)")
+            return None
+        if images is None:
+            raise ValueError(
+                f"images: this policy sees camera frames {list(self.image_keys)}; pass "
+                "images [B, V, H, W, 3] uint8"
+            )
+        a = np.asarray(images)
+        if a.dtype != np.uint8:
+            raise ValueError(f"images: must be uint8 in [0, 255], got {a.dtype}")
+        want_v = len(self.image_keys)
+        if a.ndim != 5 or a.shape[0] != batch or a.shape[1] != want_v or a.shape[4] != 3:
+            raise ValueError(
+                f"images: expected [B={batch}, V={want_v}, H, W, 3] uint8, got {list(a.shape)}"
+            )
+        size = self.camera.get("size") if self.camera else None
+        if size is not None and a.shape[2:4] != (size, size):
+            raise ValueError(
+                f"images: the policy was trained on {size}x{size} frames, got "
+                f"{a.shape[2]}x{a.shape[3]}"
+            )
+        return torch.from_numpy(np.ascontiguousarray(a)).permute(0, 1, 4, 2, 3).to(self.device)
 
     @torch.no_grad()
     def __call__(
-        self, states: npt.ArrayLike, instructions: Sequence[str], noise: torch.Tensor | None = None
+        self,
+        states: npt.ArrayLike,
+        instructions: Sequence[str],
+        noise: torch.Tensor | None = None,
+        images: npt.ArrayLike | None = None,
     ) -> Chunks:
-        """``states`` [B, S] (or one state [S]) in robot units, one instruction per row, and
-        optionally the sampler's ``noise`` ``z_1`` [B, K, D] -> :class:`Chunks`.
+        """``states`` [B, S] (or one state [S]) in robot units, one instruction per row,
+        optionally the sampler's ``noise`` ``z_1`` [B, K, D], and, for a pixel policy, the
+        camera frames ``images`` [B, V, H, W, 3] uint8 -> :class:`Chunks`.
 
         Raises:
             ValueError: before the network call, states that are not finite real numbers of
                 the model's size within :data:`~elasticflow.modeling.states.MAX_STATE_ABS`
                 (the message names the entry and its value), noise of another shape or with
-                NaN/inf, or instructions that are empty or not one per state.
+                NaN/inf, instructions that are empty or not one per state, or images missing
+                or of another dtype, count or size than the policy's
+                (:meth:`check_images`).
         """
         s = check_states(states, self.state_dim, batch=True, name="states")
         if isinstance(instructions, str):
@@ -175,8 +227,9 @@ class ChunkPolicy:
         b = s.shape[0]
         if noise is not None:
             noise = check_noise(noise, (b, self.num_knots, self.action_dim)).to(self.device)
+        pixels = self.check_images(images, b)
         state = self.stats.normalize_state(torch.from_numpy(s).to(self.device))
-        ctx, null = self._context(state, instructions)
+        ctx, null = self._context(state, instructions, pixels)
         if self.horizon_s is not None:
             horizon = torch.full((b,), float(self.horizon_s), device=self.device)
         elif self.elastic:
@@ -200,21 +253,30 @@ class ChunkPolicy:
         return Chunks(knots.astype(np.float32), horizon.double().cpu().numpy())
 
     def measure_latency(
-        self, state: npt.ArrayLike, instruction: str, calls: int = 200, warmup: int = 20
+        self,
+        state: npt.ArrayLike,
+        instruction: str,
+        calls: int = 200,
+        warmup: int = 20,
+        images: npt.ArrayLike | None = None,
     ) -> npt.NDArray[np.float64]:
         """Wall time (ms) of ``calls`` batch-1 policy calls after ``warmup``, each one
         observation in, chunk resampled to control steps out (docs/design.md section 7).
-        ``1 <= calls <= 100,000``, ``0 <= warmup <= 100,000``."""
+        ``1 <= calls <= 100,000``, ``0 <= warmup <= 100,000``. A pixel policy takes
+        ``images`` ``[1, V, H, W, 3]`` uint8 (default: mid-grey frames of its trained size)."""
         from elasticflow._core import resample_chunk
 
         calls = check_count("latency_calls", calls, low=1, high=MAX_LATENCY_CALLS)
         warmup = check_count("warmup", warmup, low=0, high=MAX_LATENCY_CALLS)
 
         s = np.asarray(state, dtype=np.float32).reshape(1, -1)
+        if images is None and self.image_keys:
+            size = int(self.camera["size"]) if self.camera else 64
+            images = np.full((1, len(self.image_keys), size, size, 3), 128, dtype=np.uint8)
         out = []
         for i in range(warmup + calls):
             t0 = time.perf_counter()
-            c = self(s, [instruction])
+            c = self(s, [instruction], images=images)
             resample_chunk(c.knots[0], float(c.horizon_s[0]), self.control_hz)
             if i >= warmup:
                 out.append((time.perf_counter() - t0) * 1e3)

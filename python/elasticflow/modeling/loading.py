@@ -105,8 +105,8 @@ _SAFETENSORS_DTYPES = {
 def network_for(meta: dict[str, Any]) -> PolicyBase | None:
     """The network that the checkpoint record ``meta`` (a checked ``config.json``) builds,
     on PyTorch's ``meta`` device: its names, shapes and parameter count, with no memory
-    allocated and no data read. None for a SigLIP vision encoder, whose size only its own
-    folder knows (its weights are then checked after reading).
+    allocated and no data read. None for a SigLIP or MobileNet vision encoder, whose size only
+    its own files know (its weights are then checked after reading).
 
     Raises:
         CheckpointError: more than :data:`~elasticflow.checks.MAX_PARAMETERS` parameters,
@@ -114,7 +114,7 @@ def network_for(meta: dict[str, Any]) -> PolicyBase | None:
     """
     config = config_from_dict(meta["config"])
     spec = config.model.vision_encoder
-    if spec is not None and spec.strip().lower().startswith("siglip"):
+    if spec is not None and spec.strip().lower().startswith(("siglip", "mobilenet")):
         return None
     lang = language_dim(str(meta["language_encoder"]))
     cls = _BACKBONES.get(config.model.backbone)

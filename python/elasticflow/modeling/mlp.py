@@ -59,11 +59,18 @@ class FiLMBlock(nn.Module):
         return x + gate * h
 
 
+#: Image tokens per view up to which the MLP flattens them (else it averages them).
+FLAT_IMAGE_TOKENS = 16
+
+
 class MLPPolicy(PolicyBase, backbone="mlp"):
     """Residual FiLM-MLP over the flattened chunk; the interface of the DiT (module docstring).
 
     ``lang_dim``: feature size of the language encoder's tokens. ``vision``: an image encoder
-    whose tokens are mean-pooled into the context vector; ``None``: no images.
+    whose tokens enter the context vector through one linear layer: flattened when there are at
+    most :data:`FLAT_IMAGE_TOKENS` of them (the CNNs' grids and keypoints, MobileNet's map: a
+    token's place is information), mean-pooled otherwise (SigLIP's hundreds of patch tokens);
+    the views' projections are averaged. ``None``: no images.
     """
 
     def __init__(
@@ -80,7 +87,9 @@ class MLPPolicy(PolicyBase, backbone="mlp"):
         self.lang_in = nn.Linear(lang_dim, h)
         self.null_lang = nn.Parameter(torch.randn(1, h) * 0.02)
         self.vision = vision
-        self.image_in = nn.Linear(vision.dim, h) if vision is not None else None
+        self.flat_image = vision is not None and vision.num_tokens <= FLAT_IMAGE_TOKENS
+        width = 0 if vision is None else vision.dim * (vision.num_tokens if self.flat_image else 1)
+        self.image_in = nn.Linear(width, h) if vision is not None else None
         n_parts = 3 if vision is not None else 2
         self.ctx_mlp = nn.Sequential(
             nn.Linear(cfg.state_dim + (n_parts - 1) * h, h), nn.SiLU(), nn.Linear(h, h)
@@ -122,7 +131,12 @@ class MLPPolicy(PolicyBase, backbone="mlp"):
             if images.dim() != 5:
                 raise ValueError(f"images: expected [B, V, C, H, W], got {tuple(images.shape)}")
             tokens = self.vision(images.flatten(0, 1))  # [B * V, T, dim]
-            parts.append(self.image_in(tokens.reshape(b, -1, tokens.shape[-1]).mean(1)))
+            views = images.shape[1]
+            if self.flat_image:
+                per_view = tokens.reshape(b, views, -1)  # [B, V, T * dim]
+            else:
+                per_view = tokens.mean(1).reshape(b, views, -1)  # [B, V, dim]
+            parts.append(self.image_in(per_view).mean(1))
         vec: torch.Tensor = self.ctx_mlp(torch.cat(parts, dim=-1))
         mask = torch.ones(b, 1, dtype=torch.bool, device=state.device)
         return Context(vec.unsqueeze(1), mask, vec)

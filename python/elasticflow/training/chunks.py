@@ -509,6 +509,18 @@ class ChunkSampler(Dataset[dict[str, Any]]):
         """Every sample's normalised state, ``[len(self), S]`` float32 (row ``i``: sample ``i``)."""
         return np.concatenate(self._states)
 
+    def images(self) -> npt.NDArray[np.uint8]:
+        """Every sample's camera frames, ``[len(self), V, C, H, W]`` uint8 (row ``i``: sample
+        ``i``; views in ``image_keys`` order); a dataset that loaded its images only."""
+        if not self._images:
+            raise ValueError("images: the dataset has no image keys, or did not load them")
+        keys = self.ds.image_keys
+        per_demo = [
+            np.stack([self.ds.demos[d].obs[k][: a.shape[0]] for k in keys], axis=1)
+            for d, a in zip(self._kept, self._actions, strict=True)
+        ]
+        return np.ascontiguousarray(np.concatenate(per_demo).transpose(0, 1, 4, 2, 3))
+
     def horizon_labels(self) -> F32:
         """Every sample's elastic label, ``[len(self)]`` float32 seconds (row ``i``: sample
         ``i``); label mode and ``head_labels`` only."""

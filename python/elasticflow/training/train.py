@@ -217,10 +217,10 @@ def make_dataset(cfg: Config) -> tuple[DemoDataset, NormStats, ChunkSampler]:
 
 
 class PrecomputedBatches:
-    """Training batches drawn from tensors built once, for a :class:`ChunkSampler` without
-    images: every instruction is embedded once and the states are stacked up front, so a
-    training step indexes tensors instead of running the per-sample path, the collate and the
-    language encoder.
+    """Training batches drawn from tensors built once, for a :class:`ChunkSampler`: every
+    instruction is embedded once and the states (and camera frames, uint8) are stacked up
+    front, so a training step indexes tensors instead of running the per-sample path, the
+    collate and the language encoder.
 
     - Fixed horizon or elastic labels: every sample's knots are computed up front.
     - Uniform horizons: each batch draws its horizons (a generator seeded with ``(seed,
@@ -229,7 +229,8 @@ class PrecomputedBatches:
     Each epoch is a fresh permutation of all samples (seeded with ``seed + epoch``); the last
     partial batch is dropped when there is at least one full batch. Yields the dict of
     :func:`elasticflow.training.chunks.collate` plus ``"tokens"`` ``[B, L, dim]`` and ``"mask"``
-    ``[B, L]`` (and ``"horizon_label"`` ``[B]`` seconds with ``head_labels``).
+    ``[B, L]`` (and ``"horizon_label"`` ``[B]`` seconds with ``head_labels``, ``"images"``
+    ``[B, V, C, H, W]`` uint8 with image keys).
     """
 
     def __init__(
@@ -245,13 +246,16 @@ class PrecomputedBatches:
         self.actions: torch.Tensor | None = None
         self.horizon: torch.Tensor | None = None
         self.labels: torch.Tensor | None = None  # the head's targets, with head_labels
+        self.images: torch.Tensor | None = None  # [N, V, C, H, W] uint8, with image keys
+        if sampler.ds.image_keys and sampler.ds.load_images:
+            self.images = torch.from_numpy(sampler.images())
         if sampler.head_labels:
             self.labels = torch.from_numpy(sampler.horizon_labels())
         if self.uniform:
             self.state = torch.from_numpy(sampler.states())
             self.instructions: list[str] = sampler.instructions()
         else:
-            batch = collate([sampler[i] for i in range(len(sampler))])
+            batch = collate([_without_images(sampler[i]) for i in range(len(sampler))])
             self.state = batch["state"]
             self.actions, self.horizon = batch["actions"], batch["horizon"]
             self.instructions = list(batch["instruction"])
@@ -295,8 +299,16 @@ class PrecomputedBatches:
                 }
                 if self.labels is not None:
                     batch["horizon_label"] = self.labels[idx]
+                if self.images is not None:
+                    batch["images"] = self.images[idx]
                 yield batch
             self.epoch += 1
+
+
+def _without_images(sample: dict[str, Any]) -> dict[str, Any]:
+    """A sample less its frames (:class:`PrecomputedBatches` stacks them once, separately)."""
+    sample.pop("images", None)
+    return sample
 
 
 def _batches(
@@ -306,8 +318,7 @@ def _batches(
     start_epoch: int,
     language: LanguageEncoder | None = None,
 ) -> Iterator[dict[str, Any]]:
-    precomputable = not cfg.train.image_keys
-    if language is not None and env.world == 1 and cfg.train.num_workers == 0 and precomputable:
+    if language is not None and env.world == 1 and cfg.train.num_workers == 0:
         yield from PrecomputedBatches(
             sampler, language, cfg.train.batch_size, cfg.train.seed, start_epoch
         )
@@ -613,6 +624,7 @@ class _Run:
     ema: EMA
     out: Path
     fold: bool  # folded guidance: the loss also needs the conditioned and null contexts
+    camera: dict[str, Any] | None  # the render settings the frames were recorded with
     step: int = 0
     trained_before: float = 0.0
     t0: float = 0.0
@@ -653,8 +665,64 @@ def _build_run(cfg: Config, env: DistEnv, device: torch.device) -> _Run:
     fold = cfg.objective.kind == "imf" or (
         cfg.objective.guidance == "folded" and cfg.objective.kind == "meanflow"
     )
-    return _Run(cfg, env, device, ds, stats, sampler, language, model, net, objective, params,
-                opt, ema, Path(t.out_dir), fold)  # fmt: skip
+    return _Run(
+        cfg,
+        env,
+        device,
+        ds,
+        stats,
+        sampler,
+        language,
+        model,
+        net,
+        objective,
+        params,
+        opt,
+        ema,
+        Path(t.out_dir),
+        fold,
+        data_camera(cfg),
+    )
+
+
+def data_camera(cfg: Config) -> dict[str, Any] | None:
+    """The render settings (``env_args["camera"]`` of ``elasticflow data metaworld
+    --images``) of the frames a config trains on, the same in every file, checked; ``None``
+    without image keys or for files that do not record them (robomimic's own). The checkpoint
+    keeps them, so the evaluation and the runtime render what the policy saw."""
+    import h5py  # type: ignore[import-untyped]
+
+    from elasticflow.config import Camera
+
+    if not cfg.train.image_keys:
+        return None
+    found: list[tuple[str, dict[str, Any] | None]] = []
+    for path in cfg.train.data:
+        with h5py.File(path, "r") as f:
+            raw = f["data"].attrs.get("env_args") if "data" in f else None
+        env = json.loads(raw) if isinstance(raw, (str, bytes)) else None
+        cam = env.get("camera") if isinstance(env, dict) else None
+        found.append(
+            (
+                path,
+                Camera.from_dict(cam, f"{path}: env_args['camera']").describe()
+                if isinstance(cam, dict)
+                else None,
+            )
+        )
+    first = found[0][1]
+    for path, cam in found[1:]:
+        if cam != first:
+            raise ValueError(
+                f"train.data: {path} was rendered with camera {cam}, "
+                f"{found[0][0]} with {first}; train on frames of one camera"
+            )
+    if first is not None and cfg.train.image_keys != [Camera.from_dict(first, "").image_key]:
+        raise ValueError(
+            f"train.image_keys: {cfg.train.image_keys}; the files hold the frames of camera "
+            f"{first['name']!r} as {Camera.from_dict(first, '').image_key!r}"
+        )
+    return first
 
 
 def _check_same_config(cfg: Config, saved: dict[str, Any], where: Path) -> None:
@@ -788,6 +856,7 @@ def _checkpoint_info(run: _Run, at: int) -> dict[str, Any]:
         "parameters": run.model.num_parameters(),
         "train_seconds": run.trained_before + time.monotonic() - run.t0,
         "commit": git_commit(),
+        **({"camera": run.camera} if run.camera is not None else {}),
     }
 
 
