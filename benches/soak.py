@@ -119,6 +119,10 @@ def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--seconds", type=float, default=600.0)
     p.add_argument("--task", default="drawer-open-v3")
+    p.add_argument(
+        "--model", default="default", help="exported model (a pixel policy: camera in a thread)"
+    )
+    p.add_argument("--camera-hz", type=float, default=20.0, help="a pixel policy's camera rate")
     p.add_argument("--warmup", type=float, default=60.0, help="seconds before the memory fit")
     p.add_argument("--rss-every", type=float, default=1.0, help="RSS sampling period (s)")
     p.add_argument("--log", type=Path, default=None, help="MCAP log (default: a temp file)")
@@ -135,8 +139,14 @@ def main() -> int:
     if not (args.rss_every > 0 and args.seconds > 0 and args.flush_every > 0):
         p.error("--seconds, --rss-every and --flush-every must be > 0")
     log = args.log or Path(tempfile.mkdtemp(prefix="ef-soak-")) / "soak.mcap"
-    robot = MetaWorldRobot(args.task, seed=0, episode_steps=10**9)
-    runner = RealtimeRunner("default", robot, log=log, flush_every_s=args.flush_every)
+    from elasticflow.benchmark.run import _model_camera
+    from elasticflow.shipped import shipped_export
+
+    camera = _model_camera(shipped_export(args.model) or args.model)
+    robot = MetaWorldRobot(
+        args.task, seed=0, episode_steps=10**9, camera=camera, camera_hz=args.camera_hz
+    )
+    runner = RealtimeRunner(args.model, robot, log=log, flush_every_s=args.flush_every)
     t0 = time.monotonic()
     cpu0 = cpu_times()
     runner.start(canonical(args.task), seconds=args.seconds)

@@ -23,7 +23,8 @@ task, a plan every 4 control steps (the camera's 20 Hz):
 - ``pixels-nolang``: the same policy conditioned on the learned null instruction;
 - ``state``: the state policy of the same data and steps;
 - ``shipped-state``: the shipped MT50 state policy (``models/elasticflow-mt50``) on MT10;
-- ``mobilenet``: the frozen pretrained encoder.
+- ``mobilenet``: the frozen pretrained encoder (4,000 steps);
+- ``pixels-4k``: the from-scratch policy's checkpoint at step 4,000 (of 20,000), beside it.
 
 A row's JSON holds its eval command (``config.command``) and, added here, the training's
 command, steps and wall-clock. Usage::
@@ -62,9 +63,9 @@ TRAININGS: dict[str, list[str]] = {
     "pixels": [],
     "state": ["model.vision_encoder=null", "model.state_dim=39", "train.state_keys=[state]",
               "train.image_keys=[]"],
-    # half the steps: the frozen tower's forward costs about twice the small CNN's forward and
-    # backward on this CPU (docs/vision.md)
-    "mobilenet": [f"model.vision_encoder=mobilenet:{MOBILENET}", "train.steps=10000"],
+    # a fifth of the steps: a step of the frozen tower (its forward at batch 128) runs at 3
+    # steps/s on this CPU, against 9-12 for the small CNN's forward and backward
+    "mobilenet": [f"model.vision_encoder=mobilenet:{MOBILENET}", "train.steps=4000"],
 }  # fmt: skip
 #: row -> (training or a shipped model, extra eval arguments)
 ROWS: dict[str, tuple[str, list[str]]] = {
@@ -73,6 +74,7 @@ ROWS: dict[str, tuple[str, list[str]]] = {
     "state": ("state", []),
     "shipped-state": ("models/elasticflow-mt50", []),
     "mobilenet": ("mobilenet", []),
+    "pixels-4k": ("pixels@ckpt_0004000", []),
 }
 
 
@@ -104,15 +106,21 @@ def convert_weights() -> int:
 
 
 def train_command(training: str, threads: int = 0) -> list[str]:
-    """The training's command; ``threads`` > 0 pins torch to that many CPU threads."""
+    """The training's command (``NAME@ckpt_<step>``: NAME's); ``threads`` > 0 pins torch to
+    that many CPU threads."""
+    name = training.partition("@")[0]
     return [BIN, "train", "--config", "metaworld-vision", "--no-progress",
-            *TRAININGS[training], f"train.data=[{DATA}]",
-            f"train.out_dir={RUNS / training}",
+            *TRAININGS[name], f"train.data=[{DATA}]",
+            f"train.out_dir={RUNS / name}",
             *([f"train.threads={threads}"] if threads > 0 else [])]  # fmt: skip
 
 
 def _model(training: str) -> str:
-    return training if training.startswith("models/") else str(RUNS / training / "last")
+    """A training's last checkpoint (``NAME@ckpt_<step>``: an earlier one), or a shipped model."""
+    if training.startswith("models/"):
+        return training
+    name, _, ckpt = training.partition("@")
+    return str(RUNS / name / (ckpt or "last"))
 
 
 def eval_command(row: str, episodes: int, workers: int = 0) -> list[str]:
@@ -139,7 +147,7 @@ def run_row(row: str, episodes: int, threads: int = 0, workers: int = 0) -> int:
     shipped = training.startswith("models/")
     if training == "mobilenet" and convert_weights():
         return 1
-    if not shipped and not (ROOT / RUNS / training / "last").exists():
+    if not shipped and not (ROOT / _model(training)).exists():
         if _sh(train_command(training, threads)):
             return 1
     OUT.mkdir(parents=True, exist_ok=True)

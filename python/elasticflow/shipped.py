@@ -45,6 +45,8 @@ SHIPPED: dict[str, str] = {
     "elasticflow-mt50": "the default: ElasticFlow 1-NFE on Meta-World MT50 (state + instruction)",
     "elasticflow-multimodal": "ElasticFlow 1-NFE on the two-route wall and dial tasks"
     " (docs/multimodal.md), a plan every 4 steps",
+    "elasticflow-mt10-vision": "ElasticFlow 1-NFE on Meta-World MT10 from one 64 px camera,"
+    " proprioception and the instruction (docs/vision.md), a plan every 4 steps",
 }
 
 

@@ -189,6 +189,10 @@ def test_exported_pixel_policy_equals_eager(pixel_model: Path, pixel_export: Pat
     np.testing.assert_allclose(horizon, want.horizon_s, atol=1e-6)
     one = exported.plan(s[0], "reach the goal", z[:1], images=frames[0])
     np.testing.assert_allclose(one.knots, want.knots[0], atol=1e-5)
+    # the pt2 program (torch.export, dynamic batch) takes the frames as its last input too
+    pt2 = ExportedPolicy(export_model(pixel_model, pixel_export.with_suffix(".pt2"), "pt2"))
+    knots2, _ = pt2.plan_batch(s, ["reach the goal"] * 3, z, images=frames)
+    np.testing.assert_allclose(knots2, want.knots, atol=1e-5)
     with pytest.raises(ValueError, match=r"images: this policy sees \['corner3_image'\]"):
         exported.plan(s[0], "reach the goal")
     with pytest.raises(ValueError, match=r"images: expected \[1, 32, 32, 3\] uint8"):
@@ -231,6 +235,11 @@ def test_camera_thread_never_blocks_the_tick() -> None:
         assert robot.state_dim == PROPRIO_DIM and obs.state.shape == (PROPRIO_DIM,)
         assert obs.images is not None and obs.images[KEY].shape == (SIZE, SIZE, 3)
         assert obs.frame_step == 0
+        # the thread's frame is the frame the evaluation renders of the same state
+        same = MetaWorldTask("reach-v3", camera=Camera(size=SIZE))
+        same.reset(0)
+        np.testing.assert_array_equal(obs.images[KEY], same.render())
+        same.close()
         worst = 0.0
         t_end = time.perf_counter() + 0.6
         while time.perf_counter() < t_end:
@@ -257,3 +266,38 @@ def test_runner_plans_from_camera_frames(pixel_export: Path) -> None:
         robot.close()
     assert report.chunks >= 2 and sum(report.failures.values()) == 0
     assert report.outcome["camera"]["frames"] >= 2
+
+
+def test_bad_camera_settings_are_refused_before_any_work(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    out = tmp_path / "x.hdf5"
+    code = demos.main(["metaworld", "--tasks", "reach", "--episodes-per-task", "1", "--images",
+                       "--camera", "nope", "--out", str(out)])  # fmt: skip
+    assert code == 2 and not out.exists()
+    assert "reach-v3 has no camera 'nope'; it has [" in capsys.readouterr().err
+    from elasticflow.benchmark import run
+
+    assert run.main(["--model", "default", "--task", "reach-v3", "--camera-hz", "10"]) == 2
+    assert "--camera-hz: the model is a state policy" in capsys.readouterr().err
+
+
+def test_training_refuses_frames_of_two_cameras(image_data: Path, tmp_path: Path) -> None:
+    import shutil
+
+    from elasticflow.training.train import data_camera
+
+    other = tmp_path / "other.hdf5"
+    shutil.copy(image_data, other)
+    with h5py.File(other, "r+") as f:
+        env = json.loads(f["data"].attrs["env_args"])
+        env["camera"]["fovy_deg"] = 45.0
+        f["data"].attrs["env_args"] = json.dumps(env)
+    base = [f"model.state_dim={PROPRIO_DIM}", "model.vision_encoder=keypoints",
+            "train.state_keys=[proprio]", f"train.image_keys=[{KEY}]"]  # fmt: skip
+    cfg = load_config("tiny", [*base, f"train.data=[{image_data},{other}]"])
+    with pytest.raises(ValueError, match=r"other.hdf5 was rendered with camera .*one camera"):
+        data_camera(cfg)
+    cfg = load_config("tiny", [*base, f"train.data=[{image_data}]", "train.image_keys=[x_image]"])
+    with pytest.raises(ValueError, match=r"the files hold the frames of camera 'corner3'"):
+        data_camera(cfg)

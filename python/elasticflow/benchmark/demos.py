@@ -431,6 +431,13 @@ def main(argv: list[str] | None = None) -> int:
             choose_gl_backend()
         require_metaworld()
         tasks = resolve_tasks(args.tasks)
+        camera = _camera(args)
+        if camera is not None:  # the camera exists (every task has the same ones)
+            probe = MetaWorldTask(tasks[0])
+            try:
+                probe.apply_camera(camera)
+            finally:
+                probe.close()
         modes = resolve_modes(args.modes, tasks)
         for t, ms in (modes or {}).items():
             if args.episodes_per_task % len(ms):

@@ -447,7 +447,8 @@ class CameraThread:
 
     The thread owns its renderer (a GL context is its thread's) and its own ``MjData``: at each
     frame it copies the simulator's positions under ``lock`` (a few microseconds; the tick holds
-    the same lock while it steps the physics), computes the kinematics and renders without it.
+    the same lock while it steps the physics), runs ``mj_forward`` on its copy (the bodies' and
+    the cameras' poses) and renders without it.
     :attr:`latest` is the newest frame and the control step it shows; a frame that takes longer
     than the period delays the next one (frames are dropped, never queued).
     """
@@ -507,9 +508,11 @@ class CameraThread:
                 with self.lock:
                     data.qpos[:], data.qvel[:] = src.qpos, src.qvel
                     data.mocap_pos[:], data.mocap_quat[:] = src.mocap_pos, src.mocap_quat
+                    sites = src.site_xpos.copy()  # Meta-World places its goal site in data
                     step = self.task.steps
                     self._refresh = False
-                mujoco.mj_kinematics(m, data)
+                mujoco.mj_forward(m, data)  # kinematics and the cameras' poses (mj_camlight)
+                data.site_xpos[:] = sites
                 renderer.update_scene(data, camera=self.camera.name)
                 frame = np.ascontiguousarray(renderer.render()[::-1])
                 self.latest = (frame, step)
