@@ -76,6 +76,12 @@ def _groups(channels: int, most: int = 8) -> int:
     return max(g for g in range(1, most + 1) if channels % g == 0)
 
 
+def _conv(cin: int, cout: int, kernel: int, stride: int) -> list[nn.Module]:
+    """A ``kernel x kernel`` convolution (``same`` padding, ``stride``), GroupNorm and SiLU."""
+    conv = nn.Conv2d(cin, cout, kernel, stride=stride, padding=kernel // 2)
+    return [conv, nn.GroupNorm(_groups(cout), cout), nn.SiLU()]
+
+
 class SmallCNN(VisionEncoder):
     """Small trainable CNN: ``[B, C, H, W]`` images -> ``[B, grid * grid, dim]`` tokens.
 
@@ -107,18 +113,10 @@ class SmallCNN(VisionEncoder):
         self.num_tokens = grid * grid
         self.name = "cnn"
         self.backbone = nn.Sequential(
-            nn.Conv2d(in_channels, w1, 5, stride=2, padding=2),
-            nn.GroupNorm(_groups(w1), w1),
-            nn.SiLU(),
-            nn.Conv2d(w1, w2, 3, stride=2, padding=1),
-            nn.GroupNorm(_groups(w2), w2),
-            nn.SiLU(),
-            nn.Conv2d(w2, w3, 3, stride=2, padding=1),
-            nn.GroupNorm(_groups(w3), w3),
-            nn.SiLU(),
-            nn.Conv2d(w3, w3, 3, stride=1, padding=1),
-            nn.GroupNorm(_groups(w3), w3),
-            nn.SiLU(),
+            *_conv(in_channels, w1, 5, 2),
+            *_conv(w1, w2, 3, 2),
+            *_conv(w2, w3, 3, 2),
+            *_conv(w3, w3, 3, 1),
             nn.AdaptiveAvgPool2d(grid),
         )
         self.proj = nn.Linear(w3, dim)
@@ -191,15 +189,9 @@ class KeypointCNN(VisionEncoder):
         self.name = "keypoints"
         self.shift = RandomShift(shift_px)
         self.backbone = nn.Sequential(
-            nn.Conv2d(in_channels, w1, 5, stride=2, padding=2),
-            nn.GroupNorm(_groups(w1), w1),
-            nn.SiLU(),
-            nn.Conv2d(w1, w2, 3, stride=2, padding=1),
-            nn.GroupNorm(_groups(w2), w2),
-            nn.SiLU(),
-            nn.Conv2d(w2, 2 * w2, 3, stride=1, padding=1),
-            nn.GroupNorm(_groups(2 * w2), 2 * w2),
-            nn.SiLU(),
+            *_conv(in_channels, w1, 5, 2),
+            *_conv(w1, w2, 3, 2),
+            *_conv(w2, 2 * w2, 3, 1),
             nn.Conv2d(2 * w2, keypoints, 1),
         )
         self.proj = nn.Linear(2 * keypoints, dim)
