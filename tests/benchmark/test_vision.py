@@ -253,6 +253,13 @@ def test_camera_thread_never_blocks_the_tick() -> None:
         assert obs.frame_step is not None and obs.frame_step <= robot.steps
         assert worst < 0.5  # a step never waits for a render (a render is 5-30 ms)
         assert "camera" in robot.outcome()
+        # a second episode's first frame shows its own initial state, not the last one's
+        obs = robot.reset()
+        again = MetaWorldTask("reach-v3", camera=Camera(size=SIZE))
+        again.reset(1)
+        assert obs.images is not None and obs.frame_step == 0
+        np.testing.assert_array_equal(obs.images[KEY], again.render())
+        again.close()
     finally:
         robot.close()
 

@@ -26,6 +26,7 @@ import numpy.typing as npt
 from elasticflow.benchmark.multimodal import MULTIMODAL_TASKS, ModeTracker
 from elasticflow.config import Camera
 from elasticflow.deploy.robot import Observation
+from elasticflow.deploy.run_log import Histogram
 
 #: Whether this module set ``MUJOCO_GL`` itself (then :func:`choose_gl_backend` still probes).
 _GL_DEFAULTED = "MUJOCO_GL" not in os.environ and not os.environ.get("DISPLAY")
@@ -465,11 +466,15 @@ class CameraThread:
         self.task, self.camera, self.hz, self.lock = task, camera, float(hz), lock
         self.latest: tuple[npt.NDArray[np.uint8], int] | None = None
         self.frames = 0
-        self.render_s: list[float] = []  # seconds per frame (copy + kinematics + render)
+        # seconds per frame (copy, mj_forward, render) after the first, in constant memory
+        self.render_s = Histogram()
         self.error: str | None = None
         self._stop = threading.Event()
         self._ready = threading.Event()
         self._thread: threading.Thread | None = None
+        # frames asked for (refresh) and the request the newest frame's state was copied at
+        self._wanted = 0
+        self._rendered = 0
 
     def start(self, timeout_s: float = 30.0) -> None:
         """Starts the thread and waits for its first frame (the GL context is made then)."""
@@ -479,15 +484,19 @@ class CameraThread:
             self.stop()
             raise RuntimeError(f"camera: no first frame in {timeout_s:g} s ({self.error})")
 
-    def refresh(self) -> None:
+    def refresh(self, timeout_s: float = 30.0) -> None:
         """Renders a frame of the current state now (after a reset, before the clock starts)
-        and waits for it."""
-        self._ready.clear()
-        self._refresh = True
-        if not self._ready.wait(30.0):
-            raise RuntimeError(f"camera: no frame after the reset in 30 s ({self.error})")
-
-    _refresh = False
+        and waits for it: a frame whose state was copied after this call, never one the thread
+        was rendering from the state before."""
+        self._wanted += 1
+        want = self._wanted
+        end = time.perf_counter() + timeout_s
+        while self._rendered < want:
+            if self.error is not None or time.perf_counter() > end:
+                raise RuntimeError(f"camera: no frame after the reset in {timeout_s:g} s "
+                                   f"({self.error})")  # fmt: skip
+            self._ready.wait(0.01)
+            self._ready.clear()
 
     def _run(self) -> None:
         import mujoco
@@ -510,17 +519,19 @@ class CameraThread:
                     data.mocap_pos[:], data.mocap_quat[:] = src.mocap_pos, src.mocap_quat
                     sites = src.site_xpos.copy()  # Meta-World places its goal site in data
                     step = self.task.steps
-                    self._refresh = False
+                    request = self._wanted
                 mujoco.mj_forward(m, data)  # kinematics and the cameras' poses (mj_camlight)
                 data.site_xpos[:] = sites
                 renderer.update_scene(data, camera=self.camera.name)
                 frame = np.ascontiguousarray(renderer.render()[::-1])
                 self.latest = (frame, step)
+                if self.frames:  # the first frame also makes the GL context
+                    self.render_s.add(time.perf_counter() - t0)
                 self.frames += 1
-                self.render_s.append(time.perf_counter() - t0)
+                self._rendered = request
                 self._ready.set()
                 due = max(due + period, time.perf_counter())
-                while not self._stop.is_set() and not self._refresh:
+                while not self._stop.is_set() and self._wanted == request:
                     left = due - time.perf_counter()
                     if left <= 0:
                         break
@@ -629,13 +640,13 @@ class MetaWorldRobot:
         cam = self._camera
         if cam is None:
             return {}
-        ms = np.asarray(cam.render_s[1:] or cam.render_s or [float("nan")]) * 1e3
+        ms = cam.render_s
         return {
             "camera": self.camera.describe() if self.camera else None,
             "camera_hz": cam.hz,
             "frames": cam.frames,
-            "render_ms_p50": float(np.percentile(ms, 50)),
-            "render_ms_p99": float(np.percentile(ms, 99)),
+            "render_ms_p50": ms.percentile(50) * 1e3,
+            "render_ms_p99": ms.percentile(99) * 1e3,
         }
 
     @property
