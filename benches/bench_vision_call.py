@@ -59,7 +59,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--rounds", type=int, default=10)
     p.add_argument("--calls", type=int, default=100)
     p.add_argument("--json", type=Path, default=None)
+    p.add_argument("--overwrite", action="store_true", help="replace an existing --json")
     args = p.parse_args(argv)
+    if args.json is not None and args.json.exists() and not args.overwrite:
+        p.error(f"--json: {args.json} exists (pass --overwrite to replace it)")
     torch.set_num_threads(args.threads)
     eager = ChunkPolicy(args.model)
     if eager.camera is None:

@@ -134,8 +134,11 @@ def main() -> int:
         " chunk, and the writer keeps one chunk index (~200 B) per chunk until the log closes",
     )
     p.add_argument("--json", type=Path, default=None)
+    p.add_argument("--overwrite", action="store_true", help="replace an existing --json")
     p.add_argument("--plot", type=Path, default=None)
     args = p.parse_args()
+    if args.json is not None and args.json.exists() and not args.overwrite:
+        p.error(f"--json: {args.json} exists (pass --overwrite to replace it)")
     if not (args.rss_every > 0 and args.seconds > 0 and args.flush_every > 0):
         p.error("--seconds, --rss-every and --flush-every must be > 0")
     log = args.log or Path(tempfile.mkdtemp(prefix="ef-soak-")) / "soak.mcap"
