@@ -33,6 +33,7 @@ command, steps and wall-clock. Usage::
     .venv/bin/python experiments/vision.py weights             # the MobileNetV2 weights, once
     .venv/bin/python experiments/vision.py run ROW [ROW ...]   # trains what is missing first
     .venv/bin/python experiments/vision.py table               # docs/vision.md's table
+    .venv/bin/python experiments/vision.py goals ROW           # reach: does the hand find the goal?
 
 ``run`` never replaces a row's JSON (delete it to measure again).
 """
@@ -197,6 +198,32 @@ def table() -> str:
     return "\n".join(lines)
 
 
+def goals(row: str) -> str:
+    """Reach in a row's JSON: where the hand ended against where the goal was, for the episodes
+    whose hand paths the JSON keeps (each initial state rebuilt from its seed)."""
+    import numpy as np
+
+    from elasticflow.benchmark.evaluate import EVAL_SEED_OFFSET
+    from elasticflow.benchmark.metaworld import MetaWorldTask, task_seed
+
+    r = json.loads((OUT / f"{row}.json").read_text())
+    paths = r["tasks"]["reach-v3"]["paths"]
+    seed = int(r["config"].get("seed", 1))
+    env = MetaWorldTask("reach-v3")
+    goal = np.array([env.reset(task_seed(seed + EVAL_SEED_OFFSET, "reach-v3", e))[36:38]
+                     for e in range(len(paths))])  # fmt: skip
+    env.close()
+    xy = [np.asarray(p["xy"]) for p in paths]
+    start = np.array([q[0] for q in xy])
+    end = np.array([q[-1] for q in xy])
+    d0, d1 = (np.linalg.norm(a - goal, axis=1).mean() for a in (start, end))
+    rx, ry = (float(np.corrcoef(end[:, i], goal[:, i])[0, 1]) for i in (0, 1))
+    ok = sum(bool(p["success"]) for p in paths)
+    return (f"{row}: reach, {len(paths)} episodes ({ok} successes): hand-goal distance in the "
+            f"table plane {100 * d0:.1f} cm at the start, {100 * d1:.1f} cm at the end; "
+            f"final hand position against the goal r = {rx:.2f} (x), {ry:.2f} (y)")  # fmt: skip
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     sub = p.add_subparsers(dest="cmd", required=True)
@@ -208,6 +235,8 @@ def main(argv: list[str] | None = None) -> int:
     r.add_argument("--train-threads", type=int, default=0, help="torch threads (0: all cores)")
     r.add_argument("--workers", type=int, default=0, help="eval processes (0: all cores)")
     sub.add_parser("table")
+    g = sub.add_parser("goals")
+    g.add_argument("row", choices=list(ROWS))
     args = p.parse_args(argv)
     if args.cmd == "list":
         for row, (training, extra) in ROWS.items():
@@ -215,6 +244,9 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     if args.cmd == "weights":
         return convert_weights()
+    if args.cmd == "goals":
+        print(goals(args.row))
+        return 0
     if args.cmd == "table":
         print(table())
         return 0
