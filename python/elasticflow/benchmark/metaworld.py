@@ -328,7 +328,11 @@ class MetaWorldTask:
         self._renderer: Any = None
         self.camera = camera
         if camera is not None:
-            self._renderer = self._make_renderer(camera)
+            try:
+                self._renderer = self._make_renderer(camera)
+            except ValueError:  # no such camera: nothing left open
+                self.env.close()
+                raise
         self.env._freeze_rand_vec = False  # new object / goal positions at every reset
         self.env.seeded_rand_vec = True  # ... drawn from the env's seeded generator
         self.env.max_path_length = MAX_EPISODE_STEPS
@@ -603,7 +607,11 @@ class MetaWorldRobot:
         self._camera: CameraThread | None = None
         if camera is not None:
             os.environ.setdefault("MUJOCO_GL", "egl")
-            self._task.apply_camera(camera)
+            try:
+                self._task.apply_camera(camera)
+            except ValueError:
+                self._task.close()
+                raise
             self._camera = CameraThread(self._task, camera, camera_hz, self._lock)
         self._task.env.frame_skip = frames
         self._task.env.max_path_length = max(episode_steps, MAX_EPISODE_STEPS)
