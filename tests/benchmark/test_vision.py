@@ -165,14 +165,17 @@ def test_chunk_policy_takes_and_checks_frames(pixel_model: Path) -> None:
     # the frames matter, and the null instruction is another conditioning
     other = policy(s, ["reach the goal"] * 2, noise=z, images=255 - frames)
     assert not np.allclose(other.knots, out.knots)
-    with pytest.raises(ValueError, match=r"images: this policy sees camera frames"):
+    with pytest.raises(ValueError, match=r"images: this policy sees \['corner3_image'\]"):
         policy(s, ["reach the goal"] * 2, noise=z)
     with pytest.raises(ValueError, match="must be uint8"):
         policy(s, ["reach the goal"] * 2, noise=z, images=frames.astype(np.float32))
-    with pytest.raises(ValueError, match=r"trained on 32x32 frames, got 16x16"):
+    with pytest.raises(ValueError, match=r"expected \[2, 1, 32, 32, 3\] .*got \[2, 1, 16, 16, 3\]"):
         policy(s, ["reach the goal"] * 2, noise=z, images=frames[:, :, :16, :16])
-    with pytest.raises(ValueError, match=r"expected \[B=2, V=1, H, W, 3\]"):
+    with pytest.raises(ValueError, match=r"expected \[2, 1, 32, 32, 3\] uint8"):
         policy(s, ["reach the goal"] * 2, noise=z, images=frames[:1])
+    state_policy = ChunkPolicy("default")
+    with pytest.raises(ValueError, match="takes no camera frames"):
+        state_policy(np.zeros((1, 39)), ["open the drawer"], images=frames[:1])
 
 
 def test_exported_pixel_policy_equals_eager(pixel_model: Path, pixel_export: Path) -> None:

@@ -30,7 +30,7 @@ import torch
 from elasticflow.checks import check_guidance_scale, check_language_encoder
 from elasticflow.config import RANGES, OperatingPoint, Range
 from elasticflow.deploy.native_code import trusted_because
-from elasticflow.modeling.states import check_noise, check_states
+from elasticflow.modeling.states import check_images, check_noise, check_states
 from elasticflow.shipped import DEFAULT_EXPORTED, SHIPPED, shipped_export
 
 __all__ = [
@@ -615,23 +615,10 @@ class ExportedPolicy:
             ValueError: frames missing (or given to a state policy), not uint8, or of another
                 view count or size than the policy was trained on.
         """
-        if not self.image_keys:
-            if images is not None:
-                raise ValueError("images: this policy takes no camera frames (a state policy)")
+        a = check_images(images, self.image_keys, self.image_size, batch)
+        if a is None:
             return []
-        n, size = len(self.image_keys), self.image_size
-        want = (n, size, size, 3) if batch is None else (batch, n, size, size, 3)
-        if images is None:
-            raise ValueError(
-                f"images: this policy sees {list(self.image_keys)}; pass frames {list(want)} uint8"
-            )
-        a = np.asarray(images)
-        if a.dtype != np.uint8 or a.shape != want:
-            raise ValueError(
-                f"images: expected {list(want)} uint8 (views "
-                f"{list(self.image_keys)}), got {list(a.shape)} {a.dtype}"
-            )
-        t = torch.from_numpy(np.ascontiguousarray(a))
+        t = torch.from_numpy(a)
         return [t[None] if batch is None else t]
 
     @torch.inference_mode()

@@ -38,7 +38,7 @@ from elasticflow.modeling.language import LanguageEncoder
 from elasticflow.modeling.loading import load_policy
 from elasticflow.modeling.normalization import NormStats
 from elasticflow.modeling.objectives import Objective
-from elasticflow.modeling.states import check_noise, check_states
+from elasticflow.modeling.states import check_images, check_noise, check_states
 
 __all__ = ["ChunkPolicy", "Chunks"]
 
@@ -169,30 +169,11 @@ class ChunkPolicy:
         """Camera frames ``[B, V, H, W, C]`` uint8 (as cameras give them; views in
         :attr:`image_keys` order) -> the network's ``[B, V, C, H, W]``; ``None`` for a state
         policy. Raises ValueError naming what is wrong (missing, extra, dtype, shape, size)."""
-        if not self.image_keys:
-            if images is not None:
-                raise ValueError("images: this policy takes no camera frames (a state policy)")
-            return None
-        if images is None:
-            raise ValueError(
-                f"images: this policy sees camera frames {list(self.image_keys)}; pass "
-                "images [B, V, H, W, 3] uint8"
-            )
-        a = np.asarray(images)
-        if a.dtype != np.uint8:
-            raise ValueError(f"images: must be uint8 in [0, 255], got {a.dtype}")
-        want_v = len(self.image_keys)
-        if a.ndim != 5 or a.shape[0] != batch or a.shape[1] != want_v or a.shape[4] != 3:
-            raise ValueError(
-                f"images: expected [B={batch}, V={want_v}, H, W, 3] uint8, got {list(a.shape)}"
-            )
         size = self.camera.get("size") if self.camera else None
-        if size is not None and a.shape[2:4] != (size, size):
-            raise ValueError(
-                f"images: the policy was trained on {size}x{size} frames, got "
-                f"{a.shape[2]}x{a.shape[3]}"
-            )
-        return torch.from_numpy(np.ascontiguousarray(a)).permute(0, 1, 4, 2, 3).to(self.device)
+        a = check_images(images, self.image_keys, size, batch)
+        if a is None:
+            return None
+        return torch.from_numpy(a).permute(0, 1, 4, 2, 3).to(self.device)
 
     @torch.no_grad()
     def __call__(

@@ -4,7 +4,8 @@ A state comes from a robot's sensors, a simulator or a caller's array; a NaN, an
 value of 1e30, a complex or object array, or a vector of another size would otherwise reach the
 network and come back as NaN or garbage knots. :func:`check_states` refuses it before the call
 with a ``ValueError`` naming the entry and its value; :func:`check_noise` does the same for the
-sampler's ``z_1``. :class:`~elasticflow.modeling.inference.ChunkPolicy`,
+sampler's ``z_1``, and :func:`check_images` for a pixel policy's camera frames.
+:class:`~elasticflow.modeling.inference.ChunkPolicy`,
 :class:`~elasticflow.deploy.exported.ExportedPolicy` and the real-time runner's tick (where a
 refused state is a sensor fault) use them, so all three refuse the same states with the same
 message. The checks cost a few microseconds (a 39-D state: one ``abs``, one comparison).
@@ -18,7 +19,7 @@ import numpy as np
 import numpy.typing as npt
 import torch
 
-__all__ = ["MAX_STATE_ABS", "check_noise", "check_states"]
+__all__ = ["MAX_STATE_ABS", "check_images", "check_noise", "check_states"]
 
 #: Largest magnitude of a state entry, in robot units (m, rad, N ...). A million metres or
 #: radians is no physical reading (float32 resolves only 0.06 there): a larger value is a
@@ -113,3 +114,35 @@ def check_noise(
         at = tuple(int(i) for i in (~finite).nonzero()[0])
         raise ValueError(f"{name}{_where(at)} is {float(noise[at])}: noise must be finite")
     return noise.float()
+
+
+def check_images(
+    images: Any, image_keys: tuple[str, ...], size: int | None, batch: int | None
+) -> npt.NDArray[np.uint8] | None:
+    """A pixel policy's camera frames, checked: ``[V, H, W, 3]`` (one observation, ``batch``
+    None) or ``[B, V, H, W, 3]``, uint8 as cameras give them, views in ``image_keys`` order,
+    ``H = W = size`` (any size when None). Returns them as a contiguous array; ``None`` for a
+    state policy (no ``image_keys``).
+
+    Raises:
+        ValueError: frames missing, given to a state policy, not uint8, or of another shape.
+    """
+    if not image_keys:
+        if images is not None:
+            raise ValueError("images: this policy takes no camera frames (a state policy)")
+        return None
+    side: list[Any] = [size, size] if size is not None else ["H", "W"]
+    want = [len(image_keys), *side, 3] if batch is None else [batch, len(image_keys), *side, 3]
+    if images is None:
+        raise ValueError(f"images: this policy sees {list(image_keys)}; pass frames {want} uint8")
+    a = np.asarray(images)
+    if a.dtype != np.uint8:
+        raise ValueError(f"images: must be uint8 in [0, 255], got {a.dtype}")
+    fits = a.ndim == len(want) and all(
+        w in ("H", "W") or w == n for w, n in zip(want, a.shape, strict=True)
+    )
+    if not fits:
+        raise ValueError(
+            f"images: expected {want} uint8 (views {list(image_keys)}), got {list(a.shape)}"
+        )
+    return np.ascontiguousarray(a)
