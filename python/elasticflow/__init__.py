@@ -7,7 +7,8 @@ The real-time hot path is Rust (``elasticflow._core``), re-exported here:
   turned into ``round(T * control_hz)`` control steps (natural cubic spline or linear).
 - :func:`interpolate` -- the same interpolation evaluated at arbitrary times.
 - :func:`interpolate_windows` -- a batch of windows of different lengths in one call.
-- :func:`horizon_labels` -- the elastic-horizon label of every demonstration step.
+- :func:`horizon_labels` -- the elastic-horizon label of every demonstration step;
+  :func:`window_horizon_labels` -- the label at the start of each action window.
 - :func:`jerk`, :class:`JerkAccumulator` -- the jerk metric, batch and streaming.
 - :class:`ActionScheduler` -- the ring buffer between inference and the control tick.
 - :class:`McapLogger` -- MCAP logging from a background writer thread.
@@ -49,6 +50,7 @@ from elasticflow._core import (
     interpolate_windows,
     jerk,
     resample_chunk,
+    window_horizon_labels,
 )
 
 __all__ = [
@@ -70,6 +72,7 @@ __all__ = [
     "interpolate_windows",
     "jerk",
     "resample_chunk",
+    "window_horizon_labels",
 ]
 
 _LAZY = {

@@ -22,6 +22,7 @@ __all__ = [
     "interpolate_windows",
     "jerk",
     "resample_chunk",
+    "window_horizon_labels",
 ]
 
 __version__: str
@@ -65,6 +66,16 @@ def horizon_labels(
     method: str = "cubic",
 ) -> _F32:
     """Elastic-horizon label (seconds) of every step of ``actions`` ``[L, D]`` -> ``[L]``."""
+
+def window_horizon_labels(
+    windows: _FloatArray,
+    dt: float,
+    knots: int,
+    grid_s: _FloatArray,
+    tol: float,
+    method: str = "cubic",
+) -> _F32:
+    """Elastic-horizon label (seconds) of the first step of each window ``[B, W, D]`` -> ``[B]``."""
 
 def jerk(traj: _FloatArray, dt: float) -> float:
     """Mean squared jerk of ``traj`` ``[T, D]`` (or ``[T]``), ``T >= 4``, step ``dt`` seconds."""

@@ -131,6 +131,26 @@ def test_horizon_labels_follow_the_definition() -> None:
     assert labels[200] == pytest.approx(0.1)
 
 
+def test_window_labels_are_the_demonstrations_labels() -> None:
+    """One label per window (the start of LeRobot's action windows, the last action held)
+    equals the label of that step of the whole demonstration, exactly."""
+    from elasticflow._core import window_horizon_labels
+
+    dt, grid = 0.0125, np.array([0.1, 0.2, 0.4, 0.8], np.float32)
+    t = np.arange(240) * dt
+    wiggle = 0.05 * np.sign(np.sin(2 * np.pi * 6 * t))[:, None] * (t[:, None] > 1.5)
+    actions = (np.stack([np.sin(1.2 * t), np.cos(0.7 * t)], axis=1) + wiggle).astype(np.float32)
+    want = horizon_labels(actions, dt, 8, grid, 0.01)
+    width = 65  # round(0.8 / dt) + 1
+    idx = np.minimum(np.arange(240)[:, None] + np.arange(width), 239)
+    got = window_horizon_labels(actions[idx], dt, 8, grid, 0.01)
+    assert got.dtype == np.float32 and np.array_equal(got, want)
+    with pytest.raises(ValueError, match=r"^windows:.*longest horizon reads 65"):
+        window_horizon_labels(actions[idx][:, :64], dt, 8, grid, 0.01)
+    with pytest.raises(ValueError, match=r"^windows:"):
+        window_horizon_labels(np.full((2, 65, 2), np.nan, np.float32), dt, 8, grid, 0.01)
+
+
 def test_horizon_labels_bad_input() -> None:
     a = np.zeros((50, 4), np.float32)
     g = np.array([0.1, 0.2], np.float32)

@@ -86,32 +86,9 @@ pub fn resample_chunk(
 /// `method` and back to the demonstration's step times. The label of step `l` is the longest `T`
 /// whose reconstruction error (maximum absolute difference over the window and all dimensions)
 /// is `<= tol`; if no horizon qualifies, the shortest one on the grid. Returns `[L]` in seconds.
-#[allow(clippy::too_many_arguments)]
-pub fn horizon_labels(
-    actions: &[f32],
-    len: usize,
-    dim: usize,
-    dt: f64,
-    num_knots: usize,
-    grid_s: &[f32],
-    tol: f64,
-    method: Interpolation,
-) -> Result<Vec<f32>> {
-    if dim == 0 {
-        return Err(CoreError::value("actions", "action dimension must be >= 1"));
-    }
-    check_matrix("actions", actions, len, dim)?;
-    if len == 0 {
-        return Err(CoreError::value("actions", "needs at least one step"));
-    }
-    check_finite("actions", actions)?;
-    check_positive("dt", dt)?;
-    // checked before the knot times below are allocated
-    check_knots(num_knots)?;
-    check_finite_scalar("tol", tol)?;
-    if tol < 0.0 {
-        return Err(CoreError::value("tol", format!("must be >= 0, got {tol}")));
-    }
+/// The label grid, checked (finite, each at least one and at most `MAX_STEPS` steps of `dt`),
+/// sorted ascending and without repeats.
+fn checked_grid(grid_s: &[f32], dt: f64) -> Result<Vec<f32>> {
     if grid_s.is_empty() {
         return Err(CoreError::value("grid_s", "needs at least one horizon"));
     }
@@ -141,16 +118,83 @@ pub fn horizon_labels(
     grid.sort_by(|a, b| a.total_cmp(b));
     grid.dedup();
 
+    Ok(grid)
+}
+
+/// The resamplers of a label's round trip over `n = round(horizon / dt)` steps: down to
+/// `num_knots` knots over `n * dt` and back to the `n + 1` step times.
+fn label_resamplers(
+    horizon: f32,
+    dt: f64,
+    num_knots: usize,
+    method: Interpolation,
+) -> Result<(usize, Resampler, Resampler)> {
+    let n = (f64::from(horizon) / dt).round() as usize;
+    let span = n as f64 * dt;
+    let knot_times: Vec<f64> = (0..num_knots)
+        .map(|k| k as f64 * span / (num_knots - 1) as f64)
+        .collect();
+    let step_times: Vec<f64> = (0..=n).map(|j| j as f64 * dt).collect();
+    let down = Resampler::new(n + 1, span, &knot_times, method)?;
+    let up = Resampler::new(num_knots, span, &step_times, method)?;
+    Ok((n, down, up))
+}
+
+/// Whether each window (`dim` columns of `windows` per window) survives the round trip
+/// within `tol` (maximum absolute error over the window and its dimensions).
+fn within_tol(
+    windows: &DMatrix<f32>,
+    down: &Resampler,
+    up: &Resampler,
+    dim: usize,
+    tol: f64,
+) -> Result<Vec<bool>> {
+    let recon = up.apply_columns(&down.apply_columns(windows)?)?;
+    Ok((0..windows.ncols() / dim)
+        .map(|i| {
+            let cols = i * dim..(i + 1) * dim;
+            windows
+                .columns_range(cols.clone())
+                .iter()
+                .zip(recon.columns_range(cols).iter())
+                .map(|(a, b)| f64::from((a - b).abs()))
+                .fold(0.0, f64::max)
+                <= tol
+        })
+        .collect())
+}
+
+#[allow(clippy::too_many_arguments)]
+pub fn horizon_labels(
+    actions: &[f32],
+    len: usize,
+    dim: usize,
+    dt: f64,
+    num_knots: usize,
+    grid_s: &[f32],
+    tol: f64,
+    method: Interpolation,
+) -> Result<Vec<f32>> {
+    if dim == 0 {
+        return Err(CoreError::value("actions", "action dimension must be >= 1"));
+    }
+    check_matrix("actions", actions, len, dim)?;
+    if len == 0 {
+        return Err(CoreError::value("actions", "needs at least one step"));
+    }
+    check_finite("actions", actions)?;
+    check_positive("dt", dt)?;
+    // checked before the knot times below are allocated
+    check_knots(num_knots)?;
+    check_finite_scalar("tol", tol)?;
+    if tol < 0.0 {
+        return Err(CoreError::value("tol", format!("must be >= 0, got {tol}")));
+    }
+    let grid = checked_grid(grid_s, dt)?;
+
     let mut labels = vec![grid[0]; len];
     for &horizon in &grid {
-        let n = (f64::from(horizon) / dt).round() as usize;
-        let span = n as f64 * dt;
-        let knot_times: Vec<f64> = (0..num_knots)
-            .map(|k| k as f64 * span / (num_knots - 1) as f64)
-            .collect();
-        let step_times: Vec<f64> = (0..=n).map(|j| j as f64 * dt).collect();
-        let down = Resampler::new(n + 1, span, &knot_times, method)?;
-        let up = Resampler::new(num_knots, span, &step_times, method)?;
+        let (n, down, up) = label_resamplers(horizon, dt, num_knots, method)?;
         // Windows of many steps at once: column (l, d) holds actions[l..=l+n, d] (the last
         // action held past the end), so each pass is two matrix products.
         let block = (LABEL_BLOCK_ELEMS / ((n + 1) * dim)).clamp(1, len);
@@ -163,18 +207,74 @@ pub fn horizon_labels(
                 }
             }
             let windows = DMatrix::<f32>::from_vec(n + 1, steps * dim, data);
-            let recon = up.apply_columns(&down.apply_columns(&windows)?)?;
-            for (i, label) in labels[first..first + steps].iter_mut().enumerate() {
-                let cols = i * dim..(i + 1) * dim;
-                let err = windows
-                    .columns_range(cols.clone())
-                    .iter()
-                    .zip(recon.columns_range(cols).iter())
-                    .map(|(a, b)| f64::from((a - b).abs()))
-                    .fold(0.0, f64::max);
-                if err <= tol {
+            let fits = within_tol(&windows, &down, &up, dim, tol)?;
+            for (label, fit) in labels[first..first + steps].iter_mut().zip(fits) {
+                if fit {
                     *label = horizon; // grid ascending: the last one that fits is the longest
                 }
+            }
+        }
+    }
+    Ok(labels)
+}
+
+/// The elastic-horizon label of the first step of each of `batch` windows, `windows`
+/// `[batch, width, dim]` row-major: row `j` of window `b` is the action `j` steps after its
+/// start, the last action already held past a demonstration's end (what LeRobot's action
+/// window of `delta_indices` `0..width` holds). A label reads only the next
+/// `round(T / dt)` steps, so this is the label [`horizon_labels`] gives that step of the
+/// demonstration, computed for one step per window instead of every step. `width` must cover
+/// the grid's longest horizon (`round(T_max / dt) + 1` rows). Returns `[batch]` in seconds.
+#[allow(clippy::too_many_arguments)]
+pub fn window_horizon_labels(
+    windows: &[f32],
+    batch: usize,
+    width: usize,
+    dim: usize,
+    dt: f64,
+    num_knots: usize,
+    grid_s: &[f32],
+    tol: f64,
+    method: Interpolation,
+) -> Result<Vec<f32>> {
+    if dim == 0 || batch == 0 || width == 0 {
+        return Err(CoreError::value(
+            "windows",
+            "needs batch, width and dim >= 1",
+        ));
+    }
+    check_matrix("windows", windows, batch * width, dim)?;
+    check_finite("windows", windows)?;
+    check_positive("dt", dt)?;
+    check_knots(num_knots)?;
+    check_finite_scalar("tol", tol)?;
+    if tol < 0.0 {
+        return Err(CoreError::value("tol", format!("must be >= 0, got {tol}")));
+    }
+    let grid = checked_grid(grid_s, dt)?;
+    let longest = (f64::from(grid[grid.len() - 1]) / dt).round() as usize;
+    if width < longest + 1 {
+        return Err(CoreError::value(
+            "windows",
+            format!(
+                "{width} rows per window; the longest horizon reads {}",
+                longest + 1
+            ),
+        ));
+    }
+    let mut labels = vec![grid[0]; batch];
+    for &horizon in &grid {
+        let (n, down, up) = label_resamplers(horizon, dt, num_knots, method)?;
+        let mut data = Vec::with_capacity((n + 1) * batch * dim);
+        for b in 0..batch {
+            for d in 0..dim {
+                data.extend((0..=n).map(|j| windows[(b * width + j) * dim + d]));
+            }
+        }
+        let w = DMatrix::<f32>::from_vec(n + 1, batch * dim, data);
+        for (label, fit) in labels.iter_mut().zip(within_tol(&w, &down, &up, dim, tol)?) {
+            if fit {
+                *label = horizon;
             }
         }
     }
@@ -371,6 +471,47 @@ mod tests {
             e(horizon_labels(&a, 0, 0, 0.01, 4, &[0.1], 0.01, m)),
             Some("actions")
         );
+    }
+
+    /// Each step's sliding window of a demonstration (`[len, width, dim]`, the last action
+    /// held past its end).
+    fn sliding_windows(a: &[f32], len: usize, dim: usize, width: usize) -> Vec<f32> {
+        let mut out = Vec::with_capacity(len * width * dim);
+        for l in 0..len {
+            for j in 0..width {
+                let src = (l + j).min(len - 1);
+                out.extend_from_slice(&a[src * dim..(src + 1) * dim]);
+            }
+        }
+        out
+    }
+
+    #[test]
+    fn window_labels_are_the_demonstrations_labels() {
+        let (len, dim, dt, k) = (90usize, 3usize, 0.0125, 8usize);
+        let grid = [0.2f32, 0.4, 0.6, 1.0];
+        // a curve whose smoothness changes along the demonstration, so the labels vary
+        let a: Vec<f32> = (0..len * dim)
+            .map(|i| {
+                let (l, d) = ((i / dim) as f32, (i % dim) as f32);
+                (l * 0.05 * (1.0 + d)).sin() + if l > 40.0 { 0.3 * (l * 0.7).sin() } else { 0.0 }
+            })
+            .collect();
+        let m = Interpolation::Cubic;
+        let want = horizon_labels(&a, len, dim, dt, k, &grid, 0.02, m).unwrap();
+        let width = 81;
+        let w = sliding_windows(&a, len, dim, width);
+        let got = window_horizon_labels(&w, len, width, dim, dt, k, &grid, 0.02, m).unwrap();
+        assert_eq!(got, want);
+        assert!(
+            want.iter().any(|&l| l != want[0]),
+            "the test curve gives one label only"
+        );
+        let short =
+            window_horizon_labels(&w[..len * 80 * dim], len, 80, dim, dt, k, &grid, 0.02, m);
+        assert_eq!(short.unwrap_err().arg(), Some("windows"));
+        let e = window_horizon_labels(&w, len, width, 0, dt, k, &grid, 0.02, m).unwrap_err();
+        assert_eq!(e.arg(), Some("windows"));
     }
 
     proptest! {

@@ -30,7 +30,9 @@ pub mod time_embedding;
 
 pub use control_tick::ControlTick;
 pub use error::{CoreError, Result};
-pub use horizon::{chunk_resampler, horizon_labels, num_control_steps, resample_chunk};
+pub use horizon::{
+    chunk_resampler, horizon_labels, num_control_steps, resample_chunk, window_horizon_labels,
+};
 pub use interpolation::{interpolate_windows, Interpolation, Resampler};
 pub use jerk::{jerk, JerkAccumulator};
 pub use logger::{infer_schema, LogCompression, LoggerOptions, LoggerStats, McapLogger, WhenFull};

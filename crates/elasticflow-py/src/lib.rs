@@ -161,6 +161,32 @@ fn horizon_labels<'py>(
     Ok(to_vector(py, out))
 }
 
+/// Elastic-horizon label of the first step of each window `windows` (`[B, W, D]`: row `j` of
+/// window `b` the action `j` steps of `dt` s after its start, the last action held past a
+/// demonstration's end): the label `horizon_labels` gives that step, computed for one step per
+/// window. `W` must cover the longest horizon of `grid_s`. float32 `[B]`, seconds.
+#[pyfunction]
+#[pyo3(signature = (windows, dt, knots, grid_s, tol, method = "cubic"))]
+fn window_horizon_labels<'py>(
+    py: Python<'py>,
+    windows: &Bound<'py, PyAny>,
+    dt: f64,
+    knots: usize,
+    grid_s: &Bound<'py, PyAny>,
+    tol: f64,
+    method: &str,
+) -> PyResult<Bound<'py, PyArray1<f32>>> {
+    let m = self::method(method)?;
+    let w = read_floats(windows, "windows", &[3])?;
+    let (batch, width, dim) = (w.shape[0], w.shape[1], w.shape[2]);
+    let grid = read_vector(grid_s, "grid_s")?;
+    let data = w.data;
+    let out = py
+        .detach(|| core::window_horizon_labels(&data, batch, width, dim, dt, knots, &grid, tol, m))
+        .map_err(core_err)?;
+    Ok(to_vector(py, out))
+}
+
 /// Mean squared jerk `1/(T-3) sum ||d3 x||^2 / dt^6` of `traj` (`[T, D]` or `[T]`, `T >= 4`)
 /// sampled every `dt` seconds.
 #[pyfunction]
@@ -826,6 +852,7 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(fourier_features, m)?)?;
     m.add_function(wrap_pyfunction!(resample_chunk, m)?)?;
     m.add_function(wrap_pyfunction!(horizon_labels, m)?)?;
+    m.add_function(wrap_pyfunction!(window_horizon_labels, m)?)?;
     m.add_function(wrap_pyfunction!(interpolate, m)?)?;
     m.add_function(wrap_pyfunction!(interpolate_windows, m)?)?;
     m.add_function(wrap_pyfunction!(jerk, m)?)?;

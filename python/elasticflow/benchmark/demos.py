@@ -417,10 +417,17 @@ def _collect(
 
 
 def main(argv: list[str] | None = None) -> int:
-    """``elasticflow data metaworld ...``; returns the exit code."""
+    """``elasticflow data metaworld ...`` (or ``data lerobot ...``); returns the exit code."""
     argv = list(sys.argv[1:] if argv is None else argv)
+    if argv and argv[0] == "lerobot":  # HDF5 demonstrations -> a LeRobotDataset v3.0 folder
+        from elasticflow.benchmark.lerobot_data import main as lerobot_main
+
+        return lerobot_main(argv[1:])
     if not argv or argv[0] != "metaworld":
-        print("usage: elasticflow data metaworld [options] (the only data source for now)")
+        print(
+            "usage: elasticflow data metaworld [options]   (record Meta-World demonstrations)\n"
+            "       elasticflow data lerobot FILE... --out DIR   (write them as a LeRobot dataset)"
+        )
         return 0 if argv and argv[0] in ("-h", "--help") else 2
     args = _parser().parse_args(argv[1:])
     try:

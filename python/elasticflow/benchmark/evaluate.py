@@ -85,7 +85,7 @@ from elasticflow.checks import (
     check_count,
     check_float,
 )
-from elasticflow.config import Camera
+from elasticflow.config import Camera, OperatingPoint
 from elasticflow.outputs import (
     WRITTEN_BY,
     check_output,
@@ -247,6 +247,85 @@ class _LearnedPolicy:
         return [resample_chunk(k, float(h), self.control_hz) for k, h in pairs]
 
 
+class _TorchSeed:
+    """What the evaluation seeds per wave (``generator.manual_seed``): a LeRobot policy draws
+    its noise from torch's global generator."""
+
+    def manual_seed(self, seed: int) -> None:
+        import torch
+
+        torch.manual_seed(seed)
+
+
+class _LeRobotModel:
+    """The :class:`_LeRobotPolicy`'s model, with the fields the evaluation reads of a
+    :class:`~elasticflow.modeling.inference.ChunkPolicy`."""
+
+    def __init__(self, path: str, seed: int) -> None:
+        import importlib
+
+        try:
+            adapter = importlib.import_module("lerobot_policy_elasticflow.adapter")
+        except ImportError as e:
+            raise ImportError(
+                f"model: lerobot:{path} needs lerobot and the plugin lerobot_policy_elasticflow: "
+                "run this command in the LeRobot environment (bash scripts/lerobot-env.sh; "
+                f".venv-lerobot/bin/elasticflow eval ...): {e}"
+            ) from e
+        self.chunk_model = adapter.LeRobotChunkModel(path, features="metaworld", seed=seed)
+        m = self.chunk_model
+        self.path, self.action_dim, self.state_dim = path, m.action_dim, m.state_dim
+        self.num_knots, self.device = m.num_knots, "cpu"
+        self.operating_point = OperatingPoint(replan_every=1, blend_steps=0, guidance_scale=1.0)
+        self.guidance_scale = None
+        self.generator = _TorchSeed()
+
+    def measure_latency(
+        self, state: Any, text: str, calls: int, images: Any = None
+    ) -> npt.NDArray[np.float64]:
+        m, s = self.chunk_model, np.asarray(state, dtype=np.float32)
+        for _ in range(min(20, calls)):
+            m.plan(s, text)
+        out = []
+        for _ in range(calls):
+            t0 = time.perf_counter()
+            m.plan(s, text)
+            out.append((time.perf_counter() - t0) * 1e3)
+        return np.asarray(out)
+
+
+class _LeRobotPolicy:
+    """A policy LeRobot trained (``--model lerobot:PATH``, ``PATH`` a ``pretrained_model``
+    folder: ACT, Diffusion Policy, ElasticFlow's plugin), through the plugin's adapter
+    (``lerobot_policy_elasticflow.adapter.LeRobotChunkModel``): its chunk, one row per
+    control step, on Meta-World's state as ``elasticflow data lerobot`` wrote it."""
+
+    def __init__(self, settings: EvalSettings) -> None:
+        self.policy = _LeRobotModel(settings.model.removeprefix("lerobot:"), settings.seed)
+        self.settings = settings
+        self.control_hz = CONTROL_HZ
+        self.camera: Camera | None = None
+        self.proprio = False
+        self.horizons: list[float] = []
+
+    def describe(self) -> dict[str, Any]:
+        return {**self.policy.chunk_model.describe(), "model": self.settings.model}
+
+    def plan(
+        self,
+        tasks: Sequence[str],
+        states: npt.NDArray[np.float64],
+        instructions: Sequence[str],
+        noise: Any = None,
+        images: Any = None,
+    ) -> list[npt.NDArray[np.float32]]:
+        if noise is not None:
+            raise ValueError("--noise episode|zero: a LeRobot policy draws its own noise")
+        a = self.policy.chunk_model.chunks(np.asarray(states, dtype=np.float32), instructions)
+        self.horizons.extend([a.shape[1] / self.control_hz] * a.shape[0])
+        return list(a)
+
+
 def check_expert(policy: Any, tasks: list[str]) -> None:
     """Raises ValueError when a scripted strategy (``--model expert:STRATEGY``) is not one of
     every task's (``average`` included), naming the tasks that have strategies."""
@@ -282,6 +361,8 @@ def make_policy(settings: EvalSettings) -> Any:
     if settings.model == "expert" or settings.model.startswith("expert:"):
         strategy = settings.model.partition(":")[2] or None
         return ExpertPolicy(strategy)
+    if settings.model.startswith("lerobot:"):
+        return _LeRobotPolicy(settings)
     return _LearnedPolicy(settings)
 
 
@@ -720,7 +801,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--model", required=True,
         help="checkpoint path, 'default' or a shipped model's name (elasticflow-multimodal),"
-        " 'expert' or 'expert:STRATEGY' (a multimodal task's scripted strategy, or average)",
+        " 'expert' or 'expert:STRATEGY' (a multimodal task's scripted strategy, or average),"
+        " 'lerobot:PATH' (a policy LeRobot trained: its pretrained_model folder; run in the"
+        " LeRobot environment)",
     )  # fmt: skip
     p.add_argument("--suite", default="metaworld", choices=["metaworld"])
     p.add_argument("--tasks", default="mt50", help="mt10 | mt50 | multimodal | NAME[,NAME...]")
@@ -785,6 +868,12 @@ def _validate(args: argparse.Namespace) -> None:
 
     expert = args.model == "expert" or args.model.startswith("expert:")
     model = None if expert else shipped_checkpoint(args.model) or args.model
+    if args.model.startswith("lerobot:"):
+        model = args.model.removeprefix("lerobot:")
+        if not Path(model, "config.json").is_file():
+            raise ValueError(f"--model: lerobot:{model}: no LeRobot config.json in {model}")
+        if args.noise != "fresh":
+            raise ValueError("--noise: a LeRobot policy draws its own noise; use fresh")
     check_output("--json", args.json, inputs=[model], overwrite=args.overwrite)
     if args.plot is not None:
         check_output("--plot", args.plot, inputs=[model], overwrite=args.overwrite)

@@ -49,7 +49,11 @@ def _make_runner(args: Any, robot: Robot) -> RealtimeRunner:
     """The runner of ``elasticflow run``'s arguments."""
     model: Any = args.model
     guidance, horizon = args.guidance_scale, args.horizon
-    if args.trust_native:  # the runner builds its model without it: build it here
+    if str(args.model).startswith("lerobot:"):
+        if guidance is not None or horizon is not None:
+            raise ValueError("--guidance-scale / --horizon: not settings of a LeRobot policy")
+        model = lerobot_model(str(args.model).removeprefix("lerobot:"), args.seed)
+    elif args.trust_native:  # the runner builds its model without it: build it here
         from elasticflow.deploy.exported import ExportedPolicy
 
         model = ExportedPolicy(args.model, guidance_scale=guidance, horizon_s=horizon, threads=1,
@@ -68,6 +72,23 @@ def _make_runner(args: Any, robot: Robot) -> RealtimeRunner:
         inference_timeout_s=args.inference_timeout_ms / 1e3,
         seed=args.seed,
     )
+
+
+def lerobot_model(path: str, seed: int) -> Any:
+    """A policy LeRobot trained (its ``pretrained_model`` folder: ACT, Diffusion Policy, ...)
+    as a chunk model of the runner, through the plugin's adapter (``lerobot_policy_elasticflow.
+    adapter.LeRobotChunkModel``, Meta-World's state mapped to its features)."""
+    import importlib
+
+    try:
+        adapter = importlib.import_module("lerobot_policy_elasticflow.adapter")
+    except ImportError as e:
+        raise ImportError(
+            f"--model lerobot:{path} needs lerobot and lerobot_policy_elasticflow: run it in the "
+            f"LeRobot environment (bash scripts/lerobot-env.sh; .venv-lerobot/bin/elasticflow run"
+            f" ...): {e}"
+        ) from e
+    return adapter.LeRobotChunkModel(path, features="metaworld", seed=seed)
 
 
 def _model_camera(model_file: str | Path) -> Any:
@@ -91,7 +112,7 @@ def _make_robot(args: Any, task: str, model_file: str | Path) -> Robot:
     policy (its training camera, at ``--camera-hz``). Raises ValueError for bad settings."""
     from elasticflow.benchmark.metaworld import CAMERA_HZ, CONTROL_HZ, MetaWorldRobot
 
-    camera = _model_camera(model_file)
+    camera = None if str(model_file).startswith("lerobot:") else _model_camera(model_file)
     if camera is None and args.camera_hz is not None:
         raise ValueError("--camera-hz: the model is a state policy; it takes no camera frames")
     return MetaWorldRobot(
@@ -116,7 +137,9 @@ def _parser() -> Any:
         " RealtimeRunner, and print its report.",
     )
     ap.add_argument("--model", default="default", help="exported model file, 'default' or a"
-                    " shipped model's name (elasticflow-multimodal)")  # fmt: skip
+                    " shipped model's name (elasticflow-multimodal), or lerobot:PATH (a policy"
+                    " LeRobot trained, its pretrained_model folder; in the LeRobot"
+                    " environment)")  # fmt: skip
     ap.add_argument("--task", required=True, help="Meta-World v3 task, e.g. reach-v3")
     ap.add_argument("--instruction", default=None, help="instruction (default: the task's own)")
     add_option(ap, "--seconds", None, "wall time (default: one 500-step episode)")
@@ -200,7 +223,7 @@ def main(argv: list[str] | None = None) -> int:
         for w in caught:
             print(f"elasticflow run: warning: {w.message}", file=sys.stderr)
         report = runner.run(instruction, seconds=args.seconds, until_success=args.until_success)
-    except (ValueError, TypeError, FileNotFoundError) as e:
+    except (ValueError, TypeError, FileNotFoundError, ImportError) as e:
         return bad(str(e))
     finally:
         robot.close()

@@ -169,7 +169,10 @@ def _load_folder(p: Path, expect: Expected | None) -> dict[str, Any]:
         )
     if not w_path.is_file():
         raise CheckpointError(f"checkpoint: {p} has no weights ({WEIGHTS_FILE} is missing)")
-    meta = parse_config_json(_read_json_text(cfg_path), cfg_path)
+    text = _read_json_text(cfg_path)
+    if _lerobot_type(text) is not None:
+        return _load_lerobot_folder(p, text, expect)
+    meta = parse_config_json(text, cfg_path)
     want = expect(meta) if expect else None
     tensors = _read_safetensors(w_path, want)
     train = None
@@ -177,6 +180,53 @@ def _load_folder(p: Path, expect: Expected | None) -> dict[str, Any]:
     if ts_path.exists() or tj_path.exists():
         train = _read_training_state(ts_path, tj_path, want)
     return _assemble(meta, tensors, train, w_path)
+
+
+#: The LeRobot policy type of the plugin ``lerobot_policy_elasticflow``.
+LEROBOT_TYPE = "elasticflow"
+#: Prefix of the network's weights in a LeRobot ``model.safetensors`` (the policy's ``model``).
+LEROBOT_PREFIX = "model."
+
+
+def _lerobot_type(text: str) -> str | None:
+    """The ``type`` of a LeRobot policy ``config.json`` (it has one, ours has ``format``)."""
+    try:
+        d = json.loads(text)
+    except (json.JSONDecodeError, RecursionError):
+        return None
+    if isinstance(d, dict) and "format" not in d and isinstance(d.get("type"), str):
+        return str(d["type"])
+    return None
+
+
+def _load_lerobot_folder(p: Path, text: str, expect: Expected | None) -> dict[str, Any]:
+    """A checkpoint folder LeRobot saved for an ElasticFlow policy (``pretrained_model`` or
+    ``pretrained_model_ema`` of ``lerobot-train --policy.type=elasticflow``): its config's
+    ``checkpoint_meta`` is ElasticFlow's record, checked like a ``config.json``, and its
+    ``model.*`` weights are the network's. The step comes from ``../training_state``."""
+    cfg_path = p / CONFIG_FILE
+    d = _bounded_json(text, cfg_path)
+    kind = d.get("type")
+    if kind != LEROBOT_TYPE:
+        raise CheckpointError(
+            f"checkpoint: {p} is a LeRobot {kind!r} policy, not an ElasticFlow one; evaluate "
+            f"it with `elasticflow eval --model lerobot:{p}` (in the LeRobot environment)"
+        )
+    raw = d.get("checkpoint_meta")
+    if not isinstance(raw, str) or not raw:
+        raise CheckpointError(f"checkpoint: {cfg_path}: no checkpoint_meta (an untrained policy?)")
+    meta = parse_config_json(raw, cfg_path)
+    meta["weights"] = "ema" if p.name.endswith("_ema") else "raw"
+    step_file = p.parent / "training_state" / "training_step.json"
+    if step_file.is_file():
+        step = _bounded_json(_read_json_text(step_file), step_file)
+        if isinstance(step, dict) and isinstance(step.get("step"), int):
+            meta["step"] = int(step["step"])
+    want = expect(meta) if expect else None
+    tensors = _read_safetensors(p / WEIGHTS_FILE, want, prefix=LEROBOT_PREFIX)
+    n = len(LEROBOT_PREFIX)
+    weights = {k[n:]: v for k, v in tensors.items() if k.startswith(LEROBOT_PREFIX)}
+    return _assemble(meta, weights, None, p / WEIGHTS_FILE)
 
 
 def _read_json_text(path: Path) -> str:

@@ -39,6 +39,9 @@ __all__ = [
     "collate",
     "interpolate_numpy",
     "interpolation_weights",
+    "label_grid",
+    "window_knots",
+    "window_labels",
     "window_steps",
 ]
 
@@ -54,6 +57,7 @@ METHODS = ("cubic", "linear")
 # extension lack it, and the NumPy mirror below (tested equal) is used instead.
 _rust_interpolate = getattr(_core, "interpolate", None)
 _rust_interpolate_windows = getattr(_core, "interpolate_windows", None)
+_rust_window_labels = getattr(_core, "window_horizon_labels", None)
 
 
 # --------------------------------------------------------------------------------------------
@@ -194,6 +198,79 @@ def chunk_knots(
     if backend != "rust":
         raise ValueError(f"backend: expected 'rust' or 'numpy', got {backend!r}")
     return _interpolate(window, span, times, method)
+
+
+def window_knots(
+    windows: npt.ArrayLike,
+    horizons: npt.ArrayLike,
+    control_hz: float,
+    num_knots: int,
+    method: str = "cubic",
+) -> F32:
+    """The ``K`` knots of a batch of chunks, each from its own action window.
+
+    ``windows`` ``[B, W, D]``: row ``j`` of window ``b`` is the action ``j`` control steps after
+    the chunk's start (past a demo's end, its last action held, as LeRobot's ``action`` window
+    of ``delta_indices`` 0..W-1 pads); ``horizons`` ``[B]`` seconds, each at least one control
+    step and at most ``(W - 1) / control_hz``. Returns float32 ``[B, K, D]``: for each chunk
+    what :func:`chunk_knots` gives, in one call of the Rust core (``interpolate_windows``)."""
+    w = np.asarray(windows, dtype=np.float32)
+    t = np.asarray(horizons, dtype=np.float64).reshape(-1)
+    if w.ndim != 3 or w.shape[0] != t.size or w.shape[0] == 0:
+        raise ValueError(f"window_knots: need windows [B, W, D] and B horizons, got "
+                         f"{w.shape} and {t.size}")  # fmt: skip
+    hz, k = float(control_hz), int(num_knots)
+    x = t * hz
+    if not np.all(np.isfinite(t) & (t > 0)) or np.any(np.floor(x + 0.5) < 1):
+        raise ValueError(f"horizons: each must be finite and at least one control step "
+                         f"(1 / {hz} s), got min {t.min()}")  # fmt: skip
+    steps = np.maximum(1, np.ceil(x - STEP_SLACK)).astype(np.int64)
+    if int(steps.max()) + 1 > w.shape[1]:
+        raise ValueError(f"window_knots: a {t.max()} s chunk reads {int(steps.max()) + 1} "
+                         f"actions; the windows hold {w.shape[1]}")  # fmt: skip
+    span = steps * (1.0 / hz)  # as chunk_knots computes it, bit for bit
+    t_end = np.where(np.abs(x - steps) <= STEP_SLACK, span, t)
+    times = np.arange(k, dtype=np.float64)[None, :] * (t_end / (k - 1))[:, None]
+    if _rust_interpolate_windows is None:
+        rows = zip(w, steps, span, times, strict=True)
+        return np.stack([interpolate_numpy(v[: s + 1], p, q, method) for v, s, p, q in rows])
+    out = _rust_interpolate_windows(w, steps + 1, span, times, method)
+    return np.asarray(out, dtype=np.float32)
+
+
+def window_labels(
+    windows: npt.ArrayLike,
+    control_hz: float,
+    num_knots: int,
+    grid_s: npt.ArrayLike,
+    tol: float,
+    method: str = "cubic",
+) -> F32:
+    """The elastic-horizon label (seconds) at the start of each window ``[B, W, D]`` of
+    normalised actions (laid out as in :func:`window_knots`, ``W`` at least the longest grid
+    horizon's window plus one): the label ``horizon_labels`` gives that demo step, since it
+    reads only the next ``max(grid_s)`` seconds. Returns float32 ``[B]``."""
+    w = np.asarray(windows, dtype=np.float32)
+    grid = np.asarray(grid_s, dtype=np.float32)
+    if w.ndim != 3 or w.shape[0] == 0:
+        raise ValueError(f"window_labels: need windows [B, W, D], got {w.shape}")
+    need = window_steps(float(grid.max()), control_hz) + 1
+    if w.shape[1] < need:
+        raise ValueError(f"window_labels: the longest label {grid.max()} s reads {need} actions;"
+                         f" the windows hold {w.shape[1]}")  # fmt: skip
+    dt = 1.0 / control_hz
+    if _rust_window_labels is not None:  # one label per window, in one call
+        return np.asarray(_rust_window_labels(w, dt, num_knots, grid, tol, method), np.float32)
+    return np.array(
+        [_core.horizon_labels(v[:need], dt, num_knots, grid, tol, method)[0] for v in w],
+        dtype=np.float32,
+    )
+
+
+def label_grid(t_min: float, t_max: float, control_hz: float) -> F32:
+    """The default elastic-label grid (seconds): ``linspace(t_min, t_max, 6)`` snapped to whole
+    control steps inside the range (what :class:`ChunkSampler` uses without ``label_grid``)."""
+    return ChunkSampler._default_grid(t_min, t_max, control_hz)
 
 
 # --------------------------------------------------------------------------------------------
@@ -476,27 +553,18 @@ class ChunkSampler(Dataset[dict[str, Any]]):
         n = len(self)
         if np.any((idx < 0) | (idx >= n)):
             raise IndexError(f"knots_batch: an index is out of range for {n} samples")
-        hz, k = self.control_hz, self.num_knots
+        hz = self.control_hz
         x = t * hz
         if not np.all(np.isfinite(t) & (t > 0)) or np.any(np.floor(x + 0.5) < 1):
             raise ValueError(f"horizons: each must be finite and at least one control step "
                              f"(1 / {hz} s), got min {t.min()}")  # fmt: skip
         steps = np.maximum(1, np.ceil(x - STEP_SLACK)).astype(np.int64)
-        span = steps * (1.0 / hz)  # as chunk_knots computes it, bit for bit
-        t_end = np.where(np.abs(x - steps) <= STEP_SLACK, span, t)
-        times = np.arange(k, dtype=np.float64)[None, :] * (t_end / (k - 1))[:, None]
         j = np.searchsorted(self._offsets, idx, side="right") - 1
         start, length = self._offsets[j], self._offsets[j + 1] - self._offsets[j]
         step = idx - start
         reach = np.minimum(step[:, None] + np.arange(int(steps.max()) + 1), length[:, None] - 1)
         windows = self._all_actions()[start[:, None] + reach]
-        if _rust_interpolate_windows is None:
-            rows = zip(windows, steps, span, times, strict=True)
-            return np.stack(
-                [interpolate_numpy(w[: s + 1], p, q, self.method) for w, s, p, q in rows]
-            )
-        out = _rust_interpolate_windows(windows, steps + 1, span, times, self.method)
-        return np.asarray(out, dtype=np.float32)
+        return window_knots(windows, t, hz, self.num_knots, self.method)
 
     def _all_actions(self) -> F32:
         """The kept demos' normalised actions end to end, ``[len(self), D]`` (row ``i``: sample

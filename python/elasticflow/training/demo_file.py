@@ -43,6 +43,7 @@ import numpy as np
 import numpy.typing as npt
 
 from elasticflow.checks import MAX_CONTROL_HZ
+from elasticflow.training.lerobot_dataset import is_lerobot_dataset, read_lerobot_dataset
 
 __all__ = ["MAX_ABS_VALUE", "Demo", "DemoDataset"]
 
@@ -275,6 +276,8 @@ class DemoDataset:
         self._key_dims: dict[str, int] = {}
         self._image_shape: tuple[int, int, int] | None = None  # (H, W, C)
         self._first: tuple[Path, str] | None = None
+        #: LeRobot folders read -> the recording's env_args of their meta/elasticflow.json
+        self.env_args: dict[Path, dict[str, Any] | None] = {}
         rates = [self._read_file(path, control_hz) for path in self.files]
         if not self.demos:
             sel = f" with filter key {filter_key!r}" if filter_key else ""
@@ -343,6 +346,9 @@ class DemoDataset:
         files: list[Path] = []
         for item in items:
             p = Path(item)
+            if is_lerobot_dataset(p):  # a LeRobot v3.0 folder is one source, read as a whole
+                files.append(p)
+                continue
             if p.is_dir():
                 found = sorted([*p.glob("*.hdf5"), *p.glob("*.h5")])
                 if not found:
@@ -353,6 +359,8 @@ class DemoDataset:
             else:
                 raise FileNotFoundError(f"{p}: no such demonstration file")
         for f in files:  # a FIFO would block the open forever, a device never ends
+            if is_lerobot_dataset(f):
+                continue
             try:
                 mode = os.stat(f).st_mode
             except OSError as e:
@@ -363,6 +371,8 @@ class DemoDataset:
 
     def _read_file(self, path: Path, control_hz: float | None) -> tuple[Path, float, str]:
         where = str(path)
+        if is_lerobot_dataset(path):
+            return self._read_lerobot(path)
         try:
             f = h5py.File(path, "r")
         except OSError as e:
@@ -395,6 +405,37 @@ class DemoDataset:
                 )
             return path, float(control_hz), "the control_hz argument"
         return path, rate, source
+
+    def _read_lerobot(self, root: Path) -> tuple[Path, float, str]:
+        """The episodes of a LeRobot v3.0 folder (:mod:`elasticflow.training.lerobot_dataset`)
+        as demos ``episode_<i>``, with the same value checks as an HDF5 file's."""
+        if self.filter_key is not None:
+            raise ValueError(f"{root}: a LeRobot dataset has no robomimic filter keys")
+        got = read_lerobot_dataset(root, self.state_keys, self.image_keys, self.load_images)
+        if self.state_keys is None:
+            self.state_keys = got.state_keys
+        elif tuple(self.state_keys) != got.state_keys:
+            raise ValueError(f"{root}: state keys {got.state_keys}, expected {self.state_keys}")
+        for e in got.episodes:
+            at = f"{root}: episode {e.index}"
+            actions = _check_values(at, "action", e.actions.reshape(len(e.actions), -1))
+            if actions.shape[0] == 0:
+                raise ValueError(f"{at}: no frames")
+            self._check_action_dim(at, root, f"episode_{e.index}", actions.shape[1])
+            obs: dict[str, np.ndarray] = {}
+            for key in got.state_keys:
+                value = _check_values(at, f"state {key}", e.obs[key])
+                dim = self._key_dims.setdefault(key, value.shape[1])
+                if value.shape[1] != dim:
+                    raise ValueError(f"{at}: {key} has dimension {value.shape[1]}, expected {dim}")
+                obs[key] = value
+            for key in got.image_keys:
+                if key in e.obs:
+                    self._check_image_shape(at, key, e.obs[key].shape)
+                    obs[key] = e.obs[key]
+            self.demos.append(Demo(root, f"episode_{e.index}", actions, obs, e.instruction))
+        self.env_args[root] = got.env_args
+        return root, got.fps, "meta/info.json fps"
 
     def _demo_names(self, f: h5py.File, data: h5py.Group, path: Path) -> list[str]:
         names = [k for k in data.keys() if isinstance(data[k], h5py.Group)]
@@ -481,14 +522,18 @@ class DemoDataset:
             raise ValueError(
                 f"{at}: image obs/{key} must be uint8 [L, H, W, C], got {ds.dtype} {ds.shape}"
             )
-        hwc = (int(ds.shape[1]), int(ds.shape[2]), int(ds.shape[3]))
+        self._check_image_shape(at, f"obs/{key}", ds.shape)
+        return np.asarray(ds[()]) if self.load_images else None
+
+    def _check_image_shape(self, at: str, key: str, shape: tuple[int, ...]) -> None:
+        """The first image sets :attr:`image_shape`; every later one must have the same."""
+        hwc = (int(shape[1]), int(shape[2]), int(shape[3]))
         if self._image_shape is None:
             self._image_shape = hwc
         elif hwc != self._image_shape:
             raise ValueError(
-                f"{at}: image obs/{key} is {hwc} (H, W, C); other images are {self._image_shape}"
+                f"{at}: image {key} is {hwc} (H, W, C); other images are {self._image_shape}"
             )
-        return np.asarray(ds[()]) if self.load_images else None
 
     def _demo_instruction(self, at: str, g: h5py.Group, file_instr: str | None) -> str:
         """The demo's instruction, by the precedence of the class docstring."""

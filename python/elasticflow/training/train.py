@@ -63,6 +63,7 @@ from elasticflow.outputs import (
 )
 from elasticflow.training.chunks import ChunkSampler, collate
 from elasticflow.training.demo_file import DemoDataset
+from elasticflow.training.lerobot_dataset import is_lerobot_dataset, lerobot_key, read_sidecar
 
 
 class EMA:
@@ -186,7 +187,9 @@ def _horizon_arg(cfg: Config) -> float | tuple[float, float] | str:
 def make_dataset(cfg: Config) -> tuple[DemoDataset, NormStats, ChunkSampler]:
     """The demonstrations, their statistics and the chunk sampler of a config."""
     if not cfg.train.data:
-        raise ValueError("train.data: no demonstration files given (a list of HDF5 paths)")
+        raise ValueError(
+            "train.data: no demonstrations given (HDF5 files or LeRobot v3.0 dataset folders)"
+        )
     ds = DemoDataset(
         cfg.train.data,
         state_keys=cfg.train.state_keys,
@@ -698,9 +701,12 @@ def data_camera(cfg: Config) -> dict[str, Any] | None:
         return None
     found: list[tuple[str, dict[str, Any] | None]] = []
     for path in cfg.train.data:
-        with h5py.File(path, "r") as f:
-            raw = f["data"].attrs.get("env_args") if "data" in f else None
-        env = json.loads(raw) if isinstance(raw, (str, bytes)) else None
+        if is_lerobot_dataset(path):  # a LeRobot folder written by `elasticflow data lerobot`
+            env = read_sidecar(Path(path))
+        else:
+            with h5py.File(path, "r") as f:
+                raw = f["data"].attrs.get("env_args") if "data" in f else None
+            env = json.loads(raw) if isinstance(raw, (str, bytes)) else None
         cam = env.get("camera") if isinstance(env, dict) else None
         found.append(
             (
@@ -717,10 +723,14 @@ def data_camera(cfg: Config) -> dict[str, Any] | None:
                 f"train.data: {path} was rendered with camera {cam}, "
                 f"{found[0][0]} with {first}; train on frames of one camera"
             )
-    if first is not None and cfg.train.image_keys != [Camera.from_dict(first, "").image_key]:
+    keys = []
+    if first is not None:
+        key = Camera.from_dict(first, "").image_key
+        keys = [lerobot_key(key, True) if is_lerobot_dataset(cfg.train.data[0]) else key]
+    if first is not None and cfg.train.image_keys != keys:
         raise ValueError(
             f"train.image_keys: {cfg.train.image_keys}; the files hold the frames of camera "
-            f"{first['name']!r} as {Camera.from_dict(first, '').image_key!r}"
+            f"{first['name']!r} as {keys[0]!r}"
         )
     return first
 
@@ -1110,7 +1120,10 @@ def main(argv: list[str] | None = None) -> int:
 
     p = argparse.ArgumentParser(
         prog="elasticflow train",
-        description="Train an ElasticFlow policy (or a baseline) on HDF5 demonstrations.",
+        description=(
+            "Train an ElasticFlow policy (or a baseline) on demonstrations (HDF5 files or "
+            "LeRobot v3.0 dataset folders)."
+        ),
     )
     p.add_argument("--config", required=True, help="YAML file or built-in config name")
     p.add_argument(
