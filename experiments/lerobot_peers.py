@@ -71,7 +71,7 @@ TRAININGS: dict[str, tuple[str, int, str]] = {
     "diffusion": (
         f"{LR} {COMMON} --policy.type=diffusion --policy.n_obs_steps=1 --policy.horizon=16 "
         "--policy.n_action_steps=8 --policy.drop_n_last_frames=8 "
-        "'--policy.down_dims=[128,256,512]' --policy.noise_scheduler_type=DDIM "
+        "'--policy.down_dims=[64,128,256]' --policy.noise_scheduler_type=DDIM "
         "--policy.num_inference_steps=10 --policy.pretrained_backbone_weights=null "
         "--policy.optimizer_lr=3e-4 --batch_size=64 --steps=3000 --log_freq=500 "
         "--save_freq=3000 --output_dir=runs/lerobot/diffusion_mt50",
@@ -136,7 +136,8 @@ def table() -> str:
         r = json.loads(p.read_text())
         t = OUT / "train" / f"{train}.json"
         tr = json.loads(t.read_text()) if t.exists() else {}
-        g, lat = r.get("groups", {}), r.get("latency_ms", {})
+        g = {k: v.get("success_rate") for k, v in r.get("groups", {}).items()}
+        lat = r.get("latency_ms", {})
         wall = f"{tr['seconds'] / 60:.0f} min" if "seconds" in tr else "-"
 
         def pct(x: object) -> str:

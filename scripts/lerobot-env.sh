@@ -12,12 +12,14 @@ ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 cd "$ROOT"
 VENV=.venv-lerobot
 
+# A candidate counts only if it runs and is 3.12 (a pyenv shim of an unselected version fails).
+is_312() { "$1" -c 'import sys; sys.exit(sys.version_info[:2] != (3, 12))' 2>/dev/null; }
 find_python() {
   if [ -n "${PYTHON312:-}" ]; then echo "$PYTHON312"; return; fi
-  if command -v python3.12 >/dev/null; then command -v python3.12; return; fi
   local p
+  if p="$(command -v python3.12)" && is_312 "$p"; then echo "$p"; return; fi
   for p in $(ls -d "${PYENV_ROOT:-$HOME/.pyenv}"/versions/3.12* 2>/dev/null | sort -V -r); do
-    if [ -x "$p/bin/python3.12" ]; then echo "$p/bin/python3.12"; return; fi
+    if is_312 "$p/bin/python3.12"; then echo "$p/bin/python3.12"; return; fi
   done
   echo "lerobot-env: no Python 3.12 found (lerobot needs >= 3.12); set PYTHON312=/path/to/python3.12" >&2
   exit 1
@@ -27,6 +29,7 @@ command -v cargo >/dev/null || { echo "lerobot-env: cargo not found (need a Rust
 if [ ! -x "$VENV/bin/python" ]; then
   PY="$(find_python)"
   echo "lerobot-env: creating $VENV with $PY" >&2
+  rm -rf "$VENV"  # a half-made one from an interrupted run
   "$PY" -m venv "$VENV"
 fi
 

@@ -209,3 +209,44 @@ def test_bad_settings_are_refused_before_any_work(dataset: Path, work: Path) -> 
     )  # fmt: skip
     assert out.returncode != 0
     assert "pass --policy.control_hz=80" in out.stdout + out.stderr
+
+
+@pytest.mark.parametrize("use_videos", [False, True], ids=["png-images", "av1-videos"])
+def test_our_reader_reads_what_lerobot_writes(work: Path, use_videos: bool) -> None:
+    """A dataset LeRobot's own writer made (camera frames as PNG images or AV1 videos) reads
+    back through ElasticFlow's reader: the same actions, states, tasks and frames."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from elasticflow.training.lerobot_dataset import read_lerobot_dataset
+
+    kind = "video" if use_videos else "image"
+    feats = {
+        "observation.state": {"dtype": "float32", "shape": (3,), "names": ["a", "b", "c"]},
+        "action": {"dtype": "float32", "shape": (2,), "names": ["x", "y"]},
+        "observation.images.cam": {"dtype": kind, "shape": (64, 64, 3),
+                                   "names": ["height", "width", "channels"]},
+    }  # fmt: skip
+    root = work / f"written-by-lerobot-{kind}"
+    shutil.rmtree(root, ignore_errors=True)
+    ds = LeRobotDataset.create("local/w", fps=20, features=feats, root=root, use_videos=use_videos)
+    rng = np.random.default_rng(0)
+    yy, xx = np.mgrid[0:64, 0:64]
+    frames: list[list[np.ndarray]] = []
+    for ep in range(2):
+        frames.append([])
+        for i in range(6 + ep):
+            img = np.stack([(xx * 4 + 9 * i) % 256, yy * 4, np.full_like(xx, 90 * ep)], -1)
+            frames[-1].append(img.astype(np.uint8))
+            frame = {"observation.state": rng.normal(size=3).astype(np.float32),
+                     "action": np.full(2, ep + i / 10, np.float32),
+                     "observation.images.cam": frames[-1][-1], "task": f"task {ep}"}  # fmt: skip
+            ds.add_frame(frame)
+        ds.save_episode()
+    ds.finalize()
+    got = read_lerobot_dataset(root, image_keys=["observation.images.cam"])
+    assert got.fps == 20 and [e.instruction for e in got.episodes] == ["task 0", "task 1"]
+    for ep, e in enumerate(got.episodes):
+        assert np.allclose(e.actions[:, 0], ep + np.arange(len(frames[ep])) / 10)
+        want = np.stack(frames[ep])
+        err = np.abs(e.obs["observation.images.cam"].astype(int) - want.astype(int)).mean()
+        assert err == 0 if not use_videos else err < 12
