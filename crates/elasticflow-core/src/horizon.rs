@@ -86,6 +86,18 @@ pub fn resample_chunk(
 /// `method` and back to the demonstration's step times. The label of step `l` is the longest `T`
 /// whose reconstruction error (maximum absolute difference over the window and all dimensions)
 /// is `<= tol`; if no horizon qualifies, the shortest one on the grid. Returns `[L]` in seconds.
+/// The labels' settings checked (`dt` > 0, the knot count, `tol` finite and >= 0; before any
+/// knot times are allocated) and their grid ([`checked_grid`]).
+fn label_settings(dt: f64, num_knots: usize, grid_s: &[f32], tol: f64) -> Result<Vec<f32>> {
+    check_positive("dt", dt)?;
+    check_knots(num_knots)?;
+    check_finite_scalar("tol", tol)?;
+    if tol < 0.0 {
+        return Err(CoreError::value("tol", format!("must be >= 0, got {tol}")));
+    }
+    checked_grid(grid_s, dt)
+}
+
 /// The label grid, checked (finite, each at least one and at most `MAX_STEPS` steps of `dt`),
 /// sorted ascending and without repeats.
 fn checked_grid(grid_s: &[f32], dt: f64) -> Result<Vec<f32>> {
@@ -183,14 +195,7 @@ pub fn horizon_labels(
         return Err(CoreError::value("actions", "needs at least one step"));
     }
     check_finite("actions", actions)?;
-    check_positive("dt", dt)?;
-    // checked before the knot times below are allocated
-    check_knots(num_knots)?;
-    check_finite_scalar("tol", tol)?;
-    if tol < 0.0 {
-        return Err(CoreError::value("tol", format!("must be >= 0, got {tol}")));
-    }
-    let grid = checked_grid(grid_s, dt)?;
+    let grid = label_settings(dt, num_knots, grid_s, tol)?;
 
     let mut labels = vec![grid[0]; len];
     for &horizon in &grid {
@@ -245,13 +250,7 @@ pub fn window_horizon_labels(
     }
     check_matrix("windows", windows, batch * width, dim)?;
     check_finite("windows", windows)?;
-    check_positive("dt", dt)?;
-    check_knots(num_knots)?;
-    check_finite_scalar("tol", tol)?;
-    if tol < 0.0 {
-        return Err(CoreError::value("tol", format!("must be >= 0, got {tol}")));
-    }
-    let grid = checked_grid(grid_s, dt)?;
+    let grid = label_settings(dt, num_knots, grid_s, tol)?;
     let longest = (f64::from(grid[grid.len() - 1]) / dt).round() as usize;
     if width < longest + 1 {
         return Err(CoreError::value(
