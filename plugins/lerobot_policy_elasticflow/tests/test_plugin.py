@@ -143,6 +143,13 @@ def test_lerobot_train_saves_a_policy_both_sides_load(elasticflow_ckpt: Path) ->
     a = lr.select_action({"observation.environment_state": torch.from_numpy(state[:1]),
                           "task": tasks[:1]})  # fmt: skip
     assert a.shape == (1, 4) and bool(torch.isfinite(a).all())
+    # elsewhere, where the recipe's YAML file does not exist: the record rebuilds the policy
+    moved = elasticflow_ckpt.parent / "moved"
+    shutil.copytree(path, moved, dirs_exist_ok=True)
+    cfg["recipe"] = "/nonexistent/recipe.yaml"
+    (moved / "config.json").write_text(json.dumps(cfg))
+    again = ElasticFlowPolicy.from_pretrained(moved)
+    assert again.config.action_delta_indices == list(range(81))  # 1 s at 80 Hz, plus one
 
 
 @pytest.mark.parametrize("fmt", ["torchscript"])

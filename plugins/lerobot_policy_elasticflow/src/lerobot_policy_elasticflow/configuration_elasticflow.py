@@ -122,9 +122,18 @@ class ElasticFlowConfig(PreTrainedConfig):
             )
 
     def recipe_config(self) -> Config:
-        """The ElasticFlow config of ``recipe`` with ``overrides`` applied (validated)."""
-        from elasticflow.config import resolve_config_path
+        """The ElasticFlow config of ``recipe`` with ``overrides`` applied (validated); for a
+        trained policy, the one its ``checkpoint_meta`` recorded (so a checkpoint loads where
+        the recipe's YAML file does not exist)."""
+        from elasticflow.config import config_from_dict, resolve_config_path
 
+        if self.checkpoint_meta:
+            import json
+
+            try:
+                return config_from_dict(json.loads(self.checkpoint_meta)["config"])
+            except (ValueError, KeyError, TypeError) as e:
+                raise ValueError(f"policy.checkpoint_meta: not a checkpoint record: {e}") from e
         return load_config(resolve_config_path(self.recipe), list(self.overrides))
 
     # -- what LeRobot asks of a policy config ---------------------------------------------------
