@@ -283,15 +283,10 @@ class _LeRobotModel:
     def measure_latency(
         self, state: Any, text: str, calls: int, images: Any = None
     ) -> npt.NDArray[np.float64]:
-        m, s = self.chunk_model, np.asarray(state, dtype=np.float32)
-        for _ in range(min(20, calls)):
-            m.plan(s, text)
-        out = []
-        for _ in range(calls):
-            t0 = time.perf_counter()
-            m.plan(s, text)
-            out.append((time.perf_counter() - t0) * 1e3)
-        return np.asarray(out)
+        ms: npt.NDArray[np.float64] = self.chunk_model.latency_ms(
+            state, text, calls, min(20, calls)
+        )
+        return ms
 
 
 class _LeRobotPolicy:

@@ -509,7 +509,7 @@ def _stats(x: np.ndarray) -> dict[str, list[Any]]:
 
 def _image_stats(frames: np.ndarray) -> dict[str, list[Any]]:
     """Per-channel statistics of uint8 frames ``[N, H, W, 3]`` in ``[0, 1]``, shaped
-    ``[3, 1, 1]`` as LeRobot keeps them (every 10th frame at most 2,000 frames)."""
+    ``[3, 1, 1]`` as LeRobot keeps them (from about 2,000 frames evenly spaced; count: all)."""
     step = max(1, len(frames) // 2000)
     px = frames[::step].reshape(-1, frames.shape[-1]).astype(np.float64) / 255.0
     return {k: [[[v]] for v in vals] if k != "count" else vals

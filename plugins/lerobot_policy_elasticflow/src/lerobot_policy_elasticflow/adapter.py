@@ -185,16 +185,16 @@ class LeRobotChunkModel:
             "control_hz": self.control_hz,
         }
 
-    def measure_latency(self, calls: int = 200, warmup: int = 20) -> dict[str, float]:
-        """Per-call wall time of :meth:`plan` (ms): p50, p99, mean, on a zero state."""
-        zero = np.zeros(self.state_dim, dtype=np.float32)
+    def latency_ms(
+        self, state: npt.ArrayLike, instruction: str, calls: int = 200, warmup: int = 20
+    ) -> npt.NDArray[np.float64]:
+        """Wall time of each of ``calls`` :meth:`plan` calls (ms), after ``warmup`` calls."""
+        s = np.asarray(state, dtype=np.float32)
         for _ in range(warmup):
-            self.plan(zero, "warm up")
+            self.plan(s, instruction)
         times = []
         for _ in range(calls):
             t0 = time.perf_counter()
-            self.plan(zero, "warm up")
+            self.plan(s, instruction)
             times.append((time.perf_counter() - t0) * 1e3)
-        t = np.asarray(times)
-        return {"p50_ms": float(np.percentile(t, 50)), "p99_ms": float(np.percentile(t, 99)),
-                "mean_ms": float(t.mean()), "calls": calls}  # fmt: skip
+        return np.asarray(times)
