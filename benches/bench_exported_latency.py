@@ -69,7 +69,7 @@ def main() -> int:
     args = p.parse_args()
     torch.set_num_threads(args.threads)
     env = MetaWorldTask("pick-place-v3")
-    state = env.reset(0).astype(np.float32)
+    state = env.reset(0).state.astype(np.float32)
     text = canonical("pick-place-v3")
     tmp = Path(tempfile.mkdtemp(prefix="ef-latency-"))
     cfm, cfm_note = cfm_checkpoint(args.cfm, tmp)

@@ -46,7 +46,7 @@ def main() -> int:
     args = p.parse_args()
     torch.set_num_threads(args.threads)
     env = MetaWorldTask("pick-place-v3")
-    state = env.reset(0)[None]
+    state = env.reset(0).state[None]
     text = canonical("pick-place-v3")
     policies = {
         label: ChunkPolicy(ROOT / ck, nfe=nfe, guidance_scale=w)

@@ -69,7 +69,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{args.model}: not a pixel policy (no camera record)")
         return 2
     env = MetaWorldTask(TASK, camera=Camera.from_dict(eager.camera, "camera"))
-    state = env.reset(1)
+    state = env.reset(1).state
     frame = env.render()
     s = proprio(state)
     rows: dict[str, Callable[[], object]] = {}

@@ -36,7 +36,7 @@ from elasticflow.benchmark.multimodal import (
 def run_episode(env: MetaWorldTask, expert: Expert, seed: int) -> dict[str, Any]:
     """One episode from ``seed``: success, steps, the tracker's mode label."""
     tracker = ModeTracker(env.task)
-    state = env.reset(seed)
+    state = env.reset(seed).state
     tracker.update(state)
     for step in range(1, MAX_EPISODE_STEPS + 1):
         r = env.step(expert.get_action(state))

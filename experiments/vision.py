@@ -210,7 +210,7 @@ def goals(row: str) -> str:
     paths = r["tasks"]["reach-v3"]["paths"]
     seed = int(r["config"].get("seed", 1))
     env = MetaWorldTask("reach-v3")
-    goal = np.array([env.reset(task_seed(seed + EVAL_SEED_OFFSET, "reach-v3", e))[36:38]
+    goal = np.array([env.reset(task_seed(seed + EVAL_SEED_OFFSET, "reach-v3", e)).state[36:38]
                      for e in range(len(paths))])  # fmt: skip
     env.close()
     xy = [np.asarray(p["xy"]) for p in paths]

@@ -13,7 +13,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     ),
     "data": (
         "elasticflow.benchmark.demos",
-        "record scripted-expert demonstrations (data metaworld ...)",
+        "record scripted-expert demonstrations (data metaworld | libero ...)",
     ),
     "eval": ("elasticflow.benchmark.evaluate", "closed-loop evaluation of a policy on a benchmark"),
     "export": (

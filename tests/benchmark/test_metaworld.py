@@ -100,12 +100,12 @@ def test_expert_noise_is_seeded_and_changes_actions() -> None:
 def test_perturbation_moves_the_object_or_the_arm() -> None:
     rng = np.random.default_rng(0)
     env = MetaWorldTask("pick-place-v3")
-    s0 = env.reset(5)
+    s0 = env.reset(5).state
     assert env.perturb(rng, 0.04) == "object"
     s1 = env.step(np.zeros(4)).state
     assert np.linalg.norm(s1[4:6] - s0[4:6]) == pytest.approx(0.04, abs=0.005)
     door = MetaWorldTask("door-open-v3")
-    d0 = door.reset(5)
+    d0 = door.reset(5).state
     assert door.perturb(rng, 0.04) == "arm"
     for _ in range(10):
         d1 = door.step(np.zeros(4)).state

@@ -26,7 +26,7 @@ def _episode(task: str, expert: Expert, i: int) -> tuple[bool, str]:
 
     env = MetaWorldTask(task)
     tracker = ModeTracker(task)
-    state = env.reset(task_seed(0, task, i))
+    state = env.reset(task_seed(0, task, i)).state
     tracker.update(state)
     for _ in range(MAX_EPISODE_STEPS):
         r = env.step(expert.get_action(state))

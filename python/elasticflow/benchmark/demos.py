@@ -168,7 +168,7 @@ def _episode(
     or the step limit; the executed actions (with the optional correlated noise) are recorded.
     An expert with a ``reset()`` (a strategy with phases) is reset first."""
     rng = np.random.default_rng(seed)
-    state = env.reset(seed)
+    state = env.reset(seed).state
     if hasattr(expert, "reset"):
         expert.reset()
     states, actions, frames = [], [], []
@@ -417,15 +417,21 @@ def _collect(
 
 
 def main(argv: list[str] | None = None) -> int:
-    """``elasticflow data metaworld ...`` (or ``data lerobot ...``); returns the exit code."""
+    """``elasticflow data metaworld ...`` (or ``data libero ...``, ``data lerobot ...``);
+    returns the exit code."""
     argv = list(sys.argv[1:] if argv is None else argv)
     if argv and argv[0] == "lerobot":  # HDF5 demonstrations -> a LeRobotDataset v3.0 folder
         from elasticflow.benchmark.lerobot_data import main as lerobot_main
 
         return lerobot_main(argv[1:])
+    if argv and argv[0] == "libero":  # LIBERO demonstrations in the official layout
+        from elasticflow.benchmark.libero_data import main as libero_main
+
+        return libero_main(argv[1:])
     if not argv or argv[0] != "metaworld":
         print(
             "usage: elasticflow data metaworld [options]   (record Meta-World demonstrations)\n"
+            "       elasticflow data libero [options]   (record LIBERO demonstrations)\n"
             "       elasticflow data lerobot FILE... --out DIR   (write them as a LeRobot dataset)"
         )
         return 0 if argv and argv[0] in ("-h", "--help") else 2

@@ -63,21 +63,9 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from elasticflow.benchmark.metaworld import (
-    ACTION_DIM,
-    CONTROL_HZ,
-    EXPERT_MEAN_STEPS,
-    GROUPS,
-    MAX_EPISODE_STEPS,
-    PROPRIO_DIM,
-    STATE_DIM,
-    MetaWorldTask,
-    group_of,
-    proprio,
-    require_metaworld,
-    resolve_tasks,
-    task_seed,
-)
+from elasticflow.benchmark.metaworld import GROUPS, require_metaworld, task_seed
+from elasticflow.benchmark.suite import StepResult, Suite, TaskEnv, policy_state
+from elasticflow.benchmark.suites import SUITES, get_suite
 from elasticflow.checks import (
     MAX_LATENCY_CALLS,
     MAX_LATENCY_MS,
@@ -96,8 +84,6 @@ from elasticflow.outputs import (
 
 __all__ = ["EvalSettings", "ExpertPolicy", "main", "run_task", "summarize"]
 
-#: Perturbation time as a fraction of the expert's mean episode length.
-PERTURB_AT = 0.4
 #: Displacement of the perturbation, metres.
 PERTURB_M = 0.04
 #: Scheduler capacity (steps): longer than any chunk (T_max * 80 Hz).
@@ -114,6 +100,7 @@ class EvalSettings:
     """What one evaluation run does (picklable; sent to every worker)."""
 
     model: str
+    suite: str = "metaworld"  # elasticflow.benchmark.suite.SUITES
     episodes: int = 20
     seed: int = 1
     nfe: int | None = None
@@ -130,7 +117,7 @@ class EvalSettings:
     # None: the policy's own operating point (operating_point(); `elasticflow eval` fills them in)
     replan_every: int | None = None
     blend_steps: int | None = None
-    max_steps: int = MAX_EPISODE_STEPS
+    max_steps: int | None = None  # None: the suite's step limit of each task
     lockstep: int = 5  # episodes of one task run side by side (environments per task)
     noise: str = "fresh"  # "fresh" (a new z per chunk) | "episode" (one z per episode) | "zero"
     # multimodal tasks: rollouts from one initial state with different sampler noise (0: none)
@@ -140,18 +127,22 @@ class EvalSettings:
 
 
 class ExpertPolicy:
-    """The scripted Meta-World experts behind the policy interface (a one-step chunk per call),
+    """The suite's scripted experts behind the policy interface (a one-step chunk per call),
     as a reference for what the closed loop, the latency and the perturbation allow.
 
-    ``strategy``: None for Meta-World's own experts; a multimodal task's strategy (``"left"``,
-    ``"cw"``, ...) or ``"average"`` (the mean of its strategies' actions at each state, what
-    an averaging policy does) for :data:`~elasticflow.benchmark.multimodal.MULTIMODAL_TASKS`
-    (``--model expert:STRATEGY``)."""
+    ``strategy``: None for the suite's own experts (Meta-World's; on LIBERO the privileged-state
+    :class:`~elasticflow.benchmark.libero_expert.LiberoExpert`, one per episode); a multimodal
+    task's strategy (``"left"``, ``"cw"``, ...) or ``"average"`` (the mean of its strategies'
+    actions at each state, what an averaging policy does) for
+    :data:`~elasticflow.benchmark.multimodal.MULTIMODAL_TASKS` (``--model expert:STRATEGY``)."""
 
-    def __init__(self, strategy: str | None = None) -> None:
+    def __init__(self, strategy: str | None = None, suite: str = "metaworld") -> None:
         self._experts: dict[str, Any] = {}
-        self.control_hz = CONTROL_HZ
+        self.suite = get_suite(suite)
+        self.control_hz = self.suite.control_hz
         self.strategy = strategy
+        #: LIBERO: the expert of each environment's current episode, keyed by the env's id
+        self._episode_experts: dict[int, Any] = {}
 
     def describe(self) -> dict[str, Any]:
         name = "expert" if self.strategy is None else f"expert:{self.strategy}"
@@ -175,7 +166,13 @@ class ExpertPolicy:
         instructions: Sequence[str],
         noise: Any = None,
         images: Any = None,
+        envs: Sequence[TaskEnv] | None = None,
     ) -> list[npt.NDArray[np.float32]]:
+        """One action per row (``[1, A]``): Meta-World's experts read ``states``, LIBERO's
+        read their environment (``envs``, one per row; privileged simulator state)."""
+        if self.suite.name == "libero":
+            assert envs is not None
+            return [self._libero_action(env)[None, :] for env in envs]
         out = []
         for task, s in zip(tasks, states, strict=True):
             if task not in self._experts:
@@ -183,6 +180,16 @@ class ExpertPolicy:
             a = np.asarray(self._experts[task].get_action(s), dtype=np.float32)
             out.append(np.clip(a, -1, 1)[None, :])
         return out
+
+    def _libero_action(self, env: Any) -> npt.NDArray[np.float32]:
+        from elasticflow.benchmark.libero_expert import LiberoExpert
+
+        key = id(env)
+        if env.steps == 0 or key not in self._episode_experts:  # a new episode
+            self._episode_experts[key] = LiberoExpert(env.env)
+            self._episode_experts[key].reset(env.raw_obs)
+        a = self._episode_experts[key].act(env.raw_obs)
+        return np.clip(np.asarray(a, dtype=np.float32), -1, 1)
 
 
 class _LearnedPolicy:
@@ -200,7 +207,8 @@ class _LearnedPolicy:
             null_language=settings.null_language,
         )
         self.settings = settings
-        self.control_hz = CONTROL_HZ
+        self.suite = get_suite(settings.suite)
+        self.control_hz = self.suite.control_hz
         self.horizons: list[float] = []
         p = self.policy
         #: The camera a pixel policy sees (its training frames' settings), else None.
@@ -209,12 +217,14 @@ class _LearnedPolicy:
             if p.camera is None or list(p.image_keys) != [Camera.from_dict(p.camera, "").image_key]:
                 raise ValueError(
                     f"model: {p.path} sees {list(p.image_keys)} without the render settings of "
-                    "a Meta-World camera (train it on `elasticflow data metaworld --images`)"
+                    f"a {self.suite.name} camera (train it on `elasticflow data "
+                    f"{self.suite.name} --images` files)"
                 )
             self.camera = Camera.from_dict(p.camera, f"{p.path}: camera")
-        keys = p.config.train.state_keys
-        #: The policy's state is the proprioceptive part of the 39-D state (pixel policies).
-        self.proprio = keys == ["proprio"]
+        #: The observation keys the policy's state is made of, in order.
+        self.state_keys: list[str] = state_keys_of(
+            p.config.train.state_keys, self.suite, str(p.path)
+        )
 
     def describe(self) -> dict[str, Any]:
         d = self.policy.describe()
@@ -236,15 +246,28 @@ class _LearnedPolicy:
 
         if self.settings.horizon_mismatch:
             m = self.policy.config.model
-            group = {group_of(t) for t in tasks}
+            group = {self.suite.group_of(t) for t in tasks}
             if len(group) != 1:
                 raise ValueError("horizon mismatch: one planning batch spans several groups")
             self.policy.horizon_s = {"long": m.t_min, "short": m.t_max}.get(group.pop())
-        inputs = proprio(states) if self.proprio else states
-        c = self.policy(inputs, instructions, noise=noise, images=images)
+        c = self.policy(states, instructions, noise=noise, images=images)
         self.horizons.extend(c.horizon_s.tolist())
         pairs = zip(c.knots, c.horizon_s, strict=True)
         return [resample_chunk(k, float(h), self.control_hz) for k, h in pairs]
+
+
+def state_keys_of(keys: Sequence[str] | None, suite: Suite, path: str) -> list[str]:
+    """The observation keys a policy trained with ``train.state_keys = keys`` sees, in order:
+    the keys themselves; for ``None`` (every low-dim key of its files), Meta-World's one key
+    ``state``. A LIBERO policy must name its keys (their sorted order is not LIBERO's)."""
+    if keys:
+        return list(keys)
+    if suite.name == "metaworld":
+        return ["state"]
+    raise ValueError(
+        f"model: {path} was trained without train.state_keys; on {suite.name} a policy names "
+        "the observation keys it sees (train.state_keys)"
+    )
 
 
 class _TorchSeed:
@@ -296,11 +319,14 @@ class _LeRobotPolicy:
     control step, on Meta-World's state as ``elasticflow data lerobot`` wrote it."""
 
     def __init__(self, settings: EvalSettings) -> None:
+        if settings.suite != "metaworld":
+            raise ValueError(f"model: a LeRobot policy runs on metaworld, not {settings.suite}")
         self.policy = _LeRobotModel(settings.model.removeprefix("lerobot:"), settings.seed)
         self.settings = settings
-        self.control_hz = CONTROL_HZ
+        self.suite = get_suite(settings.suite)
+        self.control_hz = self.suite.control_hz
         self.camera: Camera | None = None
-        self.proprio = False
+        self.state_keys = ["state"]
         self.horizons: list[float] = []
 
     def describe(self) -> dict[str, Any]:
@@ -339,23 +365,34 @@ def check_expert(policy: Any, tasks: list[str]) -> None:
 
 
 def check_model(policy: Any) -> None:
-    """Raises ValueError when the model's action / state sizes do not fit Meta-World."""
+    """Raises ValueError when the model's action / state sizes or state keys do not fit its
+    suite (:meth:`~elasticflow.benchmark.suite.Suite.check_model`)."""
     if isinstance(policy, ExpertPolicy):
         return
     p = policy.policy
-    want = PROPRIO_DIM if policy.proprio else STATE_DIM
-    if p.action_dim != ACTION_DIM or p.state_dim != want:
-        what = "its proprioceptive state (obs/proprio)" if policy.proprio else "the state"
+    policy.suite.check_model(str(p.path), p.action_dim, p.state_dim, policy.state_keys)
+
+
+def check_state_size(policy: Any, first: StepResult, task: str) -> None:
+    """Raises ValueError when the policy's state keys make a vector of another size than its
+    network takes on ``task`` (LIBERO: a state policy of one suite on another suite's objects)."""
+    if isinstance(policy, ExpertPolicy):
+        return
+    assert first.obs is not None
+    n = policy_state(first.obs, policy.state_keys, f"model: {policy.policy.path}").size
+    if n != policy.policy.state_dim:
         raise ValueError(
-            f"model: {p.path} has action size {p.action_dim} and state size {p.state_dim}; "
-            f"Meta-World needs action size {ACTION_DIM} and {want} for {what}"
+            f"model: {policy.policy.path} takes a {policy.policy.state_dim}-D state, but its "
+            f"keys {policy.state_keys} make {n} values on {task}"
         )
 
 
 def make_policy(settings: EvalSettings) -> Any:
     if settings.model == "expert" or settings.model.startswith("expert:"):
         strategy = settings.model.partition(":")[2] or None
-        return ExpertPolicy(strategy)
+        if strategy is not None and settings.suite != "metaworld":
+            raise ValueError(f"model: expert:{strategy}: strategies are Meta-World's")
+        return ExpertPolicy(strategy, settings.suite)
     if settings.model.startswith("lerobot:"):
         return _LeRobotPolicy(settings)
     return _LearnedPolicy(settings)
@@ -410,31 +447,35 @@ def _setup_worker(settings: EvalSettings, progress: Any = None) -> None:
     _WORKER["envs"] = {}
 
 
-def _envs(task: str, n: int, camera: Camera | None) -> list[MetaWorldTask]:
-    pool: dict[str, list[MetaWorldTask]] = _WORKER.setdefault("envs", {})
+def _envs(suite: Suite, task: str, n: int, camera: Camera | None) -> list[TaskEnv]:
+    """This worker's ``n`` environments of ``task`` (made once, reused by later waves); a
+    worker keeps one task's environments at a time, so a suite of heavy scenes (LIBERO) does
+    not hold every task's in memory."""
+    pool: dict[str, list[TaskEnv]] = _WORKER.setdefault("envs", {})
+    for other in [t for t in pool if t != task]:
+        for env in pool.pop(other):
+            env.close()
     envs = pool.setdefault(task, [])
     while len(envs) < n:
-        envs.append(MetaWorldTask(task, camera=camera))
+        envs.append(suite.make_env(task, camera))
     return envs[:n]
 
 
 def _task_instruction(task: str, settings: EvalSettings, episode: int) -> str:
     if settings.instruction is not None:
         return settings.instruction
-    from elasticflow.benchmark.instructions import instructions
-
-    phrasings = instructions(task, settings.instructions)
+    phrasings = get_suite(settings.suite).instructions(task, settings.instructions)
     return phrasings[episode % len(phrasings)]
 
 
-def _latency_steps(settings: EvalSettings, rng: np.random.Generator) -> int:
+def _latency_steps(settings: EvalSettings, rng: np.random.Generator, control_hz: float) -> int:
     if settings.latency == "none":
         return 0
     if settings.latency == "measured":
         ms = float(rng.choice(settings.latency_samples_ms))
     else:
         ms = float(settings.latency)
-    return max(0, math.ceil(ms * 1e-3 * CONTROL_HZ - 1e-9))
+    return max(0, math.ceil(ms * 1e-3 * control_hz - 1e-9))
 
 
 def _episode_noise(policy: Any, mode: str, seeds: list[int]) -> Any:
@@ -503,15 +544,18 @@ def run_task(
     one). ``progress(n)`` is called as episodes finish (``n`` of them; ``settings.episodes`` in
     all)."""
     policy = policy if policy is not None else _WORKER["policy"]
+    suite = get_suite(settings.suite)
     width = max(1, min(settings.lockstep, settings.episodes))
     own = policy is _WORKER.get("policy")
     cam = getattr(policy, "camera", None)
     envs = (
-        _envs(task, width, cam) if own else [MetaWorldTask(task, camera=cam) for _ in range(width)]
-    )
+        _envs(suite, task, width, cam) if own
+        else [suite.make_env(task, cam) for _ in range(width)]
+    )  # fmt: skip
     horizon_count = len(getattr(policy, "horizons", []))
-    out: dict[str, Any] = {"task": task, "success": [], "steps": [], "jerk": [], "jerk_ee": [],
-                           "underruns": 0, "dropped": 0}  # fmt: skip
+    out: dict[str, Any] = {"task": task, "group": suite.group_of(task), "success": [],
+                           "steps": [], "jerk": [], "jerk_ee": [], "underruns": 0,
+                           "dropped": 0}  # fmt: skip
     for first in range(0, settings.episodes, width):
         episodes = list(range(first, min(settings.episodes, first + width)))
         wave = _run_wave(task, settings, policy, envs[: len(episodes)], episodes, progress)
@@ -554,29 +598,51 @@ def _wave_seeds(
     """``(initial-state seeds, noise seeds)`` of a wave: an episode's own seed also seeds its
     noise, latency and shove, except in coverage rollouts (``same_state``), which share
     episode 0's initial state and each draw their own noise."""
-    seeds = [task_seed(settings.seed + EVAL_SEED_OFFSET, task, 0 if same_state else e)
+    suite = get_suite(settings.suite)
+    seeds = [suite.initial_state(settings.seed + EVAL_SEED_OFFSET, task, 0 if same_state else e)
              for e in episodes]  # fmt: skip
+    noise_seeds = [_noise_seed(settings, task, e) for e in episodes]
     if not same_state:
-        return seeds, seeds
-    return seeds, [task_seed(settings.seed + NOISE_SEED_OFFSET + 1, task, e) for e in episodes]
+        # Meta-World: an episode's own seed also seeds its noise (as before the suite protocol)
+        return seeds, seeds if settings.suite == "metaworld" else noise_seeds
+    return seeds, [_noise_seed(settings, task, e, NOISE_SEED_OFFSET + 1) for e in episodes]
+
+
+def _noise_seed(settings: EvalSettings, task: str, episode: int, offset: int = 0) -> int:
+    """A seed for episode ``episode`` of ``task`` from the evaluation's ``seed`` (Meta-World's
+    :func:`~elasticflow.benchmark.metaworld.task_seed`; elsewhere a hash of the task name),
+    independent of the order tasks run in."""
+    if settings.suite == "metaworld":
+        return task_seed(settings.seed + offset, task, episode)
+    import zlib
+
+    index = zlib.crc32(task.encode())
+    return ((settings.seed + offset + EVAL_SEED_OFFSET) * 1_000_003 + index * 10_007
+            + episode) % (2**31 - 1)  # fmt: skip
 
 
 def _plan(
     policy: Any,
     task: str,
-    envs: list[MetaWorldTask],
+    envs: list[TaskEnv],
     req: list[int],
-    states: npt.NDArray[np.float64],
+    results: list[StepResult],
     instr: list[str],
     noise: Any,
 ) -> list[npt.NDArray[np.float32]]:
     """The chunks of the requesting episodes ``req``; a pixel policy also sees each one's
-    frame, rendered now."""
+    frame, rendered now; an expert also gets the environments."""
+    if isinstance(policy, ExpertPolicy):
+        states = np.stack([results[i].state for i in req])
+        return policy.plan([task] * len(req), states, [instr[i] for i in req],
+                           envs=[envs[i] for i in req])  # fmt: skip
     frames = None
     if getattr(policy, "camera", None) is not None:
         frames = np.stack([envs[i].render() for i in req])[:, None]
+    keys = policy.state_keys
+    states = np.stack([policy_state(results[i].obs or {}, keys) for i in req])
     rows: list[npt.NDArray[np.float32]] = policy.plan(
-        [task] * len(req), states[req], [instr[i] for i in req], noise, frames
+        [task] * len(req), states, [instr[i] for i in req], noise, frames
     )
     return rows
 
@@ -585,7 +651,7 @@ def _run_wave(
     task: str,
     settings: EvalSettings,
     policy: Any,
-    envs: list[MetaWorldTask],
+    envs: list[TaskEnv],
     episodes: list[int],
     progress: Callable[[int], object] | None = None,
     same_state: bool = False,
@@ -595,11 +661,15 @@ def _run_wave(
     from elasticflow._core import ActionScheduler, JerkAccumulator
 
     done = progress or (lambda n: None)
+    suite = get_suite(settings.suite)
+    hz, adim = suite.control_hz, suite.action_dim
+    max_steps = suite.max_steps(task) if settings.max_steps is None else settings.max_steps
 
     n = len(episodes)
     seeds, noise_seeds = _wave_seeds(task, settings, episodes, same_state)
     rngs = [np.random.default_rng(s) for s in noise_seeds]
-    states = np.stack([env.reset(s) for env, s in zip(envs, seeds, strict=True)])
+    results = [env.reset(s) for env, s in zip(envs, seeds, strict=True)]
+    states = np.stack([r.state for r in results])
     instr = [_task_instruction(task, settings, 0 if same_state else e) for e in episodes]
     recorder = _ModeRecorder(task, states, [not same_state and e < PATHS_KEPT for e in episodes])
     z = _episode_noise(policy, settings.noise, noise_seeds)
@@ -607,54 +677,46 @@ def _run_wave(
         # Fresh noise comes from a generator seeded by the wave itself, so a task's result does
         # not depend on which worker runs it or on what that worker ran before.
         offset = NOISE_SEED_OFFSET + (1 if same_state else 0)
-        policy.policy.generator.manual_seed(task_seed(settings.seed + offset, task, episodes[0]))
+        policy.policy.generator.manual_seed(_noise_seed(settings, task, episodes[0], offset))
     replan, blend = _replan_blend(policy, settings)
-    scheds = [ActionScheduler(ACTION_DIM, SCHEDULER_CAPACITY, CONTROL_HZ, blend) for _ in range(n)]
+    scheds = [ActionScheduler(adim, SCHEDULER_CAPACITY, hz, blend) for _ in range(n)]
     for s in scheds:
-        s.set_hold_action(np.zeros(ACTION_DIM, dtype=np.float32))
-    jerk_a = [JerkAccumulator(ACTION_DIM, 1.0 / CONTROL_HZ) for _ in range(n)]
-    jerk_x = [JerkAccumulator(3, 1.0 / CONTROL_HZ) for _ in range(n)]
-    perturb_step = max(1, round(PERTURB_AT * EXPERT_MEAN_STEPS[task]))
+        s.set_hold_action(_hold_action(suite))
+    jerk_a = [JerkAccumulator(adim, 1.0 / hz) for _ in range(n)]
+    jerk_x = [JerkAccumulator(3, 1.0 / hz) for _ in range(n)]
+    perturb_step = suite.perturb_step(task) if settings.perturb else -1
     success = np.zeros(n, dtype=bool)
-    steps = np.full(n, settings.max_steps)
+    steps = np.full(n, max_steps)
     active = list(range(n))
     next_request = np.zeros(n, dtype=np.int64)
     busy = np.zeros(n, dtype=bool)
     pending: list[tuple[int, int, npt.NDArray[np.float32], int]] = []  # arrive, env, rows, obs
-    action = np.zeros(ACTION_DIM, dtype=np.float32)
-    for k in range(settings.max_steps):
-        keep = []
-        for item in pending:
-            arrive, i, rows, obs_step = item
-            if arrive <= k:
-                scheds[i].submit(rows, obs_step / CONTROL_HZ)
-                busy[i] = False
-            else:
-                keep.append(item)
-        pending = keep
+    action = np.zeros(adim, dtype=np.float32)
+    for k in range(max_steps):
+        pending = _deliver(pending, k, scheds, busy, hz)
         req = [i for i in active if not busy[i] and k >= next_request[i]]
         if req:
             noise = z[req] if z is not None else None
-            plans = _plan(policy, task, envs, req, states, instr, noise)
+            plans = _plan(policy, task, envs, req, results, instr, noise)
             for i, rows in zip(req, plans, strict=True):
-                lat = _latency_steps(settings, rngs[i])
+                lat = _latency_steps(settings, rngs[i], hz)
                 next_request[i] = k + replan
                 if lat == 0:
-                    scheds[i].submit(rows, k / CONTROL_HZ)
+                    scheds[i].submit(rows, k / hz)
                 else:
                     busy[i] = True
                     pending.append((k + lat, i, rows, k))
         still = []
         for i in active:
-            scheds[i].pop_into((k + 0.5) / CONTROL_HZ, action)
+            scheds[i].pop_into((k + 0.5) / hz, action)
             a = np.clip(action, -1.0, 1.0)
             jerk_a[i].push(a)
-            if settings.perturb and k == perturb_step:
+            if k == perturb_step:
                 envs[i].perturb(rngs[i], PERTURB_M)
             r = envs[i].step(a)
-            states[i] = r.state
+            results[i] = r
             recorder.step(i, k + 1, r.state)
-            jerk_x[i].push(r.state[:3])
+            jerk_x[i].push(envs[i].ee_position(r))
             if r.success:
                 success[i] = True
                 steps[i] = k + 1
@@ -680,6 +742,35 @@ def _run_wave(
         "dropped": int(sum(s["dropped"] for s in stats)),
         **recorder.result(),
     }
+
+
+def _deliver(
+    pending: list[tuple[int, int, npt.NDArray[np.float32], int]],
+    k: int,
+    scheds: list[Any],
+    busy: npt.NDArray[np.bool_],
+    hz: float,
+) -> list[tuple[int, int, npt.NDArray[np.float32], int]]:
+    """Submits the chunks due at step ``k`` (``(arrive, env, rows, obs_step)``), stamped with
+    their observation's time, and frees their episodes; returns those still in flight."""
+    keep = []
+    for item in pending:
+        arrive, i, rows, obs_step = item
+        if arrive <= k:
+            scheds[i].submit(rows, obs_step / hz)
+            busy[i] = False
+        else:
+            keep.append(item)
+    return keep
+
+
+def _hold_action(suite: Suite) -> npt.NDArray[np.float32]:
+    """What the scheduler holds before the first chunk arrives: no motion (on LIBERO with the
+    gripper open, as the settling steps hold it)."""
+    hold = np.zeros(suite.action_dim, dtype=np.float32)
+    if suite.name == "libero":
+        hold[-1] = -1.0
+    return hold
 
 
 def _run_task_worker(task: str) -> dict[str, Any]:
@@ -731,14 +822,14 @@ def summarize(raw: list[dict[str, Any]]) -> dict[str, Any]:
             "jerk": _nanmean(r["jerk"]),
             "jerk_ee": _nanmean(r["jerk_ee"]),
             "steps_mean": float(steps[succ].mean()) if succ.any() else None,
-            "group": group_of(r["task"]),
+            "group": r["group"],
             "horizon_s_mean": float(np.mean(h)) if h else None,
             "underruns": r["underruns"],
             "dropped": r["dropped"],
             **_mode_summary(r),
         }
     groups = {}
-    for g in GROUPS:
+    for g in _group_order(tasks):
         members = [t for t, v in tasks.items() if v["group"] == g]
         if members:
             groups[g] = {
@@ -756,6 +847,13 @@ def summarize(raw: list[dict[str, Any]]) -> dict[str, Any]:
     }
 
 
+def _group_order(tasks: dict[str, dict[str, Any]]) -> list[str]:
+    """The tasks' groups: Meta-World's in :data:`~elasticflow.benchmark.metaworld.GROUPS`
+    order, any other suite's (LIBERO: its suites) sorted."""
+    present = {v["group"] for v in tasks.values()}
+    return [g for g in GROUPS if g in present] + sorted(present - set(GROUPS))
+
+
 def plot(result: dict[str, Any], path: Path, title: str) -> None:
     """Per-task success bars, coloured by horizon group, with the group means."""
     import matplotlib
@@ -763,9 +861,11 @@ def plot(result: dict[str, Any], path: Path, title: str) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    colors = {"short": "#4C72B0", "medium": "#DD8452", "long": "#55A868"}
     tasks = result["tasks"]
-    order = sorted(tasks, key=lambda t: (GROUPS.index(tasks[t]["group"]), t))
+    groups = _group_order(tasks)
+    palette = ["#4C72B0", "#DD8452", "#55A868", "#C44E52", "#8172B2", "#937860", "#DA8BC3"]
+    colors = {g: palette[i % len(palette)] for i, g in enumerate(groups)}
+    order = sorted(tasks, key=lambda t: (groups.index(tasks[t]["group"]), t))
     fig, ax = plt.subplots(figsize=(max(6.0, 0.28 * len(order) + 2), 4.2))
     x = np.arange(len(order))
     ax.bar(x, [100 * tasks[t]["success_rate"] for t in order],
@@ -773,7 +873,8 @@ def plot(result: dict[str, Any], path: Path, title: str) -> None:
     for g, v in result["groups"].items():
         ax.axhline(100 * v["success_rate"], color=colors[g], ls="--", lw=1,
                    label=f"{g} mean {100 * v['success_rate']:.1f}%")  # fmt: skip
-    ax.set_xticks(x, [t.removesuffix("-v3") for t in order], rotation=90, fontsize=7)
+    labels = [_short_name(t) for t in order]
+    ax.set_xticks(x, labels, rotation=90, fontsize=7)
     ax.set_ylabel("success (%)")
     ax.set_ylim(0, 105)
     ax.set_title(f"{title}: mean {100 * result['mean_success']:.1f}%", fontsize=10)
@@ -787,10 +888,17 @@ def plot(result: dict[str, Any], path: Path, title: str) -> None:
     write_output(path, buf.getvalue(), "--plot")
 
 
+def _short_name(task: str) -> str:
+    """A task's bar label: Meta-World's without ``-v3``; LIBERO's without its suite, cut to
+    40 characters."""
+    name = task.removesuffix("-v3").rpartition("/")[2]
+    return name if len(name) <= 40 else name[:39] + "~"
+
+
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="elasticflow eval",
-        description="Closed-loop evaluation of a policy on Meta-World (simulated time).",
+        description="Closed-loop evaluation of a policy on Meta-World or LIBERO (simulated time).",
     )
     count = {"check": check_count}
     p.add_argument(
@@ -800,8 +908,13 @@ def _parser() -> argparse.ArgumentParser:
         " 'lerobot:PATH' (a policy LeRobot trained: its pretrained_model folder; run in the"
         " LeRobot environment)",
     )  # fmt: skip
-    p.add_argument("--suite", default="metaworld", choices=["metaworld"])
-    p.add_argument("--tasks", default="mt50", help="mt10 | mt50 | multimodal | NAME[,NAME...]")
+    p.add_argument("--suite", default="metaworld", choices=list(SUITES))
+    p.add_argument(
+        "--tasks", default=None,
+        help="Meta-World: mt10 | mt50 (default) | multimodal | NAME[,NAME...]; LIBERO: a suite"
+        " (libero_object (default), libero_spatial, libero_goal, libero_10, libero_90, the PRO"
+        " suites <suite>_lan|_object|_swap|_task), SUITE/NAME or SUITE/INDEX, comma-separated",
+    )  # fmt: skip
     add_option(p, "--episodes", 20, "episodes per task", **count, low=1, high=100_000)
     p.add_argument("--seed", type=int, default=1)
     p.add_argument("--instruction", default=None, help="one instruction for every episode")
@@ -890,6 +1003,7 @@ def _settings(args: argparse.Namespace) -> EvalSettings:
     """The :class:`EvalSettings` of the parsed command line (latency samples come later)."""
     return EvalSettings(
         model=args.model,
+        suite=args.suite,
         episodes=args.episodes,
         seed=args.seed,
         nfe=args.nfe,
@@ -916,15 +1030,19 @@ def _measure_latency(
     first task's first state (and, for a pixel policy, its rendered frame: the render itself
     is not timed); stores the samples in ``settings.latency_samples_ms``. The expert has none
     (every figure ``None``)."""
-    if isinstance(policy, ExpertPolicy):
-        return {"p50": None, "p99": None, "mean": None, "calls": 0}
-    env = MetaWorldTask(tasks[0], camera=policy.camera)
-    state = env.reset(task_seed(settings.seed + EVAL_SEED_OFFSET, tasks[0], 0))
-    frames = env.render()[None, None] if policy.camera is not None else None
-    text = _task_instruction(tasks[0], settings, 0)
-    inputs = proprio(state) if policy.proprio else state
-    ms = policy.policy.measure_latency(inputs, text, calls=calls, images=frames)
-    env.close()
+    suite = get_suite(settings.suite)
+    env = suite.make_env(tasks[0], None if isinstance(policy, ExpertPolicy) else policy.camera)
+    try:
+        first = env.reset(suite.initial_state(settings.seed + EVAL_SEED_OFFSET, tasks[0], 0))
+        check_state_size(policy, first, tasks[0])
+        if isinstance(policy, ExpertPolicy):
+            return {"p50": None, "p99": None, "mean": None, "calls": 0}
+        frames = env.render()[None, None] if policy.camera is not None else None
+        text = _task_instruction(tasks[0], settings, 0)
+        inputs = policy_state(first.obs or {}, policy.state_keys)
+        ms = policy.policy.measure_latency(inputs, text, calls=calls, images=frames)
+    finally:
+        env.close()
     settings.latency_samples_ms = ms.tolist()
     return {
         "p50": float(np.percentile(ms, 50)),
@@ -1012,8 +1130,9 @@ def _run_config(
     the measured p50 latency in control steps, and the command line."""
     cfg = {k: v for k, v in vars(args).items() if k not in ("json", "plot")}
     cfg.update(policy.describe())
+    hz = get_suite(args.suite).control_hz
     cfg["latency_steps_p50"] = (
-        math.ceil(latency["p50"] * 1e-3 * CONTROL_HZ - 1e-9)
+        math.ceil(latency["p50"] * 1e-3 * hz - 1e-9)
         if args.latency == "measured" and latency["p50"] is not None
         else None
     )
@@ -1068,9 +1187,19 @@ def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     try:
         _validate(args)
-        require_metaworld()
-        tasks = resolve_tasks(args.tasks)
+        suite = get_suite(args.suite)
+        if suite.name == "metaworld":
+            require_metaworld()
+        else:
+            from elasticflow.benchmark.libero import require_libero
+
+            require_libero()
+        tasks = suite.resolve_tasks(args.tasks or suite.default_tasks)
+        args.tasks = args.tasks or suite.default_tasks
         settings = _settings(args)
+        if args.perturb:
+            suite.perturb_step(tasks[0])  # a suite without disturbances refuses here
+        _task_instruction(tasks[0], settings, 0)  # and one without the phrasings asked for
         import torch
 
         torch.set_num_threads(1)
@@ -1086,7 +1215,11 @@ def main(argv: list[str] | None = None) -> int:
     print(f"eval {name}: replan every {settings.replan_every} steps, blend "
           f"{settings.blend_steps} steps{w}", file=sys.stderr)  # fmt: skip
     t0 = time.perf_counter()
-    latency = _measure_latency(policy, tasks, settings, args.latency_calls)
+    try:  # also checks the policy's state size on the first task's observation
+        latency = _measure_latency(policy, tasks, settings, args.latency_calls)
+    except ValueError as e:
+        print(f"elasticflow eval: {e}", file=sys.stderr)
+        return 2
     workers = min(args.workers or os.cpu_count() or 1, len(tasks))
     result = summarize(_run_tasks(tasks, settings, workers, name))
     result["latency_ms"] = latency

@@ -6,10 +6,14 @@ Every HDF5 obs key becomes ``observation.<key>``, a camera ``<name>_image`` the 
 ``observation.images.<name>``. A Meta-World recording follows LeRobot's convention: the arm's
 proprioception (8-D) is ``observation.state``, the whole 39-D observation
 ``observation.environment_state``;
-the instructions become LeRobot tasks, the control rate its ``fps``. The folder loads in
-lerobot's own ``LeRobotDataset(repo_id, root=...)`` (tests/lerobot) and in ``elasticflow
-train`` (``train.data: [folder]``). It is written into a temporary folder beside ``--out`` and
-renamed into place, so an interrupted run leaves no half dataset.
+the instructions become LeRobot tasks, the control rate its ``fps``. A LIBERO recording (the
+official files or ``elasticflow data libero``'s) follows the community's schema of the LIBERO
+datasets on the hub: ``observation.images.image`` (agentview), ``observation.images.wrist_image``,
+the 8-D ``observation.state`` (end-effector position, axis-angle, two gripper joints), 7-D
+``action``, frames upright (the official files' bottom-up frames turned by 180 degrees).
+The folder loads in lerobot's own ``LeRobotDataset(repo_id, root=...)`` (tests/lerobot) and
+in ``elasticflow train`` (``train.data: [folder]``). It is written into a temporary folder
+beside ``--out`` and renamed into place, so an interrupted run leaves no half dataset.
 """
 
 from __future__ import annotations
@@ -21,6 +25,8 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+
+import numpy as np
 
 from elasticflow.benchmark.metaworld import proprio
 from elasticflow.checks import InputError
@@ -96,6 +102,42 @@ def _metaworld_features(ds: DemoDataset) -> dict[str, str] | None:
     return names
 
 
+#: LIBERO's obs keys -> the community's LeRobot features (the LIBERO datasets on the hub).
+LIBERO_CAMERAS = {"agentview_rgb": "observation.images.image",
+                  "eye_in_hand_rgb": "observation.images.wrist_image"}  # fmt: skip
+LIBERO_STATE = ("ee_pos", "ee_ori", "gripper_states")
+
+
+def is_libero_recording(keys: list[str]) -> bool:
+    """Whether a file's obs keys are LIBERO's layout (the official files' and ``elasticflow
+    data libero``'s)."""
+    return set(LIBERO_STATE) <= set(keys)
+
+
+def _libero_features(ds: DemoDataset) -> dict[str, str]:
+    """The community's schema of the LIBERO datasets on the hub: ``observation.state`` is the
+    8-D end-effector position, axis-angle and two gripper joints; the object poses of
+    ``elasticflow data libero`` (``object_slots``) go to ``observation.environment_state``,
+    where LeRobot's policies read a state beyond the robot's; nothing else is written."""
+    for demo in ds.demos:
+        demo.obs["libero_state"] = np.concatenate([demo.obs[k] for k in LIBERO_STATE], axis=1)
+    names = {"libero_state": "observation.state"}
+    if ds.demos and "object_slots" in ds.demos[0].obs:
+        names["object_slots"] = "observation.environment_state"
+    return names
+
+
+def _obs_keys(path: str) -> list[str]:
+    """The obs keys of the first demo of an HDF5 file (empty when it has none)."""
+    import h5py
+
+    with h5py.File(path, "r") as f:
+        data = f.get("data")
+        demos = sorted(data.keys()) if isinstance(data, h5py.Group) else []
+        obs = data[demos[0]].get("obs") if demos else None
+        return sorted(obs.keys()) if isinstance(obs, h5py.Group) else []
+
+
 def _check_out(out: Path, inputs: list[str], overwrite: bool) -> None:
     """Refuses an ``--out`` that exists, unless ``--overwrite`` and this command wrote it."""
     check_output("--out", out, inputs=inputs, folder=True, overwrite=overwrite)
@@ -125,15 +167,28 @@ def main(argv: list[str] | None = None) -> int:
         if image_keys is None:
             cam = (env or {}).get("camera")
             image_keys = [f"{cam['name']}_image"] if isinstance(cam, dict) else []
-        ds = DemoDataset(args.inputs, state_keys=args.state_keys, image_keys=image_keys)
+        libero = is_libero_recording(_obs_keys(args.inputs[0]))
+        state_keys = args.state_keys
+        cameras = None
+        if libero:  # the community's schema (module docstring)
+            have = _obs_keys(args.inputs[0])
+            if args.image_keys is None:
+                image_keys = [k for k in LIBERO_CAMERAS if k in have]
+            cameras = LIBERO_CAMERAS
+            if state_keys is None:
+                state_keys = [*LIBERO_STATE, *(["object_slots"] if "object_slots" in have else [])]
+        ds = DemoDataset(args.inputs, state_keys=state_keys, image_keys=image_keys)
         low_dim = _metaworld_features(ds) if (env or {}).get("env_name") == "metaworld" else None
+        if libero and args.state_keys is None:
+            low_dim = _libero_features(ds)
         frames = ds.num_steps * (ds.image_shape[0] * ds.image_shape[1] if ds.image_shape else 0)
         check_free_space("--out", out, ds.num_steps * 4 * (ds.state_dim + 16) + frames // 4)
         out.parent.mkdir(parents=True, exist_ok=True)
         tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
         try:
             write_lerobot_dataset(ds, tmp / "ds", env_args=env, video_codec=args.video_codec,
-                                  robot_type=args.robot_type, low_dim=low_dim)  # fmt: skip
+                                  robot_type=args.robot_type, low_dim=low_dim,
+                                  cameras=cameras)  # fmt: skip
             if out.exists():
                 shutil.rmtree(out)
             (tmp / "ds").rename(out)

@@ -17,13 +17,14 @@ import threading
 import time
 import warnings
 import weakref
-from dataclasses import dataclass
+from collections.abc import Sequence
 from typing import Any, Literal
 
 import numpy as np
 import numpy.typing as npt
 
 from elasticflow.benchmark.multimodal import MULTIMODAL_TASKS, ModeTracker
+from elasticflow.benchmark.suite import StepResult
 from elasticflow.config import Camera
 from elasticflow.deploy.robot import Observation
 from elasticflow.deploy.run_log import Histogram
@@ -42,13 +43,16 @@ __all__ = [
     "EXPERT_MEAN_STEPS",
     "GROUPS",
     "MAX_EPISODE_STEPS",
+    "METAWORLD",
     "MT10",
     "MT50",
+    "PERTURB_AT",
     "PROPRIO_DIM",
     "PROPRIO_INDEX",
     "STATE_DIM",
     "CameraThread",
     "MetaWorldRobot",
+    "MetaWorldSuite",
     "MetaWorldTask",
     "group_of",
     "make_renderer",
@@ -67,6 +71,9 @@ STATE_DIM = 39
 #: of the state (object poses, goal position) is what a camera has to show instead.
 PROPRIO_INDEX: tuple[int, ...] = (0, 1, 2, 3, 18, 19, 20, 21)
 PROPRIO_DIM = len(PROPRIO_INDEX)
+#: When ``elasticflow eval --perturb`` disturbs an episode: this fraction of the expert's mean
+#: episode length.
+PERTURB_AT = 0.4
 #: Meta-World's own episode limit (``max_path_length``).
 MAX_EPISODE_STEPS = 500
 
@@ -297,13 +304,10 @@ def task_seed(seed: int, task: str, episode: int) -> int:
     return (seed * 1_000_003 + index * 10_007 + episode) % (2**31 - 1)
 
 
-@dataclass
-class StepResult:
-    """One control step. ``state`` [39] float64; ``success`` is Meta-World's own flag."""
-
-    state: npt.NDArray[np.float64]
-    success: bool
-    reward: float
+def _result(state: npt.NDArray[np.float64], success: bool, reward: float) -> StepResult:
+    return StepResult(
+        state, success, reward, {"state": state, "proprio": proprio(state).astype(np.float64)}
+    )
 
 
 class MetaWorldTask:
@@ -373,14 +377,15 @@ class MetaWorldTask:
             if m.jnt_type[j] == mujoco.mjtJoint.mjJNT_FREE
         ]
 
-    def reset(self, seed: int) -> npt.NDArray[np.float64]:
-        """Resets to the initial state drawn from ``seed``; returns the state [39]."""
-        self.env.seed(seed)
+    def reset(self, initial: int) -> StepResult:
+        """Resets to the initial state drawn from seed ``initial``; ``state`` is the 39-D
+        observation (``obs``: it as ``state`` and its ``proprio`` part)."""
+        self.env.seed(initial)
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             obs, _ = self.env.reset()
         self.steps = 0
-        return np.asarray(obs, dtype=np.float64)
+        return _result(np.asarray(obs, dtype=np.float64), False, 0.0)
 
     def step(self, action: npt.ArrayLike) -> StepResult:
         """Applies one action (clipped to ``[-1, 1]``) for one control step (12.5 ms)."""
@@ -389,7 +394,11 @@ class MetaWorldTask:
             raise RuntimeError(f"{self.task}: episode is over ({self.max_steps} steps)")
         obs, reward, _, _, info = self.env.step(a)
         self.steps += 1
-        return StepResult(np.asarray(obs, dtype=np.float64), bool(info["success"]), float(reward))
+        return _result(np.asarray(obs, dtype=np.float64), bool(info["success"]), float(reward))
+
+    def ee_position(self, result: StepResult) -> npt.NDArray[np.float64]:
+        """The hand's position (m, ``[3]``): the first three entries of the state."""
+        return result.state[:3]
 
     def render(self) -> npt.NDArray[np.uint8]:
         """RGB image ``[H, W, 3]`` uint8 of the current state, upright (needs a ``camera``)."""
@@ -680,7 +689,7 @@ class MetaWorldRobot:
 
     def reset(self) -> Observation:
         with self._lock:
-            state = self._task.reset(self._seed + self._resets)
+            state = self._task.reset(self._seed + self._resets).state
         self._resets += 1
         if self._camera is not None:  # the first frame of the episode before its first step
             if self._camera.latest is None:
@@ -734,3 +743,49 @@ class MetaWorldRobot:
 
     def __repr__(self) -> str:
         return f"MetaWorldRobot({self.task!r}, {self._hz:g} Hz)"
+
+
+class MetaWorldSuite:
+    """Meta-World behind :class:`~elasticflow.benchmark.suite.Suite`: initial states drawn
+    from per-episode seeds (:func:`task_seed`), the horizon groups of :func:`group_of`."""
+
+    name = "metaworld"
+    control_hz = CONTROL_HZ
+    action_dim = ACTION_DIM
+    groups: tuple[str, ...] = GROUPS
+    default_tasks = "mt50"
+
+    def resolve_tasks(self, spec: str) -> list[str]:
+        return resolve_tasks(spec)
+
+    def group_of(self, task: str) -> str:
+        return group_of(task)
+
+    def instructions(self, task: str, split: str) -> tuple[str, ...]:
+        from elasticflow.benchmark.instructions import instructions
+
+        return instructions(task, split)
+
+    def make_env(self, task: str, camera: Camera | None = None) -> MetaWorldTask:
+        return MetaWorldTask(task, camera=camera)
+
+    def initial_state(self, seed: int, task: str, episode: int) -> int:
+        return task_seed(seed, task, episode)
+
+    def max_steps(self, task: str) -> int:
+        return MAX_EPISODE_STEPS
+
+    def perturb_step(self, task: str) -> int:
+        return max(1, round(PERTURB_AT * EXPERT_MEAN_STEPS[_check_task(task)]))
+
+    def check_model(self, path: str, action_dim: int, state_dim: int, keys: Sequence[str]) -> None:
+        want = PROPRIO_DIM if list(keys) == ["proprio"] else STATE_DIM
+        if action_dim != ACTION_DIM or state_dim != want:
+            what = "its proprioceptive state (obs/proprio)" if want == PROPRIO_DIM else "the state"
+            raise ValueError(
+                f"model: {path} has action size {action_dim} and state size {state_dim}; "
+                f"Meta-World needs action size {ACTION_DIM} and {want} for {what}"
+            )
+
+
+METAWORLD = MetaWorldSuite()

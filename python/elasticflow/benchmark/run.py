@@ -91,38 +91,80 @@ def lerobot_model(path: str, seed: int) -> Any:
     return adapter.LeRobotChunkModel(path, features="metaworld", seed=seed)
 
 
-def _model_camera(model_file: str | Path) -> Any:
-    """The :class:`~elasticflow.benchmark.metaworld.Camera` a pixel policy's export was trained
-    with (its metadata), ``None`` for a state policy; a missing or unreadable file is left to
-    the runner's own error."""
-    from elasticflow.config import Camera
+def _model_meta(model_file: str | Path) -> dict[str, Any]:
+    """An export's metadata (``{}`` for a LeRobot policy; a missing or unreadable file is left
+    to the runner's own error)."""
     from elasticflow.deploy.exported import ModelFileError, _read_metadata, resolve_exported_path
 
+    if str(model_file).startswith("lerobot:"):
+        return {}
     try:
         path = resolve_exported_path(model_file)
         _, meta = _read_metadata(path)
     except (ModelFileError, OSError):
-        return None
-    cam = meta.get("camera")
-    return Camera.from_dict(cam, f"{path}: camera") if cam is not None else None
+        return {}
+    return dict(meta)
+
+
+def _model_camera(model_file: str | Path) -> Any:
+    """The :class:`~elasticflow.config.Camera` a pixel policy's export was trained with (its
+    metadata), ``None`` for a state policy."""
+    from elasticflow.config import Camera
+
+    cam = _model_meta(model_file).get("camera")
+    return Camera.from_dict(cam, f"{model_file}: camera") if cam is not None else None
+
+
+def is_libero_task(task: str) -> bool:
+    """Whether ``--task`` names a LIBERO task (``SUITE/NAME`` or ``SUITE/INDEX``)."""
+    return task.startswith("libero_") and "/" in task
 
 
 def _make_robot(args: Any, task: str, model_file: str | Path) -> Robot:
-    """The MuJoCo robot of ``elasticflow run``: with a camera thread when the model is a pixel
-    policy (its training camera, at ``--camera-hz``). Raises ValueError for bad settings."""
+    """The MuJoCo robot of ``elasticflow run``: Meta-World's, with a camera thread when the
+    model is a pixel policy (its training camera, at ``--camera-hz``), or LIBERO's (state
+    policies, the export's state keys). Raises ValueError for bad settings."""
     from elasticflow.benchmark.metaworld import CAMERA_HZ, CONTROL_HZ, MetaWorldRobot
 
-    camera = None if str(model_file).startswith("lerobot:") else _model_camera(model_file)
+    camera = _model_camera(model_file)
     if camera is None and args.camera_hz is not None:
         raise ValueError("--camera-hz: the model is a state policy; it takes no camera frames")
+    if is_libero_task(task):
+        from elasticflow.benchmark.libero import CONTROL_HZ as LIBERO_HZ
+        from elasticflow.benchmark.libero import LiberoRobot
+
+        if camera is not None:
+            raise ValueError("--task: LIBERO runs state policies; camera policies are not yet")
+        if args.control_hz not in (None, LIBERO_HZ):
+            raise ValueError(f"--control-hz: LIBERO runs at {LIBERO_HZ:g} Hz")
+        keys = [str(k).removeprefix("obs/") for k in _model_meta(model_file).get("state_keys", [])]
+        return LiberoRobot(task, seed=args.seed, episode_steps=args.episode_steps,
+                           **({"state_keys": keys} if keys else {}))  # fmt: skip
     return MetaWorldRobot(
         task,
         seed=args.seed,
         control_hz=CONTROL_HZ if args.control_hz is None else args.control_hz,
-        episode_steps=args.episode_steps,
+        episode_steps=500 if args.episode_steps is None else args.episode_steps,
         camera=camera,
         camera_hz=CAMERA_HZ if args.camera_hz is None else args.camera_hz,
     )
+
+
+def _task_and_instruction(args: Any) -> tuple[str, str]:
+    """``--task`` checked (Meta-World or LIBERO) and the instruction: ``--instruction`` or the
+    task's own."""
+    if is_libero_task(args.task):
+        from elasticflow.benchmark.libero import LIBERO, task_info
+
+        task = LIBERO.resolve_tasks(args.task)[0]
+        default = task_info(task).instruction
+    else:
+        from elasticflow.benchmark.instructions import canonical
+        from elasticflow.benchmark.metaworld import _check_task
+
+        task = _check_task(args.task)
+        default = canonical(task)
+    return task, default if args.instruction is None else args.instruction
 
 
 def _parser() -> Any:
@@ -133,14 +175,15 @@ def _parser() -> Any:
 
     ap = argparse.ArgumentParser(
         prog="elasticflow run",
-        description="Run an exported policy on a Meta-World task (MuJoCo) in real time with the"
-        " RealtimeRunner, and print its report.",
+        description="Run an exported policy on a Meta-World or LIBERO task (MuJoCo) in real time"
+        " with the RealtimeRunner, and print its report.",
     )
     ap.add_argument("--model", default="default", help="exported model file, 'default' or a"
                     " shipped model's name (elasticflow-multimodal), or lerobot:PATH (a policy"
                     " LeRobot trained, its pretrained_model folder; in the LeRobot"
                     " environment)")  # fmt: skip
-    ap.add_argument("--task", required=True, help="Meta-World v3 task, e.g. reach-v3")
+    ap.add_argument("--task", required=True, help="Meta-World v3 task, e.g. reach-v3, or a"
+                    " LIBERO task: SUITE/INDEX or SUITE/NAME, e.g. libero_object/0")  # fmt: skip
     ap.add_argument("--instruction", default=None, help="instruction (default: the task's own)")
     add_option(ap, "--seconds", None, "wall time (default: one 500-step episode)")
     ap.add_argument("--until-success", action="store_true", help="stop at the first success")
@@ -167,8 +210,9 @@ def _parser() -> Any:
                high=1_000_000)  # fmt: skip
     add_option(ap, "--inference-timeout-ms", 250.0, "slowest acceptable call (ms)",
                check=check_float, low=0.0, low_open=True, high=MAX_LATENCY_MS)  # fmt: skip
-    add_option(ap, "--episode-steps", 500, "steps before the episode ends", check=check_count,
-               low=1, high=10_000_000)  # fmt: skip
+    add_option(ap, "--episode-steps", None, "steps before the episode ends (default: 500 on"
+               " Meta-World, the suite's step limit on LIBERO)", check=check_count, low=1,
+               high=10_000_000)  # fmt: skip
     ap.add_argument("--log", type=Path, default=None, help="write an MCAP log here")
     ap.add_argument("--json", type=Path, default=None, help="write the report as JSON here")
     ap.add_argument("--overwrite", action="store_true",
@@ -197,11 +241,7 @@ def main(argv: list[str] | None = None) -> int:
         return EXIT_BAD_INPUT
 
     try:
-        from elasticflow.benchmark.instructions import canonical
-        from elasticflow.benchmark.metaworld import _check_task
-
-        task = _check_task(args.task)
-        instruction = canonical(task) if args.instruction is None else args.instruction
+        task, instruction = _task_and_instruction(args)
         if not instruction.strip():
             return bad("instruction: empty instruction")
         from elasticflow.outputs import check_output, distinct_outputs

@@ -3,7 +3,8 @@
 Layout read (robomimic, also used by LIBERO; docs/design.md section 5)::
 
     data/                      attrs: env_args (JSON), total, [problem_info (JSON)],
-                                      [instruction], [control_hz]
+                                      [instruction], [control_hz],
+                                      [macros_image_convention: "opengl" | "opencv"]
     data/demo_<i>/actions      [L, D] float
     data/demo_<i>/obs/<key>    [L, ...]  low-dim [L, S_key] or images uint8 [L, H, W, C]
     data/demo_<i>/...          attrs: num_samples, [instruction], [language_instruction]
@@ -15,6 +16,11 @@ demo's actions, low-dim and image observations and language instruction into a :
 resolves the control rate the files declare. Every field is checked as it is read: a missing
 key, a truncated file, NaN/inf, inconsistent shapes raise a :class:`ValueError` naming the file,
 the demo and, where it applies, the key and the first bad step.
+
+Frames of a file whose ``macros_image_convention`` is ``"opengl"`` (LIBERO's official files:
+rows bottom-up, as MuJoCo renders) are turned by 180 degrees as they are read, the convention of
+the community's LIBERO pipelines and LeRobot datasets, and of
+:meth:`elasticflow.benchmark.libero.LiberoTask.render`.
 
 Turning the loaded demos into training samples is :mod:`elasticflow.training.chunks`; their
 normalisation statistics are :class:`elasticflow.modeling.normalization.NormStats`.
@@ -177,6 +183,22 @@ def _file_control_hz(data: h5py.Group, path: Path) -> tuple[float | None, str]:
     return None, ""
 
 
+def _image_flip(data: h5py.Group, path: Path) -> bool:
+    """Whether the file's frames are stored bottom-up: LIBERO's official files say so with
+    ``data.attrs["macros_image_convention"] = "opengl"`` (robosuite's convention, as MuJoCo
+    renders). Such frames are turned by 180 degrees on reading, as the community's LIBERO
+    pipelines and LeRobot datasets do, so every frame a policy sees is upright ("opencv")."""
+    conv = _attr_str(data.attrs.get("macros_image_convention"))
+    if conv is None or conv == "opencv":
+        return False
+    if conv == "opengl":
+        return True
+    raise ValueError(
+        f"{path}: data.attrs['macros_image_convention'] must be 'opengl' or 'opencv', got "
+        f"{conv!r:.40}"
+    )
+
+
 def _read_actions(at: str, g: h5py.Group) -> F32:
     """A demo's ``actions`` as float32 ``[L, D]``, checked: numeric, 2-D, ``L >= 1``, ``L``
     equal to ``attrs['num_samples']`` when given, finite (``at``: "<file>: demo <name>")."""
@@ -276,6 +298,7 @@ class DemoDataset:
         self._key_dims: dict[str, int] = {}
         self._image_shape: tuple[int, int, int] | None = None  # (H, W, C)
         self._first: tuple[Path, str] | None = None
+        self._flip = False  # the file being read stores frames bottom-up (LIBERO's "opengl")
         #: LeRobot folders read -> the recording's env_args of their meta/elasticflow.json
         self.env_args: dict[Path, dict[str, Any] | None] = {}
         rates = [self._read_file(path, control_hz) for path in self.files]
@@ -390,6 +413,7 @@ class DemoDataset:
                 data = f["data"]
                 rate, source = _file_control_hz(data, path)
                 file_instr = self._file_instruction(data, path)
+                self._flip = _image_flip(data, path)
                 for demo in self._demo_names(f, data, path):
                     self.demos.append(self._read_demo(path, demo, data[demo], file_instr))
         except (OSError, RuntimeError, KeyError) as e:  # h5py's errors for damaged files
@@ -523,7 +547,10 @@ class DemoDataset:
                 f"{at}: image obs/{key} must be uint8 [L, H, W, C], got {ds.dtype} {ds.shape}"
             )
         self._check_image_shape(at, f"obs/{key}", ds.shape)
-        return np.asarray(ds[()]) if self.load_images else None
+        if not self.load_images:
+            return None
+        pixels = np.asarray(ds[()])
+        return np.ascontiguousarray(pixels[:, ::-1, ::-1]) if self._flip else pixels
 
     def _check_image_shape(self, at: str, key: str, shape: tuple[int, ...]) -> None:
         """The first image sets :attr:`image_shape`; every later one must have the same."""

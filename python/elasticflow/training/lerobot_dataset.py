@@ -517,8 +517,9 @@ def _image_stats(frames: np.ndarray) -> dict[str, list[Any]]:
 
 
 def _features(
-    ds: DemoDataset, keys: list[str], names: dict[str, str], fps: float, codec: str
-) -> dict[str, Any]:
+    ds: DemoDataset, keys: list[str], names: dict[str, str], fps: float, codec: str,
+    cameras: dict[str, str],
+) -> dict[str, Any]:  # fmt: skip
     feats: dict[str, Any] = {}
     for key in keys:
         dim = int(ds.demos[0].obs[key].shape[1])
@@ -530,7 +531,7 @@ def _features(
         assert ds.image_shape is not None
         h, w, c = ds.image_shape
         for key in ds.image_keys:
-            feats[lerobot_key(key, True)] = {
+            feats[cameras[key]] = {
                 "dtype": "video", "shape": [h, w, c], "names": ["height", "width", "channels"],
                 "info": {"video.height": h, "video.width": w, "video.codec": codec,
                          "video.pix_fmt": "yuv420p", "video.fps": fps, "video.channels": c,
@@ -615,13 +616,16 @@ def write_lerobot_dataset(
     video_codec: str = "av1",
     robot_type: str | None = None,
     low_dim: dict[str, str] | None = None,
+    cameras: dict[str, str] | None = None,
 ) -> Path:
     """Writes ``ds``'s demonstrations as a LeRobot v3.0 dataset in the new folder ``out``
     (which must not exist; the caller checks and names the option). One data file, one
     episodes file, one video file per camera; ``env_args`` goes to ``meta/elasticflow.json``.
 
     ``low_dim``: the low-dim obs keys written, each to its LeRobot feature name (default:
-    every state key ``k`` of ``ds`` to ``observation.k``)."""
+    every state key ``k`` of ``ds`` to ``observation.k``); ``cameras``: each image key's
+    feature name (default: :func:`lerobot_key`, ``corner3_image`` ->
+    ``observation.images.corner3``)."""
     if video_codec not in VIDEO_CODECS:
         raise ValueError(f"video_codec: {video_codec!r}; choose from {sorted(VIDEO_CODECS)}")
     assert ds.state_keys is not None
@@ -629,12 +633,15 @@ def write_lerobot_dataset(
     keys = list(names)
     if len(set(names.values())) != len(names) or "action" in names.values():
         raise ValueError(f"low_dim: feature names must be distinct, not 'action': {names}")
+    cams = {k: (cameras or {}).get(k) or lerobot_key(k, True) for k in ds.image_keys}
+    if len(set(cams.values())) != len(cams) or set(cams.values()) & set(names.values()):
+        raise ValueError(f"cameras: feature names must be distinct: {cams}")
     _, pq = _pyarrow()
     root = Path(out)
     fps = float(ds.control_hz)
     instructions = sorted({d.instruction for d in ds.demos})
     tasks = {t: i for i, t in enumerate(instructions)}
-    feats = _features(ds, keys, names, fps, video_codec)
+    feats = _features(ds, keys, names, fps, video_codec, cams)
     cols = _frame_columns(ds, keys, names, tasks, fps)
     frames = {k: np.concatenate(v) for k, v in cols.frames.items()}
     (root / "meta").mkdir(parents=True)
@@ -642,7 +649,7 @@ def write_lerobot_dataset(
     data_file.parent.mkdir(parents=True)
     pq.write_table(_arrow_table(frames), data_file)
     stats = {k: _stats(v.reshape(len(v), -1)) for k, v in frames.items()}
-    video_rows = _write_videos(root, ds, fps, video_codec, cols, stats)
+    video_rows = _write_videos(root, ds, fps, video_codec, cols, stats, cams)
     _write_episodes(root, frames, cols, instructions, video_rows, fps)
     _write_tasks(root, instructions)
     info = {
@@ -663,13 +670,13 @@ def write_lerobot_dataset(
 
 def _write_videos(
     root: Path, ds: DemoDataset, fps: float, codec: str, cols: _Columns,
-    stats: dict[str, Any],
+    stats: dict[str, Any], cameras: dict[str, str],
 ) -> dict[str, list[float]]:  # fmt: skip
     """One MP4 per camera (every episode in order); returns each camera's episode start times
     and adds its statistics to ``stats``."""
     starts: dict[str, list[float]] = {}
     for key in ds.image_keys:
-        cam = lerobot_key(key, True)
+        cam = cameras[key]
         pixels = np.concatenate([d.obs[key] for d in ds.demos])
         path = root / VIDEO_PATH.format(video_key=cam, chunk_index=0, file_index=0)
         path.parent.mkdir(parents=True)

@@ -1,0 +1,229 @@
+"""LIBERO behind the suite protocol: tasks, official initial states, the scripted expert,
+demonstrations in the official layout, evaluation and its refusals (real robosuite / MuJoCo)."""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Callable
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+
+from elasticflow.benchmark import demos, evaluate
+from elasticflow.benchmark.libero import (
+    LIBERO,
+    SETTLE_STEPS,
+    SLOT_WIDTH,
+    STATE_KEYS,
+    STEP_LIMITS,
+    LiberoTask,
+    axis_angle,
+    slot_names,
+    suite_tasks,
+)
+from elasticflow.benchmark.suites import get_suite
+from elasticflow.config import load_config
+from elasticflow.training.demo_file import DemoDataset
+from elasticflow.training.train import train
+
+pytest.importorskip("libero.libero")
+
+SOUP = "libero_object/pick_up_the_alphabet_soup_and_place_it_in_the_basket"
+
+
+def test_tasks_resolve_by_suite_index_and_name() -> None:
+    assert len(LIBERO.resolve_tasks("libero_object")) == 10
+    assert LIBERO.resolve_tasks("libero_object/0") == [SOUP]
+    assert LIBERO.resolve_tasks(f"{SOUP},libero_object/0") == [SOUP]  # no duplicates
+    assert len(LIBERO.resolve_tasks("libero_spatial,libero_goal")) == 20
+    assert LIBERO.group_of(SOUP) == "libero_object"
+    assert LIBERO.max_steps(SOUP) == STEP_LIMITS["libero_object"]
+    assert LIBERO.max_steps("libero_object_swap/" + SOUP.partition("/")[2]) == 280
+    for bad, said in (("libero_nope", "unknown LIBERO suite"), ("libero_object/10", "0-9"),
+                      ("libero_object/pick_up_nothing", "no task"), (" , ", "empty")):  # fmt: skip
+        with pytest.raises(ValueError, match=said):
+            LIBERO.resolve_tasks(bad)
+    assert get_suite("libero") is LIBERO
+    with pytest.raises(ValueError, match="unknown suite"):
+        get_suite("calvin")
+
+
+def test_instructions_and_goals_come_from_the_suite() -> None:
+    tasks = suite_tasks("libero_object")
+    assert tasks[0].instruction == "pick up the alphabet soup and place it in the basket"
+    assert tasks[0].goal == (("in", "alphabet_soup_1", "basket_1_contain_region"),)
+    # the language-perturbed suite says the same task in other words (its BDDL's language)
+    reworded = suite_tasks("libero_object_lan")[0].instruction
+    assert reworded != tasks[0].instruction and "soup" in reworded
+    with pytest.raises(ValueError, match="_lan"):
+        LIBERO.instructions(SOUP, "paraphrase")
+    long = suite_tasks("libero_10")[3].goal
+    assert {p[0] for p in long} == {"close", "in"}
+
+
+def test_axis_angle_is_robosuites() -> None:
+    from robosuite.utils.transform_utils import quat2axisangle
+    from scipy.spatial.transform import Rotation
+
+    rng = np.random.default_rng(0)
+    for q in rng.normal(size=(20, 4)):
+        q /= np.linalg.norm(q)
+        np.testing.assert_allclose(axis_angle(q), quat2axisangle(q.copy()), atol=1e-9)
+        # the same rotation as the quaternion (scipy: x, y, z, w)
+        back = Rotation.from_rotvec(axis_angle(q)).as_matrix()
+        np.testing.assert_allclose(back, Rotation.from_quat(q).as_matrix(), atol=1e-9)
+    np.testing.assert_array_equal(axis_angle([0, 0, 0, 1]), np.zeros(3))
+    # continuous through w = 0, where the gripper points down
+    a, b = axis_angle([1, 0, 0, 1e-6]), axis_angle([1, 0, 0, -1e-6])
+    assert np.linalg.norm(a - b) < 1e-5
+
+
+@pytest.mark.mujoco
+def test_official_initial_states_reset_exactly() -> None:
+    env = LiberoTask(SOUP)
+    try:
+        a, b = env.reset(3), env.reset(3)
+        np.testing.assert_allclose(a.state, b.state, atol=1e-9)
+        other = env.reset(4)
+        assert not np.allclose(other.state, a.state)
+        assert env.steps == 0  # the settling steps are not the episode's
+        assert a.state.size == LIBERO.state_dim("libero_object") == env.state_dim
+        assert a.obs is not None and set(a.obs) == set(STATE_KEYS)
+        slots = a.obs["object_slots"].reshape(len(slot_names("libero_object")), SLOT_WIDTH)
+        assert slots[:, -1].sum() == 7  # seven of the suite's eleven objects are in this scene
+        soup = slots[slot_names("libero_object").index("alphabet_soup_1")]
+        assert soup[-1] == 1 and 0.3 < np.linalg.norm(soup[3:7]) < 1.5
+        assert not a.success
+        fresh = env.reset_random(0)
+        assert not np.allclose(fresh.state, a.state)
+        r = env.step(np.array([0, 0, 1, 0, 0, 0, -1]))  # up
+        assert r.obs is not None and r.obs["ee_pos"][2] > a.obs["ee_pos"][2] - 0.5
+    finally:
+        env.close()
+    assert SETTLE_STEPS == 10
+
+
+@pytest.mark.mujoco
+@pytest.mark.slow
+def test_expert_evaluation_on_official_states(tmp_path: Path) -> None:
+    out = tmp_path / "expert.json"
+    code = evaluate.main(["--suite", "libero", "--model", "expert", "--tasks", "libero_object/0",
+                          "--episodes", "2", "--lockstep", "2", "--workers", "1",
+                          "--json", str(out), "--plot", str(tmp_path / "e.png")])  # fmt: skip
+    assert code == 0
+    r = json.loads(out.read_text())
+    assert r["tasks"][SOUP]["success_rate"] == 1.0
+    assert r["groups"] == {"libero_object": {"success_rate": 1.0, "tasks": 1}}
+    assert r["config"]["suite"] == "libero" and "--suite libero" in r["config"]["command"]
+    assert (tmp_path / "e.png").stat().st_size > 1000
+
+
+@pytest.fixture(scope="module")
+def libero_data(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("libero") / "libero_object"
+    code = demos.main(["libero", "--tasks", "libero_object/0", "--episodes-per-task", "2",
+                       "--workers", "1", "--out", str(out)])  # fmt: skip
+    assert code == 0
+    return out
+
+
+@pytest.mark.mujoco
+@pytest.mark.slow
+def test_demonstrations_in_the_official_layout(libero_data: Path) -> None:
+    files = sorted(libero_data.glob("*.hdf5"))
+    assert [f.name for f in files] == [SOUP.partition("/")[2] + "_demo.hdf5"]
+    with h5py.File(files[0]) as f:
+        data = f["data"]
+        assert json.loads(data.attrs["problem_info"])["language_instruction"] == (
+            "pick up the alphabet soup and place it in the basket"
+        )
+        assert json.loads(data.attrs["env_args"])["env_kwargs"]["control_freq"] == 20
+        assert data.attrs["macros_image_convention"] == "opengl"
+        g = data["demo_0"]
+        n = g["actions"].shape[0]
+        assert g["actions"].shape == (n, 7) and g["states"].shape[0] == n
+        for key, dim in (("ee_pos", 3), ("ee_ori", 3), ("ee_states", 6), ("gripper_states", 2),
+                         ("joint_states", 7)):  # fmt: skip
+            assert g["obs"][key].shape == (n, dim), key
+        assert g["dones"][-1] == 1 and g["dones"][:-1].sum() == 0
+        # the recorded state replays: the first MuJoCo state is the observation's
+        np.testing.assert_allclose(g["obs/ee_states"][:, :3], g["obs/ee_pos"][:])
+    ds = DemoDataset(libero_data, state_keys=list(STATE_KEYS))
+    assert len(ds) == 2 and ds.control_hz == 20.0 and ds.action_dim == 7
+    assert ds.state_dim == LIBERO.state_dim("libero_object")
+    summary = json.loads((libero_data / ".elasticflow-libero-data").read_text())
+    assert summary["tasks"][SOUP]["kept"] == 2
+
+
+@pytest.mark.mujoco
+@pytest.mark.slow
+def test_data_refuses_a_foreign_folder_and_keeps_its_own(
+    libero_data: Path, tmp_path: Path, tree_bytes: Callable[[Path], dict[str, bytes]]
+) -> None:
+    foreign = tmp_path / "mine"
+    foreign.mkdir()
+    (foreign / "notes.txt").write_text("keep me")
+    args = ["libero", "--tasks", "libero_object/0", "--episodes-per-task", "1", "--workers", "1"]
+    assert demos.main([*args, "--out", str(foreign)]) == 2
+    assert demos.main([*args, "--out", str(foreign), "--overwrite"]) == 2
+    assert (foreign / "notes.txt").read_text() == "keep me"
+    before = tree_bytes(libero_data)
+    assert demos.main([*args, "--out", str(libero_data)]) == 2  # ours, but no --overwrite
+    assert tree_bytes(libero_data) == before
+    assert demos.main(["libero", "--tasks", "libero_nope", "--out", str(tmp_path / "x")]) == 2
+    assert not (tmp_path / "x").exists()
+
+
+@pytest.mark.mujoco
+@pytest.mark.slow
+@pytest.mark.realtime
+def test_state_policy_trains_evaluates_runs_and_bad_settings_are_refused(
+    libero_data: Path, tmp_path: Path
+) -> None:
+    cfg = load_config(
+        "libero-state",
+        [f"train.data=[{libero_data}]", f"train.out_dir={tmp_path / 'run'}", "train.steps=30",
+         "train.batch_size=16", "train.log_every=10", "train.ckpt_every=30", "train.threads=1",
+         "model.hidden=32", "model.depth=1", "model.language_encoder=hash:32"],
+    )  # fmt: skip
+    train(cfg)
+    ck = str(tmp_path / "run" / "last")
+    out = tmp_path / "ev.json"
+    base = ["--suite", "libero", "--model", ck, "--lockstep", "1", "--workers", "1"]
+    code = evaluate.main([*base, "--tasks", "libero_object/0", "--episodes", "1",
+                          "--json", str(out)])  # fmt: skip
+    assert code == 0
+    r = json.loads(out.read_text())
+    assert r["tasks"][SOUP]["episodes"] == 1 and r["latency_ms"]["p50"] > 0
+    bad = tmp_path / "bad.json"
+    # another suite's objects make another state size
+    assert evaluate.main([*base, "--tasks", "libero_spatial/0", "--json", str(bad)]) == 2
+    assert evaluate.main([*base, "--tasks", "libero_object/0", "--perturb",
+                          "--json", str(bad)]) == 2  # fmt: skip
+    assert evaluate.main([*base, "--tasks", "libero_object/0", "--instructions", "paraphrase",
+                          "--json", str(bad)]) == 2  # fmt: skip
+    assert evaluate.main(["--suite", "libero", "--model", "expert:left", "--tasks",
+                          "libero_object/0", "--json", str(bad)]) == 2  # fmt: skip
+    assert not bad.exists()
+    # a Meta-World policy has 4-D actions
+    assert evaluate.main(["--suite", "libero", "--model", "default", "--tasks",
+                          "libero_object/0", "--json", str(bad)]) == 2  # fmt: skip
+    # and a LIBERO policy does not run on Meta-World
+    assert evaluate.main(["--model", ck, "--tasks", "reach", "--json", str(bad)]) == 2
+    assert not bad.exists()
+    # the export drives the LIBERO robot through the RealtimeRunner at 20 Hz
+    from elasticflow.benchmark import run
+    from elasticflow.deploy import export
+
+    model = tmp_path / "libero.pt"
+    assert export.main([ck, "--out", str(model), "--format", "torchscript"]) == 0
+    report = tmp_path / "run.json"
+    assert run.main(["--model", str(model), "--task", "libero_object/0", "--seconds", "1",
+                     "--json", str(report)]) == 0  # fmt: skip
+    r = json.loads(report.read_text())
+    assert r["steps"] >= 15 and r["failures"]["error"] == 0
+    assert run.main(["--model", str(model), "--task", "libero_object/0", "--control-hz", "80",
+                     "--seconds", "1"]) == 2  # fmt: skip
+    assert run.main(["--model", str(model), "--task", "libero_object/99", "--seconds", "1"]) == 2
