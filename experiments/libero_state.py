@@ -54,7 +54,7 @@ EVALS = {
     "cfm": [("-nfe1", "--nfe 1", " 1-NFE"), ("-nfe10", "--nfe 10", " 10-NFE")],
 }
 SEEDS = (0, 1, 2)
-EVAL = "--episodes 50 --replan-every 1 --blend-steps 4 --workers 2"
+EVAL = "--episodes 50 --replan-every 1 --blend-steps 4 --workers 1"
 
 
 def training_name(suite: str, method: str, seed: int) -> str:

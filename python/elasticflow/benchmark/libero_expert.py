@@ -45,7 +45,6 @@ _FINGER_REACH = 0.04  # how far below an object's top the fingertips may go befo
 _CLOSE_STEPS = 12  # control steps to close the fingers on an object
 _CARRY_SPEED = 0.6  # largest translation action while holding an object (it slips when jerked)
 _OPEN_STEPS = 8  # control steps to open the fingers and let go
-_OPEN_FINGER_OFFSET = 0.045  # grip site to either open finger's middle, along the closing axis
 _FULL_OPEN = 0.08  # finger opening (m) of the fully open gripper
 _GRASP_SLACK = 0.045  # finger opening beyond the width of the part grasped
 #: Probes of the hand (offset along the closing axis beyond half the finger opening, offset across
@@ -53,10 +52,21 @@ _GRASP_SLACK = 0.045  # finger opening beyond the width of the part grasped
 #: 1.5 cm below the grip site), its upper part, then the palm (from 2.5 cm above the grip site,
 #: 22 cm along the closing axis by 9 cm across; its offsets are from the grip site).
 _FINGER_PROBES = [
-    *((r, s, -0.015) for r in (0.0, 0.01, 0.02) for s in (-0.02, 0.0, 0.02)),
-    *((0.032, s, 0.01) for s in (-0.02, 0.02)),
+    *((r, s, -0.015) for r in (0.0, 0.01, 0.02) for s in (-0.014, 0.0, 0.014)),
+    *((0.032, s, 0.01) for s in (-0.014, 0.014)),
 ]
 _PALM_PROBES = [(a, s, 0.025) for a in (-0.11, -0.055, 0.0, 0.055, 0.11) for s in (-0.045, 0.045)]
+
+
+#: Sample points of a footprint, in units of its half extents: the centre, an inner ring, the rim.
+_FOOTPRINT = [
+    np.zeros(2),
+    *(
+        r * np.array([math.cos(a), math.sin(a)])
+        for r in (0.5, 1.0)
+        for a in np.arange(8) * math.pi / 4
+    ),
+]
 
 
 def _rot_z(angle: float) -> Vec:
@@ -185,10 +195,9 @@ class _Joint:
         other = ranges[names[1] if state else names[0]]
         sign = 1.0 if np.mean(want) > np.mean(other) else -1.0
         near = min(want) if sign > 0 else max(want)
-        depth = 0.5 * (max(want) - min(want))
-        if self.kind == "hinge":
-            depth = min(depth, 0.4)
-        return float(np.clip(near + sign * depth, self.lo + 0.002, self.hi - 0.002))
+        # the middle of a drawer's range, 0.4 rad past the threshold for a door or knob
+        depth = (max(want) - min(want)) / 2 if self.kind == "slide" else 0.4
+        return float(np.clip(near + sign * depth, self.lo + 0.003, self.hi - 0.003))
 
     def direction(self, opening: bool) -> Vec:
         """World unit vector (3,) a slide joint's body moves along when opening (or closing)."""
@@ -205,7 +214,7 @@ class _Rays:
 
     def down(self, xy: Vec, top: float = 3.0) -> float | None:
         """Height (m) of the highest geom surface below ``top`` at ``xy`` (2,), or None."""
-        mj, m, d = self._scene._mj, self._scene.model, self._scene.data
+        mj, m, d = self._scene.mj, self._scene.model, self._scene.data
         lo, hi = self._lo, self._hi
         hit = (lo[:, 0] <= xy[0]) & (hi[:, 0] >= xy[0]) & (lo[:, 1] <= xy[1]) & (hi[:, 1] >= xy[1])
         start = np.array([xy[0], xy[1], top], dtype=np.float64)
@@ -229,19 +238,18 @@ class _Scene:
     def __init__(self, env: Any) -> None:
         import mujoco
 
-        self._mj = mujoco
+        self.mj = mujoco
         self.problem = env.env
         self.model = self.problem.sim.model._model
         self.data = self.problem.sim.data._data
         m = self.model
         robot_root = m.body_rootid[self._id(mujoco.mjtObj.mjOBJ_BODY, "robot0_base")]
         collide = (m.geom_contype != 0) | (m.geom_conaffinity != 0)
-        self._robot_geoms = np.flatnonzero(m.body_rootid[m.geom_bodyid] == robot_root)
         self._world_geoms = np.flatnonzero(collide & (m.body_rootid[m.geom_bodyid] != robot_root))
         self._geoms: dict[str, npt.NDArray[np.int64]] = {}
 
     def _id(self, kind: Any, name: str) -> int:
-        idx = int(self._mj.mj_name2id(self.model, kind, name))
+        idx = int(self.mj.mj_name2id(self.model, kind, name))
         if idx < 0:
             raise KeyError(name)
         return idx
@@ -301,16 +309,8 @@ class _Scene:
         lo, hi = local.min(axis=0), local.max(axis=0)
         return (lo + hi) / 2.0, (hi - lo) / 2.0
 
-    def in_contact(self, name_a: str, name_b: str) -> bool:
-        ga, gb = set(self.geoms(name_a).tolist()), set(self.geoms(name_b).tolist())
-        for c in self.data.contact[: self.data.ncon]:
-            g1, g2 = int(c.geom1), int(c.geom2)
-            if (g1 in ga and g2 in gb) or (g1 in gb and g2 in ga):
-                return True
-        return False
-
     def robot_base(self) -> Vec:
-        return np.array(self.data.xpos[self._id(self._mj.mjtObj.mjOBJ_BODY, "robot0_base")])
+        return np.array(self.data.xpos[self._id(self.mj.mjtObj.mjOBJ_BODY, "robot0_base")])
 
     def body_frame(self, body: int) -> tuple[Vec, Vec]:
         """Rotation (3, 3) and position (3,) of body id ``body`` in the world."""
@@ -350,20 +350,15 @@ class _Scene:
         Ignores the robot and the object ``exclude`` (the one being carried).
         """
         rays = self.rays(self.pool(() if exclude is None else (exclude,)))
-        heights = [
-            z
-            for fx in (-0.7, 0.0, 0.7)
-            for fy in (-0.7, 0.0, 0.7)
-            if (z := rays.down(xy + half * np.array([fx, fy]))) is not None
-        ]
+        heights = [z for offset in _FOOTPRINT if (z := rays.down(xy + half * offset)) is not None]
         return max(heights) if heights else 0.0
 
     # --- sites and joints ---------------------------------------------------------------------
     def site_pos(self, name: str) -> Vec:
-        return np.array(self.data.site_xpos[self._id(self._mj.mjtObj.mjOBJ_SITE, name)])
+        return np.array(self.data.site_xpos[self._id(self.mj.mjtObj.mjOBJ_SITE, name)])
 
     def site_mat(self, name: str) -> Vec:
-        sid = self._id(self._mj.mjtObj.mjOBJ_SITE, name)
+        sid = self._id(self.mj.mjtObj.mjOBJ_SITE, name)
         return np.array(self.data.site_xmat[sid]).reshape(3, 3)
 
     def region_box(self, site: str) -> _Box:
@@ -383,7 +378,7 @@ class _Scene:
 
     def articulation(self, name: str) -> _Joint:
         """The drawer / door / knob joint behind a region site or an articulated object."""
-        mj, m = self._mj, self.model
+        mj, m = self.mj, self.model
         if self.is_site(name):
             site = self.entity(name)
             owner = self.problem.get_object(site.parent_name)
@@ -400,8 +395,8 @@ class _Scene:
                 return _Joint(self, joint, owner, kind, int(m.jnt_bodyid[jid]), lo, hi)
         raise ValueError(f"{name!r} has no drawer, door or knob joint")
 
-    def handle(self, joint: _Joint) -> tuple[_Box, float]:
-        """A drawer's handle bar (world box) and how far its front face reaches along ``out``."""
+    def handle(self, joint: _Joint) -> _Box:
+        """A drawer's handle (world box): the geoms wholly in front of its front panel."""
         out = joint.direction(opening=True)
         across = np.abs(np.array([-out[1], out[0], 0.0]))
         geoms = self.body_geoms(joint.body)
@@ -414,7 +409,7 @@ class _Scene:
         ahead = near > face - 0.002
         if not ahead.any():
             raise ValueError(f"no handle found on the drawer of {joint.name!r}")
-        return _Box(lo[ahead].min(axis=0), hi[ahead].max(axis=0)), face
+        return _Box(lo[ahead].min(axis=0), hi[ahead].max(axis=0))
 
     def knob_fin(self, joint: _Joint) -> _Box:
         """The raised fin of a knob (world box): its geoms that reach its top."""
@@ -423,7 +418,7 @@ class _Scene:
         return _Box(lo[top].min(axis=0), hi[top].max(axis=0))
 
     def joint_id(self, name: str) -> int:
-        return self._id(self._mj.mjtObj.mjOBJ_JOINT, name)
+        return self._id(self.mj.mjtObj.mjOBJ_JOINT, name)
 
     def joint_qpos(self, name: str) -> float:
         return float(self.data.qpos[self.model.jnt_qposadr[self.joint_id(name)]])
@@ -526,7 +521,7 @@ class LiberoExpert:
 
     def _move(
         self,
-        target: Vec | Callable[[], Vec],
+        target: Vec,
         yaw: Orient,
         grip: Grip,
         *,
@@ -540,15 +535,14 @@ class LiberoExpert:
         """
         trail: list[Vec] = []
         for _ in range(max_steps):
-            goal = target() if callable(target) else target
             here = self._eef()
-            turn = _rotation_vector(_orientation(yaw) @ self._eef_mat().T)
-            if float(np.linalg.norm(goal - here)) < tol and float(np.linalg.norm(turn)) < 0.08:
+            turn = float(np.linalg.norm(_rotation_vector(_orientation(yaw) @ self._eef_mat().T)))
+            if float(np.linalg.norm(target - here)) < tol and turn < 0.08:
                 return
-            trail.append(here)
+            trail = [*trail, here] if turn < 0.15 else []  # stalled only once it has turned
             if len(trail) > 6 and float(np.linalg.norm(trail[-1] - trail[-7])) < 0.002:
                 return
-            yield self._servo(goal, yaw, grip, speed)
+            yield self._servo(target, yaw, grip, speed)
 
     def _hold(self, target: Vec, yaw: Orient, grip: Grip, steps: int) -> Iterator[Action]:
         for _ in range(steps):
@@ -580,13 +574,13 @@ class LiberoExpert:
         box = scene.box(carried)
         half = (box.hi[:2] - box.lo[:2]) / 2
         centre = box.center[:2]
-        if scene.support_height(centre, carried, half) < box.lo[2]:
+        if scene.support_height(centre, carried, half) < box.lo[2] + 0.01:
             return
-        for reach in (0.05, 0.1, 0.15, 0.2):
+        for reach in (0.04, 0.08, 0.12, 0.16):
             for k in range(16):
                 step = reach * np.array([math.cos(k * math.pi / 8), math.sin(k * math.pi / 8)])
-                if scene.support_height(centre + step, carried, half) < box.lo[2] - 0.01:
-                    self._phase = f"place {carried}: clear overhang"
+                if scene.support_height(centre + step, carried, half) < box.lo[2] + 0.005:
+                    self._phase = f"carry {carried}: clear overhang"
                     goal = self._eef() + np.array([step[0], step[1], 0.0])
                     yield from self._move(goal, yaw, grip, tol=0.015, speed=_CARRY_SPEED)
                     return
@@ -638,9 +632,10 @@ class LiberoExpert:
         yield from self._move(grasp.pos, grasp.yaw, shape, tol=0.006, speed=0.5, max_steps=40)
         self._phase = f"pick {obj}: close"
         yield from self._hold(grasp.pos, grasp.yaw, _CLOSE, _CLOSE_STEPS)
-        self._phase = f"pick {obj}: lift"
         bottom = self._scene.box(obj).lo[2]
-        lift = grasp.pos + np.array([0.0, 0.0, 0.06])
+        yield from self._escape(obj, grasp.yaw, _CLOSE)
+        self._phase = f"pick {obj}: lift"
+        lift = self._eef() + np.array([0.0, 0.0, 0.06])
         yield from self._move(lift, grasp.yaw, _CLOSE, tol=0.01, speed=_CARRY_SPEED)
         held = self._finger_gap() > 0.004 and self._scene.box(obj).lo[2] > bottom + 0.03
         if not held:
@@ -649,7 +644,8 @@ class LiberoExpert:
         return held
 
     def _grasp(self, obj: str) -> _Grasp | None:
-        """Grasp pose for ``obj``: across a narrow side, else on its rim; None if neither fits."""
+        """Grasp pose for ``obj``: across a narrow side, else on its rim, else across a narrow top
+        part; None if nothing fits (the object is then pushed)."""
         scene = self._scene
         centre, half = scene.local_box(obj)
         mat = scene.body_mat(obj)
@@ -671,7 +667,37 @@ class LiberoExpert:
             rays = scene.rays(scene.pool(exclude=(obj,)))
             hits = [max(self._hand_collision(g, rays), 0.0) for g in options]
             return options[int(np.argmin(np.round(hits, 3)))]
-        return self._rim_grasp(obj, world_centre, box)
+        rim = self._rim_grasp(obj, world_centre, box)
+        if rim is not None:
+            return rim
+        return self._top_grasp(obj, world_centre, [mat[:, i] for i in sides], box)
+
+    def _top_grasp(self, obj: str, centre: Vec, axes: list[Vec], box: _Box) -> _Grasp | None:
+        """Grasp across a narrow top part (a lid, a knob) of an object too wide to grasp whole.
+
+        For each horizontal body axis, finds the deepest height (within finger reach of the top)
+        above which the object is narrow enough along that axis, from vertical rays.
+        """
+        own = self._scene.rays(self._scene.geoms(obj))
+        reach = float(np.linalg.norm(box.hi[:2] - box.lo[:2])) / 2.0
+        top = float(box.hi[2])
+        best: tuple[float, _Grasp] | None = None
+        for axis in axes:
+            u = axis[:2] / max(float(np.linalg.norm(axis[:2])), 1e-9)
+            steps = np.arange(-reach, reach, 0.003)
+            heights = np.array([own.down(centre[:2] + t * u) or -1.0 for t in steps])
+            for depth in np.arange(_FINGER_REACH, 0.01, -0.005):
+                above = steps[heights >= top - depth]
+                if above.size == 0 or above[-1] - above[0] > _MAX_GRASP_WIDTH:
+                    continue
+                mid = centre[:2] + (above[0] + above[-1]) / 2 * u
+                width = min(float(above[-1] - above[0]) + _GRASP_SLACK, _FULL_OPEN)
+                yaw = _yaw_for_closing_axis(np.array([u[0], u[1], 0.0]))
+                grasp = _Grasp(np.array([mid[0], mid[1], top - depth + 0.008]), yaw, width)
+                if best is None or depth > best[0]:
+                    best = (float(depth), grasp)
+                break
+        return None if best is None else best[1]
 
     def _rim_grasp(self, obj: str, centre: Vec, box: _Box) -> _Grasp | None:
         """Grasp on the wall of a wide open object (bowl, mug): fingers straddle the rim."""
@@ -683,8 +709,8 @@ class LiberoExpert:
         home = self._scene.robot_base()[:2] - centre[:2]
         home /= max(float(np.linalg.norm(home)), 1e-9)
         best: tuple[float, _Grasp] | None = None
-        for k in range(16):
-            angle = 2 * math.pi * k / 16
+        for k in range(24):
+            angle = 2 * math.pi * k / 24
             u = np.array([math.cos(angle), math.sin(angle)])
             wall = _scan_wall(own, centre[:2], u, reach, rim_z)
             if wall is None:
@@ -743,12 +769,12 @@ class LiberoExpert:
         yield from self._move(release + np.array([0.0, 0.0, 0.08]), yaw, _OPEN, tol=0.02)
 
     def _alignment(self, obj: str, target: str, kind: str) -> float:
-        """Yaw turn (rad) that lines a held object's long side up with an oblong target region."""
+        """Yaw turn (rad) that lines a held object's long side up with an oblong target area."""
         scene = self._scene
-        if kind != "in" or not scene.is_site(target):
+        area = self._area(obj, target, kind)
+        if area is None:
             return 0.0
-        region = scene.region_box(target)
-        extent = region.hi[:2] - region.lo[:2]
+        extent = area.hi[:2] - area.lo[:2]
         if abs(float(extent[0] - extent[1])) < 0.02:
             return 0.0
         _, half = scene.local_box(obj)
@@ -761,14 +787,40 @@ class LiberoExpert:
         wanted = 0.0 if extent[0] > extent[1] else math.pi / 2
         return _wrap_half_turn(wanted - heading)
 
+    def _area(self, obj: str, target: str, kind: str) -> _Box | None:
+        """The part of a target region set aside for ``obj`` (None for an object target).
+
+        A region the goal fills with several objects is split into equal slots along its longer
+        side, one per object in the goal's order.
+        """
+        scene = self._scene
+        if scene.is_object(target):
+            return None
+        if kind == "in":
+            region = scene.region_box(target)
+        else:
+            half = np.abs(scene.site_mat(target).T @ np.asarray(scene.entity(target).size, float))
+            centre = scene.on_site_point(target)
+            region = _Box(centre - half, centre + half)
+        sharing = [p[1] for p in self._goal if p[0].lower() == kind and p[2] == target]
+        if len(sharing) < 2 or obj not in sharing:
+            return region
+        axis = 0 if region.hi[0] - region.lo[0] >= region.hi[1] - region.lo[1] else 1
+        step = (region.hi[axis] - region.lo[axis]) / len(sharing)
+        lo, hi = region.lo.copy(), region.hi.copy()
+        lo[axis] = region.lo[axis] + sharing.index(obj) * step
+        hi[axis] = lo[axis] + step
+        return _Box(lo, hi)
+
     def _destination(self, obj: str, target: str, kind: str) -> Vec:
         """Where the object's body origin should end up, in the horizontal plane (2,)."""
         scene = self._scene
-        if scene.is_object(target):
+        area = self._area(obj, target, kind)
+        if area is None:
             return scene.body_pos(target)[:2]
         if kind == "in":
-            return self._free_spot(obj, scene.region_box(target))
-        return scene.on_site_point(target)[:2]
+            return self._free_spot(obj, area)
+        return area.center[:2]
 
     def _free_spot(self, obj: str, region: _Box) -> Vec:
         """A point (2,) of a region away from the objects already in it (its centre if empty)."""
@@ -784,13 +836,14 @@ class LiberoExpert:
         if not others:
             return centre
         box = scene.box(obj)
-        slack = np.maximum((region.hi - region.lo)[:2] / 2 - 0.6 * (box.hi - box.lo)[:2] / 2, 0)
+        room = (region.hi - region.lo)[:2] / 2 - (box.hi - box.lo)[:2] / 2 - 0.01
+        slack = np.maximum(room, 0.0)
         best, spot = -math.inf, centre
         for fx in np.linspace(-1.0, 1.0, 5):
             for fy in np.linspace(-1.0, 1.0, 5):
                 point = centre + slack * np.array([fx, fy])
-                room = min(float(np.linalg.norm(point - o)) for o in others)
-                score = room - 0.1 * float(np.linalg.norm(point - centre))
+                gap = min(float(np.linalg.norm(point - o)) for o in others)
+                score = gap - 0.1 * float(np.linalg.norm(point - centre))
                 if score > best:
                     best, spot = score, point
         return spot
@@ -853,16 +906,50 @@ class LiberoExpert:
         self._phase = f"push {obj}: pinch"
         yield from self._hold(grip, yaw, _CLOSE, _CLOSE_STEPS)
         self._phase = f"push {obj}: drag"
-        for _ in range(120):
-            error = dest - scene.body_pos(obj)[:2]
-            if float(np.linalg.norm(error)) < 0.008:
-                break
-            goal = self._eef() + np.array([error[0], error[1], 0.0])
-            goal[2] = grip[2]
-            yield self._servo(goal, yaw, _CLOSE, speed=0.4)
+        for waypoint in self._slide_path(obj, dest):
+            for _ in range(100):
+                error = waypoint - scene.body_pos(obj)[:2]
+                if float(np.linalg.norm(error)) < 0.008:
+                    break
+                goal = self._eef() + np.array([error[0], error[1], 0.0])
+                goal[2] = grip[2]
+                yield self._servo(goal, yaw, _CLOSE, speed=0.4)
         self._phase = f"push {obj}: release"
         yield from self._hold(self._eef(), yaw, _OPEN, _OPEN_STEPS)
         yield from self._move(self._eef() + np.array([0.0, 0.0, 0.06]), yaw, _OPEN, tol=0.02)
+
+    def _slide_path(self, obj: str, dest: Vec) -> list[Vec]:
+        """Waypoints (2,) for sliding ``obj`` to ``dest`` around the objects standing in the way.
+
+        The straight line if it is clear, else the shortest path through one detour point of a
+        2.5 cm grid around the object.
+        """
+        scene = self._scene
+        box = scene.box(obj)
+        radius = float(np.max(box.hi[:2] - box.lo[:2])) / 2 + 0.003
+        here = scene.body_pos(obj)[:2]
+        boxes = [scene.box(n) for n in scene.names() if n != obj]
+        lows = np.array([b.lo[:2] for b in boxes if b.lo[2] < box.hi[2]]).reshape(-1, 2)
+        highs = np.array([b.hi[:2] for b in boxes if b.lo[2] < box.hi[2]]).reshape(-1, 2)
+
+        def clear(a: Vec, b: Vec) -> bool:
+            points = a + np.linspace(0.0, 1.0, 21)[:, None] * (b - a)
+            gap = np.maximum(
+                np.maximum(lows[None] - points[:, None], points[:, None] - highs[None]), 0
+            )
+            return bool(np.all(np.linalg.norm(gap, axis=2) > radius))
+
+        if clear(here, dest):
+            return [dest]
+        best: tuple[float, Vec] | None = None
+        grid = np.arange(-0.25, 0.2501, 0.025)
+        for dx in grid:
+            for dy in grid:
+                via = here + np.array([dx, dy])
+                length = float(np.linalg.norm(via - here) + np.linalg.norm(dest - via))
+                if (best is None or length < best[0]) and clear(here, via) and clear(via, dest):
+                    best = (length, via)
+        return [dest] if best is None else [best[1], dest]
 
     # --- articulated fixtures ------------------------------------------------------------------
     def _articulate(self, name: str, opening: bool) -> Iterator[Action]:
@@ -886,7 +973,7 @@ class LiberoExpert:
         out = joint.direction(opening=True)
         facing = _facing_mat(-out, np.array([0.0, 0.0, 1.0]))  # fingers above and below the bar
         for _ in range(2):
-            bar, _face = scene.handle(joint)
+            bar = scene.handle(joint)
             grip = bar.center.copy()
             self._phase = f"open {joint.name}: approach"
             yield from self._face(grip + 0.1 * out, facing)
@@ -900,8 +987,9 @@ class LiberoExpert:
                     break
                 yield self._servo(goal, facing, _CLOSE, speed=0.5)
             self._phase = f"open {joint.name}: release"
-            yield from self._hold(self._eef(), facing, _OPEN, _OPEN_STEPS)
+            yield from self._hold(goal, facing, _OPEN, _OPEN_STEPS)  # still pulling: no spring-back
             yield from self._move(self._eef() + 0.08 * out, facing, _OPEN, tol=0.02, max_steps=30)
+            yield from self._upright(_OPEN)
             if joint.is_done(True):
                 return
 
@@ -909,9 +997,10 @@ class LiberoExpert:
         """Pushes the drawer shut on its handle with the closed fingertips, pointing in."""
         scene = self._scene
         out = joint.direction(opening=True)
-        facing = _facing_mat(-out, np.array([-out[1], out[0], 0.0]))  # palm flat to the front
+        # fingertips pitched 45 degrees towards the drawer: the palm stays clear of the ones above
+        facing = _facing_mat(np.array([0.0, 0.0, -1.0]) - out, np.array([-out[1], out[0], 0.0]))
         for _ in range(2):
-            bar, _face = scene.handle(joint)
+            bar = scene.handle(joint)
             reach = (bar.hi - bar.lo) @ np.abs(out) / 2
             start = bar.center + (reach + 0.03) * out
             self._phase = f"close {joint.name}: approach"
@@ -924,8 +1013,13 @@ class LiberoExpert:
                 yield self._servo(goal, facing, _CLOSE, speed=0.6)
             self._phase = f"close {joint.name}: retreat"
             yield from self._move(self._eef() + 0.06 * out, facing, _CLOSE, tol=0.02, max_steps=20)
+            yield from self._upright(_CLOSE)
             if joint.is_done(False):
                 return
+
+    def _upright(self, grip: Grip) -> Iterator[Action]:
+        """Turns the hand back to pointing down (yaw 0) where it is, 5 cm higher."""
+        yield from self._move(self._eef() + np.array([0.0, 0.0, 0.05]), 0.0, grip, max_steps=30)
 
     def _face(self, target: Vec, facing: Vec, grip: Grip = _OPEN) -> Iterator[Action]:
         """Moves to ``target`` (3,) with the hand turned to ``facing`` (3, 3) before it gets there.
