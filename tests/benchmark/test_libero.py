@@ -98,8 +98,11 @@ def test_official_initial_states_reset_exactly() -> None:
         assert not a.success
         fresh = env.reset_random(0)
         assert not np.allclose(fresh.state, a.state)
-        r = env.step(np.array([0, 0, 1, 0, 0, 0, -1]))  # up
-        assert r.obs is not None and r.obs["ee_pos"][2] > a.obs["ee_pos"][2] - 0.5
+        start = env.reset(3)
+        for _ in range(5):
+            r = env.step(np.array([0, 0, 1, 0, 0, 0, -1]))  # +z at full speed
+        assert start.obs is not None and r.obs is not None
+        assert r.obs["ee_pos"][2] - start.obs["ee_pos"][2] > 0.02  # the hand rose
     finally:
         env.close()
     assert SETTLE_STEPS == 10
