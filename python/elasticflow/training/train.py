@@ -544,6 +544,30 @@ class RunLock:
             raise
         self.fd: int | None = fd
 
+    @staticmethod
+    def refuse_if_held(out: Path) -> None:
+        """Refuses ``out`` while another process holds its lock, creating nothing: a second
+        run must not read the checkpoints a live run is replacing (its ``last/`` is swapped on
+        each save). Call it before this process takes the lock (a ``flock`` taken twice by one
+        process through two opens conflicts with itself)."""
+        path = out / LOCK_FILE
+        try:
+            fd = os.open(path, os.O_RDONLY | os.O_NOFOLLOW | os.O_CLOEXEC)
+        except OSError:
+            return  # no lock file (or not a plain one): RunLock will say what is wrong
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            holder = os.pread(fd, 32, 0).decode(errors="replace").strip() or "?"
+            raise ValueError(
+                f"train.out_dir: {out} is in use by another training run (pid {holder}); "
+                "wait for it to end, or choose another train.out_dir"
+            ) from None
+        except OSError:
+            pass
+        finally:
+            os.close(fd)
+
     def release(self) -> None:
         """Unlocks (closing the file releases the lock)."""
         if self.fd is not None:
@@ -1057,6 +1081,7 @@ def train(
     env = init_distributed("cuda" if pick_device(t.device, DistEnv()).type == "cuda" else "cpu")
     if env.main:
         check_out_dir(Path(t.out_dir), resume, overwrite)
+        RunLock.refuse_if_held(Path(t.out_dir))
     device = pick_device(t.device, env)
     _seed_process(cfg, env)
     run = _build_run(cfg, env, device)
