@@ -55,6 +55,20 @@ EVALS = {
 }
 SEEDS = (0, 1, 2)
 EVAL = "--episodes 50 --replan-every 1 --blend-steps 4 --workers 1"
+#: Diagnostic trainings beside the table's: name -> (command, steps, label). ``-24k`` continues
+#: seed 0's ElasticFlow run from its 12,000-step checkpoint to 24,000 steps (the MT50 recipe's
+#: length; the cosine schedule restarts at the longer length, so this is a warm restart, not a
+#: 24,000-step run): does more training close the gap to the target?
+EXTRA: dict[str, tuple[str, int, str]] = {
+    "object-ef-s0-24k": (
+        ".venv/bin/elasticflow train --config libero-state --no-progress --resume "
+        "runs/libero/object-ef-s0/ckpt_0012000 train.data=[data/libero/libero_object] "
+        "model.state_dim=136 train.steps=24000 train.seed=0 train.threads=1 "
+        "train.out_dir=runs/libero/object-ef-s0-24k",
+        24_000,
+        "ElasticFlow 1-NFE, 12k + 12k steps",
+    ),
+}
 
 
 def training_name(suite: str, method: str, seed: int) -> str:
@@ -62,6 +76,8 @@ def training_name(suite: str, method: str, seed: int) -> str:
 
 
 def train_command(name: str) -> str:
+    if name in EXTRA:
+        return EXTRA[name][0]
     short, method, seed = name.rsplit("-", 2)
     suite = f"libero_{short}"
     overrides, steps, _ = METHODS[method]
@@ -74,13 +90,22 @@ def train_command(name: str) -> str:
 
 
 def trainings() -> list[str]:
-    return [training_name(s, m, seed) for s in SUITES for m in METHODS for seed in SEEDS]
+    return [training_name(s, m, seed) for s in SUITES for m in METHODS for seed in SEEDS] + list(
+        EXTRA
+    )
 
 
 def rows() -> dict[str, tuple[str, str, str]]:
     """row -> (training, eval command, label)."""
     out = {}
     for name in trainings():
+        if name in EXTRA:
+            short = name.split("-")[0]
+            cmd = (f".venv/bin/elasticflow eval --suite libero --tasks libero_{short} "
+                   f"--model runs/libero/{name}/last {EVAL} --json docs/libero/{name}.json "
+                   f"--plot docs/libero/{name}.png --name {name}")  # fmt: skip
+            out[name] = (name, cmd, EXTRA[name][2])
+            continue
         short, method, _ = name.rsplit("-", 2)
         for suffix, flags, label in EVALS[method]:
             row = name + suffix
@@ -105,7 +130,8 @@ def train(name: str) -> int:
     print(cmd, flush=True)
     t0 = time.time()
     code = _run(cmd)
-    rec = {"name": name, "command": cmd, "steps": METHODS[name.rsplit("-", 2)[1]][1],
+    steps = EXTRA[name][1] if name in EXTRA else METHODS[name.rsplit("-", 2)[1]][1]
+    rec = {"name": name, "command": cmd, "steps": steps,
            "seconds": round(time.time() - t0, 1), "exit_code": code, "date": time.strftime("%F"),
            "machine": "2-core CPU development machine, no GPU"}  # fmt: skip
     out.parent.mkdir(parents=True, exist_ok=True)

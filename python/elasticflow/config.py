@@ -230,6 +230,9 @@ class Camera:
             pixel policy cannot reach. 0: the scene's own size.
         scene_effects: keep the scene's shadows, reflections and skybox (about 10x slower
             under Mesa's software EGL: 130-240 ms a frame instead of 12-30 ms).
+        more_views: further cameras of the same scene rendered with the same settings, after
+            ``name`` (a LIBERO policy sees ``agentview`` and the wrist's
+            ``robot0_eye_in_hand``); the policy's views are :attr:`views`, in this order.
     """
 
     name: str = "corner3"
@@ -237,6 +240,7 @@ class Camera:
     fovy_deg: float | None = 35.0
     goal_marker_m: float = 0.025
     scene_effects: bool = False
+    more_views: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
         if not 8 <= self.size <= 1024:
@@ -245,6 +249,16 @@ class Camera:
             raise ValueError(f"camera fovy_deg: must be in [1, 170], got {self.fovy_deg}")
         if not 0.0 <= self.goal_marker_m <= 0.2:
             raise ValueError(f"camera goal_marker_m: must be in [0, 0.2], got {self.goal_marker_m}")
+        views = self.views
+        if not all(isinstance(v, str) and v.strip() for v in views) or len(set(views)) != len(
+            views
+        ):
+            raise ValueError(f"camera views: must be distinct non-empty names, got {list(views)}")
+
+    @property
+    def views(self) -> tuple[str, ...]:
+        """Every camera the policy sees, in order (``name`` first)."""
+        return (self.name, *self.more_views)
 
     @property
     def image_key(self) -> str:
@@ -252,22 +266,31 @@ class Camera:
         return f"{self.name}_image"
 
     def describe(self) -> dict[str, Any]:
-        """The settings as JSON (recorded in demonstration files and model cards)."""
-        return {
+        """The settings as JSON (recorded in demonstration files and model cards;
+        ``more_views`` only when there are some, so a one-camera record reads as before)."""
+        d: dict[str, Any] = {
             "name": self.name,
             "size": self.size,
             "fovy_deg": self.fovy_deg,
             "goal_marker_m": self.goal_marker_m,
             "scene_effects": self.scene_effects,
         }
+        if self.more_views:
+            d["more_views"] = list(self.more_views)
+        return d
 
     @classmethod
     def from_dict(cls, d: Any, what: str) -> Camera:
         """The settings :meth:`describe` wrote, every field checked (``what`` names the file)."""
-        if not isinstance(d, dict) or set(d) != set(cls().describe()):
+        keys = set(cls().describe())
+        if not isinstance(d, dict) or set(d) - {"more_views"} != keys:
             raise ValueError(
-                f"{what}: camera settings must have the keys {sorted(cls().describe())}"
+                f"{what}: camera settings must have the keys {sorted(keys)} (and optionally "
+                "more_views)"
             )
+        more = d.get("more_views", [])
+        if not isinstance(more, list) or not all(isinstance(v, str) for v in more):
+            raise ValueError(f"{what}: camera more_views must be a list of names, got {more!r}")
         if not isinstance(d["name"], str) or not isinstance(d["scene_effects"], bool):
             raise ValueError(f"{what}: camera name must be a string and scene_effects a bool")
         num = (int, float)
@@ -285,6 +308,7 @@ class Camera:
                 None if fovy is None else float(fovy),
                 float(d["goal_marker_m"]),
                 d["scene_effects"],
+                tuple(more),
             )
         except ValueError as e:
             raise ValueError(f"{what}: {e}") from e

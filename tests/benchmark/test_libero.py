@@ -230,3 +230,111 @@ def test_state_policy_trains_evaluates_runs_and_bad_settings_are_refused(
     assert run.main(["--model", str(model), "--task", "libero_object/0", "--control-hz", "80",
                      "--seconds", "1"]) == 2  # fmt: skip
     assert run.main(["--model", str(model), "--task", "libero_object/99", "--seconds", "1"]) == 2
+
+
+@pytest.fixture(scope="module")
+def libero_image_data(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("libero_img") / "libero_object"
+    code = demos.main(["libero", "--tasks", "libero_object/0", "--episodes-per-task", "1",
+                       "--images", "--image-size", "32", "--workers", "1",
+                       "--out", str(out)])  # fmt: skip
+    assert code == 0
+    return out
+
+
+@pytest.mark.mujoco
+def test_camera_thread_frames_equal_the_tasks_render() -> None:
+    """The runner's camera thread renders with a plain ``mujoco.Renderer`` on its own copy of
+    the state; its frames of both views are robosuite's offscreen render, pixel for pixel."""
+    from elasticflow.benchmark.libero import PROPRIO_KEYS, LiberoRobot, libero_camera
+
+    cam = libero_camera(32)
+    task = LiberoTask(SOUP, camera=cam)
+    robot = LiberoRobot(SOUP, seed=3, state_keys=PROPRIO_KEYS, camera=cam, camera_hz=5.0)
+    try:
+        task.reset(3)
+        want = task.frames()
+        obs = robot.reset()
+        assert obs.images is not None and sorted(obs.images) == ["agentview_rgb", "eye_in_hand_rgb"]
+        assert obs.state.shape == (8,) and obs.frame_step == 0
+        got = np.stack([obs.images["agentview_rgb"], obs.images["eye_in_hand_rgb"]])
+        assert got.shape == want.shape == (2, 32, 32, 3)
+        assert want.std() > 5  # a scene, not a blank frame
+        np.testing.assert_array_equal(got, want)
+        # the wrist view is not the agentview
+        assert np.abs(want[0].astype(int) - want[1].astype(int)).mean() > 5
+    finally:
+        robot.close()
+        task.close()
+    with pytest.raises(ValueError, match="LIBERO has no camera"):
+        libero_camera(32, ["corner3"])
+    from elasticflow.config import Camera
+
+    with pytest.raises(ValueError, match="scene's own field of view"):
+        LiberoTask(SOUP, camera=Camera("agentview", 32))
+
+
+@pytest.mark.mujoco
+@pytest.mark.slow
+def test_camera_policy_trains_evaluates_and_runs_from_both_views(
+    libero_image_data: Path, tmp_path: Path
+) -> None:
+    """The official layout's two views at 32 px -> a camera policy (8-D proprioception, no
+    object poses) -> evaluation rendering both views -> export -> ``elasticflow run`` with the
+    LIBERO camera thread."""
+    files = sorted(libero_image_data.glob("*.hdf5"))
+    with h5py.File(files[0]) as f:
+        g = f["data/demo_0/obs"]
+        assert g["agentview_rgb"].shape[1:] == (32, 32, 3)
+        assert g["eye_in_hand_rgb"].shape[1:] == (32, 32, 3)
+        env = json.loads(f["data"].attrs["env_args"])["env_kwargs"]
+        assert env["camera_names"] == ["agentview", "robot0_eye_in_hand"]
+        assert env["camera_heights"] == 32
+    cfg = load_config(
+        "libero-vision",
+        [f"train.data=[{libero_image_data}]", f"train.out_dir={tmp_path / 'run'}",
+         "train.steps=20", "train.batch_size=8", "train.log_every=10", "train.ckpt_every=20",
+         "train.threads=1", "model.hidden=32", "model.depth=1", "model.image_dim=16",
+         "model.language_encoder=hash:32"],
+    )  # fmt: skip
+    train(cfg)
+    ck = tmp_path / "run" / "last"
+    saved = json.loads((ck / "config.json").read_text())
+    assert saved["camera"]["name"] == "agentview"
+    assert saved["camera"]["more_views"] == ["robot0_eye_in_hand"]
+    assert saved["camera"]["size"] == 32
+    out = tmp_path / "ev.json"
+    code = evaluate.main(["--suite", "libero", "--model", str(ck), "--tasks", "libero_object/0",
+                          "--episodes", "1", "--lockstep", "1", "--workers", "1",
+                          "--latency-calls", "3", "--json", str(out)])  # fmt: skip
+    assert code == 0
+    r = json.loads(out.read_text())
+    assert r["tasks"][SOUP]["episodes"] == 1 and r["latency_ms"]["p50"] > 0
+    # the camera is the views the image keys name, in their order
+    from elasticflow.training.train import data_camera
+
+    for keys, views in (
+        ("[eye_in_hand_rgb]", ["robot0_eye_in_hand"]),
+        ("[eye_in_hand_rgb, agentview_rgb]", ["robot0_eye_in_hand", "agentview"]),
+    ):
+        cam = data_camera(
+            load_config(
+                "libero-vision", [f"train.data=[{libero_image_data}]", f"train.image_keys={keys}"]
+            )
+        )
+        assert cam is not None and [cam["name"], *cam.get("more_views", [])] == views
+    from elasticflow.benchmark import run
+    from elasticflow.deploy import export
+
+    model = tmp_path / "libero_cam.pt"
+    assert export.main([str(ck), "--out", str(model), "--format", "torchscript"]) == 0
+    report = tmp_path / "run.json"
+    assert run.main(["--model", str(model), "--task", "libero_object/0", "--seconds", "2",
+                     "--camera-hz", "10", "--json", str(report)]) == 0  # fmt: skip
+    r = json.loads(report.read_text())
+    assert r["steps"] >= 20 and r["failures"]["error"] == 0
+    cam = r["outcome"]["camera"]
+    assert cam["frames"] >= 2 and cam["camera"]["more_views"] == ["robot0_eye_in_hand"]
+    # a Meta-World camera policy does not run on LIBERO
+    assert run.main(["--model", "elasticflow-mt10-vision", "--task", "libero_object/0",
+                     "--seconds", "1"]) == 2  # fmt: skip

@@ -214,13 +214,20 @@ class _LearnedPolicy:
         #: The camera a pixel policy sees (its training frames' settings), else None.
         self.camera: Camera | None = None
         if p.image_keys:
-            if p.camera is None or list(p.image_keys) != [Camera.from_dict(p.camera, "").image_key]:
+            camera = None
+            if p.camera is not None:
+                try:
+                    camera = Camera.from_dict(p.camera, f"{p.path}: camera")
+                    keys = self.suite.image_keys(camera)
+                except ValueError:
+                    camera = None
+            if camera is None or list(p.image_keys) != keys:
                 raise ValueError(
                     f"model: {p.path} sees {list(p.image_keys)} without the render settings of "
                     f"a {self.suite.name} camera (train it on `elasticflow data "
                     f"{self.suite.name} --images` files)"
                 )
-            self.camera = Camera.from_dict(p.camera, f"{p.path}: camera")
+            self.camera = camera
         #: The observation keys the policy's state is made of, in order.
         self.state_keys: list[str] = state_keys_of(
             p.config.train.state_keys, self.suite, str(p.path)
@@ -241,7 +248,7 @@ class _LearnedPolicy:
         images: npt.NDArray[np.uint8] | None = None,
     ) -> list[npt.NDArray[np.float32]]:
         """One chunk per row, resampled to control steps; ``noise`` [B, K, D] is the sampler's
-        ``z_1`` (None: fresh draws); ``images`` [B, 1, H, W, 3] the frames of a pixel policy."""
+        ``z_1`` (None: fresh draws); ``images`` [B, V, H, W, 3] the frames of a pixel policy."""
         from elasticflow._core import resample_chunk
 
         if self.settings.horizon_mismatch:
@@ -638,7 +645,7 @@ def _plan(
                            envs=[envs[i] for i in req])  # fmt: skip
     frames = None
     if getattr(policy, "camera", None) is not None:
-        frames = np.stack([envs[i].render() for i in req])[:, None]
+        frames = np.stack([envs[i].frames() for i in req])
     keys = policy.state_keys
     states = np.stack([policy_state(results[i].obs or {}, keys) for i in req])
     rows: list[npt.NDArray[np.float32]] = policy.plan(
@@ -1037,7 +1044,7 @@ def _measure_latency(
         check_state_size(policy, first, tasks[0])
         if isinstance(policy, ExpertPolicy):
             return {"p50": None, "p99": None, "mean": None, "calls": 0}
-        frames = env.render()[None, None] if policy.camera is not None else None
+        frames = env.frames()[None] if policy.camera is not None else None
         text = _task_instruction(tasks[0], settings, 0)
         inputs = policy_state(first.obs or {}, policy.state_keys)
         ms = policy.policy.measure_latency(inputs, text, calls=calls, images=frames)

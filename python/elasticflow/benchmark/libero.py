@@ -37,6 +37,7 @@ import functools
 import logging
 import os
 import re
+import threading
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -45,6 +46,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
+from elasticflow.benchmark.camera_thread import CameraThread, prepare_gl
 from elasticflow.benchmark.suite import StepResult
 from elasticflow.config import Camera
 from elasticflow.deploy.robot import Observation
@@ -99,6 +101,12 @@ STATE_KEYS: tuple[str, ...] = ("ee_pos", "ee_ori", "gripper_states", "joint_stat
                                "object_slots")  # fmt: skip
 #: Observation keys of a camera policy's state: the community's 8-D LeRobot state.
 PROPRIO_KEYS: tuple[str, ...] = ("ee_pos", "ee_ori", "gripper_states")
+#: The cameras of a LIBERO camera policy and the observation keys the official files store
+#: their frames under (``obs/agentview_rgb``, ``obs/eye_in_hand_rgb``).
+IMAGE_KEYS: dict[str, str] = {"agentview": "agentview_rgb", "robot0_eye_in_hand": "eye_in_hand_rgb"}
+#: robosuite's offscreen render draws at most this many geoms (its ``MjvScene``); the camera
+#: thread's renderer draws the same, so its frames equal :meth:`LiberoTask.render`'s.
+RENDER_MAX_GEOM = 1000
 #: Width of one object slot: position 3, quaternion 4, fixture joints 3, presence 1.
 SLOT_WIDTH = 11
 _SLOT_JOINTS = 3
@@ -119,6 +127,46 @@ def require_libero() -> Any:
             f" ({e})"
         ) from e
     return libero.libero
+
+
+def libero_camera(size: int, views: Sequence[str] = tuple(IMAGE_KEYS)) -> Camera:
+    """The camera settings of LIBERO frames: ``views`` (of :data:`IMAGE_KEYS`) at ``size``
+    pixels, with the scene's own look (LIBERO's renders cost the same with shadows, reflections
+    and skybox off: docs/libero/render.json), no field-of-view change, no goal marker."""
+    views = list(views)
+    if not views:
+        raise ValueError("camera: a LIBERO camera policy needs at least one view")
+    cam = Camera(views[0], int(size), None, 0.0, True, tuple(views[1:]))
+    check_camera(cam)
+    return cam
+
+
+def check_camera(camera: Camera) -> None:
+    """Raises ValueError unless ``camera`` is one :func:`libero_camera` makes."""
+    unknown = [v for v in camera.views if v not in IMAGE_KEYS]
+    if unknown:
+        raise ValueError(f"camera: LIBERO has no camera {unknown}; it has {list(IMAGE_KEYS)}")
+    if camera.fovy_deg is not None or camera.goal_marker_m != 0.0 or not camera.scene_effects:
+        raise ValueError(
+            "camera: LIBERO frames keep the scene's own field of view and look (fovy_deg None, "
+            f"goal_marker_m 0, scene_effects true), got {camera.describe()}"
+        )
+
+
+def camera_of_file(
+    image_keys: Sequence[str], frame_shape: Sequence[int], where: str
+) -> Camera | None:
+    """The camera of a LIBERO-layout file's frames (ours or the official datasets'): the views
+    whose keys ``image_keys`` names (:data:`IMAGE_KEYS`, in that order) at the frames' size
+    (``frame_shape`` ``[H, W, 3]``); ``None`` when the keys are not LIBERO's."""
+    views = {v: k for k, v in IMAGE_KEYS.items()}
+    if not image_keys or not all(k in views for k in image_keys):
+        return None
+    if len(frame_shape) != 3 or frame_shape[0] != frame_shape[1] or frame_shape[2] != 3:
+        raise ValueError(
+            f"{where}: LIBERO frames must be square RGB [H, H, 3], got {list(frame_shape)}"
+        )
+    return libero_camera(int(frame_shape[0]), [views[k] for k in image_keys])
 
 
 def suite_of(task: str) -> str:
@@ -237,12 +285,15 @@ class LiberoTask:
 
     Args:
         task: ``<suite>/<name>`` (:func:`task_info`).
-        camera: render frames of this camera (``agentview`` or ``robot0_eye_in_hand``) at
-            ``camera.size`` pixels; ``None``: physics only (a step costs about 10 ms, against
-            about 90 ms with both cameras rendered in software).
+        camera: render frames of these views (:func:`libero_camera`: ``agentview``,
+            ``robot0_eye_in_hand``) at ``camera.size`` pixels; ``None``: physics only (a step
+            costs about 13 ms, against 85-100 ms with both cameras rendered in software).
     """
 
     def __init__(self, task: str, *, camera: Camera | None = None) -> None:
+        if camera is not None:
+            check_camera(camera)
+            prepare_gl()
         self.info = task_info(task)
         self.task = self.info.name
         self.suite = self.info.suite
@@ -357,15 +408,22 @@ class LiberoTask:
         self.steps += 1
         return self._result(raw, bool(self.env.check_success()), float(reward))
 
-    def render(self) -> npt.NDArray[np.uint8]:
-        """The camera's frame ``[H, W, 3]`` uint8, upright (MuJoCo's rows flipped and, as in
-        the community's LIBERO datasets, its columns too: a 180-degree turn)."""
+    def render(self, view: str | None = None) -> npt.NDArray[np.uint8]:
+        """The frame ``[H, W, 3]`` uint8 of ``view`` (default: the camera's first), upright
+        (MuJoCo's rows flipped and, as in the community's LIBERO datasets, its columns too: a
+        180-degree turn)."""
         if self.camera is None:
             raise RuntimeError("render: the task was created without a camera")
         s = self.camera.size
-        img = self.env.sim.render(camera_name=self.camera.name, width=s, height=s)
+        img = self.env.sim.render(camera_name=view or self.camera.name, width=s, height=s)
         frame: npt.NDArray[np.uint8] = np.ascontiguousarray(np.asarray(img)[::-1, ::-1])
         return frame
+
+    def frames(self) -> npt.NDArray[np.uint8]:
+        """Every view of the camera ``[V, H, W, 3]`` uint8, upright."""
+        if self.camera is None:
+            raise RuntimeError("render: the task was created without a camera")
+        return np.stack([self.render(v) for v in self.camera.views])
 
     def perturb(self, rng: np.random.Generator, distance_m: float = 0.04) -> str:
         raise ValueError("--perturb: not defined for LIBERO tasks")
@@ -424,6 +482,10 @@ class LiberoSuite:
     def make_env(self, task: str, camera: Camera | None = None) -> LiberoTask:
         return LiberoTask(task, camera=camera)
 
+    def image_keys(self, camera: Camera) -> list[str]:
+        check_camera(camera)
+        return [IMAGE_KEYS[v] for v in camera.views]
+
     def initial_state(self, seed: int, task: str, episode: int) -> int:
         return episode % INITIAL_STATES
 
@@ -451,6 +513,56 @@ class LiberoSuite:
 LIBERO = LiberoSuite()
 
 
+class _LiberoScene:
+    """A :class:`~elasticflow.benchmark.camera_thread.CameraScene` of one LIBERO task: copies
+    the poses robosuite's offscreen render draws from (bodies, geoms, sites, cameras, lights:
+    as the last physics step left them, which is what the official datasets and
+    :meth:`LiberoTask.render` show, not a fresh ``mj_forward``) and renders every view of
+    ``camera`` with a plain ``mujoco.Renderer`` drawing what robosuite draws (visual geoms, not
+    the collision group 0; at most :data:`RENDER_MAX_GEOM`), so its frames equal
+    :meth:`LiberoTask.frames` pixel for pixel."""
+
+    FIELDS = ("xpos", "xquat", "xmat", "geom_xpos", "geom_xmat", "site_xpos", "site_xmat",
+              "cam_xpos", "cam_xmat", "light_xpos", "light_xdir", "qpos")  # fmt: skip
+
+    def __init__(self, task: LiberoTask, camera: Camera) -> None:
+        self.task, self.camera = task, camera
+
+    def snapshot(self) -> tuple[Any, int]:
+        d = self.task.env.sim.data._data
+        return [getattr(d, f).copy() for f in self.FIELDS], self.task.steps
+
+    def open(self) -> Any:
+        import mujoco
+
+        prepare_gl()
+        m = self.task.env.sim.model._model
+        option = mujoco.MjvOption()
+        option.geomgroup[0] = 0  # robosuite hides the collision geoms
+        size = self.camera.size
+        return mujoco.Renderer(m, size, size, max_geom=RENDER_MAX_GEOM), mujoco.MjData(m), option
+
+    def render(self, renderer: Any, snapshot: Any) -> dict[str, npt.NDArray[np.uint8]]:
+        r, data, option = renderer
+        for f, v in zip(self.FIELDS, snapshot, strict=True):
+            getattr(data, f)[:] = v
+        out = {}
+        for view in self.camera.views:
+            r.update_scene(data, camera=view, scene_option=option)
+            # mujoco.Renderer returns rows top-down; the columns turn as in LiberoTask.render
+            out[IMAGE_KEYS[view]] = np.ascontiguousarray(r.render()[:, ::-1])
+        return out
+
+    def close_renderer(self, renderer: Any) -> None:
+        renderer[0].close()
+
+
+#: Default frame rate of :class:`LiberoRobot`'s camera (Hz): LIBERO's control rate. Both views
+#: take 130-200 ms to render in software here, so frames arrive at the rate the renderer
+#: manages (their age is in the report).
+CAMERA_HZ = 20.0
+
+
 class LiberoRobot:
     """A LIBERO task as a :class:`~elasticflow.deploy.robot.Robot`: the runner's robosuite
     backend, at LIBERO's 20 Hz.
@@ -460,6 +572,12 @@ class LiberoRobot:
     :data:`STATE_KEYS`), the environment's success check, and ``done`` at the suite's step
     limit (or ``episode_steps``). ``reset`` starts from official initial state ``seed`` (then
     ``seed + 1``, ...), after the settling steps.
+
+    With a ``camera`` (:func:`libero_camera`) the robot is what a camera policy sees: every
+    observation carries the newest frames of a
+    :class:`~elasticflow.benchmark.camera_thread.CameraThread` rendering every view at
+    ``camera_hz``, keyed as the official files (:data:`IMAGE_KEYS`); the tick never waits for a
+    render.
     """
 
     def __init__(
@@ -469,12 +587,18 @@ class LiberoRobot:
         seed: int = 0,
         state_keys: Sequence[str] = STATE_KEYS,
         episode_steps: int | None = None,
+        camera: Camera | None = None,
+        camera_hz: float = CAMERA_HZ,
     ) -> None:
         unknown = [k for k in state_keys if k not in STATE_KEYS]
         if unknown:
             raise ValueError(f"state_keys: {unknown} are not LIBERO observations {STATE_KEYS}")
         if episode_steps is not None and episode_steps < 1:
             raise ValueError(f"episode_steps: must be >= 1, got {episode_steps}")
+        if camera is not None:
+            check_camera(camera)
+            if not 0.0 < camera_hz <= 1000.0:
+                raise ValueError(f"camera_hz: must be in (0, 1000] Hz, got {camera_hz}")
         self._task = LiberoTask(task)
         self.task = self._task.task
         self.state_keys = tuple(state_keys)
@@ -483,7 +607,13 @@ class LiberoRobot:
         self._seed = int(seed)
         self._resets = 0
         self._obs: Observation | None = None
+        self._result: StepResult | None = None
         self._dim = self._state_size()
+        self.camera = camera
+        self._lock = threading.Lock()  # the physics step against the camera's copy of it
+        self._camera: CameraThread | None = None
+        if camera is not None:
+            self._camera = CameraThread(_LiberoScene(self._task, camera), camera_hz, self._lock)
 
     def _state_size(self) -> int:
         widths = {"ee_pos": 3, "ee_ori": 3, "gripper_states": 2, "joint_states": 7,
@@ -514,26 +644,59 @@ class LiberoRobot:
         from elasticflow.benchmark.suite import policy_state
 
         state = policy_state(r.obs or {}, self.state_keys).astype(np.float32)
-        return Observation(state, r.success, done)
+        cam = self._camera
+        if cam is None:
+            return Observation(state, r.success, done)
+        if cam.error is not None:
+            raise RuntimeError(f"camera: {cam.error}")
+        latest = cam.latest
+        assert latest is not None  # started before any observation
+        frames, step = latest
+        return Observation(state, r.success, done, frames, step)
 
     def reset(self) -> Observation:
-        r = self._task.reset(self._seed + self._resets)
+        with self._lock:
+            r = self._task.reset(self._seed + self._resets)
         self._resets += 1
+        if self._camera is not None:  # the first frames of the episode before its first step
+            if self._camera.latest is None:
+                self._camera.start()
+            else:
+                self._camera.refresh()
+        self._result = r
         self._obs = self._observation(r, False)
         return self._obs
 
     def observe(self) -> Observation:
-        if self._obs is None:
+        if self._obs is None or self._result is None:
             raise RuntimeError(f"{self.task}: observe() before reset()")
+        if self._camera is not None:  # the newest frames, whichever step they show
+            return self._observation(self._result, self._obs.done)
         return self._obs
 
     def act(self, action: npt.NDArray[np.float32]) -> None:
         if self._obs is None:
             raise RuntimeError(f"{self.task}: act() before reset()")
-        r = self._task.step(action)
+        with self._lock:
+            r = self._task.step(action)
+        self._result = r
+        # with a camera, observe() adds the newest frames to this state
         self._obs = self._observation(r, self._task.steps >= self.episode_steps)
 
+    def camera_stats(self) -> dict[str, Any]:
+        """The camera's settings, rate and render times of every view together (``{}``
+        without a camera): ``camera``, ``camera_hz``, ``frames``, ``render_ms`` p50 / p99."""
+        if self._camera is None or self.camera is None:
+            return {}
+        return {"camera": self.camera.describe(), **self._camera.stats()}
+
+    def outcome(self) -> dict[str, Any]:
+        """With a camera, ``{"camera": camera_stats()}``; else ``{}``."""
+        return {"camera": self.camera_stats()} if self._camera is not None else {}
+
     def close(self) -> None:
+        if self._camera is not None:
+            self._camera.stop()
         self._task.close()
 
     def __repr__(self) -> str:

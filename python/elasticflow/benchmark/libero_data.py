@@ -52,21 +52,20 @@ import numpy.typing as npt
 
 from elasticflow.benchmark.libero import (
     CONTROL_HZ,
+    IMAGE_KEYS,
     LIBERO,
     SUITE_NAMES,
     LiberoTask,
+    libero_camera,
     require_libero,
     slot_names,
     task_info,
 )
 from elasticflow.checks import add_option, check_count
-from elasticflow.config import Camera
 from elasticflow.outputs import WRITTEN_BY
 
 __all__ = ["LiberoEpisode", "collect_task", "main", "render_episode", "task_file_bytes"]
 
-#: The official datasets' camera names, and the obs keys of their frames.
-CAMERAS: dict[str, str] = {"agentview": "agentview_rgb", "robot0_eye_in_hand": "eye_in_hand_rgb"}
 #: What marks a folder as this command's (``--overwrite`` replaces only such a folder).
 MARKER = ".elasticflow-libero-data"
 
@@ -121,11 +120,11 @@ def render_episode(env: LiberoTask, ep: LiberoEpisode, size: int) -> dict[str, A
     """The frames of ``ep`` re-rendered from its MuJoCo states, in the official files' opengl
     convention (rows bottom-up): ``{obs key: uint8 [L, size, size, 3]}``."""
     sim = env.env.sim
-    out: dict[str, list[npt.NDArray[np.uint8]]] = {k: [] for k in CAMERAS.values()}
+    out: dict[str, list[npt.NDArray[np.uint8]]] = {k: [] for k in IMAGE_KEYS.values()}
     for state in ep.states:
         env.env.set_state(state)
         sim.forward()
-        for cam, key in CAMERAS.items():
+        for cam, key in IMAGE_KEYS.items():
             out[key].append(np.asarray(sim.render(camera_name=cam, width=size, height=size)))
     return {k: np.stack(v).astype(np.uint8) for k, v in out.items()}
 
@@ -136,7 +135,7 @@ def collect_task(
     """Runs expert episodes of ``task`` from seeds ``seed * 100_003 + i`` until ``keep``
     succeeded or ``keep * max_tries`` ran; returns ``(kept, failed)``. With ``image_size``
     the kept episodes' frames are rendered."""
-    camera = Camera("agentview", image_size) if image_size else None
+    camera = libero_camera(image_size) if image_size else None
     env = LiberoTask(task, camera=camera)
     kept: list[LiberoEpisode] = []
     failed: list[LiberoEpisode] = []
@@ -186,7 +185,7 @@ def task_file_bytes(
         data.attrs["env_name"] = suite
         data.attrs["bddl_file_name"] = str(info.bddl.relative_to(info.bddl.parents[1]))
         kwargs = {"control_freq": int(CONTROL_HZ), "controller": "OSC_POSE",
-                  "camera_names": list(CAMERAS), "camera_heights": image_size,
+                  "camera_names": list(IMAGE_KEYS), "camera_heights": image_size,
                   "camera_widths": image_size}  # fmt: skip
         data.attrs["env_args"] = json.dumps({"type": 1, "env_name": suite, "env_kwargs": kwargs})
         data.attrs["macros_image_convention"] = "opengl"

@@ -14,7 +14,6 @@ import atexit
 import contextlib
 import os
 import threading
-import time
 import warnings
 import weakref
 from collections.abc import Sequence
@@ -23,11 +22,11 @@ from typing import Any, Literal
 import numpy as np
 import numpy.typing as npt
 
+from elasticflow.benchmark.camera_thread import CameraThread, prepare_gl
 from elasticflow.benchmark.multimodal import MULTIMODAL_TASKS, ModeTracker
 from elasticflow.benchmark.suite import StepResult
 from elasticflow.config import Camera
 from elasticflow.deploy.robot import Observation
-from elasticflow.deploy.run_log import Histogram
 
 #: Whether this module set ``MUJOCO_GL`` itself (then :func:`choose_gl_backend` still probes).
 _GL_DEFAULTED = "MUJOCO_GL" not in os.environ and not os.environ.get("DISPLAY")
@@ -50,7 +49,6 @@ __all__ = [
     "PROPRIO_DIM",
     "PROPRIO_INDEX",
     "STATE_DIM",
-    "CameraThread",
     "MetaWorldRobot",
     "MetaWorldSuite",
     "MetaWorldTask",
@@ -278,16 +276,9 @@ def _close_renderers() -> None:
 def make_renderer(model: Any, camera: Camera) -> Any:
     """A ``mujoco.Renderer`` of ``camera``'s size, with shadows, reflections and skybox off
     unless ``camera.scene_effects`` (its GL context belongs to the calling thread)."""
-    import importlib.util
-
     import mujoco
 
-    if importlib.util.find_spec("triton") is not None:
-        # Triton (which torch.compile and the optimisers' dynamo guards import on first use)
-        # brings its own LLVM; imported after Mesa's software EGL has loaded its LLVM it
-        # crashes the process (SIGSEGV). Imported first, both live side by side.
-        import triton  # type: ignore[import-untyped]  # noqa: F401
-
+    prepare_gl()
     renderer = mujoco.Renderer(model, camera.size, camera.size)
     if not _OPEN_RENDERERS:
         atexit.register(_close_renderers)
@@ -355,6 +346,10 @@ class MetaWorldTask:
         import mujoco
 
         m = self.env.model
+        if camera.more_views:
+            raise ValueError(
+                f"camera: Meta-World policies see one camera, not {list(camera.views)}"
+            )
         cam = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_CAMERA, camera.name)
         if cam < 0:
             names = [mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_CAMERA, i) for i in range(m.ncam)]
@@ -410,6 +405,10 @@ class MetaWorldTask:
         img: npt.NDArray[np.uint8] = np.ascontiguousarray(self._renderer.render()[::-1])
         return img
 
+    def frames(self) -> npt.NDArray[np.uint8]:
+        """The policy's views ``[1, H, W, 3]`` uint8 (Meta-World's camera is one view)."""
+        return self.render()[None]
+
     def expert(self) -> Any:
         """The task's scripted expert (``get_action(state) -> action``)."""
         from metaworld.policies import ENV_POLICY_MAP
@@ -455,110 +454,38 @@ PHYSICS_DT_S = 0.0025
 CAMERA_HZ = 20.0
 
 
-class CameraThread:
-    """A camera slower than the control: renders the newest simulator state at ``hz`` in its
-    own thread, so the control tick never waits for a frame.
+class _MetaWorldScene:
+    """A :class:`~elasticflow.benchmark.camera_thread.CameraScene` of one Meta-World task:
+    copies positions, velocities, mocap and the goal site (Meta-World places it in data), and
+    renders ``camera`` on the thread's own ``MjData``."""
 
-    The thread owns its renderer (a GL context is its thread's) and its own ``MjData``: at each
-    frame it copies the simulator's positions under ``lock`` (a few microseconds; the tick holds
-    the same lock while it steps the physics), runs ``mj_forward`` on its copy (the bodies' and
-    the cameras' poses) and renders without it.
-    :attr:`latest` is the newest frame and the control step it shows; a frame that takes longer
-    than the period delays the next one (frames are dropped, never queued).
-    """
+    def __init__(self, task: MetaWorldTask, camera: Camera) -> None:
+        self.task, self.camera = task, camera
 
-    def __init__(
-        self,
-        task: MetaWorldTask,
-        camera: Camera,
-        hz: float,
-        lock: threading.Lock,
-    ) -> None:
-        if not 0.0 < hz <= 1000.0:
-            raise ValueError(f"camera_hz: must be in (0, 1000] Hz, got {hz}")
-        self.task, self.camera, self.hz, self.lock = task, camera, float(hz), lock
-        self.latest: tuple[npt.NDArray[np.uint8], int] | None = None
-        self.frames = 0
-        # seconds per frame (copy, mj_forward, render) after the first, in constant memory
-        self.render_s = Histogram()
-        self.error: str | None = None
-        self._stop = threading.Event()
-        self._ready = threading.Event()
-        self._thread: threading.Thread | None = None
-        # frames asked for (refresh) and the request the newest frame's state was copied at
-        self._wanted = 0
-        self._rendered = 0
+    def snapshot(self) -> tuple[Any, int]:
+        d = self.task.env.data
+        snap = (d.qpos.copy(), d.qvel.copy(), d.mocap_pos.copy(), d.mocap_quat.copy(),
+                d.site_xpos.copy())  # fmt: skip
+        return snap, self.task.steps
 
-    def start(self, timeout_s: float = 30.0) -> None:
-        """Starts the thread and waits for its first frame (the GL context is made then)."""
-        self._thread = threading.Thread(target=self._run, name="elasticflow-camera", daemon=True)
-        self._thread.start()
-        if not self._ready.wait(timeout_s) or self.latest is None:
-            self.stop()
-            raise RuntimeError(f"camera: no first frame in {timeout_s:g} s ({self.error})")
-
-    def refresh(self, timeout_s: float = 30.0) -> None:
-        """Renders a frame of the current state now (after a reset, before the clock starts)
-        and waits for it: a frame whose state was copied after this call, never one the thread
-        was rendering from the state before."""
-        self._wanted += 1
-        want = self._wanted
-        end = time.perf_counter() + timeout_s
-        while self._rendered < want:
-            if self.error is not None or time.perf_counter() > end:
-                raise RuntimeError(f"camera: no frame after the reset in {timeout_s:g} s "
-                                   f"({self.error})")  # fmt: skip
-            self._ready.wait(0.01)
-            self._ready.clear()
-
-    def _run(self) -> None:
+    def open(self) -> Any:
         import mujoco
 
-        m, src = self.task.env.model, self.task.env.data
-        try:
-            renderer = make_renderer(m, self.camera)
-        except Exception as e:  # no GL: start() reports it
-            self.error = f"{type(e).__name__}: {e}"
-            self._ready.set()
-            return
-        data = mujoco.MjData(m)
-        period = 1.0 / self.hz
-        due = time.perf_counter()
-        try:
-            while not self._stop.is_set():
-                t0 = time.perf_counter()
-                with self.lock:
-                    data.qpos[:], data.qvel[:] = src.qpos, src.qvel
-                    data.mocap_pos[:], data.mocap_quat[:] = src.mocap_pos, src.mocap_quat
-                    sites = src.site_xpos.copy()  # Meta-World places its goal site in data
-                    step = self.task.steps
-                    request = self._wanted
-                mujoco.mj_forward(m, data)  # kinematics and the cameras' poses (mj_camlight)
-                data.site_xpos[:] = sites
-                renderer.update_scene(data, camera=self.camera.name)
-                frame = np.ascontiguousarray(renderer.render()[::-1])
-                self.latest = (frame, step)
-                if self.frames:  # the first frame also makes the GL context
-                    self.render_s.add(time.perf_counter() - t0)
-                self.frames += 1
-                self._rendered = request
-                self._ready.set()
-                due = max(due + period, time.perf_counter())
-                while not self._stop.is_set() and self._wanted == request:
-                    left = due - time.perf_counter()
-                    if left <= 0:
-                        break
-                    self._stop.wait(min(left, 0.002))
-        except Exception as e:  # reported by observe() as a robot error
-            self.error = f"{type(e).__name__}: {e}"
-        finally:
-            renderer.close()
+        m = self.task.env.model
+        return make_renderer(m, self.camera), mujoco.MjData(m)
 
-    def stop(self) -> None:
-        self._stop.set()
-        if self._thread is not None:
-            self._thread.join(timeout=5.0)
-            self._thread = None
+    def render(self, renderer: Any, snapshot: Any) -> dict[str, npt.NDArray[np.uint8]]:
+        import mujoco
+
+        r, data = renderer
+        data.qpos[:], data.qvel[:], data.mocap_pos[:], data.mocap_quat[:], sites = snapshot
+        mujoco.mj_forward(self.task.env.model, data)  # kinematics and the cameras' poses
+        data.site_xpos[:] = sites
+        r.update_scene(data, camera=self.camera.name)
+        return {self.camera.image_key: np.ascontiguousarray(r.render()[::-1])}
+
+    def close_renderer(self, renderer: Any) -> None:
+        renderer[0].close()
 
 
 class MetaWorldRobot:
@@ -621,7 +548,7 @@ class MetaWorldRobot:
             except ValueError:
                 self._task.close()
                 raise
-            self._camera = CameraThread(self._task, camera, camera_hz, self._lock)
+            self._camera = CameraThread(_MetaWorldScene(self._task, camera), camera_hz, self._lock)
         self._task.env.frame_skip = frames
         self._task.env.max_path_length = max(episode_steps, MAX_EPISODE_STEPS)
         self._task.max_steps = max(episode_steps, MAX_EPISODE_STEPS)
@@ -657,14 +584,7 @@ class MetaWorldRobot:
         cam = self._camera
         if cam is None:
             return {}
-        ms = cam.render_s
-        return {
-            "camera": self.camera.describe() if self.camera else None,
-            "camera_hz": cam.hz,
-            "frames": cam.frames,
-            "render_ms_p50": ms.percentile(50) * 1e3,
-            "render_ms_p99": ms.percentile(99) * 1e3,
-        }
+        return {"camera": self.camera.describe() if self.camera else None, **cam.stats()}
 
     @property
     def steps(self) -> int:
@@ -683,9 +603,9 @@ class MetaWorldRobot:
         if cam.error is not None:
             raise RuntimeError(f"camera: {cam.error}")
         latest = cam.latest
-        assert latest is not None and self.camera is not None  # started before any observation
-        frame, step = latest
-        return Observation(proprio(state), success, done, {self.camera.image_key: frame}, step)
+        assert latest is not None  # started before any observation
+        frames, step = latest
+        return Observation(proprio(state), success, done, frames, step)
 
     def reset(self) -> Observation:
         with self._lock:
@@ -768,6 +688,9 @@ class MetaWorldSuite:
 
     def make_env(self, task: str, camera: Camera | None = None) -> MetaWorldTask:
         return MetaWorldTask(task, camera=camera)
+
+    def image_keys(self, camera: Camera) -> list[str]:
+        return [camera.image_key]
 
     def initial_state(self, seed: int, task: str, episode: int) -> int:
         return task_seed(seed, task, episode)

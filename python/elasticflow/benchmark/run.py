@@ -121,25 +121,32 @@ def is_libero_task(task: str) -> bool:
 
 
 def _make_robot(args: Any, task: str, model_file: str | Path) -> Robot:
-    """The MuJoCo robot of ``elasticflow run``: Meta-World's, with a camera thread when the
-    model is a pixel policy (its training camera, at ``--camera-hz``), or LIBERO's (state
-    policies, the export's state keys). Raises ValueError for bad settings."""
+    """The MuJoCo robot of ``elasticflow run``: Meta-World's or LIBERO's, fed the export's state
+    keys, with a camera thread when the model is a pixel policy (its training camera, at
+    ``--camera-hz``). Raises ValueError for bad settings."""
     from elasticflow.benchmark.metaworld import CAMERA_HZ, CONTROL_HZ, MetaWorldRobot
 
     camera = _model_camera(model_file)
     if camera is None and args.camera_hz is not None:
         raise ValueError("--camera-hz: the model is a state policy; it takes no camera frames")
     if is_libero_task(task):
-        from elasticflow.benchmark.libero import CONTROL_HZ as LIBERO_HZ
-        from elasticflow.benchmark.libero import LiberoRobot
+        from elasticflow.benchmark import libero
 
+        if args.control_hz not in (None, libero.CONTROL_HZ):
+            raise ValueError(f"--control-hz: LIBERO runs at {libero.CONTROL_HZ:g} Hz")
         if camera is not None:
-            raise ValueError("--task: LIBERO runs state policies; camera policies are not yet")
-        if args.control_hz not in (None, LIBERO_HZ):
-            raise ValueError(f"--control-hz: LIBERO runs at {LIBERO_HZ:g} Hz")
+            try:
+                libero.check_camera(camera)
+            except ValueError as e:
+                raise ValueError(
+                    f"--model: {model_file} is not a LIBERO camera policy ({e})"
+                ) from None
         keys = [str(k).removeprefix("obs/") for k in _model_meta(model_file).get("state_keys", [])]
-        return LiberoRobot(task, seed=args.seed, episode_steps=args.episode_steps,
-                           **({"state_keys": keys} if keys else {}))  # fmt: skip
+        return libero.LiberoRobot(
+            task, seed=args.seed, episode_steps=args.episode_steps, camera=camera,
+            camera_hz=libero.CAMERA_HZ if args.camera_hz is None else args.camera_hz,
+            **({"state_keys": keys} if keys else {}),
+        )  # fmt: skip
     return MetaWorldRobot(
         task,
         seed=args.seed,
@@ -222,8 +229,8 @@ def _parser() -> Any:
         ap,
         "--camera-hz",
         None,
-        "a pixel policy's camera rate (Hz; default 20: a frame"
-        " every 4 control steps, rendered in its own thread)",
+        "a pixel policy's camera rate (Hz; default 20, rendered in its own thread: on"
+        " Meta-World a frame every 4 control steps, on LIBERO one a step if the render keeps up)",
         check=check_float,
         low=0.0,
         low_open=True,

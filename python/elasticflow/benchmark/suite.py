@@ -64,7 +64,12 @@ class TaskEnv(Protocol):
         ...
 
     def render(self) -> npt.NDArray[np.uint8]:
-        """The camera's RGB frame ``[H, W, 3]`` uint8 of the current state, upright."""
+        """The (first) camera's RGB frame ``[H, W, 3]`` uint8 of the current state, upright."""
+        ...
+
+    def frames(self) -> npt.NDArray[np.uint8]:
+        """Every view of the camera ``[V, H, W, 3]`` uint8 (:attr:`Camera.views` order), upright:
+        what a pixel policy sees."""
         ...
 
     def perturb(self, rng: np.random.Generator, distance_m: float = 0.04) -> str:
@@ -103,6 +108,11 @@ class Suite(Protocol):
         ...
 
     def make_env(self, task: str, camera: Camera | None = None) -> TaskEnv: ...
+
+    def image_keys(self, camera: Camera) -> list[str]:
+        """The observation keys the frames of ``camera``'s views are stored under in this
+        suite's demonstration files (a pixel policy's ``image_keys``), in view order."""
+        ...
 
     def initial_state(self, seed: int, task: str, episode: int) -> int:
         """Which initial state episode ``episode`` of an evaluation with ``seed`` starts from

@@ -286,7 +286,7 @@ class DemoDataset:
         default_instruction: str | None = None,
         load_images: bool = True,
     ) -> None:
-        self.files: list[Path] = self._expand(paths)
+        self.files: list[Path] = self.expand(paths)
         self.state_keys: tuple[str, ...] | None
         self.image_keys: tuple[str, ...]
         self.state_keys, self.image_keys = self._key_tuples(state_keys, image_keys)
@@ -361,7 +361,7 @@ class DemoDataset:
         return state, images
 
     @staticmethod
-    def _expand(paths: str | Path | Sequence[str | Path]) -> list[Path]:
+    def expand(paths: str | Path | Sequence[str | Path]) -> list[Path]:
         """The HDF5 files of ``paths`` (a directory stands for its sorted ``*.hdf5`` / ``*.h5``)."""
         items = [paths] if isinstance(paths, (str, Path)) else list(paths)
         if not items:
