@@ -338,3 +338,51 @@ def test_camera_policy_trains_evaluates_and_runs_from_both_views(
     # a Meta-World camera policy does not run on LIBERO
     assert run.main(["--model", "elasticflow-mt10-vision", "--task", "libero_object/0",
                      "--seconds", "1"]) == 2  # fmt: skip
+
+
+@pytest.mark.mujoco
+@pytest.mark.slow
+def test_camera_policy_of_the_hubs_lerobot_schema_evaluates(
+    libero_image_data: Path, tmp_path: Path
+) -> None:
+    """A camera policy trained on the hub's LeRobot names (``observation.images.image``,
+    ``observation.images.wrist_image``, 8-D ``observation.state``) gets the LIBERO camera from
+    the dataset's features and is evaluated on LIBERO, fed the same names."""
+    from elasticflow.benchmark import lerobot_data
+
+    hub = tmp_path / "hub"
+    assert lerobot_data.main([*map(str, sorted(libero_image_data.glob("*.hdf5"))),
+                              "--out", str(hub)]) == 0  # fmt: skip
+    keys = "[observation.images.image, observation.images.wrist_image]"
+    cfg = load_config(
+        "libero-vision",
+        [f"train.data=[{hub}]", f"train.out_dir={tmp_path / 'run'}", "train.steps=10",
+         "train.batch_size=8", "train.log_every=10", "train.ckpt_every=10", "train.threads=1",
+         "model.hidden=32", "model.depth=1", "model.image_dim=16",
+         "model.language_encoder=hash:32", "train.state_keys=[observation.state]",
+         f"train.image_keys={keys}"],
+    )  # fmt: skip
+    train(cfg)
+    ck = tmp_path / "run" / "last"
+    cam = json.loads((ck / "config.json").read_text())["camera"]
+    assert (cam["name"], cam["more_views"], cam["size"]) == (
+        "agentview",
+        ["robot0_eye_in_hand"],
+        32,
+    )
+    out = tmp_path / "ev.json"
+    code = evaluate.main(["--suite", "libero", "--model", str(ck), "--tasks", "libero_object/0",
+                          "--episodes", "1", "--lockstep", "1", "--workers", "1",
+                          "--latency-calls", "3", "--json", str(out)])  # fmt: skip
+    assert code == 0 and json.loads(out.read_text())["tasks"][SOUP]["episodes"] == 1
+    # and `elasticflow run` feeds it its own names from the camera thread
+    from elasticflow.benchmark import run
+    from elasticflow.deploy import export
+
+    model = tmp_path / "hub.pt"
+    assert export.main([str(ck), "--out", str(model), "--format", "torchscript"]) == 0
+    report = tmp_path / "run.json"
+    assert run.main(["--model", str(model), "--task", "libero_object/0", "--seconds", "1",
+                     "--json", str(report)]) == 0  # fmt: skip
+    r = json.loads(report.read_text())
+    assert r["failures"]["error"] == 0 and r["outcome"]["camera"]["frames"] >= 1

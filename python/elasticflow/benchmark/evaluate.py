@@ -218,10 +218,10 @@ class _LearnedPolicy:
             if p.camera is not None:
                 try:
                     camera = Camera.from_dict(p.camera, f"{p.path}: camera")
-                    keys = self.suite.image_keys(camera)
+                    keys = [self.suite.image_keys(camera), self.suite.image_keys(camera, True)]
                 except ValueError:
                     camera = None
-            if camera is None or list(p.image_keys) != keys:
+            if camera is None or list(p.image_keys) not in keys:
                 raise ValueError(
                     f"model: {p.path} sees {list(p.image_keys)} without the render settings of "
                     f"a {self.suite.name} camera (train it on `elasticflow data "

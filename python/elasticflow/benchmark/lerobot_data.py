@@ -28,6 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
+from elasticflow.benchmark.libero import HUB_IMAGE_KEYS, IMAGE_KEYS
 from elasticflow.benchmark.metaworld import proprio
 from elasticflow.checks import InputError
 from elasticflow.outputs import check_free_space, check_output
@@ -103,8 +104,7 @@ def _metaworld_features(ds: DemoDataset) -> dict[str, str] | None:
 
 
 #: LIBERO's obs keys -> the community's LeRobot features (the LIBERO datasets on the hub).
-LIBERO_CAMERAS = {"agentview_rgb": "observation.images.image",
-                  "eye_in_hand_rgb": "observation.images.wrist_image"}  # fmt: skip
+LIBERO_CAMERAS = {IMAGE_KEYS[view]: HUB_IMAGE_KEYS[view] for view in IMAGE_KEYS}
 LIBERO_STATE = ("ee_pos", "ee_ori", "gripper_states")
 
 

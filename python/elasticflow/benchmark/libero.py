@@ -53,9 +53,14 @@ from elasticflow.deploy.robot import Observation
 
 __all__ = [
     "ACTION_DIM",
+    "CAMERA_HZ",
     "CONTROL_HZ",
+    "HUB_IMAGE_KEYS",
+    "HUB_STATE_KEY",
+    "IMAGE_KEYS",
     "LIBERO",
     "NOOP_ACTION",
+    "OBSERVATION_KEYS",
     "PROPRIO_KEYS",
     "SETTLE_STEPS",
     "STATE_KEYS",
@@ -66,6 +71,9 @@ __all__ = [
     "LiberoTask",
     "LiberoTaskInfo",
     "axis_angle",
+    "camera_of_file",
+    "check_camera",
+    "libero_camera",
     "require_libero",
     "suite_of",
     "task_info",
@@ -104,9 +112,19 @@ PROPRIO_KEYS: tuple[str, ...] = ("ee_pos", "ee_ori", "gripper_states")
 #: The cameras of a LIBERO camera policy and the observation keys the official files store
 #: their frames under (``obs/agentview_rgb``, ``obs/eye_in_hand_rgb``).
 IMAGE_KEYS: dict[str, str] = {"agentview": "agentview_rgb", "robot0_eye_in_hand": "eye_in_hand_rgb"}
+#: The same cameras and the state as the community's LeRobot datasets of LIBERO (the hub's
+#: schema; ``elasticflow data lerobot`` writes it): a policy trained on those names runs here.
+HUB_IMAGE_KEYS: dict[str, str] = {
+    "agentview": "observation.images.image",
+    "robot0_eye_in_hand": "observation.images.wrist_image",
+}
+#: The hub's 8-D ``observation.state``: :data:`PROPRIO_KEYS` concatenated, an observation key.
+HUB_STATE_KEY = "observation.state"
 #: robosuite's offscreen render draws at most this many geoms (its ``MjvScene``); the camera
 #: thread's renderer draws the same, so its frames equal :meth:`LiberoTask.render`'s.
 RENDER_MAX_GEOM = 1000
+#: Every observation key a policy's state may name.
+OBSERVATION_KEYS: tuple[str, ...] = (*STATE_KEYS, HUB_STATE_KEY)
 #: Width of one object slot: position 3, quaternion 4, fixture joints 3, presence 1.
 SLOT_WIDTH = 11
 _SLOT_JOINTS = 3
@@ -156,11 +174,15 @@ def check_camera(camera: Camera) -> None:
 def camera_of_file(
     image_keys: Sequence[str], frame_shape: Sequence[int], where: str
 ) -> Camera | None:
-    """The camera of a LIBERO-layout file's frames (ours or the official datasets'): the views
-    whose keys ``image_keys`` names (:data:`IMAGE_KEYS`, in that order) at the frames' size
-    (``frame_shape`` ``[H, W, 3]``); ``None`` when the keys are not LIBERO's."""
-    views = {v: k for k, v in IMAGE_KEYS.items()}
-    if not image_keys or not all(k in views for k in image_keys):
+    """The camera of a LIBERO recording's frames (ours, the official datasets' or the hub's
+    LeRobot ones): the views whose keys ``image_keys`` names (:data:`IMAGE_KEYS` or
+    :data:`HUB_IMAGE_KEYS`, in that order) at the frames' size (``frame_shape`` ``[H, W, 3]``);
+    ``None`` when the keys are not LIBERO's."""
+    for names in (IMAGE_KEYS, HUB_IMAGE_KEYS):
+        views = {k: v for v, k in names.items()}
+        if image_keys and all(k in views for k in image_keys):
+            break
+    else:
         return None
     if len(frame_shape) != 3 or frame_shape[0] != frame_shape[1] or frame_shape[2] != 3:
         raise ValueError(
@@ -357,6 +379,7 @@ class LiberoTask:
             "object_slots": self.object_slots(),
         }
         state = np.concatenate([obs[k] for k in STATE_KEYS])
+        obs[HUB_STATE_KEY] = np.concatenate([obs[k] for k in PROPRIO_KEYS])
         return StepResult(state, success, reward, obs)
 
     @property
@@ -482,9 +505,9 @@ class LiberoSuite:
     def make_env(self, task: str, camera: Camera | None = None) -> LiberoTask:
         return LiberoTask(task, camera=camera)
 
-    def image_keys(self, camera: Camera) -> list[str]:
+    def image_keys(self, camera: Camera, lerobot: bool = False) -> list[str]:
         check_camera(camera)
-        return [IMAGE_KEYS[v] for v in camera.views]
+        return [(HUB_IMAGE_KEYS if lerobot else IMAGE_KEYS)[v] for v in camera.views]
 
     def initial_state(self, seed: int, task: str, episode: int) -> int:
         return episode % INITIAL_STATES
@@ -502,11 +525,11 @@ class LiberoSuite:
     def check_model(self, path: str, action_dim: int, state_dim: int, keys: Sequence[str]) -> None:
         if action_dim != ACTION_DIM:
             raise ValueError(f"model: {path} has action size {action_dim}; LIBERO needs 7")
-        unknown = [k for k in keys if k not in STATE_KEYS]
+        unknown = [k for k in keys if k not in OBSERVATION_KEYS]
         if unknown:
             raise ValueError(
                 f"model: {path} was trained on state keys {unknown} that LIBERO does not "
-                f"observe; it has {list(STATE_KEYS)}"
+                f"observe; it has {list(OBSERVATION_KEYS)}"
             )
 
 
@@ -525,8 +548,8 @@ class _LiberoScene:
     FIELDS = ("xpos", "xquat", "xmat", "geom_xpos", "geom_xmat", "site_xpos", "site_xmat",
               "cam_xpos", "cam_xmat", "light_xpos", "light_xdir", "qpos")  # fmt: skip
 
-    def __init__(self, task: LiberoTask, camera: Camera) -> None:
-        self.task, self.camera = task, camera
+    def __init__(self, task: LiberoTask, camera: Camera, keys: Sequence[str]) -> None:
+        self.task, self.camera, self.keys = task, camera, list(keys)
 
     def snapshot(self) -> tuple[Any, int]:
         d = self.task.env.sim.data._data
@@ -547,10 +570,10 @@ class _LiberoScene:
         for f, v in zip(self.FIELDS, snapshot, strict=True):
             getattr(data, f)[:] = v
         out = {}
-        for view in self.camera.views:
+        for view, key in zip(self.camera.views, self.keys, strict=True):
             r.update_scene(data, camera=view, scene_option=option)
             # mujoco.Renderer returns rows top-down; the columns turn as in LiberoTask.render
-            out[IMAGE_KEYS[view]] = np.ascontiguousarray(r.render()[:, ::-1])
+            out[key] = np.ascontiguousarray(r.render()[:, ::-1])
         return out
 
     def close_renderer(self, renderer: Any) -> None:
@@ -589,16 +612,26 @@ class LiberoRobot:
         episode_steps: int | None = None,
         camera: Camera | None = None,
         camera_hz: float = CAMERA_HZ,
+        image_keys: Sequence[str] | None = None,
     ) -> None:
-        unknown = [k for k in state_keys if k not in STATE_KEYS]
+        unknown = [k for k in state_keys if k not in OBSERVATION_KEYS]
         if unknown:
-            raise ValueError(f"state_keys: {unknown} are not LIBERO observations {STATE_KEYS}")
+            raise ValueError(
+                f"state_keys: {unknown} are not LIBERO observations {list(OBSERVATION_KEYS)}"
+            )
         if episode_steps is not None and episode_steps < 1:
             raise ValueError(f"episode_steps: must be >= 1, got {episode_steps}")
+        keys: list[str] = []
         if camera is not None:
             check_camera(camera)
             if not 0.0 < camera_hz <= 1000.0:
                 raise ValueError(f"camera_hz: must be in (0, 1000] Hz, got {camera_hz}")
+            keys = LIBERO.image_keys(camera) if image_keys is None else list(image_keys)
+            if keys not in (LIBERO.image_keys(camera), LIBERO.image_keys(camera, lerobot=True)):
+                raise ValueError(
+                    f"image_keys: {keys} do not name the views {list(camera.views)} "
+                    f"(as {LIBERO.image_keys(camera)} or {LIBERO.image_keys(camera, True)})"
+                )
         self._task = LiberoTask(task)
         self.task = self._task.task
         self.state_keys = tuple(state_keys)
@@ -613,11 +646,13 @@ class LiberoRobot:
         self._lock = threading.Lock()  # the physics step against the camera's copy of it
         self._camera: CameraThread | None = None
         if camera is not None:
-            self._camera = CameraThread(_LiberoScene(self._task, camera), camera_hz, self._lock)
+            scene = _LiberoScene(self._task, camera, keys)
+            self._camera = CameraThread(scene, camera_hz, self._lock)
 
     def _state_size(self) -> int:
         widths = {"ee_pos": 3, "ee_ori": 3, "gripper_states": 2, "joint_states": 7,
-                  "object_slots": SLOT_WIDTH * len(slot_names(self._task.suite))}  # fmt: skip
+                  "object_slots": SLOT_WIDTH * len(slot_names(self._task.suite)),
+                  HUB_STATE_KEY: 8}  # fmt: skip
         return sum(widths[k] for k in self.state_keys)
 
     @property

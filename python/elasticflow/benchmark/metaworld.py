@@ -689,8 +689,10 @@ class MetaWorldSuite:
     def make_env(self, task: str, camera: Camera | None = None) -> MetaWorldTask:
         return MetaWorldTask(task, camera=camera)
 
-    def image_keys(self, camera: Camera) -> list[str]:
-        return [camera.image_key]
+    def image_keys(self, camera: Camera, lerobot: bool = False) -> list[str]:
+        from elasticflow.training.lerobot_dataset import lerobot_key
+
+        return [lerobot_key(camera.image_key, True) if lerobot else camera.image_key]
 
     def initial_state(self, seed: int, task: str, episode: int) -> int:
         return task_seed(seed, task, episode)

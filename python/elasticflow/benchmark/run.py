@@ -141,10 +141,12 @@ def _make_robot(args: Any, task: str, model_file: str | Path) -> Robot:
                 raise ValueError(
                     f"--model: {model_file} is not a LIBERO camera policy ({e})"
                 ) from None
-        keys = [str(k).removeprefix("obs/") for k in _model_meta(model_file).get("state_keys", [])]
+        meta = _model_meta(model_file)
+        keys = [str(k).removeprefix("obs/") for k in meta.get("state_keys", [])]
         return libero.LiberoRobot(
             task, seed=args.seed, episode_steps=args.episode_steps, camera=camera,
             camera_hz=libero.CAMERA_HZ if args.camera_hz is None else args.camera_hz,
+            image_keys=meta.get("image_keys") if camera is not None else None,
             **({"state_keys": keys} if keys else {}),
         )  # fmt: skip
     return MetaWorldRobot(

@@ -109,9 +109,10 @@ class Suite(Protocol):
 
     def make_env(self, task: str, camera: Camera | None = None) -> TaskEnv: ...
 
-    def image_keys(self, camera: Camera) -> list[str]:
+    def image_keys(self, camera: Camera, lerobot: bool = False) -> list[str]:
         """The observation keys the frames of ``camera``'s views are stored under in this
-        suite's demonstration files (a pixel policy's ``image_keys``), in view order."""
+        suite's demonstration files (a pixel policy's ``image_keys``), in view order;
+        ``lerobot``: their names in the suite's LeRobot datasets."""
         ...
 
     def initial_state(self, seed: int, task: str, episode: int) -> int:

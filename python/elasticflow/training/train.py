@@ -761,8 +761,15 @@ def _file_camera(path: Path, image_keys: list[str]) -> tuple[Any, bool]:
     from elasticflow.config import Camera
 
     shape: tuple[int, ...] = ()
-    if is_lerobot_dataset(path):  # a LeRobot folder written by `elasticflow data lerobot`
+    if is_lerobot_dataset(path):  # a LeRobot folder (`elasticflow data lerobot`'s, the hub's)
         env = read_sidecar(path)
+        try:
+            feats = json.loads((path / "meta" / "info.json").read_text()).get("features", {})
+            got = feats.get(image_keys[0], {}).get("shape")
+        except (OSError, ValueError, AttributeError):
+            got = None  # the dataset reader has checked the file; not a camera we know
+        if isinstance(got, list) and all(isinstance(n, int) for n in got):
+            shape = tuple(got)
     else:
         with h5py.File(path, "r") as f:
             raw = f["data"].attrs.get("env_args") if "data" in f else None
