@@ -105,6 +105,13 @@ def test_camera_settings_are_checked() -> None:
         Camera.from_dict({**d, "size": "64"}, "f.hdf5")
     with pytest.raises(ValueError, match=r"f.hdf5: camera size: must be in \[8, 1024\]"):
         Camera.from_dict({**d, "size": 2}, "f.hdf5")
+    # several views: written only when there are some, so a one-camera record reads as before
+    assert "more_views" not in d
+    two = Camera.from_dict({**d, "more_views": ["corner2"]}, "f.hdf5")
+    assert two.views == ("corner3", "corner2") and two.describe()["more_views"] == ["corner2"]
+    for bad_views in ("corner2", [1], ["corner3"], [""]):
+        with pytest.raises(ValueError, match=r"f.hdf5: camera (more_)?views"):
+            Camera.from_dict({**d, "more_views": bad_views}, "f.hdf5")
 
 
 def test_proprio_is_the_hand_and_gripper_now_and_one_step_earlier() -> None:
@@ -130,6 +137,9 @@ def test_render_is_upright_and_shows_the_goal_marker() -> None:
     assert table[0] - table[2] > 20
     with pytest.raises(ValueError, match="has no camera 'nope'"):
         MetaWorldTask("reach-v3", camera=Camera(name="nope"))
+    with pytest.raises(ValueError, match="Meta-World policies see one camera"):
+        MetaWorldTask("reach-v3", camera=Camera(more_views=("corner2",)))
+    np.testing.assert_array_equal(marked.frames(), b[None])
     with pytest.raises(RuntimeError, match="without a camera"):
         MetaWorldTask("reach-v3").render()
     for env in (plain, marked):
