@@ -51,6 +51,11 @@ ROWS: dict[str, tuple[str, str, str]] = {
     "object-vision-cfm-s0-nfe10": ("object-vision-cfm-s0", "eval", "--episodes 10 --nfe 10"),
     "object-vision-ef-s0-run": ("object-vision-ef-s0", "run", "--task libero_object/0 "
                                 "--seconds 30"),
+    # LIBERO-PRO: the same policy on reworded instructions, replaced objects, swapped
+    # positions and changed tasks of the suite it was trained on (5 episodes per task)
+    **{f"object-vision-ef-s0-{v}": ("object-vision-ef-s0", "eval",
+                                    f"--tasks libero_object_{v} --episodes 5")
+       for v in ("lan", "object", "swap", "task")},
 }  # fmt: skip
 
 
@@ -67,8 +72,9 @@ def row_command(row: str) -> str:
     name, kind, flags = ROWS[row]
     suite = TRAININGS[name][0]
     if kind == "eval":
+        tasks = "" if "--tasks" in flags else f"--tasks {suite} "
         return (
-            f".venv/bin/elasticflow eval --suite libero --tasks {suite} "
+            f".venv/bin/elasticflow eval --suite libero {tasks}"
             f"--model runs/libero/{name}/last {EVAL} {flags} --json docs/libero/{row}.json "
             f"--plot docs/libero/{row}.png --name {row}"
         )
