@@ -14,6 +14,7 @@ import pytest
 from elasticflow.benchmark import demos, evaluate
 from elasticflow.benchmark.libero import (
     LIBERO,
+    OBSERVATION_KEYS,
     SETTLE_STEPS,
     SLOT_WIDTH,
     STATE_KEYS,
@@ -90,7 +91,9 @@ def test_official_initial_states_reset_exactly() -> None:
         assert not np.allclose(other.state, a.state)
         assert env.steps == 0  # the settling steps are not the episode's
         assert a.state.size == LIBERO.state_dim("libero_object") == env.state_dim
-        assert a.obs is not None and set(a.obs) == set(STATE_KEYS)
+        assert a.obs is not None and set(a.obs) == set(OBSERVATION_KEYS)
+        hub = np.concatenate([a.obs["ee_pos"], a.obs["ee_ori"], a.obs["gripper_states"]])
+        np.testing.assert_array_equal(a.obs["observation.state"], hub)
         slots = a.obs["object_slots"].reshape(len(slot_names("libero_object")), SLOT_WIDTH)
         assert slots[:, -1].sum() == 7  # seven of the suite's eleven objects are in this scene
         soup = slots[slot_names("libero_object").index("alphabet_soup_1")]
