@@ -249,7 +249,8 @@ def libero_image_data(tmp_path_factory: pytest.TempPathFactory) -> Path:
 def test_camera_thread_frames_equal_the_tasks_render() -> None:
     """The runner's camera thread renders with a plain ``mujoco.Renderer`` on its own copy of
     the state; its frames of both views are robosuite's offscreen render, pixel for pixel."""
-    from elasticflow.benchmark.libero import PROPRIO_KEYS, LiberoRobot, libero_camera
+    from elasticflow.benchmark.libero import PROPRIO_KEYS, LiberoRobot
+    from elasticflow.training.cameras import libero_camera
 
     cam = libero_camera(32)
     task = LiberoTask(SOUP, camera=cam)
@@ -314,7 +315,7 @@ def test_camera_policy_trains_evaluates_and_runs_from_both_views(
     r = json.loads(out.read_text())
     assert r["tasks"][SOUP]["episodes"] == 1 and r["latency_ms"]["p50"] > 0
     # the camera is the views the image keys name, in their order
-    from elasticflow.training.train import data_camera
+    from elasticflow.training.cameras import data_camera
 
     for keys, views in (
         ("[eye_in_hand_rgb]", ["robot0_eye_in_hand"]),

@@ -305,7 +305,7 @@ def test_bad_camera_settings_are_refused_before_any_work(
 def test_training_refuses_frames_of_two_cameras(image_data: Path, tmp_path: Path) -> None:
     import shutil
 
-    from elasticflow.training.train import data_camera
+    from elasticflow.training.cameras import data_camera
 
     other = tmp_path / "other.hdf5"
     shutil.copy(image_data, other)

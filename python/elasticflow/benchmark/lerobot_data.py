@@ -28,10 +28,10 @@ from pathlib import Path
 
 import numpy as np
 
-from elasticflow.benchmark.libero import HUB_IMAGE_KEYS, IMAGE_KEYS
 from elasticflow.benchmark.metaworld import proprio
 from elasticflow.checks import InputError
 from elasticflow.outputs import check_free_space, check_output
+from elasticflow.training.cameras import HUB_IMAGE_KEYS, IMAGE_KEYS
 from elasticflow.training.demo_file import DemoDataset
 from elasticflow.training.lerobot_dataset import (
     SIDECAR,

@@ -50,14 +50,13 @@ from elasticflow.benchmark.camera_thread import CameraThread, prepare_gl
 from elasticflow.benchmark.suite import StepResult
 from elasticflow.config import Camera
 from elasticflow.deploy.robot import Observation
+from elasticflow.training.cameras import HUB_IMAGE_KEYS, IMAGE_KEYS, check_camera
 
 __all__ = [
     "ACTION_DIM",
     "CAMERA_HZ",
     "CONTROL_HZ",
-    "HUB_IMAGE_KEYS",
     "HUB_STATE_KEY",
-    "IMAGE_KEYS",
     "LIBERO",
     "NOOP_ACTION",
     "OBSERVATION_KEYS",
@@ -71,9 +70,6 @@ __all__ = [
     "LiberoTask",
     "LiberoTaskInfo",
     "axis_angle",
-    "camera_of_file",
-    "check_camera",
-    "libero_camera",
     "require_libero",
     "suite_of",
     "task_info",
@@ -109,15 +105,6 @@ STATE_KEYS: tuple[str, ...] = ("ee_pos", "ee_ori", "gripper_states", "joint_stat
                                "object_slots")  # fmt: skip
 #: Observation keys of a camera policy's state: the community's 8-D LeRobot state.
 PROPRIO_KEYS: tuple[str, ...] = ("ee_pos", "ee_ori", "gripper_states")
-#: The cameras of a LIBERO camera policy and the observation keys the official files store
-#: their frames under (``obs/agentview_rgb``, ``obs/eye_in_hand_rgb``).
-IMAGE_KEYS: dict[str, str] = {"agentview": "agentview_rgb", "robot0_eye_in_hand": "eye_in_hand_rgb"}
-#: The same cameras and the state as the community's LeRobot datasets of LIBERO (the hub's
-#: schema; ``elasticflow data lerobot`` writes it): a policy trained on those names runs here.
-HUB_IMAGE_KEYS: dict[str, str] = {
-    "agentview": "observation.images.image",
-    "robot0_eye_in_hand": "observation.images.wrist_image",
-}
 #: The hub's 8-D ``observation.state``: :data:`PROPRIO_KEYS` concatenated, an observation key.
 HUB_STATE_KEY = "observation.state"
 #: robosuite's offscreen render draws at most this many geoms (its ``MjvScene``); the camera
@@ -145,50 +132,6 @@ def require_libero() -> Any:
             f" ({e})"
         ) from e
     return libero.libero
-
-
-def libero_camera(size: int, views: Sequence[str] = tuple(IMAGE_KEYS)) -> Camera:
-    """The camera settings of LIBERO frames: ``views`` (of :data:`IMAGE_KEYS`) at ``size``
-    pixels, with the scene's own look (LIBERO's renders cost the same with shadows, reflections
-    and skybox off: docs/libero/render.json), no field-of-view change, no goal marker."""
-    views = list(views)
-    if not views:
-        raise ValueError("camera: a LIBERO camera policy needs at least one view")
-    cam = Camera(views[0], int(size), None, 0.0, True, tuple(views[1:]))
-    check_camera(cam)
-    return cam
-
-
-def check_camera(camera: Camera) -> None:
-    """Raises ValueError unless ``camera`` is one :func:`libero_camera` makes."""
-    unknown = [v for v in camera.views if v not in IMAGE_KEYS]
-    if unknown:
-        raise ValueError(f"camera: LIBERO has no camera {unknown}; it has {list(IMAGE_KEYS)}")
-    if camera.fovy_deg is not None or camera.goal_marker_m != 0.0 or not camera.scene_effects:
-        raise ValueError(
-            "camera: LIBERO frames keep the scene's own field of view and look (fovy_deg None, "
-            f"goal_marker_m 0, scene_effects true), got {camera.describe()}"
-        )
-
-
-def camera_of_file(
-    image_keys: Sequence[str], frame_shape: Sequence[int], where: str
-) -> Camera | None:
-    """The camera of a LIBERO recording's frames (ours, the official datasets' or the hub's
-    LeRobot ones): the views whose keys ``image_keys`` names (:data:`IMAGE_KEYS` or
-    :data:`HUB_IMAGE_KEYS`, in that order) at the frames' size (``frame_shape`` ``[H, W, 3]``);
-    ``None`` when the keys are not LIBERO's."""
-    for names in (IMAGE_KEYS, HUB_IMAGE_KEYS):
-        views = {k: v for v, k in names.items()}
-        if image_keys and all(k in views for k in image_keys):
-            break
-    else:
-        return None
-    if len(frame_shape) != 3 or frame_shape[0] != frame_shape[1] or frame_shape[2] != 3:
-        raise ValueError(
-            f"{where}: LIBERO frames must be square RGB [H, H, 3], got {list(frame_shape)}"
-        )
-    return libero_camera(int(frame_shape[0]), [views[k] for k in image_keys])
 
 
 def suite_of(task: str) -> str:

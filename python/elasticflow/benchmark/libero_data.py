@@ -52,17 +52,16 @@ import numpy.typing as npt
 
 from elasticflow.benchmark.libero import (
     CONTROL_HZ,
-    IMAGE_KEYS,
     LIBERO,
     SUITE_NAMES,
     LiberoTask,
-    libero_camera,
     require_libero,
     slot_names,
     task_info,
 )
 from elasticflow.checks import add_option, check_count
 from elasticflow.outputs import WRITTEN_BY
+from elasticflow.training.cameras import IMAGE_KEYS, libero_camera
 
 __all__ = ["LiberoEpisode", "collect_task", "main", "render_episode", "task_file_bytes"]
 

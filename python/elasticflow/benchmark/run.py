@@ -135,8 +135,10 @@ def _make_robot(args: Any, task: str, model_file: str | Path) -> Robot:
         if args.control_hz not in (None, libero.CONTROL_HZ):
             raise ValueError(f"--control-hz: LIBERO runs at {libero.CONTROL_HZ:g} Hz")
         if camera is not None:
+            from elasticflow.training.cameras import check_camera
+
             try:
-                libero.check_camera(camera)
+                check_camera(camera)
             except ValueError as e:
                 raise ValueError(
                     f"--model: {model_file} is not a LIBERO camera policy ({e})"

@@ -61,9 +61,9 @@ from elasticflow.outputs import (
     write_output,
     writing,
 )
+from elasticflow.training.cameras import data_camera
 from elasticflow.training.chunks import ChunkSampler, collate
 from elasticflow.training.demo_file import DemoDataset
-from elasticflow.training.lerobot_dataset import is_lerobot_dataset, lerobot_key, read_sidecar
 
 
 class EMA:
@@ -710,81 +710,6 @@ def _build_run(cfg: Config, env: DistEnv, device: torch.device) -> _Run:
         fold,
         data_camera(cfg),
     )
-
-
-def data_camera(cfg: Config) -> dict[str, Any] | None:
-    """The render settings of the frames a config trains on, the same in every file, checked;
-    ``None`` without image keys or for files that do not record them (robomimic's own). The
-    checkpoint keeps them, so the evaluation and the runtime render what the policy saw.
-
-    Meta-World files (``elasticflow data metaworld --images``) record them in
-    ``env_args["camera"]``; LIBERO-layout files (ours and the official datasets) are known by
-    their image keys (``agentview_rgb``, ``eye_in_hand_rgb``): the camera is those views, in
-    ``train.image_keys`` order, at the frames' size (:func:`elasticflow.benchmark.libero.
-    camera_of_file`)."""
-    from elasticflow.config import Camera
-
-    if not cfg.train.image_keys:
-        return None
-    found: list[tuple[Path, dict[str, Any] | None, list[str]]] = []
-    for path in DemoDataset.expand(cfg.train.data):
-        cam, recorded = _file_camera(path, cfg.train.image_keys)
-        keys: list[str] = []
-        if cam is not None and recorded:  # one camera, recorded with the frames (Meta-World)
-            keys = [lerobot_key(cam.image_key, True) if is_lerobot_dataset(path)
-                    else cam.image_key]  # fmt: skip
-        elif cam is not None:  # LIBERO: the views the image keys name
-            keys = list(cfg.train.image_keys)
-        found.append((path, cam.describe() if cam is not None else None, keys))
-    first = found[0][1]
-    for path, cam, _ in found[1:]:
-        if cam != first:
-            raise ValueError(
-                f"train.data: {path} was rendered with camera {cam}, "
-                f"{found[0][0]} with {first}; train on frames of one camera"
-            )
-    if first is not None and cfg.train.image_keys != found[0][2]:
-        raise ValueError(
-            f"train.image_keys: {cfg.train.image_keys}; the files hold the frames of camera "
-            f"{', '.join(map(repr, Camera.from_dict(first, '').views))} as {found[0][2]}"
-        )
-    return first
-
-
-def _file_camera(path: Path, image_keys: list[str]) -> tuple[Any, bool]:
-    """The :class:`~elasticflow.config.Camera` of one demonstration source (or ``None``), and
-    whether the file recorded it (``env_args["camera"]``) rather than its image keys naming
-    LIBERO's views."""
-    import h5py  # type: ignore[import-untyped]
-
-    from elasticflow.benchmark.libero import camera_of_file
-    from elasticflow.config import Camera
-
-    shape: tuple[int, ...] = ()
-    if is_lerobot_dataset(path):  # a LeRobot folder (`elasticflow data lerobot`'s, the hub's)
-        env = read_sidecar(path)
-        try:
-            feats = json.loads((path / "meta" / "info.json").read_text()).get("features", {})
-            got = feats.get(image_keys[0], {}).get("shape")
-        except (OSError, ValueError, AttributeError):
-            got = None  # the dataset reader has checked the file; not a camera we know
-        if isinstance(got, list) and all(isinstance(n, int) for n in got):
-            shape = tuple(got)
-    else:
-        with h5py.File(path, "r") as f:
-            raw = f["data"].attrs.get("env_args") if "data" in f else None
-            demos = sorted(k for k in f["data"] if k.startswith("demo_")) if "data" in f else []
-            at = f"data/{demos[0]}/obs/{image_keys[0]}" if demos else ""
-            if at and at in f and isinstance(f[at], h5py.Dataset):
-                shape = tuple(f[at].shape[1:])
-        try:
-            env = json.loads(raw) if isinstance(raw, (str, bytes)) else None
-        except ValueError:
-            env = None
-    cam = env.get("camera") if isinstance(env, dict) else None
-    if isinstance(cam, dict):
-        return Camera.from_dict(cam, f"{path}: env_args['camera']"), True
-    return (camera_of_file(image_keys, shape, str(path)) if shape else None), False
 
 
 def _check_same_config(cfg: Config, saved: dict[str, Any], where: Path) -> None:
