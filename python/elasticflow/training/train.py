@@ -516,6 +516,19 @@ def check_out_dir(out: Path, resume: str | Path | None, overwrite: bool) -> RunF
     return rf
 
 
+def _lock_or_refuse(fd: int, out: Path) -> None:
+    """Takes the exclusive lock of the open lock file ``fd``, or raises ValueError naming the
+    process that holds it (the pid it wrote)."""
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        holder = os.pread(fd, 32, 0).decode(errors="replace").strip() or "?"
+        raise ValueError(
+            f"train.out_dir: {out} is in use by another training run (pid {holder}); "
+            "wait for it to end, or choose another train.out_dir"
+        ) from None
+
+
 class RunLock:
     """An exclusive ``fcntl.flock`` on ``out/.elasticflow.lock``, held while a run trains: a
     second run into the same folder is refused with one line (the lock ends with the process,
@@ -529,14 +542,7 @@ class RunLock:
         try:
             if not stat.S_ISREG(os.fstat(fd).st_mode):
                 raise ValueError(f"train.out_dir: {self.path} is not a regular file")
-            try:
-                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-            except BlockingIOError:
-                holder = os.pread(fd, 32, 0).decode(errors="replace").strip() or "?"
-                raise ValueError(
-                    f"train.out_dir: {out} is in use by another training run (pid {holder}); "
-                    "wait for it to end, or choose another train.out_dir"
-                ) from None
+            _lock_or_refuse(fd, out)
             os.ftruncate(fd, 0)
             os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
         except BaseException:
@@ -556,13 +562,7 @@ class RunLock:
         except OSError:
             return  # no lock file (or not a plain one): RunLock will say what is wrong
         try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            holder = os.pread(fd, 32, 0).decode(errors="replace").strip() or "?"
-            raise ValueError(
-                f"train.out_dir: {out} is in use by another training run (pid {holder}); "
-                "wait for it to end, or choose another train.out_dir"
-            ) from None
+            _lock_or_refuse(fd, out)
         except OSError:
             pass
         finally:
