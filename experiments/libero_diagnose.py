@@ -4,10 +4,12 @@ state policy and every 4 steps for the camera policy, without the evaluation's c
 
     .venv/bin/python experiments/libero_diagnose.py grasp runs/libero/object-ef-s0/last 5 6
     .venv/bin/python experiments/libero_diagnose.py phase runs/libero/object-vision-ef-s0/last
+    .venv/bin/python experiments/libero_diagnose.py fit runs/libero/object-vision-ef-s0/last
 
 ``grasp CKPT TASK EPISODES``: per episode of ``libero_object/TASK`` (official initial states
 0, 1, ...), when the gripper first closes (step, hand-to-object distance, height above the
 object's origin, x-y offset, m), the highest lift of the named object and the closest approach.
+``fit CKPT``: the camera policy fed the file's own states and frames (teacher-forced).
 ``phase CKPT``: from the first demonstration's own placement (``reset_random(0)`` of task 0),
 the hand and the first planned action beside the demonstration's, every 4 steps.
 """
@@ -54,6 +56,24 @@ def grasp(ckpt: str, task_index: int, episodes: int) -> None:
               f"{closed} max lift={lift:.3f} min dist={closest:.3f}")  # fmt: skip
 
 
+def fit(ckpt: str) -> None:
+    """Teacher-forced: the policy's first 4 actions (mean) from the file's own states and
+    frames, beside the demonstration's, at steps 0-120 of demonstrations 0 and 25."""
+    p = ChunkPolicy(ckpt, nfe=1, seed=0)
+    keys = list(p.config.train.state_keys or [])
+    files = sorted(glob.glob("data/libero/libero_object_img64/*.hdf5"))[:2]
+    ds = DemoDataset(files, state_keys=keys, image_keys=list(p.image_keys))
+    for di in (0, 25):
+        d = ds.demos[di]
+        for step in (0, 30, 60, 90, 120):
+            state = np.concatenate([d.obs[k][step] for k in keys])
+            frames = np.stack([d.obs[k][step] for k in p.image_keys])[None]
+            c = p(state[None], [d.instruction], images=frames)
+            a = resample_chunk(c.knots[0], float(c.horizon_s[0]), 20.0)[:4].mean(0)
+            print(f"demo {di} step {step}: policy {np.round(a, 2)} "
+                  f"demo {np.round(d.actions[step:step + 4].mean(0), 2)}")  # fmt: skip
+
+
 def phase(ckpt: str) -> None:
     p = ChunkPolicy(ckpt, nfe=1, seed=0)
     keys = list(p.config.train.state_keys or [])
@@ -78,6 +98,8 @@ if __name__ == "__main__":
         grasp(args[1], int(args[2]), int(args[3]))
     elif args[:1] == ["phase"] and len(args) == 2:
         phase(args[1])
+    elif args[:1] == ["fit"] and len(args) == 2:
+        fit(args[1])
     else:
         print(__doc__)
         raise SystemExit(2)
