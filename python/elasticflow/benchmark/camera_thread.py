@@ -138,6 +138,15 @@ class CameraThread:
         finally:
             self.scene.close_renderer(renderer)
 
+    def newest(self) -> tuple[Frames, int]:
+        """The newest frames and the control step they show, for an observation (the thread
+        was started before any): RuntimeError with the thread's error if it failed."""
+        if self.error is not None:
+            raise RuntimeError(f"camera: {self.error}")
+        latest = self.latest
+        assert latest is not None  # started before any observation
+        return latest
+
     def stats(self) -> dict[str, Any]:
         """``camera_hz``, ``frames`` rendered, ``render_ms`` p50 / p99."""
         ms = self.render_s

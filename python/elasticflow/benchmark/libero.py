@@ -622,14 +622,9 @@ class LiberoRobot:
         from elasticflow.benchmark.suite import policy_state
 
         state = policy_state(r.obs or {}, self.state_keys).astype(np.float32)
-        cam = self._camera
-        if cam is None:
+        if self._camera is None:
             return Observation(state, r.success, done)
-        if cam.error is not None:
-            raise RuntimeError(f"camera: {cam.error}")
-        latest = cam.latest
-        assert latest is not None  # started before any observation
-        frames, step = latest
+        frames, step = self._camera.newest()
         return Observation(state, r.success, done, frames, step)
 
     def reset(self) -> Observation:

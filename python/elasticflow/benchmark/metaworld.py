@@ -597,14 +597,9 @@ class MetaWorldRobot:
     def _observation(
         self, state: npt.NDArray[np.float64], success: bool, done: bool
     ) -> Observation:
-        cam = self._camera
-        if cam is None:
+        if self._camera is None:
             return Observation(state.astype(np.float32), success, done)
-        if cam.error is not None:
-            raise RuntimeError(f"camera: {cam.error}")
-        latest = cam.latest
-        assert latest is not None  # started before any observation
-        frames, step = latest
+        frames, step = self._camera.newest()
         return Observation(proprio(state), success, done, frames, step)
 
     def reset(self) -> Observation:
