@@ -153,8 +153,11 @@ def table() -> str:
 
 
 def main(argv: list[str]) -> int:
-    if not argv or argv[0] not in ("list", "record", "eval", "table"):
+    if argv[:1] in (["-h"], ["--help"]):
         print(__doc__)
+        return 0
+    if not argv or argv[0] not in ("list", "record", "eval", "table"):
+        print(__doc__, file=sys.stderr)
         return 2
     if argv[0] == "list":
         for name, (cmd, _, _) in TRAININGS.items():

@@ -94,12 +94,14 @@ def phase(ckpt: str) -> None:
 
 if __name__ == "__main__":
     args = sys.argv[1:]
-    if args[:1] == ["grasp"] and len(args) == 4:
+    if args[:1] in (["-h"], ["--help"]):
+        print(__doc__)
+    elif args[:1] == ["grasp"] and len(args) == 4:
         grasp(args[1], int(args[2]), int(args[3]))
     elif args[:1] == ["phase"] and len(args) == 2:
         phase(args[1])
     elif args[:1] == ["fit"] and len(args) == 2:
         fit(args[1])
     else:
-        print(__doc__)
+        print(__doc__, file=sys.stderr)
         raise SystemExit(2)

@@ -34,6 +34,8 @@ import sys
 import time
 from pathlib import Path
 
+from elasticflow.benchmark.libero import STATE_KEYS
+
 ROOT = Path(__file__).resolve().parents[1]
 OUT = ROOT / "docs" / "libero"
 #: suite -> state size (15 + 11 x its object slots: elasticflow.benchmark.libero)
@@ -43,18 +45,30 @@ BASELINE_STEPS = round(EF_STEPS * 1.9)
 #: method -> (config overrides, steps, label)
 METHODS: dict[str, tuple[str, int, str]] = {
     "ef": ("", EF_STEPS, "ElasticFlow 1-NFE"),
-    "regression": ("objective.kind=regression objective.prediction=u", BASELINE_STEPS,
+    "regression": ("objective.kind=regression", BASELINE_STEPS,
                    "Regression (MSE)"),
     "cfm": ("objective.kind=cfm", BASELINE_STEPS, "Flow matching"),
+    # the same recipe, the state adding the hand's and fingers' velocities (benchmark.libero:
+    # MOTION_KEYS, 5 values): does a policy that sees motion stop hovering?
+    "efvel": (f"train.state_keys=[{','.join(STATE_KEYS)},ee_vel,gripper_vel]", EF_STEPS,
+              "ElasticFlow 1-NFE, + hand velocity"),
 }  # fmt: skip
-#: the rows evaluated of each training: (suffix, eval flags, label suffix)
+#: method -> state values it adds to the suite's (SUITES)
+EXTRA_STATE = {"efvel": 5}
+#: the rows evaluated of each training: (suffix, eval flags, label suffix). ``-replan4``:
+#: the same policy executing 4 steps of each chunk before the next plan (ACT-style chunk
+#: execution), against a plan every step.
 EVALS = {
-    "ef": [("", "", "")],
-    "regression": [("", "", "")],
-    "cfm": [("-nfe1", "--nfe 1", " 1-NFE"), ("-nfe10", "--nfe 10", " 10-NFE")],
-}
+    "ef": [("", "--replan-every 1", ""),
+           ("-replan4", "--replan-every 4", ", a plan every 4 steps")],
+    "efvel": [("", "--replan-every 1", ""),
+              ("-replan4", "--replan-every 4", ", a plan every 4 steps")],
+    "regression": [("", "--replan-every 1", "")],
+    "cfm": [("-nfe1", "--replan-every 1 --nfe 1", " 1-NFE"),
+            ("-nfe10", "--replan-every 1 --nfe 10", " 10-NFE")],
+}  # fmt: skip
 SEEDS = (0, 1, 2)
-EVAL = "--episodes 50 --replan-every 1 --blend-steps 4 --workers 1"
+EVAL = "--episodes 50 --blend-steps 4 --workers 1"
 #: Diagnostic trainings beside the table's: name -> (command, steps, label). ``-24k`` continues
 #: seed 0's ElasticFlow run from its 12,000-step checkpoint to 24,000 steps (the MT50 recipe's
 #: length; the cosine schedule restarts at the longer length, so this is a warm restart, not a
@@ -83,7 +97,8 @@ def train_command(name: str) -> str:
     overrides, steps, _ = METHODS[method]
     return (
         ".venv/bin/elasticflow train --config libero-state --no-progress "
-        f"train.data=[data/libero/{suite}] model.state_dim={SUITES[suite]} "
+        f"train.data=[data/libero/{suite}] "
+        f"model.state_dim={SUITES[suite] + EXTRA_STATE.get(method, 0)} "
         f"train.steps={steps} train.seed={seed.removeprefix('s')} train.threads=1 "
         f"train.out_dir=runs/libero/{name} {overrides}"
     ).strip()
@@ -102,7 +117,8 @@ def rows() -> dict[str, tuple[str, str, str]]:
         if name in EXTRA:
             short = name.split("-")[0]
             cmd = (f".venv/bin/elasticflow eval --suite libero --tasks libero_{short} "
-                   f"--model runs/libero/{name}/last {EVAL} --json docs/libero/{name}.json "
+                   f"--model runs/libero/{name}/last {EVAL} --replan-every 1 "
+                   f"--json docs/libero/{name}.json "
                    f"--plot docs/libero/{name}.png --name {name}")  # fmt: skip
             out[name] = (name, cmd, EXTRA[name][2])
             continue
@@ -176,8 +192,11 @@ def table() -> str:
 
 
 def main(argv: list[str]) -> int:
-    if not argv or argv[0] not in ("list", "train", "eval", "table"):
+    if argv[:1] in (["-h"], ["--help"]):
         print(__doc__)
+        return 0
+    if not argv or argv[0] not in ("list", "train", "eval", "table"):
+        print(__doc__, file=sys.stderr)
         return 2
     if argv[0] == "list":
         for name in trainings():

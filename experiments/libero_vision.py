@@ -117,8 +117,11 @@ def measure(row: str) -> int:
 
 
 def main(argv: list[str]) -> int:
-    if not argv or argv[0] not in ("list", "train", "eval", "run"):
+    if argv[:1] in (["-h"], ["--help"]):
         print(__doc__)
+        return 0
+    if not argv or argv[0] not in ("list", "train", "eval", "run"):
+        print(__doc__, file=sys.stderr)
         return 2
     if argv[0] == "list":
         for name in TRAININGS:

@@ -523,7 +523,7 @@ def main() -> int:
     pp = sub.add_parser("paths")
     pp.add_argument("rows", nargs="+")
     pp.add_argument("--out", type=Path, default=OUT / "paths.png")
-    se = sub.add_parser("seeds", help="mean over training seeds and 95 % Welch differences")
+    se = sub.add_parser("seeds", help="mean over training seeds and 95 %% Welch differences")
     se.add_argument("templates", nargs="+", help="rows with the seed as *, e.g. ef12k-s*__r4")
     se.add_argument("--out", type=Path, default=OUT / "seeds.json")
     sp = sub.add_parser("samples", help="open-loop chunk modes at the paired initial states")

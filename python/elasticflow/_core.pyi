@@ -159,9 +159,11 @@ class McapLogger:
 
     The file is valid MCAP after every flush (at least every ``flush_every_s``): a process
     killed then leaves every message up to that flush readable by any MCAP reader. ``path``
-    must be a new or regular file (a device or FIFO is refused). ``log`` raises ``ValueError``
-    / ``TypeError`` naming the topic for a payload it cannot store (non-finite floats, keys
-    that are not str, nesting deeper than 64 levels or a payload that contains itself).
+    must be a new file (a device or FIFO is refused); an existing one is refused unless
+    ``overwrite=True``, and even then only an MCAP log ElasticFlow wrote is replaced. ``log``
+    raises ``ValueError`` / ``TypeError`` naming the topic for a payload it cannot store
+    (non-finite floats, keys that are not str, nesting deeper than 64 levels or a payload that
+    contains itself).
 
     A write that fails (a full disk) leaves the file as it was at the last good write, still
     valid MCAP, and writes nothing more: the next ``log``, ``flush`` or ``close`` raises one
@@ -191,6 +193,7 @@ class McapLogger:
         queue_messages: int = 8192,
         message_indexes: bool = False,
         writer_nice: int = 0,
+        overwrite: bool = False,
     ) -> McapLogger: ...
     @staticmethod
     def serialised_size(payload: Mapping[str, Any] | npt.NDArray[Any]) -> int:

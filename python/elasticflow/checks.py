@@ -13,6 +13,7 @@ above any real use and each error states the limit. Output paths are checked by
 from __future__ import annotations
 
 import math
+import unicodedata
 from typing import Any
 
 __all__ = [
@@ -203,3 +204,21 @@ def check_language_encoder(name: str, spec: Any) -> str:
     if kind == "t5" and arg.strip():
         return spec
     raise InputError(f"{name}: must be 'minilm', 'hash[:DIM]' or 't5:/local/dir', got {spec!r}")
+
+
+def is_blank_text(text: Any) -> bool:
+    """Whether ``text`` is not a string, or holds no visible character: nothing but
+    whitespace, control and format characters (category ``Z*`` or ``C*``: a zero-width space,
+    U+200B, is one), which no instruction encoder can read as words."""
+    if not isinstance(text, str):
+        return True
+    return all(unicodedata.category(c)[0] in "ZC" for c in text)
+
+
+def check_instruction(name: str, text: Any) -> str:
+    """``text`` if it is an instruction with at least one visible character; a ValueError
+    naming ``name`` otherwise (:func:`is_blank_text`)."""
+    if is_blank_text(text):
+        shown = repr(text) if isinstance(text, str) else type(text).__name__
+        raise ValueError(f"{name}: empty instruction ({shown} has no visible character)")
+    return str(text)

@@ -18,7 +18,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "eval": ("elasticflow.benchmark.evaluate", "closed-loop evaluation of a policy on a benchmark"),
     "export": (
         "elasticflow.deploy.export",
-        "export a trained policy for deployment (TorchScript, pt2)",
+        "export a trained policy for deployment (aoti, the default for MLP policies;"
+        " TorchScript; pt2)",
     ),
     "run": ("elasticflow.benchmark.run", "run an exported policy on a MuJoCo task in real time"),
     "convert": (

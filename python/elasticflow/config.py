@@ -152,7 +152,10 @@ class ObjectiveConfig:
     # Output parameterisation (meanflow, imf, cfm; docs/design.md section 2): "u" the network is the
     # (average) velocity; "x" it is a clean-chunk estimate x_hat and u = (z - x_hat) / t, with t
     # clamped to >= x_t_floor, and the loss is measured in data units (the u-error times t^2).
-    prediction: Prediction = "x"
+    # "auto" (the default) is the kind's own: "x" for meanflow, imf and cfm, "u" for regression
+    # and diffusion (which predicts epsilon and ignores it); resolved on construction, so a
+    # config, checkpoint or export always holds "u" or "x".
+    prediction: Prediction | Literal["auto"] = "auto"
     x_t_floor: float = 0.05
     # Flow times (docs/design.md section 2): t from time_dist ("logit_normal" with the mean / std
     # below, or "uniform" on [0, 1]); r from gap_dist ("pair": the smaller of two draws of
@@ -180,6 +183,10 @@ class ObjectiveConfig:
     diffusion_steps: int = 100  # training timesteps of the discrete schedule
     # Sampling
     nfe: int = 1  # network evaluations per chunk (1 for MeanFlow; k for the baselines)
+
+    def __post_init__(self) -> None:
+        if self.prediction == "auto":
+            self.prediction = "u" if self.kind in ("regression", "diffusion") else "x"
 
     def validate(self) -> None:
         """Raises ValueError naming the first invalid field."""
@@ -720,7 +727,35 @@ def _unique_key_loader() -> Any:
 
     class UniqueKeyLoader(yaml.SafeLoader):
         MAX_DEPTH = 32
+        #: nodes of the document with every alias expanded: anchors and aliases share nodes,
+        #: so a "billion laughs" file of a few hundred bytes expands to 10^9 values, and
+        #: building, checking or printing them would exhaust memory (a config has ~100)
+        MAX_EXPANDED = 100_000
         depth = 0
+
+        def compose_document(self) -> Any:
+            root = super().compose_document()
+            sizes: dict[int, int] = {}
+
+            def expanded(node: Any) -> int:  # children before parents: no deep recursion here
+                if id(node) in sizes:
+                    return sizes[id(node)]
+                value = node.value
+                if isinstance(value, list):
+                    kids = [n for item in value
+                            for n in (item if isinstance(item, tuple) else (item,))]  # fmt: skip
+                    total = 1 + sum(expanded(k) for k in kids)
+                else:
+                    total = 1
+                sizes[id(node)] = min(total, self.MAX_EXPANDED + 1)
+                return sizes[id(node)]
+
+            if root is not None and expanded(root) > self.MAX_EXPANDED:
+                raise yaml.composer.ComposerError(
+                    problem=f"expands to more than {self.MAX_EXPANDED} values through its "
+                    "aliases (*name); not a config"
+                )
+            return root
 
         def compose_node(self, parent: Any, index: Any) -> Any:
             self.depth += 1
@@ -807,14 +842,29 @@ def load_config(path: str | Path | None = None, overrides: list[str] | None = No
             bad = [k for k in section or {} if not isinstance(k, str)]
             if bad:
                 raise ValueError(f"config: {p}: key {bad[0]!r} of section {name!r} is not a string")
+            _check_keys(name, list(section or {}), f"config: {p}: ")
             d[name] = dict(section or {})
     for item in overrides or []:
         key, sep, raw = item.partition("=")
         if not sep or "." not in key:
             raise ValueError(f"override {item!r}: expected section.key=value, e.g. train.steps=100")
         section_name, _, name = key.partition(".")
+        _check_keys(section_name, [name], f"override {key}: ")
         d.setdefault(section_name, {})[name] = parse(raw, f"override {key}")
     return config_from_dict(d)
+
+
+def _check_keys(section: str, keys: list[str], where: str) -> None:
+    """A ValueError, prefixed with ``where`` (the file or the override), for a section or key
+    the config does not have: the message names where the bad key was written."""
+    cls = _SECTIONS.get(section)
+    if cls is None:
+        raise ValueError(f"{where}unknown section {section!r}; valid: {sorted(_SECTIONS)}")
+    known = {f.name for f in fields(cls)} | {old for (sec, old) in RENAMED_KEYS if sec == section}
+    unknown = sorted(set(keys) - known)
+    if unknown:
+        valid = sorted(f.name for f in fields(cls))
+        raise ValueError(f"{where}{section}: unknown key(s) {unknown}; valid keys: {valid}")
 
 
 def replace(cfg: Config, **sections: dict[str, Any]) -> Config:

@@ -319,12 +319,14 @@ def check_output(
             raise InputError(f"{name}: {p} is also this command's {role} {o}")
         if other in inputs and o.is_dir() and _held_by(p, o):
             raise InputError(f"{name}: {p} is inside this command's input {o}")
+    # a command's option (--log) says --overwrite; a Python argument (log) says overwrite=True
+    flag = "--overwrite" if name.startswith("-") else "overwrite=True"
     if p.is_file() and not overwrite:
-        raise InputError(f"{name}: {p} exists; pass --overwrite to replace it")
+        raise InputError(f"{name}: {p} exists; pass {flag} to replace it")
     if p.is_file() and not written_by_elasticflow(p):
         raise InputError(
             f"{name}: {p} exists and is not an ElasticFlow output (it carries no ElasticFlow "
-            "signature); not replaced, even with --overwrite"
+            f"signature); not replaced, even with {flag}"
         )
     parent = _nearest_folder(p) if not p.is_dir() else Path(os.path.realpath(p))
     if not parent.is_dir():

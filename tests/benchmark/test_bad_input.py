@@ -36,6 +36,8 @@ EVAL = [
     (["--horizon", "nan"], "--horizon"),
     (["--replan-every", "0"], "--replan-every"),
     (["--latency", "1e300"], "--latency"),
+    (["--instruction", " "], "--instruction: empty instruction"),
+    (["--instruction", "\u200b"], "--instruction: empty instruction"),
 ]
 
 
@@ -203,3 +205,34 @@ def test_data_images_choose_an_offscreen_backend(tmp_path: Path) -> None:
     )  # fmt: skip
     assert r.returncode == 2, r.stderr[-3000:]
     assert "no-such-backend" in r.stderr and "Traceback" not in r.stderr
+
+
+@pytest.mark.mujoco
+def test_a_simulator_out_of_memory_is_one_line_naming_what_to_lower() -> None:
+    """MuJoCo's own allocation failure (a scene that asks for 4 TB of arena, as 1,000 lockstep
+    LIBERO scenes on a small machine do) becomes one error that names --lockstep and
+    --workers; any other error of an environment passes through unchanged."""
+    import mujoco
+
+    from elasticflow.benchmark.evaluate import OutOfMemoryError, _make_env
+
+    huge = (
+        '<mujoco><size memory="4000G"/><worldbody><body><freejoint/><geom size="0.1"/>'
+        "</body></worldbody></mujoco>"
+    )
+
+    class Scenes:  # builds a real MuJoCo scene: the failure is the simulator's own
+        def make_env(self, task: str, camera: object) -> object:
+            return mujoco.MjData(mujoco.MjModel.from_xml_string(huge))
+
+    class Broken:
+        def make_env(self, task: str, camera: object) -> object:
+            raise ValueError("task: no such task")
+
+    with pytest.raises(OutOfMemoryError) as e:
+        _make_env(Scenes(), "reach-v3", None, 1000)  # type: ignore[arg-type]
+    msg = str(e.value)
+    assert "Could not allocate memory" in msg and "lower --lockstep or --workers" in msg
+    assert "1000 environments of reach-v3" in msg and "\n" not in msg
+    with pytest.raises(ValueError, match="no such task"):
+        _make_env(Broken(), "reach-v3", None, 1)  # type: ignore[arg-type]

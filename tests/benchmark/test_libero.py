@@ -102,10 +102,28 @@ def test_official_initial_states_reset_exactly() -> None:
         fresh = env.reset_random(0)
         assert not np.allclose(fresh.state, a.state)
         start = env.reset(3)
+        assert start.obs is not None
+        assert not start.obs["ee_vel"].any() and not start.obs["gripper_vel"].any()
+        last = start
         for _ in range(5):
-            r = env.step(np.array([0, 0, 1, 0, 0, 0, -1]))  # +z at full speed
-        assert start.obs is not None and r.obs is not None
+            r = env.step(np.array([0, 0, 1, 0, 0, 0, 1]))  # +z at full speed, closing
+            assert r.obs is not None and last.obs is not None
+            # the velocities are the last control step's change, in m/s
+            np.testing.assert_allclose(
+                r.obs["ee_vel"], (r.obs["ee_pos"] - last.obs["ee_pos"]) * 20.0, atol=1e-12
+            )
+            np.testing.assert_allclose(
+                r.obs["gripper_vel"],
+                (r.obs["gripper_states"] - last.obs["gripper_states"]) * 20.0,
+                atol=1e-12,
+            )
+            last = r
+        assert r.obs is not None
         assert r.obs["ee_pos"][2] - start.obs["ee_pos"][2] > 0.02  # the hand rose
+        assert r.obs["ee_vel"][2] > 0.1  # rising, at more than 10 cm/s
+        assert r.obs["gripper_vel"][0] < 0  # the fingers closing
+        again = env.reset(3)  # a reset forgets the last episode's motion
+        assert again.obs is not None and not again.obs["ee_vel"].any()
     finally:
         env.close()
     assert SETTLE_STEPS == 10

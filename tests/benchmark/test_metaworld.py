@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import warnings
 from pathlib import Path
 
 import h5py
@@ -30,11 +31,14 @@ TASKS = "reach,button-press"
 @pytest.fixture(scope="module")
 def mw_data(tmp_path_factory: pytest.TempPathFactory) -> Path:
     out = tmp_path_factory.mktemp("mw") / "demos.hdf5"
-    code = demos.main(
-        ["metaworld", "--tasks", TASKS, "--episodes-per-task", "3", "--seed", "0",
-         "--out", str(out), "--workers", "1"]
-    )  # fmt: skip
+    with warnings.catch_warnings(record=True) as caught:
+        code = demos.main(
+            ["metaworld", "--tasks", TASKS, "--episodes-per-task", "3", "--seed", "0",
+             "--out", str(out), "--workers", "1"]
+        )  # fmt: skip
     assert code == 0
+    # Meta-World's experts warn at nearly every step; none of it reaches the user
+    assert not [w for w in caught if "may be too high" in str(w.message)]
     return out
 
 
@@ -62,6 +66,20 @@ def test_task_lists_and_groups() -> None:
     assert group_of("push-back-v3") == "long" and group_of("disassemble-v3") == "long"
     with pytest.raises(ValueError, match=r"task: unknown Meta-World task 'nope'.*reach-v3"):
         resolve_tasks("reach,nope")
+    # a list accepts the list names, and its message names all three of them
+    assert resolve_tasks("multimodal") and resolve_tasks("MT50") == list(MT50)
+    with pytest.raises(ValueError, match=r"valid names: mt10, mt50, multimodal, or any of"):
+        resolve_tasks("nope")
+    with pytest.raises(ValueError, match=r"use mt10, mt50, multimodal or NAME"):
+        resolve_tasks(" , ")
+    # one task (``run``): a list name is named as a list, not offered back as valid
+    from elasticflow.benchmark.metaworld import _check_task
+
+    with pytest.raises(ValueError, match=r"'mt10' is a list of tasks .*this takes one task") as e:
+        _check_task("mt10")
+    assert "valid names: mt10" not in str(e.value)
+    with pytest.raises(ValueError, match=r"valid names: any of assembly-v3") as e:
+        _check_task("nope")
 
 
 @pytest.mark.mujoco

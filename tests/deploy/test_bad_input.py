@@ -71,6 +71,62 @@ def test_loop_demo_outputs_never_overwrite_each_other(
     assert code == 2 and "directory" in err
 
 
+def test_the_python_api_never_replaces_a_file_it_did_not_write(tmp_path: Path) -> None:
+    """The commands' output rule holds for the API: ``McapLogger``, ``run_loop_demo`` and
+    ``RealtimeRunner`` refuse an existing file unless ``overwrite=True``, and even then replace
+    only an MCAP log ElasticFlow wrote (docs/design.md section 12)."""
+    from elasticflow._core import McapLogger
+    from elasticflow.deploy.loop_demo import run_loop_demo
+
+    notes = tmp_path / "notes.mcap"
+    notes.write_text("my notes")
+    for overwrite in (False, True):
+        with pytest.raises(ValueError, match=r"notes\.mcap") as e:
+            McapLogger(notes, overwrite=overwrite)
+        assert ("not an MCAP log ElasticFlow wrote" if overwrite else "overwrite=True") in str(
+            e.value
+        )
+        with pytest.raises(ValueError, match=r"^log: .*notes.mcap"):
+            run_loop_demo(seconds=0.1, log=notes, overwrite=overwrite)
+    assert notes.read_text() == "my notes"
+    ours = tmp_path / "ours.mcap"
+    McapLogger(ours).close()
+    with pytest.raises(ValueError, match="already exists"):
+        McapLogger(ours)
+    McapLogger(ours, overwrite=True).close()  # an earlier log of ours: replaced when asked
+    with pytest.raises(ValueError, match="overwrite"):
+        run_loop_demo(seconds=0.1, log=ours)
+    assert run_loop_demo(seconds=0.1, log=ours, overwrite=True).log_messages > 0
+
+
+@pytest.mark.mujoco
+def test_the_readmes_runner_snippet_keeps_a_users_run_mcap(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The README's Deploy snippet, in a folder that already holds a ``run.mcap`` of the user's:
+    refused before the model loads, the file unchanged; with ``overwrite=True`` still refused
+    (not our log); a log of ours is replaced only with ``overwrite=True``."""
+    from elasticflow import RealtimeRunner
+    from elasticflow.benchmark.metaworld import MetaWorldRobot
+
+    monkeypatch.chdir(tmp_path)
+    Path("run.mcap").write_text("a user's notes")
+    robot = MetaWorldRobot("drawer-open-v3", seed=0)
+    try:
+        for overwrite in (False, True):
+            with pytest.raises(ValueError, match=r"^log: run.mcap"):
+                RealtimeRunner("default", robot, log="run.mcap", overwrite=overwrite)
+        assert Path("run.mcap").read_text() == "a user's notes"
+        with RealtimeRunner("default", robot, log="mine.mcap") as runner:
+            runner.run("open the drawer", seconds=0.2)
+        with pytest.raises(ValueError, match="overwrite"):
+            RealtimeRunner("default", robot, log="mine.mcap")
+        with RealtimeRunner("default", robot, log="mine.mcap", overwrite=True) as runner:
+            assert runner.run("open the drawer", seconds=0.2).log_messages > 0
+    finally:
+        robot.close()
+
+
 @pytest.mark.realtime
 def test_loop_demo_json_through_a_link_and_strict(
     tmp_path: Path, capsys: pytest.CaptureFixture[str], run_cli: Callable[..., tuple[int, str]]

@@ -310,8 +310,9 @@ def test_bad_model_files_are_clear_errors(exported: dict[str, Path], tmp_path: P
     with pytest.raises(ModelFileError, match="guidance_scale"):
         ExportedPolicy(exported["torchscript"], guidance_scale=0.0)
     model = ExportedPolicy(exported["torchscript"])
-    with pytest.raises(ValueError, match="empty instruction"):
-        model.plan(np.zeros(39), "  ")
+    for blank in ("  ", "\u200b"):
+        with pytest.raises(ValueError, match="empty instruction"):
+            model.plan(np.zeros(39), blank)
     with pytest.raises(ValueError, match="state: expected 39 values, got 7"):
         model.plan(np.zeros(7), "open the drawer")
 
@@ -365,6 +366,19 @@ def test_shipped_models_resolve_by_name(tmp_path: Path) -> None:
         resolve_exported_path("elasticflow-mt5")
     with pytest.raises(FileNotFoundError, match="the shipped models are default"):
         resolve_model_path(tmp_path / "elasticflow-mt5")
+
+
+def test_reports_name_the_horizon_a_model_really_runs_at() -> None:
+    """``auto`` only where a horizon head chooses; the multimodal policy has none and runs at
+    its range's middle, 0.6 s (models/README.md), in eval's and run's reports alike."""
+    from elasticflow.deploy.exported import ExportedPolicy
+    from elasticflow.modeling.inference import ChunkPolicy
+
+    for name, want in (("default", "auto"), ("elasticflow-multimodal", 0.6)):
+        assert ExportedPolicy(name).describe()["horizon_s"] == want
+        assert ChunkPolicy(name).describe()["horizon_s"] == want
+    fixed = ExportedPolicy("elasticflow-multimodal", horizon_s=0.4)
+    assert fixed.describe()["horizon_s"] == 0.4 and "horizon=0.4" in repr(fixed)
 
 
 def test_shipped_exported_default_matches_the_shipped_checkpoint() -> None:

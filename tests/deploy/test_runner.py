@@ -383,8 +383,9 @@ def test_bad_setups_fail_before_the_loop(model: ExportedPolicy, robot: MetaWorld
     with pytest.raises(TypeError, match="Robot protocol"):
         RealtimeRunner(model, object())  # type: ignore[arg-type]
     runner = RealtimeRunner(model, robot)
-    with pytest.raises(ValueError, match="empty instruction"):
-        runner.run("   ")
+    for blank in ("   ", "\u200b", "\u200b \u2060"):  # zero-width characters are no words
+        with pytest.raises(ValueError, match="empty instruction"):
+            runner.run(blank)
     with pytest.raises(ValueError, match="seconds"):
         runner.run(INSTRUCTION, seconds=-1)
     with pytest.raises(ValueError, match="control_hz"):
@@ -430,10 +431,12 @@ def test_cli_bad_input_is_a_clear_error(tmp_path: Path) -> None:
     junk.write_bytes(b"garbage" * 50)
     cases = [
         (["--task", "fly-to-the-moon-v3"], "unknown Meta-World task"),
+        (["--task", "mt10"], "'mt10' is a list of tasks"),
         (["--task", TASK, "--model", str(junk)], "not a readable model file"),
         (["--task", TASK, "--model", "models/elasticflow-mt50"], "elasticflow export"),
         (["--task", TASK, "--horizon", "9"], "outside the model's range"),
         (["--task", TASK, "--instruction", " "], "empty instruction"),
+        (["--task", TASK, "--instruction", "\u200b"], "empty instruction"),
         (["--task", TASK, "--control-hz", "77"], "control_hz"),
         (["--task", TASK, "--seconds", "0"], "seconds"),
     ]

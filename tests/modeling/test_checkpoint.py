@@ -91,6 +91,9 @@ def test_save_pretrained_from_pretrained_gives_bitwise_identical_actions(tmp_pat
     noise = torch.randn(3, 16, 4, generator=torch.Generator().manual_seed(1))
     texts = ["open the drawer", "press the button from the top", "close the door"]
     ref = ChunkPolicy(DEFAULT_MODEL)(states, texts, noise=noise)
+    for blank in ("", " \t", "\u200b"):  # no visible character: refused, naming it
+        with pytest.raises(ValueError, match=r"instruction: empty instruction \(.*no visible"):
+            ChunkPolicy(DEFAULT_MODEL)(states, [texts[0], blank, texts[2]], noise=noise)
     for path in (folder, one_file):
         got = ChunkPolicy(path)(states, texts, noise=noise)
         np.testing.assert_array_equal(got.knots, ref.knots)

@@ -317,12 +317,15 @@ def test_overwrite_replaces_our_own_checkpoint(
     assert sorted(p.name for p in tmp_path.iterdir()) == ["one.safetensors", "ours"]
 
 
-@pytest.mark.parametrize("fmt", ["torchscript", "checkpoint"])
+@pytest.mark.parametrize("fmt", [None, "aoti", "torchscript", "checkpoint"])
 def test_export_on_a_full_disk_is_one_line_and_leaves_nothing(
-    fmt: str, full_disk: Path, capsys: pytest.CaptureFixture[str], run_cli: RunCli
+    fmt: str | None, full_disk: Path, capsys: pytest.CaptureFixture[str], run_cli: RunCli
 ) -> None:
-    out = full_disk / ("m.pt" if fmt == "torchscript" else "ck")
-    code, err = run_cli(["export", "default", "--format", fmt, "--out", str(out)], capsys)
+    """``None``: the default format (aoti where a C++ compiler is found), whose compile once
+    aborted the process (SIGABRT) on a full disk; it is now refused before it compiles."""
+    out = full_disk / {"torchscript": "m.pt", "checkpoint": "ck"}.get(str(fmt), "m.pt2")
+    flags = [] if fmt is None else ["--format", fmt]
+    code, err = run_cli(["export", "default", *flags, "--out", str(out)], capsys)
     assert code == 2 and "no space left on device" in err and str(out) in err, err
     assert err.strip().count("\n") == 0
     assert list(full_disk.iterdir()) == []

@@ -66,6 +66,62 @@ def test_train_refuses_duplicate_yaml_sections(
     assert code == 2 and "duplicate key 'model' on line 5 (first on line 1)" in err, err
 
 
+def test_an_unknown_key_names_the_file_or_the_override_it_came_from(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], run_cli: Callable[..., tuple[int, str]]
+) -> None:
+    cfg = tmp_path / "bad.yaml"
+    cfg.write_text("train:\n  stpes: 3\n")
+    code, err = run_cli(["train", "--config", str(cfg)], capsys)
+    assert code == 2 and f"config: {cfg}: train: unknown key(s) ['stpes']" in err, err
+    assert len(err.strip().splitlines()) == 1
+    code, err = run_cli(["train", "--config", "tiny", "train.stpes=3"], capsys)
+    assert code == 2 and "override train.stpes: train: unknown key(s) ['stpes']" in err, err
+    cfg.write_text("trian:\n  steps: 3\n")
+    code, err = run_cli(["train", "--config", str(cfg)], capsys)
+    assert code == 2 and f"config: {cfg}: unknown section 'trian'" in err, err
+    # an old key name (objective.cfg_scale) is still a key, in a file as on the command line
+    from elasticflow.config import load_config
+
+    cfg.write_text("objective:\n  cfg_scale: 2.0\n")
+    assert load_config(cfg).objective.guidance_scale == 2.0
+
+
+def test_a_billion_laughs_config_is_refused_before_it_expands(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], run_cli: Callable[..., tuple[int, str]]
+) -> None:
+    """Nine levels of nine aliases: 486 bytes that expand to 9^9 (387 million) strings."""
+    doc = "l0: &l0 [lol, lol, lol, lol, lol, lol, lol, lol, lol]\n"
+    doc += "".join(f"l{i}: &l{i} [{', '.join([f'*l{i - 1}'] * 9)}]\n" for i in range(1, 9))
+    cfg = tmp_path / "laughs.yaml"
+    cfg.write_text(doc)
+    code, err = run_cli(["train", "--config", str(cfg)], capsys)
+    assert code == 2 and f"config: {cfg} is not valid YAML: expands to more than 100000" in err
+    # an alias a config may really use (the same key list twice) still loads
+    from elasticflow.config import load_config
+
+    cfg.write_text("train:\n  state_keys: &k [state]\n  image_keys: *k\n")
+    assert load_config(cfg).train.image_keys == ["state"]
+
+
+def test_a_baselines_objective_takes_its_own_prediction() -> None:
+    """``objective.prediction`` defaults to the kind's own, in code as in the shipped configs:
+    switching a recipe's kind to a baseline needs no second override."""
+    from elasticflow.config import CONFIG_DIR, ObjectiveConfig, load_config
+
+    own = {"meanflow": "x", "imf": "x", "cfm": "x", "regression": "u", "diffusion": "u"}
+    for kind, prediction in own.items():
+        assert ObjectiveConfig(kind=kind).prediction == prediction  # type: ignore[arg-type]
+        extra = ["model.guidance_input=true"] if kind == "imf" else []
+        for cfg in sorted(CONFIG_DIR.glob("*.yaml")):
+            loaded = load_config(cfg, [f"objective.kind={kind}", *extra]).objective
+            assert loaded.prediction in ("u", "x"), cfg
+    for cfg in ("metaworld", "libero-state"):
+        assert load_config(cfg, ["objective.kind=regression"]).objective.prediction == "u"
+        assert load_config(cfg).objective.prediction == "x"  # the recipe is unchanged
+    with pytest.raises(ValueError, match=r"'x' applies to meanflow, imf and cfm, not 'diffusion'"):
+        load_config("tiny", ["objective.kind=diffusion", "objective.prediction=x"])
+
+
 def test_train_never_overwrites_an_earlier_run(
     tmp_path: Path,
     demo_file: Path,

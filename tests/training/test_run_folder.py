@@ -262,6 +262,30 @@ def test_resume_refuses_a_negative_step_and_nan_weights(
     assert tree_bytes(run_dir) == before
 
 
+def test_resume_refuses_an_optimizer_step_that_is_not_a_number(
+    run_dir: Path,
+    demo_file: Path,
+    capsys: pytest.CaptureFixture[str],
+    run_cli: RunCli,
+    tree_bytes: Callable[[Path], dict[str, bytes]],
+) -> None:
+    meta_file = run_dir / "last" / "training_state.json"
+    good = meta_file.read_text()
+    for bad, needle in (("ten", "0.step = 'ten' is not a finite number >= 0"),
+                        (-3.0, "0.step = -3.0 is not a finite number >= 0"),
+                        (True, "0.step = True is not a finite number")):  # fmt: skip
+        meta = json.loads(good)
+        entry = meta["state"]["0"]
+        if "step" in entry["tensors"]:  # torch keeps AdamW's step as a tensor
+            entry["tensors"].remove("step")
+        entry["values"]["step"] = bad
+        meta_file.write_text(json.dumps(meta))
+        before = tree_bytes(run_dir)
+        code, err = run_cli(_args(demo_file, run_dir, "--resume", "train.steps=3"), capsys)
+        assert code == 2 and needle in _one_line(err), err
+        assert tree_bytes(run_dir) == before
+
+
 # ---------------------------------------------------------------------------------------------
 # Full disk, Ctrl-C, the lock
 # ---------------------------------------------------------------------------------------------

@@ -37,10 +37,12 @@ def rows(path: Path) -> list[dict[str, str]]:
 @pytest.mark.slow
 def test_cli_trains_logs_checkpoints_and_resumes(demo_file: Path, tmp_path: Path) -> None:
     out = tmp_path / "run"
-    common = ["--config", "tiny", *DIMS, f"train.data=[{demo_file}]", f"train.out_dir={out}"]
+    common = ["--config", "tiny", *DIMS, f"train.data=[{demo_file}]", f"train.out_dir={out}",
+              "train.ckpt_every=10"]  # fmt: skip
     r = cli(*common, "--no-progress")
     assert r.returncode == 0, r.stdout + r.stderr
     assert "trained 30 steps" in r.stdout
+    assert "Warning" not in r.stderr, r.stderr  # torch's jit deprecation is not the user's
     log = rows(out / "log.csv")
     assert [int(x["step"]) for x in log] == [5, 10, 15, 20, 25, 30]
     assert all(float(x["steps_per_s"]) > 0 for x in log)

@@ -131,6 +131,10 @@ pub struct LoggerOptions {
     /// Niceness added to the writer thread (Linux; 0: as the caller's, up to 19: lowest): a
     /// compressing writer then yields the cores to the control and inference threads.
     pub writer_nice: i32,
+    /// Replace an existing file at the path. Off by default: an existing file is refused, and
+    /// even with it on, only an empty file or an MCAP log ElasticFlow wrote is replaced (its
+    /// header's library is `elasticflow/...`); anything else there is never truncated.
+    pub overwrite: bool,
 }
 
 impl Default for LoggerOptions {
@@ -148,6 +152,7 @@ impl Default for LoggerOptions {
             when_full: WhenFull::Drop,
             message_indexes: false,
             writer_nice: 0,
+            overwrite: false,
         }
     }
 }
@@ -287,6 +292,36 @@ pub fn infer_schema(value: &Value) -> Value {
     }
 }
 
+/// Whether the file at `path` is an MCAP log this library wrote: the MCAP magic, then a header
+/// record whose `library` string starts with `elasticflow/` (reads at most 4 KiB).
+pub fn written_by_elasticflow(path: &Path) -> bool {
+    use std::io::Read;
+    let mut head = Vec::with_capacity(4096);
+    let Ok(file) = File::open(path) else {
+        return false;
+    };
+    if file.take(4096).read_to_end(&mut head).is_err() {
+        return false;
+    }
+    mcap_library(&head).is_some_and(|lib| lib.starts_with("elasticflow/"))
+}
+
+/// The `library` string of the MCAP header record that follows the magic, if `head` holds one.
+fn mcap_library(head: &[u8]) -> Option<&str> {
+    let u32_at = |at: usize| -> Option<usize> {
+        let b = head.get(at..at.checked_add(4)?)?;
+        Some(u32::from_le_bytes([b[0], b[1], b[2], b[3]]) as usize)
+    };
+    if !head.starts_with(b"\x89MCAP0\r\n") || head.get(8) != Some(&0x01) {
+        return None;
+    }
+    let profile_at = 17; // magic (8), opcode (1), record length (8)
+    let library_at = profile_at + 4 + u32_at(profile_at)?;
+    let n = u32_at(library_at)?;
+    let start = library_at + 4;
+    std::str::from_utf8(head.get(start..start.checked_add(n)?)?).ok()
+}
+
 fn io_err(path: &Path, e: impl std::fmt::Display) -> CoreError {
     CoreError::Io {
         arg: "path",
@@ -369,6 +404,18 @@ impl McapLogger {
             // follows links; a device, FIFO or socket is never truncated or written as a log
             if !meta.is_file() {
                 return Err(io_err(&path, "it is not a regular file"));
+            }
+            if !options.overwrite {
+                return Err(io_err(
+                    &path,
+                    "it already exists (pass overwrite=True to replace an earlier ElasticFlow log)",
+                ));
+            }
+            if meta.len() > 0 && !written_by_elasticflow(&path) {
+                return Err(io_err(
+                    &path,
+                    "it exists and is not an MCAP log ElasticFlow wrote, so it is never replaced",
+                ));
             }
         }
         let file = File::create(&path).map_err(|e| io_err(&path, describe_io_error(&e)))?;
@@ -1182,6 +1229,57 @@ mod tests {
             panic!("a device was opened as a log");
         };
         assert!(err.to_string().contains("not a regular file"), "{err}");
+    }
+
+    #[test]
+    fn an_existing_file_is_replaced_only_with_overwrite_and_only_if_it_is_our_log() {
+        let dir = tempfile::tempdir().unwrap();
+        let notes = dir.path().join("notes.mcap");
+        std::fs::write(&notes, b"my notes").unwrap();
+        for overwrite in [false, true] {
+            let opts = LoggerOptions {
+                overwrite,
+                ..Default::default()
+            };
+            let Err(err) = McapLogger::create(&notes, opts) else {
+                panic!("a user's file was replaced (overwrite {overwrite})");
+            };
+            let want = if overwrite {
+                "not an MCAP log ElasticFlow wrote"
+            } else {
+                "already exists (pass overwrite=True"
+            };
+            assert!(err.to_string().contains(want), "{err}");
+            assert_eq!(std::fs::read(&notes).unwrap(), b"my notes");
+        }
+        let ours = dir.path().join("run.mcap");
+        McapLogger::create(&ours, LoggerOptions::default())
+            .unwrap()
+            .close()
+            .unwrap();
+        assert!(written_by_elasticflow(&ours) && !written_by_elasticflow(&notes));
+        assert!(McapLogger::create(&ours, LoggerOptions::default()).is_err());
+        let opts = LoggerOptions {
+            overwrite: true,
+            ..Default::default()
+        };
+        McapLogger::create(&ours, opts).unwrap().close().unwrap();
+        assert!(written_by_elasticflow(&ours));
+        // an empty file holds nothing to lose: replaced with overwrite, refused without
+        let empty = dir.path().join("empty.mcap");
+        std::fs::write(&empty, b"").unwrap();
+        assert!(McapLogger::create(&empty, LoggerOptions::default()).is_err());
+        let opts = LoggerOptions {
+            overwrite: true,
+            ..Default::default()
+        };
+        McapLogger::create(&empty, opts).unwrap().close().unwrap();
+        assert!(written_by_elasticflow(&empty));
+        // a truncated header is no signature, and reading it never panics
+        let head = std::fs::read(&ours).unwrap();
+        for n in [0, 8, 9, 20, 30] {
+            assert!(mcap_library(&head[..n.min(head.len())]).is_none());
+        }
     }
 
     #[test]

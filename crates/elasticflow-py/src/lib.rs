@@ -475,7 +475,8 @@ impl ActionScheduler {
 /// `"block"` waits for room instead (bulk copies, never a control tick).
 /// `message_indexes=True` also writes per-chunk message indexes (more memory per chunk until
 /// close, ~150 bytes; readers do not need them); `writer_nice` (0..19) lowers the writer
-/// thread's priority (Linux).
+/// thread's priority (Linux). An existing file at `path` is refused unless `overwrite=True`,
+/// and even then only an MCAP log ElasticFlow wrote is replaced: nothing else is truncated.
 #[pyclass(module = "elasticflow._core", frozen)]
 struct McapLogger {
     inner: core::McapLogger,
@@ -484,7 +485,7 @@ struct McapLogger {
 #[pymethods]
 impl McapLogger {
     #[new]
-    #[pyo3(signature = (path, compression = Some("zstd"), flush_every_s = 0.5, when_full = "drop", queue_messages = None, message_indexes = false, writer_nice = 0), text_signature = "(path, compression='zstd', flush_every_s=0.5, when_full='drop', queue_messages=8192, message_indexes=False, writer_nice=0)")]
+    #[pyo3(signature = (path, compression = Some("zstd"), flush_every_s = 0.5, when_full = "drop", queue_messages = None, message_indexes = false, writer_nice = 0, overwrite = false), text_signature = "(path, compression='zstd', flush_every_s=0.5, when_full='drop', queue_messages=8192, message_indexes=False, writer_nice=0, overwrite=False)")]
     #[allow(clippy::too_many_arguments)]
     fn new(
         py: Python<'_>,
@@ -495,6 +496,7 @@ impl McapLogger {
         queue_messages: Option<&Bound<'_, PyAny>>,
         message_indexes: bool,
         writer_nice: i32,
+        overwrite: bool,
     ) -> PyResult<Self> {
         let compression = core::LogCompression::from_name(compression).map_err(core_err)?;
         let when_full = core::WhenFull::from_name(when_full).map_err(core_err)?;
@@ -523,6 +525,7 @@ impl McapLogger {
             when_full,
             message_indexes,
             writer_nice,
+            overwrite,
             ..Default::default()
         };
         let inner = py

@@ -72,6 +72,7 @@ from elasticflow.checks import (
     add_option,
     check_count,
     check_float,
+    check_instruction,
 )
 from elasticflow.config import Camera, OperatingPoint
 from elasticflow.outputs import (
@@ -81,6 +82,7 @@ from elasticflow.outputs import (
     report_text,
     write_output,
 )
+from elasticflow.shipped import SHIPPED
 
 __all__ = ["EvalSettings", "ExpertPolicy", "main", "run_task", "summarize"]
 
@@ -464,8 +466,29 @@ def _envs(suite: Suite, task: str, n: int, camera: Camera | None) -> list[TaskEn
             env.close()
     envs = pool.setdefault(task, [])
     while len(envs) < n:
-        envs.append(suite.make_env(task, camera))
+        envs.append(_make_env(suite, task, camera, n))
     return envs[:n]
+
+
+class OutOfMemoryError(RuntimeError):
+    """The machine could not hold the environments asked for (``--lockstep`` x ``--workers``
+    simulations); the message says what to lower."""
+
+
+def _make_env(suite: Suite, task: str, camera: Camera | None, width: int) -> TaskEnv:
+    """One environment of ``task``; a simulator out of memory (MuJoCo raises ``ValueError:
+    ... Could not allocate memory``) becomes one :class:`OutOfMemoryError` naming the
+    settings to lower."""
+    try:
+        return suite.make_env(task, camera)
+    except (MemoryError, ValueError) as e:
+        if not isinstance(e, MemoryError) and "allocate memory" not in str(e).lower():
+            raise
+        cause = " ".join(str(e).split()) or type(e).__name__
+        raise OutOfMemoryError(
+            f"--lockstep: out of memory creating the {width} environments of {task} ({cause});"
+            " lower --lockstep or --workers (each worker holds --lockstep environments)"
+        ) from None
 
 
 def _task_instruction(task: str, settings: EvalSettings, episode: int) -> str:
@@ -557,7 +580,7 @@ def run_task(
     cam = getattr(policy, "camera", None)
     envs = (
         _envs(suite, task, width, cam) if own
-        else [suite.make_env(task, cam) for _ in range(width)]
+        else [_make_env(suite, task, cam, width) for _ in range(width)]
     )  # fmt: skip
     horizon_count = len(getattr(policy, "horizons", []))
     out: dict[str, Any] = {"task": task, "group": suite.group_of(task), "success": [],
@@ -910,7 +933,8 @@ def _parser() -> argparse.ArgumentParser:
     count = {"check": check_count}
     p.add_argument(
         "--model", required=True,
-        help="checkpoint path, 'default' or a shipped model's name (elasticflow-multimodal),"
+        help="checkpoint path, 'default' or a shipped model's name ("
+        + ", ".join(SHIPPED) + "),"
         " 'expert' or 'expert:STRATEGY' (a multimodal task's scripted strategy, or average),"
         " 'lerobot:PATH' (a policy LeRobot trained: its pretrained_model folder; run in the"
         " LeRobot environment)",
@@ -1002,8 +1026,8 @@ def _validate(args: argparse.Namespace) -> None:
                 f"--latency: must be 'none', 'measured' or milliseconds, got {args.latency!r}"
             ) from None
         check_float("--latency", ms, low=0.0, high=MAX_LATENCY_MS)
-    if args.instruction is not None and not args.instruction.strip():
-        raise ValueError("--instruction: empty instruction")
+    if args.instruction is not None:
+        check_instruction("--instruction", args.instruction)
 
 
 def _settings(args: argparse.Namespace) -> EvalSettings:
@@ -1228,7 +1252,11 @@ def main(argv: list[str] | None = None) -> int:
         print(f"elasticflow eval: {e}", file=sys.stderr)
         return 2
     workers = min(args.workers or os.cpu_count() or 1, len(tasks))
-    result = summarize(_run_tasks(tasks, settings, workers, name))
+    try:
+        result = summarize(_run_tasks(tasks, settings, workers, name))
+    except OutOfMemoryError as e:
+        print(f"elasticflow eval: {e}", file=sys.stderr)
+        return 2
     result["latency_ms"] = latency
     result["seconds"] = time.perf_counter() - t0
     result["config"] = _run_config(args, argv, policy, latency)

@@ -29,6 +29,11 @@ three joint positions of the fixture [3] (0 for free objects) and a presence fla
 absent from the task's scene is a zero slot. State policies use every key; a camera policy
 sees ``ee_pos``, ``ee_ori`` and ``gripper_states`` (the 8-D state of the community's LeRobot
 datasets) and its frames, never object poses.
+
+Two keys are ours, not the official files': ``ee_vel`` [3] and ``gripper_vel`` [2] (m/s), the
+change of ``ee_pos`` and ``gripper_states`` over the last control step times the control rate
+(0 right after a reset; :data:`MOTION_KEYS`). They tell a policy whether the hand is moving,
+which one observation of poses cannot (a hand that hovers looks the same at every step).
 """
 
 from __future__ import annotations
@@ -58,6 +63,7 @@ __all__ = [
     "CONTROL_HZ",
     "HUB_STATE_KEY",
     "LIBERO",
+    "MOTION_KEYS",
     "NOOP_ACTION",
     "OBSERVATION_KEYS",
     "PROPRIO_KEYS",
@@ -103,6 +109,9 @@ INITIAL_STATES = 50
 #: Observation keys of a state policy, in order (see the module docstring).
 STATE_KEYS: tuple[str, ...] = ("ee_pos", "ee_ori", "gripper_states", "joint_states",
                                "object_slots")  # fmt: skip
+#: Our finite-difference velocities (m/s) of ``ee_pos`` and ``gripper_states`` over the last
+#: control step (module docstring): observations a state policy may add, not in the official files.
+MOTION_KEYS: tuple[str, ...] = ("ee_vel", "gripper_vel")
 #: Observation keys of a camera policy's state: the community's 8-D LeRobot state.
 PROPRIO_KEYS: tuple[str, ...] = ("ee_pos", "ee_ori", "gripper_states")
 #: The hub's 8-D ``observation.state``: :data:`PROPRIO_KEYS` concatenated, an observation key.
@@ -111,7 +120,7 @@ HUB_STATE_KEY = "observation.state"
 #: thread's renderer draws the same, so its frames equal :meth:`LiberoTask.render`'s.
 RENDER_MAX_GEOM = 1000
 #: Every observation key a policy's state may name.
-OBSERVATION_KEYS: tuple[str, ...] = (*STATE_KEYS, HUB_STATE_KEY)
+OBSERVATION_KEYS: tuple[str, ...] = (*STATE_KEYS, *MOTION_KEYS, HUB_STATE_KEY)
 #: Width of one object slot: position 3, quaternion 4, fixture joints 3, presence 1.
 SLOT_WIDTH = 11
 _SLOT_JOINTS = 3
@@ -278,6 +287,8 @@ class LiberoTask:
         self._bodies = self._slot_bodies()
         self.steps = 0
         self._obs: dict[str, Any] = {}
+        #: ``ee_pos`` and ``gripper_states`` of the last observation (None after a reset)
+        self._last_motion: tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]] | None = None
 
     # -- state --------------------------------------------------------------------------
     def _slot_bodies(self) -> list[tuple[int, int, list[int]] | None]:
@@ -314,12 +325,18 @@ class LiberoTask:
 
     def _result(self, raw: dict[str, Any], success: bool, reward: float = 0.0) -> StepResult:
         self._obs = raw
+        ee = np.asarray(raw["robot0_eef_pos"], dtype=np.float64)
+        grip = np.asarray(raw["robot0_gripper_qpos"], dtype=np.float64)
+        last = self._last_motion
+        self._last_motion = (ee, grip)
         obs = {
-            "ee_pos": np.asarray(raw["robot0_eef_pos"], dtype=np.float64),
+            "ee_pos": ee,
             "ee_ori": axis_angle(raw["robot0_eef_quat"]),
-            "gripper_states": np.asarray(raw["robot0_gripper_qpos"], dtype=np.float64),
+            "gripper_states": grip,
             "joint_states": np.asarray(raw["robot0_joint_pos"], dtype=np.float64),
             "object_slots": self.object_slots(),
+            "ee_vel": np.zeros(3) if last is None else (ee - last[0]) * CONTROL_HZ,
+            "gripper_vel": np.zeros(2) if last is None else (grip - last[1]) * CONTROL_HZ,
         }
         state = np.concatenate([obs[k] for k in STATE_KEYS])
         obs[HUB_STATE_KEY] = np.concatenate([obs[k] for k in PROPRIO_KEYS])
@@ -346,6 +363,7 @@ class LiberoTask:
         for _ in range(SETTLE_STEPS):
             raw, _, _, _ = self.env.step(NOOP_ACTION)
         self.steps = 0
+        self._last_motion = None
         return self._result(raw, bool(self.env.check_success()))
 
     def reset(self, initial: int) -> StepResult:
@@ -595,7 +613,7 @@ class LiberoRobot:
     def _state_size(self) -> int:
         widths = {"ee_pos": 3, "ee_ori": 3, "gripper_states": 2, "joint_states": 7,
                   "object_slots": SLOT_WIDTH * len(slot_names(self._task.suite)),
-                  HUB_STATE_KEY: 8}  # fmt: skip
+                  "ee_vel": 3, "gripper_vel": 2, HUB_STATE_KEY: 8}  # fmt: skip
         return sum(widths[k] for k in self.state_keys)
 
     @property

@@ -161,12 +161,22 @@ def group_of(task: str) -> Group:
     return "medium" if steps <= 100 else "long"
 
 
-def _check_task(task: str) -> str:
+#: Names of task lists (:func:`resolve_tasks`), not of single tasks.
+TASK_LISTS = ("mt10", "mt50", "multimodal")
+
+
+def _check_task(task: str, *, lists: bool = False) -> str:
+    """``task`` if it names one Meta-World task; a ValueError otherwise. ``lists``: the caller
+    also takes :data:`TASK_LISTS` (the message then names them)."""
     if task not in EXPERT_MEAN_STEPS:
-        raise ValueError(
-            f"task: unknown Meta-World task {task!r}; valid names: mt10, mt50, or any of "
-            + ", ".join(MT50)
-        )
+        if not lists and task.strip().lower() in TASK_LISTS:
+            raise ValueError(
+                f"task: {task!r} is a list of tasks (for eval and data); this takes one task: "
+                "any of " + ", ".join(MT50)
+            )
+        valid = "mt10, mt50, multimodal, or any of " if lists else "any of "
+        raise ValueError(f"task: unknown Meta-World task {task!r}; valid names: {valid}" +
+                         ", ".join(MT50))  # fmt: skip
     return task
 
 
@@ -184,11 +194,11 @@ def resolve_tasks(spec: str) -> list[str]:
         return list(MT50)
     names = [n.strip() for n in spec.split(",") if n.strip()]
     if not names:
-        raise ValueError("tasks: empty task list; use mt10, mt50 or NAME[,NAME...]")
+        raise ValueError("tasks: empty task list; use mt10, mt50, multimodal or NAME[,NAME...]")
     out = []
     for n in names:
         full = n if n.endswith("-v3") else f"{n}-v3"
-        out.append(_check_task(full if full in EXPERT_MEAN_STEPS else n))
+        out.append(_check_task(full if full in EXPERT_MEAN_STEPS else n, lists=True))
     return out
 
 
@@ -411,7 +421,16 @@ class MetaWorldTask:
 
     def expert(self) -> Any:
         """The task's scripted expert (``get_action(state) -> action``)."""
+        import warnings
+
         from metaworld.policies import ENV_POLICY_MAP
+
+        # Meta-World's experts warn at nearly every step that their gains may be too high (the
+        # environment clips the action, as it should); a user asked for none of those lines.
+        warnings.filterwarnings(
+            "ignore", message=r"Constant\(s\) may be too high", category=UserWarning,
+            module=r"metaworld\.policies",
+        )  # fmt: skip
 
         return ENV_POLICY_MAP[self.task]()
 

@@ -19,9 +19,10 @@ import warnings
 from pathlib import Path
 from typing import Any
 
-from elasticflow.checks import check_float
+from elasticflow.checks import check_float, is_blank_text
 from elasticflow.deploy.robot import Robot
 from elasticflow.deploy.runner import RealtimeRunner, RunReport, format_report
+from elasticflow.shipped import SHIPPED
 
 __all__ = ["EXIT_BAD_INPUT", "EXIT_FAULT", "main"]
 
@@ -71,6 +72,7 @@ def _make_runner(args: Any, robot: Robot) -> RealtimeRunner:
         max_failures=args.max_failures,
         inference_timeout_s=args.inference_timeout_ms / 1e3,
         seed=args.seed,
+        overwrite=args.overwrite,
     )
 
 
@@ -190,7 +192,7 @@ def _parser() -> Any:
         " with the RealtimeRunner, and print its report.",
     )
     ap.add_argument("--model", default="default", help="exported model file, 'default' or a"
-                    " shipped model's name (elasticflow-multimodal), or lerobot:PATH (a policy"
+                    f" shipped model's name ({', '.join(SHIPPED)}), or lerobot:PATH (a policy"
                     " LeRobot trained, its pretrained_model folder; in the LeRobot"
                     " environment)")  # fmt: skip
     ap.add_argument("--task", required=True, help="Meta-World v3 task, e.g. reach-v3, or a"
@@ -253,8 +255,8 @@ def main(argv: list[str] | None = None) -> int:
 
     try:
         task, instruction = _task_and_instruction(args)
-        if not instruction.strip():
-            return bad("instruction: empty instruction")
+        if is_blank_text(instruction):
+            return bad(f"instruction: empty instruction ({instruction!r} has no visible character)")
         from elasticflow.outputs import check_output, distinct_outputs
 
         distinct_outputs([("--log", args.log), ("--json", args.json)])

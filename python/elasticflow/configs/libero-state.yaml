@@ -20,7 +20,7 @@ model:
   language_encoder: minilm
 objective:
   kind: meanflow
-  prediction: x
+  prediction: auto     # the kind's own: x (the clean chunk; u = (z - x_hat) / t) for meanflow, imf, cfm; u for regression, diffusion
   adaptive_p: 0.0
   r_neq_t_fraction: 0.25
 train:

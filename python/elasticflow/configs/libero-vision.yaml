@@ -23,7 +23,7 @@ model:
   image_dim: 128
 objective:
   kind: meanflow
-  prediction: x
+  prediction: auto     # the kind's own: x (the clean chunk; u = (z - x_hat) / t) for meanflow, imf, cfm; u for regression, diffusion
   adaptive_p: 0.0
   r_neq_t_fraction: 0.25
 train:

@@ -17,7 +17,7 @@ model:
   language_encoder: minilm
 objective:
   kind: meanflow
-  prediction: x        # the network predicts the clean chunk; u = (z - x_hat) / t
+  prediction: auto     # the kind's own: x (the clean chunk; u = (z - x_hat) / t) for meanflow, imf, cfm; u for regression, diffusion
   adaptive_p: 0.0      # plain MSE in data units
   r_neq_t_fraction: 0.25
 train:

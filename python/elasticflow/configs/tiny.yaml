@@ -21,6 +21,6 @@ train:
   lr: 1.0e-3
   warmup_steps: 5
   log_every: 5
-  ckpt_every: 10
+  ckpt_every: 100      # 200 steps leave ckpt_0000100, ckpt_0000200 and last/
   ema_decay: 0.9
   threads: 1

@@ -445,9 +445,12 @@ def export_model(
     overwrite: bool = False,
     replan_every: int | None = None,
     blend_steps: int | None = None,
+    out_name: str = "out",
 ) -> Path:
     """Exports the training (or slim) checkpoint ``src`` to ``dst`` in format ``fmt``
-    (:data:`FORMATS`), atomically; returns ``dst``.
+    (:data:`FORMATS`), atomically; returns ``dst``. ``out_name``: how errors name ``dst``
+    (``elasticflow export`` passes ``--out``, so they say ``--overwrite``, not
+    ``overwrite=True``).
 
     ``fmt="auto"`` writes ``aoti`` for an MLP policy where a C++ compiler is found and
     ``torchscript`` otherwise (:func:`resolve_format`; the metadata's ``export_format`` says
@@ -470,7 +473,7 @@ def export_model(
     src = resolve_model_path(src)  # "default": the shipped checkpoint
     # the output is checked before any work, and is never the checkpoint it is made from
     folder_out = fmt == "checkpoint" and Path(dst).suffix != ".safetensors"
-    check_output("out", dst, inputs=[src], folder=folder_out, overwrite=overwrite)
+    check_output(out_name, dst, inputs=[src], folder=folder_out, overwrite=overwrite)
     if fmt == "checkpoint":
         if nfe is not None:
             raise ValueError("nfe: a checkpoint keeps the sampler open; --nfe is for exports")
@@ -505,14 +508,14 @@ def export_model(
             torch.jit.save(traced, buf, _extra_files=extra)
         if fmt == "aoti":
             ep = _exported_program(deploy, example, w)
-            _write_aoti(ep, Path(dst), extra, buf.getvalue())
+            _write_aoti(ep, Path(dst), extra, buf.getvalue(), out_name)
             record_trusted(dst)  # made here: its library may run on this machine
             return Path(dst)
         if fmt == "pt2":
             torch.export.save(_exported_program(deploy, example, w), buf, extra_files=extra)
     data = buf.getvalue()
-    check_free_space("out", dst, len(data))
-    write_output(dst, data, "out")  # through a link to its target, atomically
+    check_free_space(out_name, dst, len(data))
+    write_output(dst, data, out_name)  # through a link to its target, atomically
     return Path(dst)
 
 
@@ -535,24 +538,40 @@ def _exported_program(deploy: DeployPolicy, example: tuple[torch.Tensor, ...], w
     return torch.export.export(entry, example, dynamic_shapes=shapes, strict=False)
 
 
-def _write_aoti(ep: Any, dst: Path, extra: dict[str, str], fallback: bytes) -> None:
-    """Compiles ``ep`` (with ``extra`` and the TorchScript ``fallback``) into a package of
-    ``dst``'s name inside a tempfile-named folder next to ``dst`` (through a link to its
-    target; AOTInductor names the archive's root after the file, so the package's root is
-    ``dst``'s stem) and renames it into place; the folder is removed in any case."""
+def _write_aoti(
+    ep: Any, dst: Path, extra: dict[str, str], fallback: bytes, name: str = "out"
+) -> None:
+    """Compiles ``ep`` (with ``extra`` and the TorchScript ``fallback``) into a package in a
+    private folder of the system's temporary directory, then copies it next to ``dst``
+    (through a link to its target) and renames it into place.
+
+    The compile never writes beside ``dst``: on a full disk there AOTInductor's writer fails
+    inside C++ and aborts the process (SIGABRT, no Python exception to catch), so the package
+    is built where there is room, and the disk of ``dst`` is asked for the package's size
+    before (an estimate: the weights twice) and after the compile, and is written by
+    :func:`~elasticflow.outputs.writing`, whose full disk is one ``OutputError`` line. Every
+    temporary is removed in any case. AOTInductor names the archive's root after the file, so
+    the package's root is ``dst``'s stem."""
     import shutil
+    import tempfile
 
     real = Path(os.path.realpath(dst))
-    with writing("out", dst):
-        real.parent.mkdir(parents=True, exist_ok=True)
-        folder = temp_path(real, folder=True)
+    check_free_space(name, dst, 2 * len(fallback))  # before a compile of tens of seconds
+    build = Path(tempfile.mkdtemp(prefix="elasticflow-aoti-"))
     try:
-        with writing("out", dst):
-            tmp = folder / (real.stem + ".pt2")  # AOTInductor insists on a .pt2 name
-            _compile_aoti(ep, tmp, extra, fallback)
-            os.replace(tmp, real)
+        package = build / (real.stem + ".pt2")  # AOTInductor insists on a .pt2 name
+        _compile_aoti(ep, package, extra, fallback)
+        check_free_space(name, dst, package.stat().st_size)
+        with writing(name, dst):
+            real.parent.mkdir(parents=True, exist_ok=True)
+            part = temp_path(real)
+            try:
+                shutil.copyfile(package, part)
+                os.replace(part, real)
+            finally:
+                part.unlink(missing_ok=True)
     finally:
-        shutil.rmtree(folder, ignore_errors=True)
+        shutil.rmtree(build, ignore_errors=True)
 
 
 def _compile_aoti(ep: Any, path: Path, extra: dict[str, str], fallback: bytes) -> None:
@@ -626,7 +645,7 @@ def main(argv: list[str] | None = None) -> int:
         p = export_model(
             args.checkpoint, args.out, args.format, args.weights, args.guidance_scale, args.nfe,
             overwrite=args.overwrite, replan_every=args.replan_every,
-            blend_steps=args.blend_steps,
+            blend_steps=args.blend_steps, out_name="--out",
         )  # fmt: skip
     except (ValueError, OSError) as e:
         print(f"elasticflow export: {e}", file=sys.stderr)

@@ -27,7 +27,7 @@ import numpy as np
 import numpy.typing as npt
 import torch
 
-from elasticflow.checks import check_guidance_scale, check_language_encoder
+from elasticflow.checks import check_guidance_scale, check_instruction, check_language_encoder
 from elasticflow.config import RANGES, OperatingPoint, Range
 from elasticflow.deploy.native_code import trusted_because
 from elasticflow.modeling.states import check_images, check_noise, check_states
@@ -532,7 +532,7 @@ class ExportedPolicy:
             "objective": m.get("objective"),
             "nfe": m.get("nfe"),
             "guidance_scale": self.guidance_scale,
-            "horizon_s": self.horizon_s if self.horizon_s is not None else "auto",
+            "horizon_s": self.horizon_label,
             "parameters": m.get("parameters"),
             "num_knots": self.num_knots,
             "t_range_s": [self.t_min_s, self.t_max_s],
@@ -562,8 +562,7 @@ class ExportedPolicy:
         Raises:
             ValueError: empty instruction.
         """
-        if not isinstance(instruction, str) or not instruction.strip():
-            raise ValueError("instruction: empty instruction")
+        check_instruction("instruction", instruction)
         with self._lock:
             hit = self._cache.get(instruction)
             if hit is not None:
@@ -704,8 +703,20 @@ class ExportedPolicy:
         knots, horizon = fn(s, tokens, mask, noise, hin, self._w, *frames)
         return knots.numpy().astype(np.float32), horizon.double().numpy()
 
+    @property
+    def horizon_label(self) -> float | str:
+        """The horizon the plans cover, for reports: the fixed ``horizon_s`` (s) when one was
+        given; ``"auto"`` for a model whose horizon head chooses it per call (trained on the
+        elastic labels); otherwise the middle of the model's range (s), which a model without
+        a trained head always runs at."""
+        if self.horizon_s is not None:
+            return self.horizon_s
+        if self.metadata.get("elastic_horizon", True):
+            return "auto"
+        return 0.5 * (self.t_min_s + self.t_max_s)
+
     def __repr__(self) -> str:
         return (
             f"ExportedPolicy({str(self.path)!r}, {self.kind}, w={self.guidance_scale},"
-            f" horizon={self.horizon_s if self.horizon_s is not None else 'auto'})"
+            f" horizon={self.horizon_label})"
         )

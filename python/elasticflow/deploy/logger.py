@@ -731,7 +731,8 @@ def recover_log(
             dst.parent.mkdir(parents=True, exist_ok=True)
             tmp = temp_path(dst)
         try:
-            log = McapLogger(tmp, compression=compression, when_full="block")  # keep all
+            # keep all; the temporary is ours and empty (temp_path made it)
+            log = McapLogger(tmp, compression=compression, when_full="block", overwrite=True)
         except ValueError as e:
             tmp.unlink(missing_ok=True)
             raise _write_error(e, tmp, dst) from None

@@ -98,8 +98,11 @@ def run_loop_demo(
     latency_ms: float = 8.0,
     blend_steps: int = 4,
     log: str | Path | None = None,
+    overwrite: bool = False,
 ) -> LoopDemoReport:
-    """Runs the loop for ``seconds`` of wall time and returns its report.
+    """Runs the loop for ``seconds`` of wall time and returns its report; ``log``: an MCAP log
+    to write (an existing file is refused unless ``overwrite``, and even then only an
+    ElasticFlow log is replaced).
 
     Every argument is checked first (:class:`~elasticflow.checks.InputError`, a
     ``ValueError`` naming it): ``0 < seconds <= 3600``, ``0 < control_hz <= 10 kHz``, at most
@@ -117,6 +120,8 @@ def run_loop_demo(
     knots = check_count("knots", knots, low=2)
     dim = check_count("dim", dim, low=1, high=4096)
     blend_steps = check_count("blend_steps", blend_steps, low=0)
+    if log is not None:
+        check_output("log", log, overwrite=bool(overwrite))
     if seconds * control_hz > MAX_DEMO_TICKS:
         raise InputError(
             f"seconds: {seconds:g} s at {control_hz:g} Hz is {seconds * control_hz:.3g} ticks,"
@@ -127,7 +132,7 @@ def run_loop_demo(
     scheduler = ActionScheduler(dim, 4 * n_steps, control_hz, blend_steps)
     jerk = JerkAccumulator(dim, period)
     scheduler.set_hold_action(_reference(np.zeros(1), dim)[0])  # start where the plan starts
-    logger = McapLogger(str(log)) if log is not None else None
+    logger = McapLogger(str(log), overwrite=bool(overwrite)) if log is not None else None
     stop = threading.Event()
     t0 = time.monotonic()
     plan = _SyntheticPlan(dim, knots, horizon_s, control_hz, latency_ms / 1000.0, replan_s)
@@ -332,6 +337,7 @@ def main(argv: list[str] | None = None) -> int:
             horizon_s=args.horizon,
             latency_ms=args.latency_ms,
             log=args.log,
+            overwrite=args.overwrite,
         )
     except ValueError as e:
         print(f"elasticflow loop-demo: {e}", file=sys.stderr)

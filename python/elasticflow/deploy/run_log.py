@@ -43,6 +43,8 @@ class RunLog:
         path: the MCAP file to write; ``None``: no log.
         flush_every_s: the log's flush interval (s): what a killed process can lose at most.
         on_failure: called once, with the message, when a write fails.
+        overwrite: replace an existing MCAP log ElasticFlow wrote at ``path`` (anything else
+            there is refused either way).
     """
 
     __slots__ = ("dropped", "failed", "logger", "on_failure")
@@ -52,10 +54,12 @@ class RunLog:
         path: str | Path | None,
         flush_every_s: float = 0.5,
         on_failure: Callable[[str], None] | None = None,
+        overwrite: bool = False,
     ) -> None:
         self.logger: McapLogger | None = (
-            None if path is None else McapLogger(str(path), flush_every_s=flush_every_s)
-        )
+            None if path is None
+            else McapLogger(str(path), flush_every_s=flush_every_s, overwrite=overwrite)
+        )  # fmt: skip
         self.failed: str | None = None
         self.on_failure = on_failure
         #: messages the writer dropped because it fell behind (``when_full="drop"``), at close

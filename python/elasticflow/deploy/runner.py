@@ -57,7 +57,7 @@ import numpy as np
 import numpy.typing as npt
 
 from elasticflow._core import ActionScheduler
-from elasticflow.checks import MAX_CONTROL_HZ, MAX_SECONDS, check_float
+from elasticflow.checks import MAX_CONTROL_HZ, MAX_SECONDS, check_float, check_instruction
 from elasticflow.config import OperatingPoint
 from elasticflow.deploy.exported import ExportedPolicy, ModelFileError
 from elasticflow.deploy.planner import ChunkModel, Planner
@@ -65,6 +65,7 @@ from elasticflow.deploy.robot import Robot, check_robot, robot_outcome
 from elasticflow.deploy.run_log import Histogram as Histogram
 from elasticflow.deploy.run_log import RunLog, StopFlag
 from elasticflow.deploy.tick_loop import TickLoop
+from elasticflow.outputs import check_output
 
 __all__ = ["ChunkModel", "RealtimeRunner", "RunReport", "format_report"]
 
@@ -154,7 +155,8 @@ class RealtimeRunner:
             own choice per call (elastic horizon).
         guidance_scale: guidance scale ``w`` (default: the export's).
         log: write an MCAP log of the run here (observations, actions, chunks, timing,
-            instruction, events); ``None``: no log.
+            instruction, events); ``None``: no log. An existing file there is refused (before
+            anything runs) unless ``overwrite``.
         replan_every: control steps between model calls (default: the model's operating
             point, ``model.operating_point``; the shipped policy's is 1, a new plan at every
             control step, which a 1-NFE call of a few ms affords at 80 Hz: it measured 91.1 % on
@@ -171,12 +173,16 @@ class RealtimeRunner:
             (default 0.5; every flush closes an MCAP chunk, whose index the writer keeps until
             the end, ~200 bytes each: 0.1 s costs ~0.13 MB of memory per minute of run, 0.5 s
             ~0.03).
+        overwrite: let ``log`` replace an existing file, which must be an MCAP log ElasticFlow
+            wrote (anything else is never replaced); also what a second :meth:`run` of this
+            runner needs to replace the first one's log.
 
     Raises:
         ModelFileError: the model file is missing/corrupt/foreign, or does not fit the robot
             (state or action size, action range outside the robot's bounds), or the horizon is
             outside the model's range.
-        ValueError: bad settings (rates, counts).
+        ValueError: bad settings (rates, counts), or a ``log`` path that cannot receive the
+            log (:class:`~elasticflow.checks.InputError`, naming it).
     """
 
     def __init__(
@@ -195,7 +201,11 @@ class RealtimeRunner:
         threads: int | None = 1,
         seed: int = 0,
         flush_every_s: float = 0.5,
+        overwrite: bool = False,
     ) -> None:
+        if log is not None:  # before the model loads: the same rule as the commands' outputs
+            check_output("log", log, overwrite=bool(overwrite))
+        self.overwrite = bool(overwrite)
         self.low, self.high = check_robot(robot)
         self.robot = robot
         if isinstance(model, (str, Path)):
@@ -353,8 +363,7 @@ class RealtimeRunner:
     # Internals
     # ---------------------------------------------------------------------------------------
     def _check_run_args(self, instruction: str, seconds: float | None) -> None:
-        if not isinstance(instruction, str) or not instruction.strip():
-            raise ValueError("instruction: empty instruction")
+        check_instruction("instruction", instruction)
         if seconds is not None:
             check_float("seconds", seconds, low=0.0, low_open=True, high=MAX_SECONDS)
 
@@ -393,7 +402,7 @@ class RealtimeRunner:
             warm(instruction)
         cap = 4 * (round(model.t_max_s * hz) + 1) + 4 * self.replan_every  # steps
         sched = ActionScheduler(robot.action_dim, cap, hz, self.blend_steps)
-        log = RunLog(self.log_path, self.flush_every_s,
+        log = RunLog(self.log_path, self.flush_every_s, overwrite=self.overwrite,
                      on_failure=lambda _: stop.request("log_error"))  # fmt: skip
         loop = TickLoop(robot, sched, self.low, self.high, hz, state_dim=model.state_dim,
                         log=log, stop_flag=stop, max_sensor_faults=self.max_failures)  # fmt: skip

@@ -31,6 +31,7 @@ from elasticflow.checks import (
     check_count,
     check_float,
     check_guidance_scale,
+    check_instruction,
 )
 from elasticflow.config import Config, OperatingPoint
 from elasticflow.modeling.base import Context, PolicyBase
@@ -137,7 +138,15 @@ class ChunkPolicy:
             "objective": self.config.objective.kind,
             "nfe": self.nfe,
             "guidance_scale": self.guidance_scale,
-            "horizon_s": self.horizon_s if self.horizon_s is not None else "auto",
+            # the fixed T (s); "auto": the horizon head's choice per call; a model without a
+            # trained head runs at its range's middle (what the sampler below uses)
+            "horizon_s": self.horizon_s
+            if self.horizon_s is not None
+            else (
+                "auto"
+                if self.elastic
+                else 0.5 * (self.config.model.t_min + self.config.model.t_max)
+            ),
             "parameters": self.num_parameters,
             "num_knots": self.num_knots,
             "train_steps": self.meta.get("step"),
@@ -203,8 +212,7 @@ class ChunkPolicy:
                 f"instructions: {len(instructions)} given for a batch of {s.shape[0]} states"
             )
         for text in instructions:
-            if not isinstance(text, str) or not text.strip():
-                raise ValueError("instruction: empty instruction")
+            check_instruction("instruction", text)
         b = s.shape[0]
         if noise is not None:
             noise = check_noise(noise, (b, self.num_knots, self.action_dim)).to(self.device)

@@ -38,7 +38,9 @@ the same for both; with ``x``, one MeanFlow step returns ``x_hat(z_1, 0, 1)`` it
 
 from __future__ import annotations
 
+import functools
 import math
+import warnings
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -112,11 +114,22 @@ def as_velocity(fn: VelocityFn, prediction: str, t_floor: float) -> VelocityFn:
     return velocity
 
 
+@functools.cache
+def _load_jvp_decompositions() -> None:
+    """Imports the forward-mode rules the first ``torch.func.jvp`` loads: torch builds them
+    with ``torch.jit.script``, which torch >= 2.9 marks deprecated, so the first training step
+    would print torch's own FutureWarning to every user. Loaded once, without it."""
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", category=FutureWarning, module=r"torch\.jit")
+        import torch._decomp.decompositions_for_jvp  # noqa: F401
+
+
 def meanflow_target(
     u_fn: VelocityFn, z: torch.Tensor, r: torch.Tensor, t: torch.Tensor, v: torch.Tensor
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """``(u, u_tgt)``: the prediction ``u(z, r, t)`` (differentiable) and the MeanFlow target
     ``sg(v - (t - r) * du/dt)``, ``du/dt`` by one forward-mode JVP along ``(v, 0, 1)``."""
+    _load_jvp_decompositions()
     out = torch.func.jvp(u_fn, (z, r, t), (v, torch.zeros_like(r), torch.ones_like(t)))
     u, dudt = out[0], out[1]
     u_tgt = (v - _bcast(t - r) * dudt).detach()
@@ -137,6 +150,7 @@ def imf_compound_velocity(
     if v_own is None:
         with torch.no_grad():
             v_own = u_fn(z, t, t)
+    _load_jvp_decompositions()
     out = torch.func.jvp(u_fn, (z, r, t), (v_own, torch.zeros_like(r), torch.ones_like(t)))
     u, dudt = out[0], out[1]
     return u, u + _bcast(t - r) * dudt.detach()

@@ -757,7 +757,12 @@ def _load_optimizer(run: _Run, state: dict[str, Any], where: str) -> None:
         if not isinstance(idx, int) or not 0 <= idx < len(params) or not isinstance(slot, dict):
             raise ValueError(f"resume: {where}: optimiser state entry {idx!r} is invalid")
         for name, t in slot.items():
-            if not isinstance(t, torch.Tensor):
+            if not isinstance(t, torch.Tensor):  # AdamW's step, when not a tensor
+                if not _plain_number(t) or (name == "step" and not t >= 0):
+                    raise ValueError(
+                        f"resume: {where}: optimiser value {idx}.{name} = {t!r:.40} is not a "
+                        "finite number" + (" >= 0" if name == "step" else "")
+                    )
                 continue
             shape_ok = t.shape == params[idx].shape or (name == "step" and t.numel() == 1)
             if not shape_ok or not bool(torch.isfinite(t).all()):
