@@ -139,3 +139,50 @@ def test_signatures_of_every_format_this_project_writes(tmp_path):
     garbage.write_bytes(b"\x00" * 100)
     assert [written_by_elasticflow(p) for p in (png, h5, log)] == [True, True, True]
     assert [written_by_elasticflow(p) for p in (other_png, other_h5, garbage)] == [False] * 3
+
+
+def test_result_json_is_compact_and_exact() -> None:
+    """Lists without objects on one line, objects indented; the values are unchanged."""
+    import json
+
+    from elasticflow.outputs import json_text
+
+    d = {"tasks": {"a": {"success": [True, False] * 50, "paths": [{"xy": [[0.1, 0.2]] * 30}]}},
+         "nan": float("nan"), "empty": {}, "none": []}  # fmt: skip
+    text = json_text(d)
+    assert json.loads(text) == {**d, "nan": None}
+    assert len(text.splitlines()) < 20  # not one line per list entry
+    assert '"success": [true, false, true' in text
+
+
+def test_plots_are_small_and_signed(tmp_path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from elasticflow.outputs import png_bytes, written_by_elasticflow
+
+    fig, ax = plt.subplots()
+    ax.bar(range(10), range(10))
+    data = png_bytes(fig)
+    plt.close(fig)
+    (tmp_path / "p.png").write_bytes(data)
+    assert data.startswith(b"\x89PNG") and written_by_elasticflow(tmp_path / "p.png")
+
+
+def test_docs_stay_small() -> None:
+    """docs/ at most 15 MB in the tree (issue 37); each result keeps a bounded sample of hand
+    paths (evaluate.PATHS_KEPT per task)."""
+    import json
+
+    from elasticflow.benchmark.evaluate import PATHS_KEPT
+
+    docs = Path(__file__).resolve().parents[1] / "docs"
+    size = sum(p.stat().st_size for p in docs.rglob("*") if p.is_file())
+    assert size <= 15e6, f"docs/ is {size / 1e6:.1f} MB"
+    for f in docs.rglob("*.json"):
+        d = json.loads(f.read_text())
+        tasks = d.get("tasks") if isinstance(d, dict) else None
+        for v in (tasks or {}).values() if isinstance(tasks, dict) else []:
+            assert len(v.get("paths", [])) <= PATHS_KEPT if isinstance(v, dict) else True, f

@@ -1,6 +1,7 @@
-"""The wheel a deploy script installs: the Rust extension, the runner and the shipped policy
+"""The wheel a deploy script installs: the Rust extension, the runner and the default policy
 (exported, and as the checkpoint `--model default` loads) inside the package, usable from
-outside the source checkout."""
+outside the source checkout; the other shipped models stay in the repository's ``models/``,
+so the wheel stays under 60 MB. ``maturin`` is in the ``test`` extra: these run in CI."""
 
 from __future__ import annotations
 
@@ -22,8 +23,8 @@ def _maturin() -> str:
     if exe.is_file():
         return str(exe)
     found = shutil.which("maturin")
-    if found is None:
-        pytest.skip("maturin is not installed")
+    # the `test` extra brings maturin: a missing one is a broken setup, never a skip
+    assert found is not None, "maturin is not installed (pip install -e '.[test]')"
     return found
 
 
@@ -38,18 +39,28 @@ def wheel(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return whl
 
 
-def test_wheel_carries_the_shipped_policies(wheel: Path) -> None:
-    from elasticflow.shipped import SHIPPED
+#: PyPI refuses files over 100 MB; the wheel keeps room for a model more (issue 37).
+MAX_WHEEL_MB = 60
+
+
+def test_wheel_carries_the_default_policy_and_stays_small(wheel: Path) -> None:
+    from elasticflow.shipped import IN_WHEEL, SHIPPED
 
     names = zipfile.ZipFile(wheel).namelist()
-    # every shipped policy, exported and as the checkpoint `--model NAME` loads in eval
+    assert set(IN_WHEEL) <= set(SHIPPED) and "elasticflow-mt50" in IN_WHEEL
+    # the wheel's policies, exported and as the checkpoint `--model NAME` loads in eval
     for model in SHIPPED:
         files = [f"{model}.pt2", f"{model}/config.json", f"{model}/model.safetensors"]
         for name in files:
             member = f"elasticflow/models/{name}"
+            if model not in IN_WHEEL:  # in the repository's models/ only
+                assert member not in names, member
+                continue
             assert member in names, member
             size = (ROOT / "models" / name).stat().st_size
             assert zipfile.ZipFile(wheel).getinfo(member).file_size == size
+    mb = wheel.stat().st_size / 1e6
+    assert mb <= MAX_WHEEL_MB, f"the wheel is {mb:.1f} MB (at most {MAX_WHEEL_MB})"
     assert any(n.startswith("elasticflow/_core") and n.endswith(".so") for n in names)
     for package in ("modeling", "training", "deploy", "benchmark"):
         assert f"elasticflow/{package}/__init__.py" in names
@@ -86,6 +97,12 @@ from elasticflow.modeling.loading import DEFAULT_MODEL, load_policy
 assert str(DEFAULT_MODEL).startswith({str(target)!r}), DEFAULT_MODEL
 loaded = load_policy("default")  # what `elasticflow eval --model default` loads
 assert str(loaded.path).startswith({str(target)!r}), loaded.path
+from elasticflow.deploy.exported import ModelFileError
+try:  # a shipped name the wheel does not carry: one line saying where it is
+    ExportedPolicy("elasticflow-multimodal")
+    raise SystemExit("the wheel carries elasticflow-multimodal")
+except ModelFileError as e:
+    assert "not in the wheel" in str(e) and "models/elasticflow-multimodal.pt2" in str(e), e
 print("ok", plan.knots.shape, RealtimeRunner.__name__, type(loaded.network).__name__)
 """
     run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,

@@ -398,8 +398,48 @@ def _finite(obj: Any) -> Any:
 def json_text(obj: Any, indent: int | None = 1) -> str:
     """``obj`` as strict JSON: NaN and infinities become ``null`` (``json.dumps`` would write
     the invalid tokens ``NaN`` / ``Infinity``), numpy values become numbers and lists, other
-    objects (paths) their text."""
-    return json.dumps(_finite(obj), indent=indent, allow_nan=False)
+    objects (paths) their text. With ``indent``, objects are indented and a list that holds no
+    object is written on one line (a list of 500 successes or of a hand path's points is one
+    line, not 500: a third of the bytes)."""
+    clean = _finite(obj)
+    if indent is None:
+        return json.dumps(clean, allow_nan=False)
+    return _indented(clean, indent, 0)
+
+
+def _indented(obj: Any, indent: int, level: int) -> str:
+    pad = " " * (indent * (level + 1))
+    if isinstance(obj, dict) and obj:
+        items = [f"{pad}{json.dumps(k)}: {_indented(v, indent, level + 1)}" for k, v in obj.items()]
+        return "{\n" + ",\n".join(items) + "\n" + " " * (indent * level) + "}"
+    if isinstance(obj, list) and any(isinstance(v, dict) for v in obj):
+        items = [pad + _indented(v, indent, level + 1) for v in obj]
+        return "[\n" + ",\n".join(items) + "\n" + " " * (indent * level) + "]"
+    return json.dumps(obj, allow_nan=False)
+
+
+def png_bytes(fig: Any, dpi: int = 120) -> bytes:
+    """A matplotlib figure as a PNG carrying this project's ``Software`` signature, its
+    colours reduced to a 256-colour palette (a plot of flat colours looks the same; the file
+    is about a third of the size)."""
+    import io
+
+    from PIL import Image, PngImagePlugin
+
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=dpi)
+    return small_png(Image.open(io.BytesIO(buf.getvalue())), PngImagePlugin)
+
+
+def small_png(image: Any, plugin: Any) -> bytes:
+    """``image`` (PIL) as a 256-colour PNG with the ``Software`` text :data:`WRITTEN_BY`."""
+    import io
+
+    info = plugin.PngInfo()
+    info.add_text("Software", WRITTEN_BY)
+    out = io.BytesIO()
+    image.convert("RGB").quantize(colors=256).save(out, format="PNG", optimize=True, pnginfo=info)
+    return out.getvalue()
 
 
 def distinct_outputs(pairs: Sequence[tuple[str, str | Path | None]]) -> None:

@@ -12,8 +12,10 @@ from pathlib import Path
 __all__ = [
     "DEFAULT_CHECKPOINT",
     "DEFAULT_EXPORTED",
+    "IN_WHEEL",
     "MODELS_DIR",
     "SHIPPED",
+    "missing_from_install",
     "shipped_checkpoint",
     "shipped_export",
     "shipped_model",
@@ -48,6 +50,26 @@ SHIPPED: dict[str, str] = {
     "elasticflow-mt10-vision": "ElasticFlow 1-NFE on Meta-World MT10 from one 64 px camera,"
     " proprioception and the instruction (docs/vision.md), a plan every 4 steps",
 }
+
+
+#: The shipped policies the wheel carries (``pyproject.toml`` excludes the others): the default
+#: alone, so the wheel stays well under PyPI's 100 MB per file (35 MB of it). The rest live in
+#: the repository's ``models/`` (in a checkout ``elasticflow/models/`` links to them, so their
+#: names resolve there); an installed wheel names the file to fetch instead
+#: (:func:`missing_from_install`).
+IN_WHEEL: tuple[str, ...] = ("elasticflow-mt50",)
+#: Where the models the wheel does not carry are published.
+REPOSITORY_MODELS = "the ElasticFlow repository's models/ folder"
+
+
+def missing_from_install(name: str, path: Path) -> str:
+    """Why the shipped model ``name`` is not at ``path`` in this install, and what to do."""
+    if name in IN_WHEEL:
+        return f"the shipped policy {path} is missing from this install; reinstall the wheel"
+    return (
+        f"{name} is not in the wheel, which carries only {', '.join(IN_WHEEL)}: get "
+        f"models/{path.name} from {REPOSITORY_MODELS} (models/README.md) and pass its path"
+    )
 
 
 def _shipped_name(spec: object) -> str | None:

@@ -76,9 +76,9 @@ from elasticflow.checks import (
 )
 from elasticflow.config import Camera, OperatingPoint
 from elasticflow.outputs import (
-    WRITTEN_BY,
     check_output,
     distinct_outputs,
+    png_bytes,
     report_text,
     write_output,
 )
@@ -525,8 +525,9 @@ def _episode_noise(policy: Any, mode: str, seeds: list[int]) -> Any:
 
 #: Control steps between the recorded hand positions of an episode's path (multimodal tasks).
 PATH_EVERY = 5
-#: Episodes per task whose hand paths are kept (for the plot of paths seen from above).
-PATHS_KEPT = 20
+#: Episodes per task whose hand paths are kept (for the plot of paths seen from above): a
+#: bounded sample, so a result JSON stays a summary (20 made the multimodal rows 350 kB each).
+PATHS_KEPT = 4
 
 
 class _ModeRecorder:
@@ -910,12 +911,9 @@ def plot(result: dict[str, Any], path: Path, title: str) -> None:
     ax.set_title(f"{title}: mean {100 * result['mean_success']:.1f}%", fontsize=10)
     ax.legend(fontsize=7, loc="lower left")
     fig.tight_layout()
-    import io
-
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=120, metadata={"Software": WRITTEN_BY})
+    data = png_bytes(fig)
     plt.close(fig)
-    write_output(path, buf.getvalue(), "--plot")
+    write_output(path, data, "--plot")
 
 
 def _short_name(task: str) -> str:

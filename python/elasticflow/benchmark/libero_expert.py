@@ -16,6 +16,7 @@ Units: metres, radians, world frame (z up) unless a name says otherwise.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Callable, Generator, Iterator
 from dataclasses import dataclass
@@ -432,13 +433,20 @@ class _Scene:
 class LiberoExpert:
     """Scripted privileged-state expert for one LIBERO task environment."""
 
-    def __init__(self, env: Any) -> None:
+    def __init__(self, env: Any, *, binary_gripper: bool = False) -> None:
         """Plans for ``env``, a libero ``ControlEnv`` / ``OffScreenRenderEnv`` wrapper.
 
         Reads the goal from ``env.env.parsed_problem["goal_state"]`` and the state from
         ``env.env.sim``. Raises ``ValueError`` naming a goal predicate no skill can achieve.
+
+        ``binary_gripper``: command the gripper only ever -1 (open) or +1 (close), as the
+        official datasets do, approaching with the fingers fully open, instead of shaping the
+        opening to the grasp's width with holds (0). robosuite integrates the gripper command,
+        so a hold keeps a state the observation does not show, and a policy's 0.01 in place
+        of the expert's 0 slowly closes the fingers (docs/libero.md, "The gripper's hold").
         """
         self._env = env
+        self._binary_gripper = bool(binary_gripper)
         self._scene = _Scene(env)
         goal = [list(p) for p in env.env.parsed_problem["goal_state"]]
         for predicate in goal:
@@ -486,8 +494,11 @@ class LiberoExpert:
     def _shaper(self, width: float) -> Callable[[], float]:
         """Gripper command that brings the commanded finger opening to ``width`` (m), then holds.
 
-        Each step of +1 / -1 moves the Panda's commanded opening by about 1 cm.
+        Each step of +1 / -1 moves the Panda's commanded opening by about 1 cm. With
+        ``binary_gripper`` it opens fully instead (-1 at every step).
         """
+        if self._binary_gripper:
+            return lambda: _OPEN
 
         def command() -> float:
             level = float(self._env.env.robots[0].gripper.current_action[-1])  # -1 open, 1 shut
@@ -623,6 +634,8 @@ class LiberoExpert:
         grasp = self._grasp(obj)
         if grasp is None:
             return False
+        if self._binary_gripper:  # the fingers come down fully open
+            grasp = dataclasses.replace(grasp, width=_FULL_OPEN)
         above = grasp.pos + np.array([0.0, 0.0, 0.08])
         shape = self._shaper(grasp.width)
         self._phase = f"pick {obj}: approach"

@@ -31,7 +31,7 @@ from elasticflow.checks import check_guidance_scale, check_instruction, check_la
 from elasticflow.config import RANGES, OperatingPoint, Range
 from elasticflow.deploy.native_code import trusted_because
 from elasticflow.modeling.states import check_images, check_noise, check_states
-from elasticflow.shipped import DEFAULT_EXPORTED, SHIPPED, shipped_export
+from elasticflow.shipped import DEFAULT_EXPORTED, SHIPPED, missing_from_install, shipped_export
 
 __all__ = [
     "DEFAULT_EXPORTED_MODEL",
@@ -60,7 +60,8 @@ def resolve_exported_path(spec: str | Path) -> Path:
     shipped = shipped_export(spec)
     if shipped is not None:
         if not shipped.is_file():
-            raise ModelFileError(f"model: the shipped policy {shipped} is not in this install")
+            name = "elasticflow-mt50" if str(spec) == "default" else str(spec)
+            raise ModelFileError(f"model: {missing_from_install(name, shipped)}")
         return shipped
     p = Path(spec)
     if p.is_dir():

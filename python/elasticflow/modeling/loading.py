@@ -30,7 +30,12 @@ from elasticflow.modeling.checkpoint import (
 )
 from elasticflow.modeling.language import LanguageEncoder, language_dim, make_language_encoder
 from elasticflow.modeling.vision import make_vision_encoder
-from elasticflow.shipped import DEFAULT_CHECKPOINT, SHIPPED, shipped_checkpoint
+from elasticflow.shipped import (
+    DEFAULT_CHECKPOINT,
+    SHIPPED,
+    missing_from_install,
+    shipped_checkpoint,
+)
 
 if TYPE_CHECKING:  # type names only: the backbones import this module, not the reverse
     from elasticflow.modeling.base import PolicyBase
@@ -68,10 +73,8 @@ def resolve_model_path(spec: str | Path) -> Path:
     shipped = shipped_checkpoint(spec)
     if shipped is not None:
         if not shipped.is_dir():
-            raise FileNotFoundError(
-                f"model: the shipped policy {shipped} is missing from this install; reinstall "
-                "the elasticflow wheel, or pass a checkpoint folder"
-            )
+            name = "elasticflow-mt50" if str(spec) == "default" else str(spec)
+            raise FileNotFoundError(f"model: {missing_from_install(name, shipped)}")
         return shipped
     p = Path(spec)
     if not p.exists():
