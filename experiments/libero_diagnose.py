@@ -12,6 +12,15 @@ object's origin, x-y offset, m), the highest lift of the named object and the cl
 ``fit CKPT``: the camera policy fed the file's own states and frames (teacher-forced).
 ``phase CKPT``: from the first demonstration's own placement (``reset_random(0)`` of task 0),
 the hand and the first planned action beside the demonstration's, every 4 steps.
+``drift CKPT DATA``: a state policy's first 7 steps from its first demonstration's placement, its
+gripper command and the fingers beside the file's (the hold that closes the fingers).
+``rounded CKPT TASKS EPISODES``: a state policy's success with its gripper command rounded to
+the expert's values (-1, 0, +1)::
+
+    .venv/bin/python experiments/libero_diagnose.py drift \\
+        runs/libero/object-ef-s1-shaped/last data/libero/libero_object_shaped
+    .venv/bin/python experiments/libero_diagnose.py rounded \\
+        runs/libero/object-ef-s1-shaped/last 0,5,8 5
 """
 
 from __future__ import annotations
@@ -54,6 +63,64 @@ def grasp(ckpt: str, task_index: int, episodes: int) -> None:
                 break
         print(f"ep {ep}: success={r.success} steps={t + 1} first close (t, dist, dz, dxy)="
               f"{closed} max lift={lift:.3f} min dist={closest:.3f}")  # fmt: skip
+
+
+def drift(ckpt: str, data: str, steps: int = 7) -> None:
+    """From the first demonstration's own placement (``reset_random`` of its seed, task 0), per
+    step: the policy's y and gripper command on the live state and on the file's state, the
+    demonstration's, and both finger openings (m)."""
+    import h5py  # type: ignore[import-untyped]
+
+    p = ChunkPolicy(ckpt, nfe=1, seed=0)
+    keys = list(p.config.train.state_keys or [])
+    env = LiberoTask(LIBERO.resolve_tasks("libero_object/0")[0])
+    name = env.task.partition("/")[2]
+    with h5py.File(f"{data}/{name}_demo.hdf5") as f:
+        g = f["data/demo_0"]
+        r = env.reset_random(int(g.attrs["seed"]))
+        for t in range(steps):
+            live = policy_state(r.obs, keys)
+            rec = np.concatenate([g["obs"][k][t].reshape(-1) for k in keys])
+            out = []
+            for s in (live, rec):
+                c = p(s[None], [env.info.instruction])
+                out.append(resample_chunk(c.knots[0], float(c.horizon_s[0]), 20.0)[0])
+
+            def show(v: np.ndarray, digits: int) -> list[float]:
+                return [round(float(x), digits) for x in v]
+
+            print(f"step {t}: policy (y, grip) live {show(out[0][[1, 6]], 3)} on the file's "
+                  f"state {show(out[1][[1, 6]], 3)}, demonstration "
+                  f"{show(g['actions'][t][[1, 6]], 3)}; fingers live "
+                  f"{show(r.obs['gripper_states'], 4)} file "
+                  f"{show(g['obs/gripper_states'][t], 4)}")  # fmt: skip
+            r = env.step(out[0])
+
+
+def rounded(ckpt: str, tasks: str, episodes: int) -> None:
+    """Success on ``libero_object`` tasks ``tasks`` (comma-separated), official initial states
+    0 .. ``episodes - 1``, a plan every step, with the policy's gripper command rounded to
+    -1, 0 or +1 (the expert's own values) before it is executed."""
+    p = ChunkPolicy(ckpt, nfe=1, seed=0)
+    keys = list(p.config.train.state_keys or [])
+    total = 0
+    for index in [int(t) for t in tasks.split(",")]:
+        env = LiberoTask(LIBERO.resolve_tasks(f"libero_object/{index}")[0])
+        won = 0
+        for ep in range(episodes):
+            r = env.reset(ep)
+            for _ in range(env.max_steps):
+                c = p(policy_state(r.obs, keys)[None], [env.info.instruction])
+                a = resample_chunk(c.knots[0], float(c.horizon_s[0]), 20.0)[0].copy()
+                a[6] = float(np.round(a[6]))
+                r = env.step(a)
+                if r.success:
+                    won += 1
+                    break
+        print(f"task {index}: {won}/{episodes}", flush=True)
+        total += won
+        env.env.close()
+    print(f"total {total}/{episodes * len(tasks.split(','))}")
 
 
 def fit(ckpt: str) -> None:
@@ -102,6 +169,10 @@ if __name__ == "__main__":
         phase(args[1])
     elif args[:1] == ["fit"] and len(args) == 2:
         fit(args[1])
+    elif args[:1] == ["drift"] and len(args) == 3:
+        drift(args[1], args[2])
+    elif args[:1] == ["rounded"] and len(args) == 4:
+        rounded(args[1], args[2], int(args[3]))
     else:
         print(__doc__, file=sys.stderr)
         raise SystemExit(2)

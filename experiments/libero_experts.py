@@ -111,9 +111,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--json", type=Path, default=None, help="where to write the results")
     parser.add_argument("--trace", action="store_true", help="print every phase change")
     parser.add_argument("--verbose", action="store_true", help="print every episode")
-    parser.add_argument("--binary-gripper", action="store_true",
-                        help="the gripper only ever open (-1) or closed (+1), fully open on the"
-                        " approach (LiberoExpert(binary_gripper=True))")  # fmt: skip
+    parser.add_argument("--shaped-gripper", action="store_true",
+                        help="the gripper opening shaped to the grasp's width with holds (0), as"
+                        " before 2026-12-25 (LiberoExpert(binary_gripper=False))")  # fmt: skip
     args = parser.parse_args(argv)
 
     from libero.libero import benchmark
@@ -135,7 +135,7 @@ def main(argv: list[str] | None = None) -> int:
     for index in indices:
         task = suite.get_task(index)
         env = make_env(suite, index)
-        expert = expert_module.LiberoExpert(env, binary_gripper=args.binary_gripper)
+        expert = expert_module.LiberoExpert(env, binary_gripper=not args.shaped_gripper)
         states = suite.get_task_init_states(index)
         runs: dict[str, list[dict[str, Any]]] = {"official": [], "random": []}
         tick = time.time()

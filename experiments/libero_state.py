@@ -15,7 +15,7 @@ the method's objective (``TRAININGS``), run by ``train NAME``, which times it an
 
     .venv/bin/python experiments/libero_state.py list
     .venv/bin/python experiments/libero_state.py train NAME     # run and time a training
-    .venv/bin/python experiments/libero_state.py eval ROW       # run a row's evaluation
+    .venv/bin/python experiments/libero_state.py eval ROW [--workers 2]  # a row's evaluation
     .venv/bin/python experiments/libero_state.py table          # docs/libero.md's table
 
 Neither ``train`` nor ``eval`` replaces an existing JSON (delete it to measure again).
@@ -155,11 +155,13 @@ def train(name: str) -> int:
     return code
 
 
-def evaluate(row: str) -> int:
+def evaluate(row: str, workers: int | None = None) -> int:
     if (OUT / f"{row}.json").exists():
         print(f"docs/libero/{row}.json exists; delete it to measure again", file=sys.stderr)
         return 2
     cmd = rows()[row][1]
+    if workers is not None:
+        cmd = cmd.replace("--workers 1", f"--workers {workers}")
     print(cmd, flush=True)
     return _run(cmd)
 
@@ -208,10 +210,13 @@ def main(argv: list[str]) -> int:
         print(table())
         return 0
     known = trainings() if argv[0] == "train" else list(rows())
+    workers = None
+    if argv[0] == "eval" and len(argv) == 4 and argv[2] == "--workers" and argv[3].isdigit():
+        workers, argv = int(argv[3]), argv[:2]  # an evaluation alone on the machine: 2
     if len(argv) != 2 or argv[1] not in known:
         print(f"{argv[0]}: one of {', '.join(known)}", file=sys.stderr)
         return 2
-    return train(argv[1]) if argv[0] == "train" else evaluate(argv[1])
+    return train(argv[1]) if argv[0] == "train" else evaluate(argv[1], workers)
 
 
 if __name__ == "__main__":

@@ -433,17 +433,18 @@ class _Scene:
 class LiberoExpert:
     """Scripted privileged-state expert for one LIBERO task environment."""
 
-    def __init__(self, env: Any, *, binary_gripper: bool = False) -> None:
+    def __init__(self, env: Any, *, binary_gripper: bool = True) -> None:
         """Plans for ``env``, a libero ``ControlEnv`` / ``OffScreenRenderEnv`` wrapper.
 
         Reads the goal from ``env.env.parsed_problem["goal_state"]`` and the state from
         ``env.env.sim``. Raises ``ValueError`` naming a goal predicate no skill can achieve.
 
-        ``binary_gripper``: command the gripper only ever -1 (open) or +1 (close), as the
-        official datasets do, approaching with the fingers fully open, instead of shaping the
-        opening to the grasp's width with holds (0). robosuite integrates the gripper command,
-        so a hold keeps a state the observation does not show, and a policy's 0.01 in place
-        of the expert's 0 slowly closes the fingers (docs/libero.md, "The gripper's hold").
+        ``binary_gripper`` (default): command the gripper only ever -1 (open) or +1 (close),
+        as the official datasets do, approaching with the fingers fully open; ``False``: shape
+        the opening to the grasp's width with holds (0), as the expert did before 2026-12-25.
+        robosuite moves the fingers by the *sign* of the command, so a policy's 0.007 in place
+        of the expert's hold 0 is a full closing step, and its fingers close while it
+        approaches (docs/libero.md, "The gripper's hold").
         """
         self._env = env
         self._binary_gripper = bool(binary_gripper)
