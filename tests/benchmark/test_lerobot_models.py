@@ -39,7 +39,9 @@ def test_an_elasticflow_folder_without_its_record_is_refused(tmp_path: Path) -> 
     with pytest.raises(CheckpointError, match="no checkpoint_meta"):
         load_checkpoint(folder)
     bad = _lerobot_folder(tmp_path / "bad", {"type": "elasticflow", "checkpoint_meta": "{}"})
-    with pytest.raises(CheckpointError):  # the record is checked like a config.json
+    # the record is checked like a config.json: its format first, naming the file
+    with pytest.raises(CheckpointError, match=r"bad/config.json: format is None, expected "
+                       r"'elasticflow-checkpoint-v2'"):  # fmt: skip
         load_checkpoint(bad)
 
 

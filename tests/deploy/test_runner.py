@@ -155,10 +155,12 @@ def test_run_reports_and_logs_every_step(
     assert 70.0 < r.control_hz_achieved < 90.0
     assert r.chunks >= 10 and r.failures == {"error": 0, "nonfinite": 0, "timeout": 0}
     assert r.jerk is not None and r.jerk > 0
-    assert r.success in (True, False)
     for key in ("p50", "p99", "max"):
         assert r.tick_jitter_ms[key] >= 0 and r.inference_ms[key] > 0
     t = _topics(log)
+    # the report's success is the robot's own verdict, as the logged observations carry it
+    assert isinstance(r.success, bool)
+    assert r.success == any(o["success"] for o in t["/observation"])
     assert len(t["/action"]) == len(t["/observation"]) == len(t["/timing"]) == r.steps
     assert r.log_dropped == 0  # at 80 Hz the writer keeps up: nothing dropped
     assert len(t["/chunk"]) == r.chunks and len(t["/instruction"]) == 1

@@ -181,7 +181,8 @@ def test_malicious_pickle_runs_nowhere(demo_file: Path, tmp_path: Path) -> None:
               "--json", str(tmp_path / "e.json")], "pickle"),
             (["export", str(path), "--out", str(tmp_path / "x.pt")], "pickle"),
             (["run", "--model", str(path), "--task", "reach-v3", "--seconds", "0.2"],
-             "not"),
+             "not a readable model file" if path.suffix == ".pt" and path.stem.endswith("raw")
+             else "not an exported ElasticFlow model"),
             (["train", "--config", "tiny", *DIMS, f"train.data=[{demo_file}]",
               f"train.out_dir={tmp_path / 'r'}", "--resume", str(path), "--no-progress"],
              "pickle"),

@@ -278,6 +278,7 @@ def test_export_checkpoint_never_replaces_what_it_did_not_write(
     tree_bytes: Callable[[Path], dict[str, bytes]],
 ) -> None:  # fmt: skip
     hf, run = _hf_folder(tmp_path / "hf"), _other_run(tmp_path / "run", tiny)
+    hf_before = tree_bytes(hf)
     for target in (hf, run, run / "last"):
         before = tree_bytes(target)
         for extra in ([], ["--overwrite"]):
@@ -288,7 +289,7 @@ def test_export_checkpoint_never_replaces_what_it_did_not_write(
         assert tree_bytes(target) == before
     with pytest.raises(CheckpointError, match="not replaced"):
         load_policy(tiny).network.save_pretrained(hf, overwrite=True)
-    assert tree_bytes(hf) == before or (hf / "README.md").exists()
+    assert tree_bytes(hf) == hf_before  # the Hugging Face folder, byte for byte
     assert sorted(p.name for p in tmp_path.iterdir()) == ["hf", "run"]  # no temporaries
 
 
