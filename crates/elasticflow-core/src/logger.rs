@@ -1233,15 +1233,15 @@ mod tests {
 
     #[test]
     fn an_existing_file_is_replaced_only_with_overwrite_and_only_if_it_is_our_log() {
+        let with = |overwrite: bool| LoggerOptions {
+            overwrite,
+            ..Default::default()
+        };
         let dir = tempfile::tempdir().unwrap();
         let notes = dir.path().join("notes.mcap");
         std::fs::write(&notes, b"my notes").unwrap();
         for overwrite in [false, true] {
-            let opts = LoggerOptions {
-                overwrite,
-                ..Default::default()
-            };
-            let Err(err) = McapLogger::create(&notes, opts) else {
+            let Err(err) = McapLogger::create(&notes, with(overwrite)) else {
                 panic!("a user's file was replaced (overwrite {overwrite})");
             };
             let want = if overwrite {
@@ -1258,22 +1258,20 @@ mod tests {
             .close()
             .unwrap();
         assert!(written_by_elasticflow(&ours) && !written_by_elasticflow(&notes));
-        assert!(McapLogger::create(&ours, LoggerOptions::default()).is_err());
-        let opts = LoggerOptions {
-            overwrite: true,
-            ..Default::default()
-        };
-        McapLogger::create(&ours, opts).unwrap().close().unwrap();
+        assert!(McapLogger::create(&ours, with(false)).is_err());
+        McapLogger::create(&ours, with(true))
+            .unwrap()
+            .close()
+            .unwrap();
         assert!(written_by_elasticflow(&ours));
         // an empty file holds nothing to lose: replaced with overwrite, refused without
         let empty = dir.path().join("empty.mcap");
         std::fs::write(&empty, b"").unwrap();
-        assert!(McapLogger::create(&empty, LoggerOptions::default()).is_err());
-        let opts = LoggerOptions {
-            overwrite: true,
-            ..Default::default()
-        };
-        McapLogger::create(&empty, opts).unwrap().close().unwrap();
+        assert!(McapLogger::create(&empty, with(false)).is_err());
+        McapLogger::create(&empty, with(true))
+            .unwrap()
+            .close()
+            .unwrap();
         assert!(written_by_elasticflow(&empty));
         // a truncated header is no signature, and reading it never panics
         let head = std::fs::read(&ours).unwrap();
