@@ -60,7 +60,8 @@ EXTRA_STATE = {"efvel": 5}
 #: execution), against a plan every step.
 EVALS = {
     "ef": [("", "--replan-every 1", ""),
-           ("-replan4", "--replan-every 4", ", a plan every 4 steps")],
+           ("-replan4", "--replan-every 4", ", a plan every 4 steps"),
+           ("-20", "--replan-every 1 --episodes 20", ", initial states 0-19 of each task")],
     "efvel": [("", "--replan-every 1", ""),
               ("-replan4", "--replan-every 4", ", a plan every 4 steps")],
     "regression": [("", "--replan-every 1", "")],
@@ -125,8 +126,9 @@ def rows() -> dict[str, tuple[str, str, str]]:
         short, method, _ = name.rsplit("-", 2)
         for suffix, flags, label in EVALS[method]:
             row = name + suffix
+            base = EVAL.replace("--episodes 50 ", "") if "--episodes" in flags else EVAL
             cmd = (f".venv/bin/elasticflow eval --suite libero --tasks libero_{short} "
-                   f"--model runs/libero/{name}/last {EVAL} {flags} "
+                   f"--model runs/libero/{name}/last {base} {flags} "
                    f"--json docs/libero/{row}.json --plot docs/libero/{row}.png "
                    f"--name {row}").replace("  ", " ")  # fmt: skip
             out[row] = (name, cmd, METHODS[method][2] + label)
