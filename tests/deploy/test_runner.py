@@ -242,8 +242,12 @@ def test_one_loop_per_runner(model: ExportedPolicy, robot: MetaWorldRobot, tmp_p
     assert report is not None and report.stop_reason == "stopped"
     steps = [m.data["step"] for m in read_log(log).topic("/action")]
     assert steps == list(range(report.steps))  # one loop wrote the log, no interleaving
-    again = runner.run(INSTRUCTION, seconds=0.3)
-    assert again.steps > 0
+    before = log.read_bytes()
+    with pytest.raises(ValueError, match=r"one.mcap exists; pass overwrite=True"):
+        runner.run(INSTRUCTION, seconds=0.3)  # the first run's log is kept
+    assert log.read_bytes() == before
+    again = RealtimeRunner(model, robot, log=log, overwrite=True).run(INSTRUCTION, seconds=0.3)
+    assert again.steps > 0 and read_log(log).topic("/action")
 
 
 @pytest.fixture(scope="module")

@@ -293,6 +293,8 @@ class RealtimeRunner:
                 anything runs).
             RuntimeError: this runner is already running (from another thread, or
                 :meth:`start`): one runner drives one robot with one loop at a time.
+            InputError: ``log`` now holds an earlier run's log and the runner was built
+                without ``overwrite=True`` (a ``ValueError``; nothing runs).
         """
         self._check_run_args(instruction, seconds)
         self._claim("run")
@@ -368,13 +370,20 @@ class RealtimeRunner:
             check_float("seconds", seconds, low=0.0, low_open=True, high=MAX_SECONDS)
 
     def _claim(self, what: str) -> None:
-        """Takes the one-loop-at-a-time lock, or raises ``RuntimeError``."""
+        """Takes the one-loop-at-a-time lock, or raises ``RuntimeError``; then refuses (lock
+        released) a log path that now holds an earlier run's log, unless ``overwrite``."""
         if not self._busy.acquire(blocking=False):
             raise RuntimeError(
                 f"{what}: this runner is already running a loop; one runner drives one robot"
                 " (and writes one log) at a time: wait for it, stop() it, or build a second"
                 " runner for a second robot"
             )
+        if self.log_path is not None:  # an earlier run's log is kept unless overwrite
+            try:
+                check_output("log", self.log_path, overwrite=self.overwrite)
+            except BaseException:
+                self._busy.release()
+                raise
 
     @contextmanager
     def _signals(self) -> Iterator[None]:
