@@ -184,5 +184,7 @@ def test_docs_stay_small() -> None:
     for f in docs.rglob("*.json"):
         d = json.loads(f.read_text())
         tasks = d.get("tasks") if isinstance(d, dict) else None
-        for v in (tasks or {}).values() if isinstance(tasks, dict) else []:
-            assert len(v.get("paths", [])) <= PATHS_KEPT if isinstance(v, dict) else True, f
+        if not isinstance(tasks, dict):
+            continue
+        kept = [len(v.get("paths", [])) for v in tasks.values() if isinstance(v, dict)]
+        assert max(kept, default=0) <= PATHS_KEPT, f

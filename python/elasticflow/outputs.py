@@ -424,18 +424,20 @@ def png_bytes(fig: Any, dpi: int = 120) -> bytes:
     is about a third of the size)."""
     import io
 
-    from PIL import Image, PngImagePlugin
+    from PIL import Image
 
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=dpi)
-    return small_png(Image.open(io.BytesIO(buf.getvalue())), PngImagePlugin)
+    return small_png(Image.open(io.BytesIO(buf.getvalue())))
 
 
-def small_png(image: Any, plugin: Any) -> bytes:
+def small_png(image: Any) -> bytes:
     """``image`` (PIL) as a 256-colour PNG with the ``Software`` text :data:`WRITTEN_BY`."""
     import io
 
-    info = plugin.PngInfo()
+    from PIL import PngImagePlugin
+
+    info = PngImagePlugin.PngInfo()
     info.add_text("Software", WRITTEN_BY)
     out = io.BytesIO()
     image.convert("RGB").quantize(colors=256).save(out, format="PNG", optimize=True, pnginfo=info)

@@ -1258,21 +1258,18 @@ mod tests {
             .close()
             .unwrap();
         assert!(written_by_elasticflow(&ours) && !written_by_elasticflow(&notes));
-        assert!(McapLogger::create(&ours, with(false)).is_err());
-        McapLogger::create(&ours, with(true))
-            .unwrap()
-            .close()
-            .unwrap();
-        assert!(written_by_elasticflow(&ours));
-        // an empty file holds nothing to lose: replaced with overwrite, refused without
+        // our own log, and an empty file (nothing to lose): refused without overwrite,
+        // replaced with it
         let empty = dir.path().join("empty.mcap");
         std::fs::write(&empty, b"").unwrap();
-        assert!(McapLogger::create(&empty, with(false)).is_err());
-        McapLogger::create(&empty, with(true))
-            .unwrap()
-            .close()
-            .unwrap();
-        assert!(written_by_elasticflow(&empty));
+        for path in [&ours, &empty] {
+            assert!(McapLogger::create(path, with(false)).is_err());
+            McapLogger::create(path, with(true))
+                .unwrap()
+                .close()
+                .unwrap();
+            assert!(written_by_elasticflow(path));
+        }
         // a truncated header is no signature, and reading it never panics
         let head = std::fs::read(&ours).unwrap();
         for n in [0, 8, 9, 20, 30] {
